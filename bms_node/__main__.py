@@ -1,0 +1,3 @@
+from bms_node.cli import main
+
+raise SystemExit(main())

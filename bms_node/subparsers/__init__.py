@@ -1,0 +1,1 @@
+"""One module per ``bms-node`` subcommand; each exposes ``add_subparser(subparsers)``."""

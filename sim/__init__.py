@@ -1,0 +1,1 @@
+"""The simulated pack: a richer cell than the estimator's model, sensors, drive profiles."""

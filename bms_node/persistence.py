@@ -1,0 +1,314 @@
+"""The estimator's state on disk: atomic, versioned, checksummed, so a restart resumes.
+
+File form (one JSON object, UTF-8, keys in this order)::
+
+    {"format": "bms-node-state", "version": 1, "saved_at_unix_s": 1765612800.25,
+     "sha256": "<64 hex>", "payload": {...the estimator's snapshot...}}
+
+``sha256`` is the SHA-256 of the *canonical* JSON (sorted keys, no spaces, ASCII) of the
+other four fields: it covers the payload and the timestamp too. A damaged file that still
+parses is reported as a checksum mismatch, or as incompatible if the damage hit the
+``format`` or ``version`` field (those are checked first, so a future format can change
+the checksum scheme). Floats are written with ``repr`` precision, so a
+payload round-trips bit for bit; NaN and infinities are refused on save.
+
+:meth:`StateStore.save` never leaves a partial file under the real name: it writes a
+temporary file in the same directory, flushes and fsyncs it, ``os.replace``\\ s it over the
+old file and fsyncs the directory. A crash at any point leaves either the old file or the
+new one; leftover temporary files (``.<name>.*.tmp``) are ignored by :meth:`~StateStore.load`
+and removed by the first :meth:`~StateStore.save`.
+
+This module knows nothing of the estimator; the payload is any JSON object with string keys
+(numbers, lists, nested objects; objects with a ``tolist()`` method such as numpy arrays are
+written as lists and come back as lists).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+FORMAT = "bms-node-state"
+VERSION = 1
+MAX_FILE_BYTES = 16 * 1024 * 1024
+_TEMP_SUFFIX = ".tmp"
+
+
+class StateFileError(Exception):
+    """A state file cannot be used; the message names the file and the case.
+
+    :ivar path: the state file concerned.
+    """
+
+    def __init__(self, path: Path, message: str) -> None:
+        super().__init__(f"state file {path}: {message}")
+        self.path = path
+
+
+class StateFileMissing(StateFileError):
+    """The state file (or its directory) does not exist: a first start."""
+
+
+class StateFileUnreadable(StateFileError):
+    """The state file exists but cannot be read (permissions, a directory, too large)."""
+
+
+class StateFileTruncated(StateFileError):
+    """The state file is empty, truncated or otherwise not valid JSON."""
+
+
+class StateFileCorrupt(StateFileError):
+    """The state file parses but its checksum does not match its content."""
+
+
+class StateFileIncompatible(StateFileError):
+    """The state file is not a bms-node state document or has another format version."""
+
+
+class StatePayloadError(StateFileError):
+    """The payload is of the wrong type (on load), or cannot be written as JSON (on save)."""
+
+
+class StateWriteError(StateFileError):
+    """The state file could not be written (directory missing, disk full, permissions)."""
+
+
+@dataclass(frozen=True)
+class SavedState:
+    """A loaded state file: the payload and when it was written (wall clock, Unix s)."""
+
+    payload: dict[str, Any]
+    saved_at_unix_s: float
+
+
+def _dumps(value: Any) -> str:
+    """Canonical JSON: sorted keys, compact, ASCII, finite numbers only."""
+    return json.dumps(
+        value, sort_keys=True, separators=(",", ":"), allow_nan=False, default=_to_json
+    )
+
+
+def _to_json(value: Any) -> Any:
+    tolist = getattr(value, "tolist", None)
+    if tolist is None:
+        raise TypeError(f"{type(value).__name__} is not JSON serializable")
+    return tolist()
+
+
+def _checksum(payload_json: str, saved_at_json: str) -> str:
+    """SHA-256 of the canonical JSON of the four header/payload fields (keys sorted)."""
+    digest = hashlib.sha256()
+    for part in (
+        '{"format":', json.dumps(FORMAT), ',"payload":', payload_json,
+        ',"saved_at_unix_s":', saved_at_json, ',"version":', str(VERSION), "}",
+    ):
+        digest.update(part.encode("ascii"))
+    return digest.hexdigest()
+
+
+def _reject_constant(name: str) -> float:
+    raise ValueError(f"non-finite number {name} is not allowed")
+
+
+class StateStore:
+    """One state file: atomic :meth:`save`, checked :meth:`load`, throttled :meth:`save_if_due`.
+
+    :param path: the state file, e.g. ``/var/lib/bms-node/state.json``. Its directory must
+        exist (systemd's ``StateDirectory=`` creates it); it is not created here, so a wrong
+        path is reported instead of silently writing somewhere unexpected.
+    :param min_interval_s: smallest time between two saves by :meth:`save_if_due` (s).
+    """
+
+    def __init__(self, path: str | os.PathLike[str], min_interval_s: float = 1.0) -> None:
+        if not min_interval_s >= 0:
+            raise ValueError(f"min_interval_s must be >= 0, got {min_interval_s!r}")
+        self.path = Path(path)
+        self.min_interval_s = float(min_interval_s)
+        self._last_attempt_s: float | None = None
+        self._cleaned = False
+
+    # -- load -------------------------------------------------------------------------------
+
+    def load(self) -> dict[str, Any]:
+        """Return the saved payload, or raise a :class:`StateFileError` subclass saying why not."""
+        return self.read().payload
+
+    def read(self) -> SavedState:
+        """Like :meth:`load`, also returning the time the state was saved."""
+        raw = self._read_bytes()
+        if not raw:
+            raise StateFileTruncated(self.path, "is empty (0 bytes), not a state document")
+        try:
+            document = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
+        except UnicodeDecodeError as exc:
+            raise StateFileTruncated(
+                self.path, f"is not valid UTF-8 JSON (byte {exc.start}): corrupt or not ours"
+            ) from None
+        except ValueError as exc:  # json.JSONDecodeError is a ValueError
+            raise StateFileTruncated(
+                self.path, f"is truncated or not valid JSON ({len(raw)} bytes): {exc}"
+            ) from None
+        return self._check(document)
+
+    def _read_bytes(self) -> bytes:
+        if not self.path.parent.is_dir():
+            raise StateFileMissing(
+                self.path, f"does not exist (directory {self.path.parent} does not exist)"
+            )
+        try:
+            with self.path.open("rb") as fh:
+                size = os.fstat(fh.fileno()).st_size
+                if size > MAX_FILE_BYTES:
+                    raise StateFileUnreadable(
+                        self.path, f"is {size} bytes, larger than the {MAX_FILE_BYTES} allowed"
+                    )
+                return fh.read()
+        except FileNotFoundError:
+            raise StateFileMissing(self.path, "does not exist") from None
+        except IsADirectoryError:
+            raise StateFileUnreadable(self.path, "is a directory, not a file") from None
+        except OSError as exc:
+            raise StateFileUnreadable(self.path, f"cannot be read: {exc.strerror}") from None
+
+    def _check(self, document: Any) -> SavedState:
+        if not isinstance(document, dict) or document.get("format") != FORMAT:
+            found = document.get("format") if isinstance(document, dict) else type(document)
+            raise StateFileIncompatible(
+                self.path, f"is not a {FORMAT!r} document (format field: {found!r})"
+            )
+        version = document.get("version")
+        if version != VERSION or isinstance(version, bool):
+            raise StateFileIncompatible(
+                self.path,
+                f"has format version {version!r}; this bms-node reads version {VERSION} only",
+            )
+        missing = [k for k in ("saved_at_unix_s", "sha256", "payload") if k not in document]
+        if missing:
+            raise StateFileIncompatible(self.path, f"lacks field(s) {', '.join(missing)}")
+        payload, saved_at, stored = (
+            document["payload"], document["saved_at_unix_s"], document["sha256"]
+        )
+        actual = _checksum(_dumps(payload), _dumps(saved_at))
+        if stored != actual:
+            raise StateFileCorrupt(
+                self.path, f"checksum mismatch (stored sha256 {str(stored)[:16]}…, "
+                f"content hashes to {actual[:16]}…): the file is corrupt",
+            )
+        if not isinstance(payload, dict):
+            raise StatePayloadError(
+                self.path, f"payload is a JSON {type(payload).__name__}, expected an object"
+            )
+        if not isinstance(saved_at, int | float) or isinstance(saved_at, bool):
+            raise StatePayloadError(
+                self.path, f"saved_at_unix_s is {saved_at!r}, expected a number"
+            )
+        return SavedState(payload, float(saved_at))
+
+    # -- save -------------------------------------------------------------------------------
+
+    def save(self, snapshot: Mapping[str, Any], saved_at_unix_s: float | None = None) -> None:
+        """Write ``snapshot`` atomically (temp file, fsync, rename, fsync of the directory).
+
+        :param snapshot: JSON object with string keys; finite numbers only.
+        :param saved_at_unix_s: wall-clock time recorded in the file (s since the Unix
+            epoch); defaults to ``time.time()``. It is information for the reader only.
+        :raises StatePayloadError: the snapshot is not JSON-serializable (nothing written).
+        :raises StateWriteError: the file could not be written; the old file is intact.
+        """
+        if not isinstance(snapshot, Mapping):
+            raise StatePayloadError(
+                self.path, f"snapshot is a {type(snapshot).__name__}, expected a mapping"
+            )
+        saved_at = time.time() if saved_at_unix_s is None else float(saved_at_unix_s)
+        if not math.isfinite(saved_at):
+            raise StatePayloadError(self.path, f"saved_at_unix_s is {saved_at!r}")
+        try:
+            payload_json = _dumps(dict(snapshot))
+        except (TypeError, ValueError) as exc:
+            raise StatePayloadError(self.path, f"snapshot cannot be saved as JSON: {exc}") from None
+        saved_at_json = _dumps(saved_at)
+        text = (
+            f'{{"format":{json.dumps(FORMAT)},"version":{VERSION},'
+            f'"saved_at_unix_s":{saved_at_json},'
+            f'"sha256":"{_checksum(payload_json, saved_at_json)}",'
+            f'"payload":{payload_json}}}\n'
+        )
+        self._write_atomically(text.encode("ascii"))
+
+    def _write_atomically(self, data: bytes) -> None:
+        directory = self.path.parent
+        if not directory.is_dir():
+            raise StateWriteError(
+                self.path, f"cannot be written: directory {directory} does not exist"
+            )
+        if not self._cleaned:
+            self.remove_stale_temp_files()
+            self._cleaned = True
+        tmp_name: str | None = None
+        try:
+            fd, tmp_name = tempfile.mkstemp(
+                dir=directory, prefix=f".{self.path.name}.", suffix=_TEMP_SUFFIX
+            )
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp_name, self.path)
+            tmp_name = None
+            dir_fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
+            try:
+                os.fsync(dir_fd)
+            finally:
+                os.close(dir_fd)
+        except OSError as exc:
+            raise StateWriteError(
+                self.path, f"cannot be written: {exc.strerror or exc}"
+            ) from None
+        finally:
+            if tmp_name is not None:
+                with contextlib.suppress(OSError):
+                    os.unlink(tmp_name)
+
+    def remove_stale_temp_files(self) -> list[Path]:
+        """Delete temporary files a crashed :meth:`save` left next to the state file.
+
+        Only ``.<name>.*.tmp`` files are touched. Returns the paths removed.
+        """
+        removed = []
+        for stale in self.path.parent.glob(f".{self.path.name}.*{_TEMP_SUFFIX}"):
+            with contextlib.suppress(OSError):
+                stale.unlink()
+                removed.append(stale)
+        return removed
+
+    # -- throttling -------------------------------------------------------------------------
+
+    def due(self, now_s: float) -> bool:
+        """Whether :meth:`save_if_due` would save at ``now_s`` (any monotonic clock, s)."""
+        last = self._last_attempt_s
+        return last is None or now_s - last >= self.min_interval_s or now_s < last
+
+    def save_if_due(
+        self, snapshot: Mapping[str, Any], now_s: float, saved_at_unix_s: float | None = None
+    ) -> bool:
+        """Save if ``min_interval_s`` has passed since the last attempt; return whether it did.
+
+        A failed attempt counts as an attempt (the error is raised, the next try waits
+        ``min_interval_s``), so a full disk gives one error per interval, not one per cycle.
+
+        :param now_s: the caller's monotonic clock (s); a clock that went backwards saves.
+        """
+        if not self.due(now_s):
+            return False
+        self._last_attempt_s = now_s
+        self.save(snapshot, saved_at_unix_s)
+        return True

@@ -1,0 +1,341 @@
+"""StateStore: atomic save, every load failure named, crash leftovers harmless."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import stat
+import subprocess
+import sys
+import textwrap
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bms_node import persistence
+from bms_node.persistence import (
+    SavedState,
+    StateFileCorrupt,
+    StateFileError,
+    StateFileIncompatible,
+    StateFileMissing,
+    StateFileTruncated,
+    StateFileUnreadable,
+    StatePayloadError,
+    StateStore,
+    StateWriteError,
+)
+
+
+def snapshot(seed: int = 0, n_particles: int = 200) -> dict:
+    """An estimator-like snapshot: scalars, a 2x2 covariance, a particle cloud."""
+    rng = np.random.default_rng(seed)
+    return {
+        "soc": 0.5 + 0.1 * rng.standard_normal(),
+        "up_v": [float(x) for x in 0.01 * rng.standard_normal(2)],
+        "wp": 0.3,
+        "covariance": (1e-4 * np.eye(2)).tolist(),
+        "particles": {
+            "x": rng.standard_normal((n_particles, 2)).tolist(),
+            "p": np.tile(1e-5 * np.eye(2), (n_particles, 1, 1)).tolist(),
+            "weight": np.full(n_particles, 1.0 / n_particles).tolist(),
+        },
+        "step": 12345,
+        "model": "dpr",
+    }
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> StateStore:
+    return StateStore(tmp_path / "state.json")
+
+
+def write_document(path: Path, **fields) -> None:
+    """Write a state document with a correct checksum but arbitrary field values."""
+    doc = {"format": persistence.FORMAT, "version": persistence.VERSION,
+           "saved_at_unix_s": 1.0, "payload": {}}
+    doc.update(fields)
+    doc["sha256"] = persistence._checksum(
+        persistence._dumps(doc["payload"]), persistence._dumps(doc["saved_at_unix_s"])
+    )
+    path.write_text(json.dumps(doc))
+
+
+def test_round_trip_is_exact(store: StateStore) -> None:
+    data = snapshot()
+    data["tricky"] = [0.1, 1e-300, -0.0, 2.0**53 + 1, 5e-324, -1.7976931348623157e308]
+    store.save(data, saved_at_unix_s=1765612800.25)
+    loaded = store.read()
+    assert loaded == SavedState(data, 1765612800.25)
+    assert store.load() == data
+    assert str(loaded.payload["tricky"][2]) == "-0.0"
+
+
+def test_file_is_a_versioned_checksummed_document(store: StateStore) -> None:
+    store.save({"soc": 0.5}, saved_at_unix_s=10.0)
+    text = store.path.read_text()
+    doc = json.loads(text)
+    assert list(doc) == ["format", "version", "saved_at_unix_s", "sha256", "payload"]
+    assert doc["format"] == "bms-node-state" and doc["version"] == 1
+    assert len(doc["sha256"]) == 64 and int(doc["sha256"], 16) >= 0
+    assert doc["payload"] == {"soc": 0.5}
+    assert text.endswith("}\n")
+
+
+def test_state_file_is_private(store: StateStore) -> None:
+    store.save({"soc": 0.5})
+    assert stat.S_IMODE(store.path.stat().st_mode) == 0o600
+
+
+def test_numpy_values_are_saved_as_lists(store: StateStore) -> None:
+    store.save({"cov": np.eye(2) * 1e-4, "soc": np.float32(0.5), "n": np.int64(3)})
+    assert store.load() == {"cov": [[1e-4, 0.0], [0.0, 1e-4]], "soc": 0.5, "n": 3}
+
+
+def test_missing_file(store: StateStore) -> None:
+    with pytest.raises(StateFileMissing, match=r"state file .*state\.json: does not exist$"):
+        store.load()
+
+
+def test_missing_directory_on_load_and_save(tmp_path: Path) -> None:
+    store = StateStore(tmp_path / "nope" / "state.json")
+    with pytest.raises(StateFileMissing, match=r"directory .*nope does not exist"):
+        store.load()
+    with pytest.raises(StateWriteError, match=r"cannot be written: directory .*nope does not"):
+        store.save({"soc": 0.5})
+    assert not (tmp_path / "nope").exists()
+
+
+def test_empty_file(store: StateStore) -> None:
+    store.path.write_bytes(b"")
+    with pytest.raises(StateFileTruncated, match=r"state\.json: is empty \(0 bytes\)"):
+        store.load()
+
+
+@pytest.mark.parametrize("fraction", [0.01, 0.3, 0.5, 0.9, 0.999])
+def test_truncated_file(store: StateStore, fraction: float) -> None:
+    store.save(snapshot())
+    raw = store.path.read_bytes()
+    store.path.write_bytes(raw[: int(len(raw) * fraction)])
+    with pytest.raises(StateFileTruncated, match=r"state\.json: is truncated or not valid JSON"):
+        store.load()
+
+
+def test_not_utf8(store: StateStore) -> None:
+    store.save(snapshot())
+    raw = bytearray(store.path.read_bytes())
+    raw[len(raw) // 2] = 0xFF
+    store.path.write_bytes(bytes(raw))
+    with pytest.raises(StateFileTruncated, match=r"not valid UTF-8 JSON"):
+        store.load()
+
+
+def flip_digit(raw: bytes, start: int) -> bytes:
+    """Change the first digit at or after ``start`` to another digit (still valid JSON)."""
+    out = bytearray(raw)
+    i = next(j for j in range(start, len(out)) if chr(out[j]).isdigit())
+    out[i] = ord("1") if out[i] != ord("1") else ord("2")
+    return bytes(out)
+
+
+def test_flipped_payload_byte_is_a_checksum_error(store: StateStore) -> None:
+    store.save(snapshot())
+    raw = store.path.read_bytes()
+    store.path.write_bytes(flip_digit(raw, raw.index(b'"particles"')))
+    with pytest.raises(StateFileCorrupt, match=r"state\.json: checksum mismatch .* is corrupt"):
+        store.load()
+
+
+def test_flipped_timestamp_byte_is_a_checksum_error(store: StateStore) -> None:
+    store.save({"soc": 0.5}, saved_at_unix_s=1765612800.25)
+    raw = store.path.read_bytes()
+    store.path.write_bytes(flip_digit(raw, raw.index(b'"saved_at_unix_s"')))
+    with pytest.raises(StateFileCorrupt, match="checksum mismatch"):
+        store.load()
+
+
+def test_wrong_version(store: StateStore) -> None:
+    write_document(store.path, version=2)
+    with pytest.raises(StateFileIncompatible, match=r"has format version 2; .* version 1 only"):
+        store.load()
+
+
+def test_version_true_is_not_version_1(store: StateStore) -> None:
+    write_document(store.path, version=True)
+    with pytest.raises(StateFileIncompatible, match="format version True"):
+        store.load()
+
+
+def test_wrong_format(store: StateStore) -> None:
+    write_document(store.path, format="something-else")
+    with pytest.raises(StateFileIncompatible, match=r"not a 'bms-node-state' document"):
+        store.load()
+
+
+def test_json_that_is_not_an_object(store: StateStore) -> None:
+    store.path.write_text("[1, 2, 3]")
+    with pytest.raises(StateFileIncompatible, match=r"not a 'bms-node-state' document"):
+        store.load()
+
+
+def test_missing_fields(store: StateStore) -> None:
+    store.path.write_text('{"format": "bms-node-state", "version": 1}')
+    with pytest.raises(StateFileIncompatible, match=r"lacks field.*saved_at_unix_s, sha256, pay"):
+        store.load()
+
+
+def test_wrong_payload_type(store: StateStore) -> None:
+    write_document(store.path, payload=[0.5, 0.1])
+    with pytest.raises(StatePayloadError, match="payload is a JSON list, expected an object"):
+        store.load()
+
+
+def test_non_finite_number_in_file(store: StateStore) -> None:
+    store.save({"soc": 0.5})
+    store.path.write_text(store.path.read_text().replace("0.5", "NaN"))
+    with pytest.raises(StateFileTruncated, match="non-finite number NaN"):
+        store.load()
+
+
+def test_directory_at_the_path(store: StateStore) -> None:
+    store.path.mkdir()
+    with pytest.raises(StateFileUnreadable, match="is a directory"):
+        store.load()
+
+
+def test_every_load_failure_is_a_state_file_error(store: StateStore) -> None:
+    for content in (b"", b"{", b"null", b'{"format":"bms-node-state","version":1}'):
+        store.path.write_bytes(content)
+        with pytest.raises(StateFileError):
+            store.load()
+
+
+@pytest.mark.parametrize("bad", [{"soc": float("nan")}, {"soc": float("inf")}, {"f": object()}])
+def test_unsavable_snapshot_leaves_old_file(store: StateStore, bad: dict) -> None:
+    store.save({"soc": 0.5})
+    with pytest.raises(StatePayloadError, match="cannot be saved as JSON"):
+        store.save(bad)
+    assert store.load() == {"soc": 0.5}
+    assert sorted(p.name for p in store.path.parent.iterdir()) == ["state.json"]
+
+
+def test_snapshot_must_be_a_mapping(store: StateStore) -> None:
+    with pytest.raises(StatePayloadError, match="snapshot is a list, expected a mapping"):
+        store.save([0.5])  # type: ignore[arg-type]
+
+
+def test_failed_write_leaves_old_file_and_no_temp(
+    store: StateStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    store.save({"soc": 0.5})
+
+    def fail(*_args: object) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(persistence.os, "replace", fail)
+    with pytest.raises(StateWriteError, match=r"state\.json: cannot be written: No space left"):
+        store.save({"soc": 0.6})
+    assert store.load() == {"soc": 0.5}
+    assert sorted(p.name for p in store.path.parent.iterdir()) == ["state.json"]
+
+
+KILLER = textwrap.dedent(
+    """
+    import os, signal, sys
+    from bms_node import persistence
+    def die(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGKILL)
+    setattr(persistence.os, sys.argv[2], die)
+    persistence.StateStore(sys.argv[1]).save({"soc": 0.9, "pad": list(range(5000))})
+    """
+)
+
+
+@pytest.mark.parametrize("killed_at", ["fsync", "replace"])
+def test_kill_during_save_keeps_old_file(store: StateStore, killed_at: str) -> None:
+    """A real SIGKILL inside save (before fsync / before rename): old state survives."""
+    store.save({"soc": 0.5})
+    proc = subprocess.run(
+        [sys.executable, "-c", KILLER, str(store.path), killed_at], capture_output=True
+    )
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()
+    leftovers = sorted(store.path.parent.glob(".state.json.*.tmp"))
+    assert len(leftovers) == 1 and leftovers[0].stat().st_size > 0
+    assert StateStore(store.path).load() == {"soc": 0.5}
+
+    restarted = StateStore(store.path)
+    restarted.save({"soc": 0.51})
+    assert not leftovers[0].exists()
+    assert restarted.load() == {"soc": 0.51}
+
+
+def test_stale_temp_cleanup_touches_only_our_temp_files(store: StateStore) -> None:
+    ours = store.path.parent / ".state.json.abc123.tmp"
+    other = [store.path.parent / n for n in (".other.json.x.tmp", "state.json.bak", "notes.tmp")]
+    for p in (ours, *other):
+        p.write_text("x")
+    assert store.remove_stale_temp_files() == [ours]
+    assert all(p.exists() for p in other)
+
+
+def test_readers_never_see_a_partial_file(store: StateStore) -> None:
+    """A reader racing 100 saves always loads a complete old or new state."""
+    store.save(snapshot(0))
+    expected = {snapshot(i)["soc"] for i in range(100)}
+    seen: set[float] = set()
+    errors: list[Exception] = []
+    done = threading.Event()
+
+    def reader() -> None:
+        while not done.is_set():
+            try:
+                seen.add(store.load()["soc"])
+            except StateFileError as exc:
+                errors.append(exc)
+
+    thread = threading.Thread(target=reader)
+    thread.start()
+    try:
+        for i in range(1, 100):
+            store.save(snapshot(i))
+    finally:
+        done.set()
+        thread.join()
+    assert errors == []
+    assert seen <= expected and seen
+    assert store.load() == snapshot(99)
+
+
+def test_save_if_due_throttles_on_passed_in_time(store: StateStore) -> None:
+    assert store.save_if_due({"soc": 0.1}, now_s=100.0)
+    assert not store.due(100.5)
+    assert not store.save_if_due({"soc": 0.2}, now_s=100.999)
+    assert store.load() == {"soc": 0.1}
+    assert store.save_if_due({"soc": 0.3}, now_s=101.0)
+    assert store.load() == {"soc": 0.3}
+    assert store.save_if_due({"soc": 0.4}, now_s=50.0)  # clock went backwards: save
+
+
+def test_failed_attempt_counts_for_throttling(tmp_path: Path) -> None:
+    store = StateStore(tmp_path / "gone" / "state.json", min_interval_s=2.0)
+    with pytest.raises(StateWriteError):
+        store.save_if_due({"soc": 0.1}, now_s=0.0)
+    assert not store.save_if_due({"soc": 0.1}, now_s=1.0)
+    with pytest.raises(StateWriteError):
+        store.save_if_due({"soc": 0.1}, now_s=2.0)
+
+
+def test_min_interval_must_be_non_negative(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="min_interval_s must be >= 0"):
+        StateStore(tmp_path / "s.json", min_interval_s=-1.0)
+    with pytest.raises(ValueError, match="min_interval_s must be >= 0"):
+        StateStore(tmp_path / "s.json", min_interval_s=float("nan"))
+
+
+def test_path_accepts_str(tmp_path: Path) -> None:
+    store = StateStore(os.fspath(tmp_path / "s.json"))
+    store.save({"soc": 0.5})
+    assert store.load() == {"soc": 0.5}

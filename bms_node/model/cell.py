@@ -1,0 +1,219 @@
+"""Cell parameter files (``config/cells/*.yaml``, schema in ``config/cells/README.md``).
+
+:func:`load_cell` validates and returns a :class:`CellParams`; every error names the file and
+the key. :func:`dump_cell` writes the same schema (``to_dict`` is its inverse of loading).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from bms_node.model.params import CellParams, Limits, WpLaw
+
+__all__ = ["CellFileError", "CellParams", "Limits", "WpLaw", "dump_cell", "from_dict",
+           "load_cell", "to_dict"]
+
+FORMAT_VERSION = 1
+TOP_KEYS = ("format_version", "name", "source", "capacity_ah", "coulombic_efficiency",
+            "limits", "soc_axis", "ocv_v", "rb_ohm", "rpt_ohm", "cp_f", "rpc", "wp_law")
+LIMIT_KEYS = ("voltage_min_v", "voltage_max_v", "current_min_a", "current_max_a")
+RPC_KEYS = ("current_axis_a", "rpc_ohm")
+WP_KEYS = ("window_s", "e30_threshold_c", "didt_hold_c_per_s", "didt_fall_c_per_s",
+           "rise_poly", "fall_step_per_s", "fall_fluct_per_s")
+
+
+class CellFileError(ValueError):
+    """A cell file is malformed; the message names the file and the key."""
+
+
+class _Checker:
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, key: str, message: str) -> CellFileError:
+        return CellFileError(f"{self.source}: key {key!r}: {message}")
+
+    def mapping(self, data: Any, key: str, keys: tuple[str, ...]) -> Mapping[str, Any]:
+        where = key or "<top level>"
+        if not isinstance(data, Mapping):
+            raise self.fail(where, f"expected a mapping, got {type(data).__name__}")
+        prefix = f"{key}." if key else ""
+        for name in keys:
+            if name not in data:
+                raise self.fail(prefix + name, "missing")
+        for name in data:
+            if name not in keys:
+                raise self.fail(prefix + str(name), f"unknown key (allowed: {', '.join(keys)})")
+        return data
+
+    def number(self, value: Any, key: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.fail(key, f"expected a number, got {type(value).__name__} {value!r}")
+        if not np.isfinite(value):
+            raise self.fail(key, f"not finite: {value!r}")
+        return float(value)
+
+    def text(self, value: Any, key: str) -> str:
+        if not isinstance(value, str):
+            raise self.fail(key, f"expected a string, got {type(value).__name__}")
+        return value
+
+    def vector(self, value: Any, key: str, length: int | None = None) -> np.ndarray:
+        if not isinstance(value, list | tuple):
+            raise self.fail(key, f"expected a list of numbers, got {type(value).__name__}")
+        out = np.array([self.number(v, f"{key}[{i}]") for i, v in enumerate(value)])
+        if length is not None and len(out) != length:
+            raise self.fail(key, f"expected {length} values (len(soc_axis)), got {len(out)}")
+        return out
+
+    def increasing(self, values: np.ndarray, key: str) -> None:
+        bad = np.flatnonzero(np.diff(values) <= 0)
+        if bad.size:
+            i = bad[0]
+            raise self.fail(key, f"axis not strictly increasing at index {i + 1} "
+                                 f"({values[i]!r} then {values[i + 1]!r})")
+
+    def positive(self, values: np.ndarray, key: str, allow_zero: bool = False) -> None:
+        bad = np.flatnonzero(values < 0 if allow_zero else values <= 0)
+        if bad.size:
+            what = "negative" if values[bad[0]] < 0 else "zero"
+            raise self.fail(f"{key}[{bad[0]}]", f"{what} value {values[bad[0]]!r} "
+                                                f"(must be {'>=' if allow_zero else '>'} 0)")
+
+
+def from_dict(data: Any, source: str = "<memory>") -> CellParams:
+    """Validate a parsed cell file and build :class:`CellParams`; ``source`` names the file."""
+    c = _Checker(source)
+    top = c.mapping(data, "", TOP_KEYS)
+    version = top["format_version"]
+    if isinstance(version, bool) or version != FORMAT_VERSION:
+        raise c.fail("format_version", f"expected {FORMAT_VERSION}, got {version!r}")
+    capacity = c.number(top["capacity_ah"], "capacity_ah")
+    if capacity <= 0:
+        raise c.fail("capacity_ah", f"must be > 0, got {capacity!r}")
+    eta = c.number(top["coulombic_efficiency"], "coulombic_efficiency")
+    if not 0 < eta <= 1:
+        raise c.fail("coulombic_efficiency", f"must be in (0, 1], got {eta!r}")
+
+    lim = c.mapping(top["limits"], "limits", LIMIT_KEYS)
+    limits = Limits(*(c.number(lim[k], f"limits.{k}") for k in LIMIT_KEYS))
+    if limits.voltage_min_v >= limits.voltage_max_v:
+        raise c.fail("limits.voltage_max_v", "must be greater than limits.voltage_min_v")
+    if limits.current_min_a >= 0:
+        raise c.fail("limits.current_min_a", f"must be < 0, got {limits.current_min_a!r}")
+    if limits.current_max_a <= 0:
+        raise c.fail("limits.current_max_a", f"must be > 0, got {limits.current_max_a!r}")
+
+    soc_axis = c.vector(top["soc_axis"], "soc_axis")
+    if len(soc_axis) < 2:
+        raise c.fail("soc_axis", f"needs at least 2 points, got {len(soc_axis)}")
+    c.increasing(soc_axis, "soc_axis")
+    if soc_axis[0] < 0 or soc_axis[-1] > 1:
+        raise c.fail("soc_axis", f"outside [0, 1]: [{soc_axis[0]!r}, {soc_axis[-1]!r}]")
+    n = len(soc_axis)
+    ocv_v = c.vector(top["ocv_v"], "ocv_v", n)
+    c.increasing(ocv_v, "ocv_v")
+    tables = {}
+    for key in ("rb_ohm", "rpt_ohm", "cp_f"):
+        tables[key] = c.vector(top[key], key, n)
+        c.positive(tables[key], key)
+
+    rpc = c.mapping(top["rpc"], "rpc", RPC_KEYS)
+    current_axis = c.vector(rpc["current_axis_a"], "rpc.current_axis_a")
+    c.increasing(current_axis, "rpc.current_axis_a")
+    if np.any(current_axis == 0):
+        raise c.fail("rpc.current_axis_a", "must not contain 0 (Rp,c is undefined at I = 0)")
+    if not (np.any(current_axis < 0) and np.any(current_axis > 0)):
+        raise c.fail("rpc.current_axis_a", "needs at least one discharge (< 0) and one "
+                                           "charge (> 0) current")
+    rows = rpc["rpc_ohm"]
+    if not isinstance(rows, list) or len(rows) != len(current_axis):
+        got = len(rows) if isinstance(rows, list) else type(rows).__name__
+        raise c.fail("rpc.rpc_ohm", f"expected {len(current_axis)} rows (one per "
+                                    f"rpc.current_axis_a entry), got {got}")
+    rpc_ohm = np.array([c.vector(r, f"rpc.rpc_ohm[{i}]", n) for i, r in enumerate(rows)])
+    for i, row in enumerate(rpc_ohm):
+        c.positive(row, f"rpc.rpc_ohm[{i}]", allow_zero=True)
+
+    wp = c.mapping(top["wp_law"], "wp_law", WP_KEYS)
+    poly = c.vector(wp["rise_poly"], "wp_law.rise_poly")
+    if len(poly) != 3:
+        raise c.fail("wp_law.rise_poly", f"expected 3 coefficients (a, b, c), got {len(poly)}")
+    law = WpLaw(
+        window_s=c.number(wp["window_s"], "wp_law.window_s"),
+        e30_threshold_c=c.number(wp["e30_threshold_c"], "wp_law.e30_threshold_c"),
+        didt_hold_c_per_s=c.number(wp["didt_hold_c_per_s"], "wp_law.didt_hold_c_per_s"),
+        didt_fall_c_per_s=c.number(wp["didt_fall_c_per_s"], "wp_law.didt_fall_c_per_s"),
+        rise_poly=(float(poly[0]), float(poly[1]), float(poly[2])),
+        fall_step_per_s=c.number(wp["fall_step_per_s"], "wp_law.fall_step_per_s"),
+        fall_fluct_per_s=c.number(wp["fall_fluct_per_s"], "wp_law.fall_fluct_per_s"),
+    )
+    if law.window_s <= 0:
+        raise c.fail("wp_law.window_s", f"must be > 0, got {law.window_s!r}")
+    if law.e30_threshold_c <= 0:
+        raise c.fail("wp_law.e30_threshold_c", f"must be > 0, got {law.e30_threshold_c!r}")
+    if law.didt_hold_c_per_s < 0:
+        raise c.fail("wp_law.didt_hold_c_per_s", "must be >= 0")
+    if law.didt_fall_c_per_s < law.didt_hold_c_per_s:
+        raise c.fail("wp_law.didt_fall_c_per_s", "must be >= wp_law.didt_hold_c_per_s")
+    for key in ("fall_step_per_s", "fall_fluct_per_s"):
+        if getattr(law, key) > 0:
+            raise c.fail(f"wp_law.{key}", f"must be <= 0 (a fall rate), got {getattr(law, key)!r}")
+
+    return CellParams(
+        name=c.text(top["name"], "name"), source=c.text(top["source"], "source"),
+        capacity_ah=capacity, coulombic_efficiency=eta, limits=limits,
+        soc_axis=soc_axis, ocv_v=ocv_v, rb_ohm=tables["rb_ohm"], rpt_ohm=tables["rpt_ohm"],
+        cp_f=tables["cp_f"], rpc_current_axis_a=current_axis, rpc_ohm=rpc_ohm, wp_law=law,
+    )
+
+
+def load_cell(path: str | Path) -> CellParams:
+    """Read and validate a cell YAML file; raises :class:`CellFileError`."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise CellFileError(f"{path}: cannot read: {exc.strerror}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise CellFileError(f"{path}: not valid YAML: {exc}") from None
+    return from_dict(data, str(path))
+
+
+def to_dict(cell: CellParams) -> dict[str, Any]:
+    """The cell as plain Python data in the file schema (``from_dict`` reads it back)."""
+    def floats(a: np.ndarray) -> list:
+        return np.asarray(a, dtype=float).tolist()
+
+    law = cell.wp_law
+    return {
+        "format_version": FORMAT_VERSION,
+        "name": cell.name,
+        "source": cell.source,
+        "capacity_ah": float(cell.capacity_ah),
+        "coulombic_efficiency": float(cell.coulombic_efficiency),
+        "limits": {k: float(getattr(cell.limits, k)) for k in LIMIT_KEYS},
+        "soc_axis": floats(cell.soc_axis),
+        "ocv_v": floats(cell.ocv_v),
+        "rb_ohm": floats(cell.rb_ohm),
+        "rpt_ohm": floats(cell.rpt_ohm),
+        "cp_f": floats(cell.cp_f),
+        "rpc": {"current_axis_a": floats(cell.rpc_current_axis_a),
+                "rpc_ohm": floats(cell.rpc_ohm)},
+        "wp_law": {k: (list(map(float, law.rise_poly)) if k == "rise_poly"
+                       else float(getattr(law, k))) for k in WP_KEYS},
+    }
+
+
+def dump_cell(cell: CellParams, path: str | Path, header: str = "") -> None:
+    """Write ``cell`` as a YAML file in the schema; ``header`` becomes leading comment lines."""
+    comment = "".join(f"# {line}\n" for line in header.splitlines())
+    body = yaml.safe_dump(to_dict(cell), sort_keys=False, default_flow_style=None, width=100)
+    Path(path).write_text(comment + body)

@@ -1,0 +1,69 @@
+"""Cell parameters of the DPR model (pure data, SI units; current positive = charge)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class WpLaw:
+    """The Eq. 6 rate law of the polarization weight ``wp`` (I, e30 in C-rate, dI/dt in C/s).
+
+    ``rise_poly`` holds ``(a, b, c)`` of ``dwp/dt = a·I² + b·I + c`` [1/s]; the two fall rates
+    are negative [1/s]; ``window_s`` is the length of the e30 window (Eq. 5).
+    """
+
+    window_s: float = 30.0
+    e30_threshold_c: float = 0.5
+    didt_hold_c_per_s: float = 0.3
+    didt_fall_c_per_s: float = 0.4
+    rise_poly: tuple[float, float, float] = (2.06e-4, 2.46e-5, 5.99e-4)
+    fall_step_per_s: float = -0.1
+    fall_fluct_per_s: float = -0.2
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Operating limits: voltages (V) and currents (A, discharge negative)."""
+
+    voltage_min_v: float
+    voltage_max_v: float
+    current_min_a: float
+    current_max_a: float
+
+
+@dataclass(frozen=True)
+class CellParams:
+    """Parameter tables of one cell type; arrays are read-only.
+
+    Every table is indexed by ``soc_axis`` (fractions, strictly increasing); ``rpc_ohm`` has
+    one row per entry of ``rpc_current_axis_a`` (A, strictly increasing, no zero, both signs).
+    """
+
+    name: str
+    source: str
+    capacity_ah: float
+    coulombic_efficiency: float
+    limits: Limits
+    soc_axis: np.ndarray
+    ocv_v: np.ndarray
+    rb_ohm: np.ndarray
+    rpt_ohm: np.ndarray
+    cp_f: np.ndarray
+    rpc_current_axis_a: np.ndarray
+    rpc_ohm: np.ndarray
+    wp_law: WpLaw = WpLaw()
+
+    def __post_init__(self) -> None:
+        for name in ("soc_axis", "ocv_v", "rb_ohm", "rpt_ohm", "cp_f",
+                     "rpc_current_axis_a", "rpc_ohm"):
+            array = np.array(getattr(self, name), dtype=float)
+            array.flags.writeable = False
+            object.__setattr__(self, name, array)
+
+    @property
+    def capacity_c(self) -> float:
+        """Capacity in coulombs (A·s)."""
+        return self.capacity_ah * 3600.0

@@ -1,0 +1,215 @@
+"""Frame codec: SI-unit records ↔ E2E-protected ``can.Message`` s, through the DBC (cantools).
+
+The DBC is the contract: IDs, bit layout, scaling, ranges and each message's E2E DataID
+(attribute ``E2EDataID``) are read from it, never repeated here. Signal values are
+converted between the DBC's units (%, mV, mΩ) and SI (fraction, V, Ω) in this module only.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import cantools
+from cantools.database.can import Message as DbcMessage
+
+from bms_node.can import e2e
+
+MEASUREMENT = "PACK_Measurement"
+TRUTH = "SIM_Truth"
+SOC = "BMS_SOC"
+MODEL = "BMS_Model"
+DIAG = "BMS_Diag"
+DIAG_RX = "BMS_DiagRx"
+OUTPUTS = (SOC, MODEL, DIAG, DIAG_RX)
+
+#: Reasons an input frame is rejected; the order is the DBC's BMS_DiagRx signal order.
+REJECT_REASONS = ("dlc", "crc", "counter", "range")
+_REJECT_SIGNALS = {"dlc": "RejDlc", "crc": "RejCrc", "counter": "RejCounter", "range": "RejRange"}
+
+
+def default_dbc_path() -> Path:
+    """``dbc/bms.dbc`` of this source tree."""
+    return Path(__file__).resolve().parents[2] / "dbc" / "bms.dbc"
+
+
+class Status(enum.IntEnum):
+    """Estimator status, as the DBC's VAL_ table for BMS_SOC.Status."""
+
+    INITIALIZING = 0
+    CONVERGING = 1
+    TRACKING = 2
+    INPUT_STALE = 3
+    INPUT_INVALID = 4
+    FAULT = 5
+
+
+class FrameError(ValueError):
+    """A received frame failed a check; ``reason`` is one of :data:`REJECT_REASONS`."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One pack sample: current (A, positive = charge) and terminal voltage (V)."""
+
+    counter: int
+    current_a: float
+    voltage_v: float
+
+
+@dataclass(frozen=True)
+class Truth:
+    """Simulated cell's true state at the measurement with the same counter."""
+
+    counter: int
+    soc: float  # fraction 0..1
+    up_v: float
+
+
+@dataclass(frozen=True)
+class EstimateOut:
+    """What the estimator publishes each cycle (SI units, SOC as a fraction)."""
+
+    status: Status
+    soc: float
+    soc_std: float
+    wp: float
+    up_v: float
+    rp_ohm: float
+    innovation_v: float
+
+
+@dataclass(frozen=True)
+class DiagnosticsOut:
+    """Diagnostics counters (cumulative; wrapped to the DBC's widths on encoding)."""
+
+    rx_accepted: int
+    step_time_s: float
+    missed_cycles: int
+    rejected: Mapping[str, int] = field(default_factory=dict)
+
+
+class BmsCodec:
+    """Encode and decode the frames of ``dbc/bms.dbc`` with E2E Profile 1 protection.
+
+    :param dbc_path: the DBC file (default :func:`default_dbc_path`).
+    """
+
+    def __init__(self, dbc_path: str | Path | None = None) -> None:
+        path = Path(dbc_path) if dbc_path is not None else default_dbc_path()
+        self.db = cantools.database.load_file(str(path), strict=True)
+        self.path = path
+        self._messages = {name: self.db.get_message_by_name(name)
+                          for name in (MEASUREMENT, TRUTH, *OUTPUTS)}
+        self._by_id = {m.frame_id: m for m in self.db.messages}
+        self._counters = {name: e2e.CounterSequence() for name in self._messages}
+
+    # --- look-ups ---------------------------------------------------------------------
+    def message(self, name: str) -> DbcMessage:
+        """The DBC message called ``name``."""
+        return self._messages[name]
+
+    def frame_id(self, name: str) -> int:
+        """CAN ID of message ``name``."""
+        return self._messages[name].frame_id
+
+    def data_id(self, message: DbcMessage) -> int:
+        """E2E DataID of ``message`` (DBC attribute ``E2EDataID``)."""
+        return int(message.dbc.attributes["E2EDataID"].value)
+
+    # --- generic ----------------------------------------------------------------------
+    def encode(self, name: str, signals: Mapping[str, float], counter: int | None = None,
+               timestamp: float = 0.0) -> can.Message:
+        """Encode ``signals`` (DBC units, saturated to each signal's range) into an
+        E2E-protected frame. ``counter`` defaults to this codec's next counter for ``name``."""
+        msg = self._messages[name]
+        values = {"CRC": 0, "Counter": 0}
+        for sig in msg.signals:
+            if sig.name in signals:
+                values[sig.name] = _saturate(sig, signals[sig.name])
+        data = bytearray(msg.encode(values, strict=True))
+        if counter is None:
+            counter = self._counters[name].next()
+        e2e.protect(data, self.data_id(msg), counter)
+        return can.Message(arbitration_id=msg.frame_id, is_extended_id=False, data=data,
+                           timestamp=timestamp)
+
+    def decode(self, frame: can.Message) -> tuple[str, dict[str, float]]:
+        """Check and decode any frame of the DBC; returns (message name, signals in DBC units).
+
+        :raises FrameError: unknown ID, wrong length or RTR ("dlc"), bad CRC ("crc").
+        """
+        msg = self._by_id.get(frame.arbitration_id)
+        if msg is None or frame.is_extended_id:
+            raise FrameError("dlc", f"frame ID 0x{frame.arbitration_id:X} is not in {self.path}")
+        if frame.is_remote_frame or frame.is_error_frame or len(frame.data) != msg.length:
+            raise FrameError(
+                "dlc", f"{msg.name} (0x{msg.frame_id:X}): length {len(frame.data)}"
+                f"{' (RTR)' if frame.is_remote_frame else ''}, expected {msg.length}")
+        if not e2e.check(frame.data, self.data_id(msg)):
+            raise FrameError("crc", f"{msg.name} (0x{msg.frame_id:X}): E2E CRC mismatch "
+                             f"(data {bytes(frame.data).hex()})")
+        return msg.name, msg.decode(bytes(frame.data), decode_choices=False, scaling=True)
+
+    # --- typed ------------------------------------------------------------------------
+    def encode_measurement(self, m: Measurement, timestamp: float = 0.0) -> can.Message:
+        """PACK_Measurement frame for sample ``m``."""
+        return self.encode(MEASUREMENT, {"Current": m.current_a, "Voltage": m.voltage_v},
+                           m.counter, timestamp)
+
+    def decode_measurement(self, frame: can.Message) -> Measurement:
+        """Check and decode a PACK_Measurement frame. :raises FrameError:"""
+        name, s = self.decode(frame)
+        if name != MEASUREMENT:
+            raise FrameError("dlc", f"frame 0x{frame.arbitration_id:X} is {name}, "
+                             f"not {MEASUREMENT}")
+        return Measurement(int(s["Counter"]), float(s["Current"]), float(s["Voltage"]))
+
+    def encode_truth(self, t: Truth, timestamp: float = 0.0) -> can.Message:
+        """SIM_Truth frame for the true state ``t``."""
+        return self.encode(TRUTH, {"SOC_True": 100.0 * t.soc, "Up_True": 1000.0 * t.up_v},
+                           t.counter, timestamp)
+
+    def decode_truth(self, frame: can.Message) -> Truth:
+        """Check and decode a SIM_Truth frame. :raises FrameError:"""
+        name, s = self.decode(frame)
+        if name != TRUTH:
+            raise FrameError("dlc", f"frame 0x{frame.arbitration_id:X} is {name}, not {TRUTH}")
+        return Truth(int(s["Counter"]), s["SOC_True"] / 100.0, s["Up_True"] / 1000.0)
+
+    def encode_outputs(self, est: EstimateOut, diag: DiagnosticsOut,
+                       timestamp: float = 0.0) -> list[can.Message]:
+        """The four BMS frames of one cycle, each with its own next alive counter."""
+        rejected = {_REJECT_SIGNALS[r]: diag.rejected.get(r, 0) % 4096 for r in REJECT_REASONS}
+        return [
+            self.encode(SOC, {"Status": int(est.status), "SOC": 100.0 * est.soc,
+                              "SOC_Std": 100.0 * est.soc_std, "Wp": est.wp},
+                        timestamp=timestamp),
+            self.encode(MODEL, {"Up": 1000.0 * est.up_v, "Rp": 1000.0 * est.rp_ohm,
+                                "Innovation": 1000.0 * est.innovation_v},
+                        timestamp=timestamp),
+            self.encode(DIAG, {"RxAccepted": diag.rx_accepted % 65536,
+                               "StepTime": diag.step_time_s * 1e6,
+                               "MissedCycles": diag.missed_cycles % 65536},
+                        timestamp=timestamp),
+            self.encode(DIAG_RX, rejected, timestamp=timestamp),
+        ]
+
+
+def _saturate(sig: cantools.database.can.Signal, value: float) -> float:
+    """Clamp ``value`` to the signal's [minimum, maximum]; NaN becomes the minimum."""
+    lo = sig.minimum if sig.minimum is not None else float("-inf")
+    hi = sig.maximum if sig.maximum is not None else float("inf")
+    value = float(value)
+    if value != value:  # NaN: encode the minimum rather than fail; status says FAULT
+        return lo
+    if sig.scale == 1 and sig.offset == 0:
+        value = round(value)
+    return min(max(value, lo), hi)

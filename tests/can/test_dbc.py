@@ -1,0 +1,97 @@
+"""dbc/bms.dbc: loads cleanly in two independent parsers and agrees with the code."""
+
+import logging
+import warnings
+
+import canmatrix.formats
+import cantools
+import pytest
+
+from bms_node.can import codec
+from bms_node.can.codec import Status, default_dbc_path
+
+EXPECTED_SIGNALS = {
+    codec.MEASUREMENT: {"CRC", "Counter", "Current", "Voltage"},
+    codec.TRUTH: {"CRC", "Counter", "SOC_True", "Up_True"},
+    codec.SOC: {"CRC", "Counter", "Status", "SOC", "SOC_Std", "Wp"},
+    codec.MODEL: {"CRC", "Counter", "Up", "Rp", "Innovation"},
+    codec.DIAG: {"CRC", "Counter", "RxAccepted", "StepTime", "MissedCycles"},
+    codec.DIAG_RX: {"CRC", "Counter", "RejDlc", "RejCrc", "RejCounter", "RejRange"},
+}
+
+
+@pytest.fixture(scope="module")
+def db():
+    return cantools.database.load_file(str(default_dbc_path()), strict=True)
+
+
+def test_cantools_strict_loads_without_warnings(caplog):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with caplog.at_level(logging.WARNING):
+            cantools.database.load_file(str(default_dbc_path()), strict=True)
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+
+
+def test_canmatrix_loads_without_warnings(caplog):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with caplog.at_level(logging.WARNING):
+            matrix = canmatrix.formats.loadp_flat(str(default_dbc_path()))
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING], caplog.text
+    assert {f.name for f in matrix.frames} == set(EXPECTED_SIGNALS)
+    assert {f.name: f.cycle_time for f in matrix.frames} == dict.fromkeys(EXPECTED_SIGNALS, 100)
+    assert {ecu.name for ecu in matrix.ecus} == {"PACK", "BMS"}
+
+
+def test_messages_and_signals_match_code(db):
+    assert {m.name: {s.name for s in m.signals} for m in db.messages} == EXPECTED_SIGNALS
+    ids = {m.name: m.frame_id for m in db.messages}
+    c = codec.BmsCodec()
+    assert {name: c.frame_id(name) for name in EXPECTED_SIGNALS} == ids
+    assert len(set(ids.values())) == len(ids)
+
+
+def test_every_message_is_cyclic_100ms_with_e2e_header(db):
+    for m in db.messages:
+        assert m.cycle_time == 100, m.name
+        assert m.length == 8, m.name
+        assert m.comment, m.name
+        assert int(m.dbc.attributes["E2EDataID"].value) == m.frame_id, m.name
+        crc, counter = m.get_signal_by_name("CRC"), m.get_signal_by_name("Counter")
+        assert (crc.start, crc.length, counter.start, counter.length) == (0, 8, 8, 4), m.name
+        assert (counter.minimum, counter.maximum) == (0, 14), m.name
+        for s in m.signals:
+            assert s.comment, f"{m.name}.{s.name}"
+            assert s.minimum is not None and s.maximum is not None, f"{m.name}.{s.name}"
+
+
+def test_senders_and_receivers(db):
+    senders = {m.name: m.senders for m in db.messages}
+    assert senders[codec.MEASUREMENT] == ["PACK"] and senders[codec.TRUTH] == ["PACK"]
+    assert all(senders[name] == ["BMS"] for name in codec.OUTPUTS)
+    meas = db.get_message_by_name(codec.MEASUREMENT)
+    assert all(s.receivers == ["BMS"] for s in meas.signals)
+
+
+def test_measurement_resolution_and_range(db):
+    meas = db.get_message_by_name(codec.MEASUREMENT)
+    current, voltage = meas.get_signal_by_name("Current"), meas.get_signal_by_name("Voltage")
+    assert current.is_signed and current.scale <= 0.001 and current.unit == "A"
+    assert current.minimum <= -500 and current.maximum >= 500
+    assert voltage.scale <= 0.001 and voltage.unit == "V"
+
+
+def test_output_units_and_resolution(db):
+    soc = db.get_message_by_name(codec.SOC)
+    assert soc.get_signal_by_name("SOC").scale == 0.01
+    assert soc.get_signal_by_name("SOC").unit == "%"
+    assert soc.get_signal_by_name("Wp").scale == 0.001
+    model = db.get_message_by_name(codec.MODEL)
+    assert model.get_signal_by_name("Up").unit == "mV"
+    assert model.get_signal_by_name("Rp").unit == "mOhm"
+
+
+def test_status_value_table_is_the_status_enum(db):
+    choices = db.get_message_by_name(codec.SOC).get_signal_by_name("Status").choices
+    assert {int(k): str(v) for k, v in choices.items()} == {s.value: s.name for s in Status}

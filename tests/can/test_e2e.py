@@ -1,0 +1,67 @@
+"""E2E Profile 1: CRC-8 SAE J1850 known answers and counter arithmetic."""
+
+import pytest
+from e2e import crc
+
+from bms_node.can import e2e
+
+
+def crc8_sae_j1850(data: bytes, init: int = 0xFF, xor_out: int = 0xFF) -> int:
+    """Bitwise reference CRC-8 SAE J1850: poly 0x1D, no reflection."""
+    crc = init
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc ^ xor_out
+
+
+def test_crc8_known_answers():
+    # AUTOSAR SWS CRC Library check values for Crc_CalculateCRC8 (init 0xFF, xor-out 0xFF)
+    assert crc8_sae_j1850(b"123456789") == 0x4B
+    assert crc8_sae_j1850(bytes(4)) == 0x59
+    assert crc.calculate_crc8(b"123456789") == 0x4B
+    assert crc.calculate_crc8(bytes(4)) == 0x59
+
+
+@pytest.mark.parametrize("data_id", [0x120, 0x320, 0x7A0, 0xABCD])
+def test_protect_matches_profile1_definition(data_id):
+    # Profile 1, DataID mode BOTH: Crc_CalculateCRC8 chained over DataID low byte, high
+    # byte, then bytes 1..n-1, from start value 0xFF with IsFirstCall=FALSE and the result
+    # XORed with 0xFF; the library's internal XORs cancel, so the net CRC is init 0x00,
+    # no final XOR.
+    data = bytearray(b"\x00\x50\x11\x22\x33\x44\x55\x66")
+    e2e.protect(data, data_id, counter=7)
+    assert data[1] == 0x57
+    expected = crc8_sae_j1850(bytes([data_id & 0xFF, data_id >> 8]) + bytes(data[1:]), 0, 0)
+    assert data[0] == expected
+    assert e2e.check(data, data_id)
+
+
+def test_check_rejects_every_single_bit_flip():
+    data = bytearray(8)
+    e2e.protect(data, 0x120, counter=3)
+    for bit in range(64):
+        corrupted = bytearray(data)
+        corrupted[bit // 8] ^= 1 << (bit % 8)
+        assert not e2e.check(corrupted, 0x120), bit
+
+
+def test_check_rejects_wrong_data_id_and_short_frames():
+    data = bytearray(8)
+    e2e.protect(data, 0x120, counter=0)
+    assert not e2e.check(data, 0x121)
+    assert not e2e.check(b"\x00", 0x120)
+
+
+def test_counter_sequence_wraps_at_14():
+    seq = e2e.CounterSequence()
+    assert [seq.next() for _ in range(17)] == [*range(15), 0, 1]
+    with pytest.raises(ValueError, match=r"0\.\.14"):
+        e2e.protect(bytearray(8), 1, counter=15)
+
+
+@pytest.mark.parametrize(("prev", "cur", "delta"), [(0, 1, 1), (14, 0, 1), (5, 5, 0),
+                                                    (13, 2, 4), (3, 2, 14)])
+def test_counter_delta(prev, cur, delta):
+    assert e2e.counter_delta(prev, cur) == delta

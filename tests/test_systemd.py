@@ -1,0 +1,290 @@
+"""sd_notify over a real Unix datagram socket; the unit file through real systemd-analyze."""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import shutil
+import socket
+import struct
+import subprocess
+import sysconfig
+import tempfile
+import threading
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from bms_node import systemd
+
+UNIT = Path(__file__).resolve().parents[1] / "deploy" / "bms-node.service"
+UNIT_BINARY = "/opt/bms-node/venv/bin/bms-node"
+
+
+@pytest.fixture(autouse=True)
+def fresh_module_state(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(systemd, "_warned", False)
+    monkeypatch.delenv("NOTIFY_SOCKET", raising=False)
+
+
+@pytest.fixture(params=["path", "abstract"])
+def listener(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> Iterator[
+    socket.socket
+]:
+    """A bound AF_UNIX datagram socket, announced in $NOTIFY_SOCKET as systemd would."""
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.settimeout(2.0)
+    with tempfile.TemporaryDirectory(prefix="sdn") as directory:
+        if request.param == "path":
+            address = os.path.join(directory, "notify")
+            sock.bind(address)
+            monkeypatch.setenv("NOTIFY_SOCKET", address)
+        else:
+            name = f"bms-node-test-{uuid.uuid4().hex}"
+            sock.bind("\0" + name)
+            monkeypatch.setenv("NOTIFY_SOCKET", "@" + name)
+        with sock:
+            yield sock
+
+
+def assert_nothing_received(sock: socket.socket) -> None:
+    sock.setblocking(False)
+    with pytest.raises(BlockingIOError):
+        sock.recv(4096)
+
+
+@pytest.mark.parametrize(
+    ("call", "expected"),
+    [
+        (lambda: systemd.ready(), b"READY=1"),
+        (lambda: systemd.ready("tracking"), b"READY=1\nSTATUS=tracking"),
+        (lambda: systemd.watchdog(), b"WATCHDOG=1"),
+        (lambda: systemd.status("SOC 51.20 % ± 0.4 %"), "STATUS=SOC 51.20 % ± 0.4 %".encode()),
+        (lambda: systemd.status("input stale\nsince 0.3 s"), b"STATUS=input stale since 0.3 s"),
+        (lambda: systemd.stopping(), b"STOPPING=1"),
+        (lambda: systemd.notify(STATUS="x", ERRNO=5, MAINPID=42), b"STATUS=x\nERRNO=5\nMAINPID=42"),
+    ],
+)
+def test_exact_datagram(listener: socket.socket, call, expected: bytes) -> None:
+    assert call() is True
+    assert listener.recv(4096) == expected
+    assert_nothing_received(listener)
+
+
+def test_sender_credentials_are_this_process(listener: socket.socket) -> None:
+    """systemd (NotifyAccess=main) accepts a datagram only if the kernel says it is ours."""
+    listener.setsockopt(socket.SOL_SOCKET, socket.SO_PASSCRED, 1)
+    systemd.watchdog()
+    data, ancillary, _flags, _addr = listener.recvmsg(4096, socket.CMSG_SPACE(12))
+    assert data == b"WATCHDOG=1"
+    creds = [d for level, kind, d in ancillary
+             if (level, kind) == (socket.SOL_SOCKET, socket.SCM_CREDENTIALS)]
+    assert len(creds) == 1
+    pid, uid, _gid = struct.unpack("iII", creds[0])
+    assert (pid, uid) == (os.getpid(), os.getuid())
+
+
+def test_unset_notify_socket_is_a_no_op(listener: socket.socket, monkeypatch) -> None:
+    monkeypatch.delenv("NOTIFY_SOCKET")
+    assert systemd.ready() is False
+    assert systemd.watchdog() is False
+    assert_nothing_received(listener)
+
+
+def test_programming_errors_raise() -> None:
+    with pytest.raises(ValueError, match="not an upper-case protocol name"):
+        systemd.notify(ready=1)
+    with pytest.raises(ValueError, match="at least one"):
+        systemd.notify()
+
+
+def test_send_failure_returns_false_and_warns_once(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    monkeypatch.setenv("NOTIFY_SOCKET", "/nonexistent/bms-node-notify")
+    with caplog.at_level(logging.DEBUG, logger="bms_node.systemd"):
+        assert systemd.watchdog() is False
+        assert systemd.watchdog() is False
+        assert systemd.status("x") is False
+    levels = [r.levelno for r in caplog.records]
+    assert levels == [logging.WARNING, logging.DEBUG, logging.DEBUG]
+    assert "/nonexistent/bms-node-notify" in caplog.records[0].getMessage()
+
+
+def test_relative_address_is_refused(monkeypatch, caplog) -> None:
+    monkeypatch.setenv("NOTIFY_SOCKET", "relative/notify")
+    with caplog.at_level(logging.WARNING, logger="bms_node.systemd"):
+        assert systemd.ready() is False
+    assert "neither an absolute path nor @abstract" in caplog.text
+
+
+def test_full_receive_queue_never_blocks_the_caller(listener: socket.socket) -> None:
+    """Nobody reads the socket: sends fail (queue full) instead of blocking the loop."""
+    results: list[bool] = []
+    sender = threading.Thread(
+        target=lambda: results.extend(systemd.watchdog() for _ in range(500)), daemon=True
+    )
+    sender.start()
+    sender.join(timeout=10.0)
+    assert not sender.is_alive(), "watchdog() blocked on a full receive queue"
+    assert results[0] is True and results[-1] is False
+
+
+@pytest.mark.parametrize(
+    ("env", "expected"),
+    [
+        ({}, None),
+        ({"WATCHDOG_USEC": "5000000"}, 2.5),
+        ({"WATCHDOG_USEC": "5000000", "WATCHDOG_PID": "4242"}, 2.5),
+        ({"WATCHDOG_USEC": "5000000", "WATCHDOG_PID": "4243"}, None),
+        ({"WATCHDOG_USEC": "5000000", "WATCHDOG_PID": "x"}, None),
+        ({"WATCHDOG_USEC": "0"}, None),
+        ({"WATCHDOG_USEC": "-1"}, None),
+        ({"WATCHDOG_USEC": "5s"}, None),
+        ({"WATCHDOG_USEC": "1"}, 5e-7),
+    ],
+)
+def test_watchdog_interval(env: dict[str, str], expected: float | None) -> None:
+    assert systemd.watchdog_interval_s(env, pid=4242) == expected
+
+
+def test_watchdog_interval_reads_process_environment(monkeypatch) -> None:
+    monkeypatch.setenv("WATCHDOG_USEC", "3000000")
+    monkeypatch.setenv("WATCHDOG_PID", str(os.getpid()))
+    assert systemd.watchdog_interval_s() == 1.5
+
+
+def test_malformed_watchdog_usec_is_logged(caplog) -> None:
+    with caplog.at_level(logging.WARNING, logger="bms_node.systemd"):
+        systemd.watchdog_interval_s({"WATCHDOG_USEC": "5s"})
+    assert "WATCHDOG_USEC='5s'" in caplog.text
+
+
+def test_feeder_feeds_at_interval_and_stops_with_the_loop() -> None:
+    fed: list[float] = []
+    now = [0.0]
+    feeder = systemd.WatchdogFeeder(2.5, send=lambda: fed.append(now[0]) or True)
+    for step in range(101):  # a 10 Hz loop for 10 s ...
+        now[0] = step / 10
+        feeder.tick(now[0])
+    assert fed == [0.0, 2.5, 5.0, 7.5, 10.0]
+    # ... that stalls: no tick, no feeding; the next tick after the stall feeds at once.
+    now[0] = 30.0
+    assert feeder.tick(30.0) and fed[-1] == 30.0
+    now[0] = 1.0
+    assert feeder.tick(1.0) and fed[-1] == 1.0  # a clock that went back: feed
+
+
+def test_feeder_disabled() -> None:
+    feeder = systemd.WatchdogFeeder(None, send=lambda: pytest.fail("fed while disabled"))
+    assert feeder.tick(0.0) is False
+    with pytest.raises(ValueError, match="interval_s must be > 0"):
+        systemd.WatchdogFeeder(0.0)
+
+
+def test_feeder_sends_real_datagrams(listener: socket.socket) -> None:
+    feeder = systemd.WatchdogFeeder(systemd.watchdog_interval_s({"WATCHDOG_USEC": "200000"}))
+    assert [feeder.tick(t) for t in (0.0, 0.05, 0.1)] == [True, False, True]
+    assert [listener.recv(64), listener.recv(64)] == [b"WATCHDOG=1", b"WATCHDOG=1"]
+
+
+# -- the unit file ------------------------------------------------------------------------
+
+def systemd_analyze() -> str:
+    tool = shutil.which("systemd-analyze")
+    if tool is None:
+        if os.environ.get("CI") == "true":
+            pytest.fail("systemd-analyze missing in CI: .ci/run must install the systemd package")
+        pytest.skip("systemd-analyze not installed (apt-get install systemd)")
+    return tool
+
+
+def unit_settings() -> dict[str, list[str]]:
+    """Every ``Key=value`` of the unit, section-qualified, in order (keys may repeat)."""
+    settings: dict[str, list[str]] = {}
+    section = ""
+    for line in UNIT.read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith(("#", ";")):
+            continue
+        if line.startswith("["):
+            section = line.strip("[]")
+            continue
+        key, _, value = line.partition("=")
+        settings.setdefault(f"{section}.{key}", []).append(value)
+    return settings
+
+
+def installed_copy(directory: Path) -> Path:
+    """The unit with ExecStart's binary replaced by this environment's real bms-node script.
+
+    ``systemd-analyze verify`` checks that ExecStart's binary exists; the unit names the
+    documented install location (/opt/bms-node/venv), which this machine need not have.
+    """
+    script = Path(sysconfig.get_path("scripts")) / "bms-node"
+    assert os.access(script, os.X_OK), f"{script} missing: is the project installed?"
+    text = UNIT.read_text()
+    assert text.count(UNIT_BINARY) == 1
+    copy = directory / UNIT.name
+    copy.write_text(text.replace(UNIT_BINARY, str(script)))
+    return copy
+
+
+def test_unit_declares_what_issue_6_requires() -> None:
+    s = unit_settings()
+    assert s["Service.Type"] == ["notify"]
+    assert s["Service.NotifyAccess"] == ["main"]
+    assert s["Service.WatchdogSec"] == ["5s"]
+    assert s["Service.Restart"] == ["on-failure"]
+    assert s["Service.DynamicUser"] == ["yes"]
+    assert s["Service.StateDirectory"] == ["bms-node"]
+    assert set(s["Service.RestrictAddressFamilies"][0].split()) == {"AF_CAN", "AF_UNIX",
+                                                                    "AF_NETLINK"}
+    assert s["Service.CapabilityBoundingSet"] == [""]
+    assert s["Service.AmbientCapabilities"] == [""]
+    assert "Service.PrivateNetwork" not in s
+    (exec_start,) = s["Service.ExecStart"]
+    assert exec_start.split() == [
+        UNIT_BINARY, "run", "--config", "/etc/bms-node/node.yaml",
+        "--state-file", "%S/bms-node/state.json",
+    ]
+
+
+def test_systemd_analyze_verify_accepts_the_unit(tmp_path: Path) -> None:
+    tool = systemd_analyze()
+    proc = subprocess.run(
+        [tool, "verify", "--man=no", str(installed_copy(tmp_path))],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert (proc.returncode, proc.stdout + proc.stderr) == (0, "")
+
+
+def test_verify_of_the_unit_as_shipped_only_lacks_the_install(tmp_path: Path) -> None:
+    """The shipped unit differs from the verified copy only by the binary's location."""
+    tool = systemd_analyze()
+    proc = subprocess.run(
+        [tool, "verify", "--man=no", str(UNIT)], capture_output=True, text=True, timeout=60
+    )
+    if os.access(UNIT_BINARY, os.X_OK):
+        assert (proc.returncode, proc.stdout + proc.stderr) == (0, "")
+    else:
+        assert proc.returncode != 0
+        assert (proc.stdout + proc.stderr).strip().splitlines() == [
+            f"bms-node.service: Command {UNIT_BINARY} is not executable: "
+            "No such file or directory"
+        ]
+
+
+def test_unit_hardening_exposure_is_low(tmp_path: Path) -> None:
+    tool = systemd_analyze()
+    proc = subprocess.run(
+        [tool, "security", "--offline=true", "--threshold=11", "--no-pager",
+         str(installed_copy(tmp_path))],
+        capture_output=True, text=True, timeout=60,
+    )
+    level = re.search(r"Overall exposure level for bms-node\.service: ([\d.]+)", proc.stdout)
+    assert level, proc.stdout + proc.stderr
+    assert proc.returncode == 0, f"exposure {level.group(1)} > 1.1 (systemd 252: 1.1)"

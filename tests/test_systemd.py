@@ -9,6 +9,7 @@ import shutil
 import socket
 import struct
 import subprocess
+import sys
 import sysconfig
 import tempfile
 import threading
@@ -288,3 +289,83 @@ def test_unit_hardening_exposure_is_low(tmp_path: Path) -> None:
     level = re.search(r"Overall exposure level for bms-node\.service: ([\d.]+)", proc.stdout)
     assert level, proc.stdout + proc.stderr
     assert proc.returncode == 0, f"exposure {level.group(1)} > 1.1 (systemd 252: 1.1)"
+
+
+# What the daemon does, minus the CAN bus this kernel lacks: imports, numpy (OpenBLAS),
+# python-can's Notifier threads, cantools, the state file, sd_notify, signal handling.
+WORKLOAD = """
+import os, signal, socket, sys, tempfile
+import numpy as np, can, cantools, yaml
+from bms_node import persistence, systemd
+a = np.random.default_rng(0).standard_normal((200, 2, 2))
+np.linalg.cholesky(a @ a.transpose(0, 2, 1) + np.eye(2))
+cantools.database.load_file(sys.argv[1])
+bus = can.Bus(interface="virtual", channel="syscalls")
+notifier = can.Notifier(bus, [can.BufferedReader()], timeout=0.01)
+bus.send(can.Message(arbitration_id=0x100, data=b"12345678"))
+notifier.stop()
+bus.shutdown()
+for family in (socket.AF_CAN, socket.AF_NETLINK):
+    try:
+        socket.socket(family, socket.SOCK_RAW).close()
+    except OSError:
+        pass
+with tempfile.TemporaryDirectory() as d:
+    store = persistence.StateStore(os.path.join(d, "state.json"))
+    store.save({"x": a.tolist()})
+    store.load()
+os.environ["NOTIFY_SOCKET"] = "@bms-node-syscall-test"
+systemd.ready()
+systemd.watchdog()
+signal.signal(signal.SIGTERM, lambda *_: None)
+"""
+
+
+def syscall_group(name: str, tool: str) -> set[str]:
+    """The system calls of a systemd filter group, nested groups expanded."""
+    out = subprocess.run([tool, "syscall-filter", name], capture_output=True, text=True,
+                         check=True).stdout
+    calls: set[str] = set()
+    for line in out.splitlines()[1:]:
+        entry = line.strip()
+        if entry.startswith("@"):
+            calls |= syscall_group(entry, tool)
+        elif entry and not entry.startswith("#"):
+            calls.add(entry)
+    return calls
+
+
+def unit_syscall_allow_list(tool: str) -> set[str]:
+    """The allow list the unit's SystemCallFilter= lines build (first line is an allow list)."""
+    allowed: set[str] = set()
+    for i, value in enumerate(unit_settings()["Service.SystemCallFilter"]):
+        deny = value.startswith("~")
+        assert deny == (i == 1), "expected: allow list, one ~deny line, then re-allows"
+        names: set[str] = set()
+        for entry in value.lstrip("~").split():
+            names |= syscall_group(entry, tool) if entry.startswith("@") else {entry}
+        allowed = allowed - names if deny else allowed | names
+    return allowed
+
+
+def test_daemon_like_workload_passes_the_units_filters(tmp_path: Path) -> None:
+    """Trace the workload with strace: its system calls and socket families are allowed."""
+    tool = systemd_analyze()
+    strace = shutil.which("strace")
+    if strace is None:
+        if os.environ.get("CI") == "true":
+            pytest.fail("strace missing in CI: .ci/run must install the strace package")
+        pytest.skip("strace not installed")
+    dbc = Path(__file__).resolve().parents[1] / "dbc" / "bms.dbc"
+    trace = tmp_path / "trace"
+    subprocess.run(
+        [strace, "-f", "-qq", "-o", str(trace), sys.executable, "-c", WORKLOAD, str(dbc)],
+        check=True, timeout=120, capture_output=True,
+    )
+    text = trace.read_text()
+    used = set(re.findall(r"^\d+\s+([a-z0-9_]+)\(", text, re.MULTILINE))
+    assert {"socket", "sendto", "fsync", "rename", "clone3"} <= used  # it really ran
+    assert sorted(used - unit_syscall_allow_list(tool)) == []
+    families = set(re.findall(r"^\d+\s+socket\((AF_[A-Z0-9]+)", text, re.MULTILINE))
+    assert families == {"AF_CAN", "AF_NETLINK", "AF_UNIX"}
+    assert families <= set(unit_settings()["Service.RestrictAddressFamilies"][0].split())

@@ -1,0 +1,129 @@
+"""Project-wide test policy and fixtures.
+
+Tests that need SocketCAN are marked ``@pytest.mark.vcan`` (tests using the ``vcan_channel``
+fixture are marked automatically). Where no usable vcan0 exists they fail — they never skip —
+with a message saying to run them through ``tools/vcan-sandbox`` (``tools/run-tests`` does).
+"""
+
+from __future__ import annotations
+
+import signal
+import socket
+import subprocess
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+
+import pytest
+
+VCAN_CHANNEL = "vcan0"
+IFF_UP = 0x1
+
+
+def vcan_problem(channel: str = VCAN_CHANNEL) -> str | None:
+    """Why ``channel`` is unusable for SocketCAN, or None if a raw CAN socket binds to it, up."""
+    if not hasattr(socket, "AF_CAN"):
+        return "this Python has no socket.AF_CAN"
+    try:
+        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as sock:
+            sock.bind((channel,))
+    except OSError as exc:
+        return f"cannot bind an AF_CAN raw socket to {channel}: {exc}"
+    flags = int(Path(f"/sys/class/net/{channel}/flags").read_text(), 16)
+    if not flags & IFF_UP:
+        return f"{channel} exists but is down"
+    return None
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if "vcan_channel" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.vcan)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    if item.get_closest_marker("vcan") is None:
+        return
+    problem = vcan_problem()
+    if problem is not None:
+        pytest.fail(
+            f"{item.nodeid} is a vcan test and needs a real, up {VCAN_CHANNEL} ({problem}). "
+            "Run it through the sandbox: tools/vcan-sandbox .venv/bin/pytest -m vcan "
+            "(or tools/run-tests, which does that for all vcan tests).",
+            pytrace=False,
+        )
+
+
+@pytest.fixture
+def vcan_channel() -> str:
+    """Name of the SocketCAN interface to test on ("vcan0"), checked usable and up."""
+    problem = vcan_problem()
+    if problem is not None:
+        pytest.fail(f"{VCAN_CHANNEL} unusable: {problem}; run through tools/vcan-sandbox",
+                    pytrace=False)
+    return VCAN_CHANNEL
+
+
+RunProcess = Callable[..., subprocess.CompletedProcess[str]]
+
+
+@pytest.fixture
+def run_process() -> RunProcess:
+    """Run a command to completion with a timeout; fail the test with its output on timeout.
+
+    ``run_process(cmd, timeout_s=30.0, check=True, **popen_kwargs)`` returns the
+    CompletedProcess (text mode, stdout and stderr captured unless given). With ``check`` a
+    non-zero exit fails the test, showing the command's output.
+    """
+
+    def run(cmd: Sequence[str], timeout_s: float = 30.0, check: bool = True,
+            **kwargs) -> subprocess.CompletedProcess[str]:
+        kwargs.setdefault("stdout", subprocess.PIPE)
+        kwargs.setdefault("stderr", subprocess.PIPE)
+        kwargs.setdefault("stdin", subprocess.DEVNULL)
+        try:
+            proc = subprocess.run(list(cmd), text=True, timeout=timeout_s, **kwargs)
+        except subprocess.TimeoutExpired as exc:
+            pytest.fail(f"{cmd!r} did not finish within {timeout_s} s\n"
+                        f"stdout: {exc.stdout!r}\nstderr: {exc.stderr!r}", pytrace=False)
+        if check and proc.returncode != 0:
+            pytest.fail(f"{cmd!r} exited {proc.returncode}\n"
+                        f"stdout: {proc.stdout}\nstderr: {proc.stderr}", pytrace=False)
+        return proc
+
+    return run
+
+
+SpawnProcess = Callable[..., subprocess.Popen[str]]
+
+
+@pytest.fixture
+def spawn_process() -> Iterator[SpawnProcess]:
+    """Start background commands that are stopped when the test ends.
+
+    ``spawn_process(cmd, **popen_kwargs)`` returns the Popen (text mode, stdin /dev/null). At
+    teardown each still-running process gets SIGTERM, then SIGKILL after 5 s.
+    """
+    procs: list[subprocess.Popen[str]] = []
+
+    def spawn(cmd: Sequence[str], **kwargs) -> subprocess.Popen[str]:
+        kwargs.setdefault("stdin", subprocess.DEVNULL)
+        proc = subprocess.Popen(list(cmd), text=True, **kwargs)
+        procs.append(proc)
+        return proc
+
+    yield spawn
+    for proc in procs:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+    for proc in procs:
+        try:
+            proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        for stream in (proc.stdout, proc.stderr):
+            if stream is not None:
+                stream.close()
+

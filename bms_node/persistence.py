@@ -26,6 +26,7 @@ written as lists and come back as lists).
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import math
@@ -267,6 +268,9 @@ class StateStore:
             dir_fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
             try:
                 os.fsync(dir_fd)
+            except OSError as exc:  # some file systems cannot fsync a directory
+                if exc.errno not in (errno.EINVAL, errno.ENOTSUP):
+                    raise
             finally:
                 os.close(dir_fd)
         except OSError as exc:

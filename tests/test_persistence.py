@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import signal
@@ -240,6 +241,27 @@ def test_failed_write_leaves_old_file_and_no_temp(
         store.save({"soc": 0.6})
     assert store.load() == {"soc": 0.5}
     assert sorted(p.name for p in store.path.parent.iterdir()) == ["state.json"]
+
+
+@pytest.mark.parametrize(("code", "fails"), [(errno.EINVAL, False), (errno.EIO, True)])
+def test_directory_fsync_errors(
+    store: StateStore, monkeypatch: pytest.MonkeyPatch, code: int, fails: bool
+) -> None:
+    """A file system that cannot fsync directories (EINVAL) still saves; EIO is an error."""
+    real_fsync = os.fsync
+
+    def fsync(fd: int) -> None:
+        if stat.S_ISDIR(os.fstat(fd).st_mode):
+            raise OSError(code, os.strerror(code))
+        real_fsync(fd)
+
+    monkeypatch.setattr(persistence.os, "fsync", fsync)
+    if fails:
+        with pytest.raises(StateWriteError, match="cannot be written"):
+            store.save({"soc": 0.5})
+    else:
+        store.save({"soc": 0.5})
+        assert store.load() == {"soc": 0.5}
 
 
 KILLER = textwrap.dedent(

@@ -1,0 +1,207 @@
+"""Daemon configuration: ``config/node.yaml`` → :class:`NodeConfig`.
+
+Every error names the file and the key. Relative paths in the file are resolved against the
+file's own directory, so the daemon can be started from anywhere.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """The daemon configuration is wrong; the message names file and key."""
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """python-can interface and channel (e.g. ``socketcan``/``vcan0``, ``virtual``/``bms``)."""
+
+    interface: str = "socketcan"
+    channel: str = "vcan0"
+
+
+@dataclass(frozen=True)
+class TimingConfig:
+    """Time base (s).
+
+    ``sample_period_s`` is the measurement's nominal period: one alive-counter step is one
+    estimator step of this length. ``stale_timeout_s`` (monotonic wall time without a valid
+    sample) switches the status to input stale; ``watchdog_period_s`` is how often the
+    watchdog checks and, while no samples arrive, publishes.
+    """
+
+    sample_period_s: float = 0.1
+    stale_timeout_s: float = 0.3
+    watchdog_period_s: float = 0.1
+    max_counter_jump: int = 3
+
+
+@dataclass(frozen=True)
+class InputLimits:
+    """Accepted range of a measurement sample; outside it the frame is rejected ("range")."""
+
+    current_min_a: float = -100.0
+    current_max_a: float = 100.0
+    voltage_min_v: float = 2.0
+    voltage_max_v: float = 4.0
+
+
+@dataclass(frozen=True)
+class StatusConfig:
+    """SOC 1σ (fraction) below which the status is tracking (back to converging at 2×)."""
+
+    tracking_soc_std: float = 0.02
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    """Everything ``bms-node run`` needs."""
+
+    cell: Path
+    estimator: str
+    dbc: Path
+    bus: BusConfig = field(default_factory=BusConfig)
+    initial_soc: float | None = None
+    seed: int = 0
+    log_level: str = "info"
+    timing: TimingConfig = field(default_factory=TimingConfig)
+    input_limits: InputLimits = field(default_factory=InputLimits)
+    status: StatusConfig = field(default_factory=StatusConfig)
+    source: str = field(default="<memory>", compare=False)
+
+
+LOG_LEVELS = ("debug", "info", "warning", "error")
+_SECTIONS = {"bus": BusConfig, "timing": TimingConfig, "input_limits": InputLimits,
+             "status": StatusConfig}
+
+
+def _fail(source: str, key: str, message: str) -> ConfigError:
+    return ConfigError(f"{source}: key {key!r}: {message}")
+
+
+def _typed(source: str, key: str, value: Any, kind: type) -> Any:
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise _fail(source, key, f"expected a number, got {value!r}")
+        return float(value)
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _fail(source, key, f"expected an integer, got {value!r}")
+        return value
+    if not isinstance(value, str) or not value:
+        raise _fail(source, key, f"expected a non-empty string, got {value!r}")
+    return value
+
+
+def _section(source: str, name: str, data: Any, cls: type) -> Any:
+    if not isinstance(data, Mapping):
+        raise _fail(source, name, f"expected a mapping, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    values = {}
+    for key, value in data.items():
+        if key not in fields:
+            raise _fail(source, f"{name}.{key}", f"unknown key (allowed: {', '.join(fields)})")
+        kind = {"float": float, "int": int, "str": str}[str(fields[key].type)]
+        values[key] = _typed(source, f"{name}.{key}", value, kind)
+    return cls(**values)
+
+
+def from_dict(data: Any, source: str = "<memory>", base: Path | None = None) -> NodeConfig:
+    """Build and validate a :class:`NodeConfig`; relative paths resolve against ``base``."""
+    if not isinstance(data, Mapping):
+        raise _fail(source, "<top level>", f"expected a mapping, got {type(data).__name__}")
+    allowed = {f.name for f in dataclasses.fields(NodeConfig)} - {"source"}
+    for key in data:
+        if key not in allowed:
+            raise _fail(source, str(key), f"unknown key (allowed: {', '.join(sorted(allowed))})")
+    for key in ("cell", "estimator", "dbc"):
+        if key not in data:
+            raise _fail(source, key, "missing")
+    base = base or Path.cwd()
+
+    def path(key: str) -> Path:
+        p = Path(_typed(source, key, data[key], str)).expanduser()
+        return p if p.is_absolute() else (base / p).resolve()
+
+    kwargs: dict[str, Any] = {"cell": path("cell"), "dbc": path("dbc"), "source": source}
+    estimator = _typed(source, "estimator", data["estimator"], str)
+    # a name (ekpf-dpr) stays a name; anything that looks like a file is resolved
+    kwargs["estimator"] = (str(path("estimator"))
+                           if estimator.endswith((".yaml", ".yml")) else estimator)
+    for name, cls in _SECTIONS.items():
+        if name in data:
+            kwargs[name] = _section(source, name, data[name], cls)
+    if data.get("initial_soc") is not None:
+        kwargs["initial_soc"] = _typed(source, "initial_soc", data["initial_soc"], float)
+    if "seed" in data:
+        kwargs["seed"] = _typed(source, "seed", data["seed"], int)
+    if "log_level" in data:
+        kwargs["log_level"] = _typed(source, "log_level", data["log_level"], str)
+    return validate(NodeConfig(**kwargs))
+
+
+def validate(cfg: NodeConfig) -> NodeConfig:
+    """Check value ranges and that the files exist; returns ``cfg``.
+
+    :raises ConfigError: naming the file and key.
+    """
+    src = cfg.source
+    for key, p in (("cell", cfg.cell), ("dbc", cfg.dbc)):
+        if not p.is_file():
+            raise _fail(src, key, f"no such file: {p}")
+    if cfg.initial_soc is not None and not 0.0 <= cfg.initial_soc <= 1.0:
+        raise _fail(src, "initial_soc", f"must be in [0, 1], got {cfg.initial_soc}")
+    if cfg.log_level not in LOG_LEVELS:
+        raise _fail(src, "log_level", f"must be one of {', '.join(LOG_LEVELS)}, "
+                    f"got {cfg.log_level!r}")
+    t = cfg.timing
+    for key in ("sample_period_s", "stale_timeout_s", "watchdog_period_s"):
+        if not getattr(t, key) > 0:
+            raise _fail(src, f"timing.{key}", f"must be > 0, got {getattr(t, key)}")
+    if not 1 <= t.max_counter_jump <= 14:
+        raise _fail(src, "timing.max_counter_jump",
+                    f"must be 1..14 (4-bit E2E counter), got {t.max_counter_jump}")
+    lim = cfg.input_limits
+    if not lim.current_min_a < lim.current_max_a:
+        raise _fail(src, "input_limits.current_max_a", "must be > current_min_a")
+    if not 0 <= lim.voltage_min_v < lim.voltage_max_v:
+        raise _fail(src, "input_limits.voltage_max_v", "must be > voltage_min_v >= 0")
+    if not 0 < cfg.status.tracking_soc_std < 1:
+        raise _fail(src, "status.tracking_soc_std",
+                    f"must be in (0, 1), got {cfg.status.tracking_soc_std}")
+    return cfg
+
+
+def load_config(path: str | Path) -> NodeConfig:
+    """Read and validate a node YAML file. :raises ConfigError:"""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    return from_dict(data, str(path), path.resolve().parent)
+
+
+def with_overrides(cfg: NodeConfig, **overrides: Any) -> NodeConfig:
+    """Return ``cfg`` with the non-None ``overrides`` applied (CLI flags).
+
+    Keys: ``interface``, ``channel`` (bus), ``cell``, ``dbc`` (paths, relative to the
+    working directory), ``estimator``, ``initial_soc``, ``seed``, ``log_level``.
+    """
+    given = {k: v for k, v in overrides.items() if v is not None}
+    bus = dataclasses.replace(cfg.bus, **{k: given.pop(k) for k in ("interface", "channel")
+                                          if k in given})
+    for key in ("cell", "dbc"):
+        if key in given:
+            given[key] = Path(given[key]).resolve()
+    return validate(dataclasses.replace(cfg, bus=bus, source=f"{cfg.source} + command line",
+                                        **given))

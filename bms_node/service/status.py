@@ -1,0 +1,43 @@
+"""Estimator status: the rules that choose the BMS_SOC.Status value each cycle."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from bms_node.can.codec import Status
+
+__all__ = ["Status", "StatusLogic"]
+
+
+@dataclass
+class StatusLogic:
+    """Chooses the status from what the service knows, with hysteresis on convergence.
+
+    Priority: fault > input invalid / input stale > initializing > tracking / converging.
+
+    - ``FAULT``: the last estimator step failed (exception or non-finite output).
+    - ``INPUT_INVALID``: no valid sample for ``stale_timeout_s`` but frames on the
+      input ID arrived and were rejected in that time.
+    - ``INPUT_STALE``: no valid sample for ``stale_timeout_s`` and nothing else arrived.
+    - ``INITIALIZING``: no sample accepted yet.
+    - ``TRACKING`` once SOC 1σ ≤ ``tracking_soc_std``; back to ``CONVERGING`` only above
+      twice that.
+    """
+
+    tracking_soc_std: float
+    _tracking: bool = False
+
+    def update(self, *, fault: bool, stale: bool, rejected_while_stale: bool,
+               initialized: bool, soc_std: float) -> Status:
+        """Return this cycle's status."""
+        if fault:
+            return Status.FAULT
+        if stale:
+            return Status.INPUT_INVALID if rejected_while_stale else Status.INPUT_STALE
+        if not initialized:
+            return Status.INITIALIZING
+        if self._tracking and soc_std > 2.0 * self.tracking_soc_std:
+            self._tracking = False
+        elif not self._tracking and soc_std <= self.tracking_soc_std:
+            self._tracking = True
+        return Status.TRACKING if self._tracking else Status.CONVERGING

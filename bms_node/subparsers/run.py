@@ -1,0 +1,66 @@
+"""``bms-node run``: the SOC estimator daemon on a CAN bus."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+import can
+
+from bms_node.service.config import ConfigError, load_config, with_overrides
+from bms_node.service.logs import setup_logging
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "config" / "node.yaml"
+log = logging.getLogger("bms_node.run")
+
+
+def _run(args: argparse.Namespace) -> int:
+    try:
+        cfg = with_overrides(
+            load_config(args.config), interface=args.interface, channel=args.channel,
+            cell=args.cell, dbc=args.dbc, estimator=args.estimator,
+            initial_soc=args.initial_soc, seed=args.seed, log_level=args.log_level)
+    except ConfigError as exc:
+        print(f"bms-node run: {exc}", file=sys.stderr)
+        return 2
+    setup_logging(cfg.log_level)
+
+    from bms_node.estimation import make_estimator
+    from bms_node.model.cell import CellFileError, load_cell
+    from bms_node.service.daemon import Daemon
+
+    try:
+        cell = load_cell(cfg.cell)
+        daemon = Daemon(cfg, lambda: make_estimator(cfg.estimator, cell,
+                                                    soc0=cfg.initial_soc, seed=cfg.seed))
+    except (CellFileError, ValueError, OSError) as exc:
+        log.error("%s", exc)
+        return 2
+    try:
+        return daemon.run()
+    except (can.CanError, OSError) as exc:
+        log.error("bus %s %s: %s", cfg.bus.interface, cfg.bus.channel, exc)
+        return 1
+
+
+def add_subparser(subparsers: argparse._SubParsersAction) -> None:
+    """Register ``run``."""
+    p = subparsers.add_parser(
+        "run", help="run the SOC estimator daemon on a CAN bus",
+        description="Read PACK_Measurement frames, step the estimator once per sample "
+        "(Δt from the sample's alive counter), publish BMS_SOC/BMS_Model/BMS_Diag/"
+        "BMS_DiagRx frames. Flags override the YAML file.")
+    p.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
+                   help=f"node YAML file (default {DEFAULT_CONFIG})")
+    p.add_argument("--interface", help="python-can interface (socketcan, virtual, ...)")
+    p.add_argument("--channel", help="bus channel (vcan0, can0, ...)")
+    p.add_argument("--cell", help="cell parameter YAML")
+    p.add_argument("--dbc", help="DBC file")
+    p.add_argument("--estimator", help="estimator configuration name or YAML path")
+    p.add_argument("--initial-soc", type=float,
+                   help="initial SOC estimate, fraction 0..1 (default: from first voltage)")
+    p.add_argument("--seed", type=int, help="estimator random seed")
+    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
+    p.set_defaults(func=_run)

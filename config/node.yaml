@@ -1,0 +1,23 @@
+# bms-node daemon configuration (`bms-node run --config config/node.yaml`).
+# Relative paths are relative to this file. Command-line flags override these values.
+bus:
+  interface: socketcan         # any python-can interface: socketcan, virtual, udp_multicast
+  channel: vcan0
+dbc: ../dbc/bms.dbc
+cell: cells/lfp-8ah.yaml
+estimator: ekpf-dpr            # ekf-thevenin | ekf-dpr | ekpf-dpr, or a YAML path
+initial_soc: null              # fraction 0..1; null: from the first voltage sample (OCV)
+seed: 0                        # estimator random seed (particle filter)
+log_level: info                # debug | info | warning | error
+timing:
+  sample_period_s: 0.1         # measurement period: estimator Δt per alive-counter step
+  stale_timeout_s: 0.3         # no valid sample this long (wall clock): status input stale
+  watchdog_period_s: 0.1       # watchdog tick; publishes while no samples arrive
+  max_counter_jump: 3          # counter steps accepted as lost samples; more: rejected
+input_limits:                  # a sample outside these is rejected ("range")
+  current_min_a: -100.0
+  current_max_a: 100.0
+  voltage_min_v: 2.0
+  voltage_max_v: 4.0
+status:
+  tracking_soc_std: 0.02       # SOC 1σ (fraction) at or below which status is tracking

@@ -1,0 +1,175 @@
+"""``bms-sim``: the simulated pack node. Plays a profile onto a CAN bus at 10 Hz.
+
+Each sample ``k`` becomes one PACK_Measurement frame (current and voltage, alive counter
+``k mod 15``) followed by one SIM_Truth frame (the simulated cell's true SOC and Up, same
+counter). Samples come from :func:`sim.scenario.make_recording` (the same function
+``bms-node evaluate --profile`` uses, so the same name, SOC and seed give the same samples),
+or from a CSV file: ``time_s,current_a`` (a current profile, run through the simulated cell)
+or ``time_s,current_a,voltage_v[,soc_true][,up_true_v]`` (a recording, sent as it is).
+
+Sending schedule: sample ``k`` leaves at ``t0 + k · 0.1 s / time_scale`` on the monotonic
+clock (absolute deadlines, so no drift accumulates; a late sample is sent at once and the
+next deadline is unchanged). python-can's BCM periodic tasks are not used: they repeat a
+fixed payload, and every frame here carries a new sample.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import logging
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+
+from bms_node.can.bus import open_bus
+from bms_node.can.codec import BmsCodec, Measurement, Truth
+from bms_node.recording import Recording, RecordingError, read_csv
+from bms_node.service.logs import setup_logging
+
+log = logging.getLogger("bms_node.sim")
+SAMPLE_PERIOD_S = 0.1
+
+
+def load_samples(profile: str, soc0: float | None, seed: int, noise: bool) -> Recording:
+    """The samples to play: a profile name for :mod:`sim.profiles` or a CSV path."""
+    from sim import profiles, scenario
+
+    path = Path(profile)
+    if path.suffix.lower() != ".csv":
+        return scenario.make_recording(profile, soc0=soc0, seed=seed, noise=noise)
+    try:
+        with path.open(newline="") as fh:
+            header = [h.strip() for h in next(csv.reader(fh))]
+    except FileNotFoundError:
+        raise RecordingError(f"{path}: no such file") from None
+    except StopIteration:
+        raise RecordingError(f"{path}: empty file (no header row)") from None
+    if "voltage_v" in header:
+        rec = read_csv(path)
+    else:
+        rec = read_csv(path, columns={"voltage_v": "current_a"})  # voltage unused
+        prof = profiles.Profile(rec.time_s - rec.time_s[0], rec.current_a,
+                                np.full(len(rec), path.stem, dtype=object))
+        rec = scenario.make_recording(prof, soc0=soc0, seed=seed, noise=noise)
+    if len(rec) > 1:
+        dt = np.diff(rec.time_s)
+        bad = np.flatnonzero(np.abs(dt - SAMPLE_PERIOD_S) > 1e-3)
+        if bad.size:
+            raise RecordingError(f"{path}: row {bad[0] + 3}: time step {dt[bad[0]]:.4f} s, "
+                                 f"expected {SAMPLE_PERIOD_S} s (10 Hz)")
+    return rec
+
+
+class PackNode:
+    """Sends a recording's samples on absolute monotonic deadlines.
+
+    :param time_scale: run this many times faster than real time.
+    """
+
+    def __init__(self, bus: can.BusABC, codec: BmsCodec, rec: Recording,
+                 time_scale: float = 1.0) -> None:
+        self.bus = bus
+        self.codec = codec
+        self.rec = rec
+        self.period_s = SAMPLE_PERIOD_S / time_scale
+        self.stopped = threading.Event()
+        self.sent = 0
+        self.max_late_s = 0.0
+
+    def frames(self, k: int) -> list[can.Message]:
+        """The frames of sample ``k``: measurement, then truth if the recording has it."""
+        rec, counter = self.rec, k % 15
+        out = [self.codec.encode_measurement(
+            Measurement(counter, float(rec.current_a[k]), float(rec.voltage_v[k])))]
+        if rec.soc_true is not None:
+            up = float(rec.up_true_v[k]) if rec.up_true_v is not None else 0.0
+            out.append(self.codec.encode_truth(Truth(counter, float(rec.soc_true[k]), up)))
+        return out
+
+    def play(self, samples: int | None = None) -> int:
+        """Send samples until the end (or ``samples`` of them) or :meth:`stop`; returns the
+        number sent."""
+        n = len(self.rec) if samples is None else min(samples, len(self.rec))
+        t0 = time.monotonic()
+        for k in range(n):
+            deadline = t0 + k * self.period_s
+            wait = deadline - time.monotonic()
+            if wait > 0 and self.stopped.wait(wait):
+                break
+            if self.stopped.is_set():
+                break
+            self.max_late_s = max(self.max_late_s, time.monotonic() - deadline)
+            for frame in self.frames(k):
+                self.bus.send(frame, timeout=1.0)
+            self.sent = k + 1
+        return self.sent
+
+    def stop(self, *_: object) -> None:
+        """Stop after the current sample (signal-handler safe)."""
+        self.stopped.set()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command-line parser of ``bms-sim``."""
+    p = argparse.ArgumentParser(prog="bms-sim", description=__doc__.split("\n\n")[0])
+    p.add_argument("--interface", default="socketcan", help="python-can interface")
+    p.add_argument("--channel", default="vcan0", help="bus channel")
+    p.add_argument("--profile", default="udds",
+                   help="profile name (udds, validation, us06, hwfet, ...) or a CSV file")
+    p.add_argument("--soc0", type=float, help="true start SOC (default: the profile's own)")
+    p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    p.add_argument("--no-noise", action="store_true", help="send exact current and voltage")
+    p.add_argument("--time-scale", type=float, default=1.0,
+                   help="play N times faster than real time (the samples' time base is "
+                   "unchanged: 0.1 s per counter step)")
+    p.add_argument("--duration", type=float,
+                   help="stop after this much profile time (s); default the whole profile")
+    p.add_argument("--dbc", type=Path, help="DBC file (default dbc/bms.dbc)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``bms-sim``."""
+    args = build_parser().parse_args(argv)
+    setup_logging("info")
+    if not args.time_scale > 0:
+        log.error("--time-scale must be > 0, got %s", args.time_scale)
+        return 2
+    try:
+        rec = load_samples(args.profile, args.soc0, args.seed, not args.no_noise)
+    except (RecordingError, ValueError) as exc:
+        log.error("%s", exc)
+        return 2
+    samples = None if args.duration is None else round(args.duration / SAMPLE_PERIOD_S)
+    codec = BmsCodec(args.dbc)
+    try:
+        bus = open_bus(args.interface, args.channel, receive_ids=[])
+    except (can.CanError, OSError) as exc:
+        log.error("bus %s %s: %s", args.interface, args.channel, exc)
+        return 1
+    node = PackNode(bus, codec, rec, args.time_scale)
+    signal.signal(signal.SIGINT, node.stop)
+    signal.signal(signal.SIGTERM, node.stop)
+    log.info("playing %s: %d samples (%.1f s) at %gx on %s %s", args.profile,
+             len(rec) if samples is None else min(samples, len(rec)),
+             len(rec) * SAMPLE_PERIOD_S, args.time_scale, args.interface, args.channel)
+    try:
+        sent = node.play(samples)
+    except can.CanError as exc:
+        log.error("send failed after %d samples: %s", node.sent, exc)
+        return 1
+    finally:
+        bus.shutdown()
+    log.info("%s after %d samples; latest send %.1f ms behind schedule",
+             "stopped" if node.stopped.is_set() else "done", sent, 1e3 * node.max_late_s)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,68 @@
+"""Daemon configuration: the shipped file loads; every error names file and key."""
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from bms_node.service.config import ConfigError, from_dict, load_config, with_overrides
+
+ROOT = Path(__file__).resolve().parents[2]
+NODE_YAML = ROOT / "config" / "node.yaml"
+
+
+def base() -> dict:
+    return yaml.safe_load(NODE_YAML.read_text())
+
+
+def test_shipped_config_loads_and_resolves_paths_against_its_folder(monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)
+    cfg = load_config(NODE_YAML)
+    assert cfg.cell == ROOT / "config" / "cells" / "lfp-8ah.yaml"
+    assert cfg.dbc == ROOT / "dbc" / "bms.dbc"
+    assert (cfg.bus.interface, cfg.bus.channel) == ("socketcan", "vcan0")
+    assert cfg.timing.sample_period_s == 0.1 and cfg.timing.stale_timeout_s == 0.3
+    assert cfg.estimator == "ekpf-dpr" and cfg.initial_soc is None
+
+
+@pytest.mark.parametrize(("edit", "key", "words"), [
+    (lambda d: d.update(colour="red"), "colour", "unknown key"),
+    (lambda d: d["bus"].update(chanel="vcan1"), "bus.chanel", "unknown key"),
+    (lambda d: d["timing"].update(stale_timeout_s="fast"), "timing.stale_timeout_s",
+     "expected a number"),
+    (lambda d: d["timing"].update(stale_timeout_s=0), "timing.stale_timeout_s", "> 0"),
+    (lambda d: d["timing"].update(max_counter_jump=15), "timing.max_counter_jump", "1..14"),
+    (lambda d: d.update(initial_soc=1.5), "initial_soc", "[0, 1]"),
+    (lambda d: d.update(cell="nope.yaml"), "cell", "no such file"),
+    (lambda d: d.pop("dbc"), "dbc", "missing"),
+    (lambda d: d.update(log_level="loud"), "log_level", "one of"),
+    (lambda d: d.update(seed=True), "seed", "integer"),
+    (lambda d: d["input_limits"].update(current_min_a=500.0), "input_limits.current_max_a",
+     "> current_min_a"),
+])
+def test_bad_values_name_file_and_key(edit, key, words):
+    data = base()
+    edit(data)
+    with pytest.raises(ConfigError) as info:
+        from_dict(data, "node.yaml", NODE_YAML.parent)
+    assert f"node.yaml: key {key!r}" in str(info.value)
+    assert words in str(info.value)
+
+
+def test_missing_and_malformed_files(tmp_path):
+    with pytest.raises(ConfigError, match="no such file"):
+        load_config(tmp_path / "absent.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("bus: [unclosed\n")
+    with pytest.raises(ConfigError, match=r"bad\.yaml: not valid YAML"):
+        load_config(bad)
+
+
+def test_command_line_overrides_win():
+    cfg = with_overrides(load_config(NODE_YAML), interface="virtual", channel="x",
+                         initial_soc=0.5, seed=7, estimator=None)
+    assert (cfg.bus.interface, cfg.bus.channel, cfg.initial_soc, cfg.seed) == (
+        "virtual", "x", 0.5, 7)
+    assert cfg.estimator == "ekpf-dpr"
+    with pytest.raises(ConfigError, match="command line: key 'initial_soc'"):
+        with_overrides(cfg, initial_soc=-0.1)

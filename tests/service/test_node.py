@@ -1,0 +1,126 @@
+"""EstimatorNode logic with a recording test double in place of the estimator (the real
+estimator runs in tests/service/test_daemon.py)."""
+
+import dataclasses
+from pathlib import Path
+from types import SimpleNamespace
+
+import can
+import pytest
+
+from bms_node.can.codec import BmsCodec, Measurement, Status
+from bms_node.service.config import load_config
+from bms_node.service.node import EstimatorNode
+
+NODE_YAML = Path(__file__).resolve().parents[2] / "config" / "node.yaml"
+
+
+class RecordingEstimator:
+    """Coulomb counter that records its calls; fails on demand."""
+
+    def __init__(self, soc=0.5):
+        self.soc, self.calls, self.fail_next = soc, [], None
+
+    def init_from_voltage(self, voltage_v):
+        self.calls.append(("init", voltage_v))
+        self.soc = voltage_v - 3.0
+
+    def step(self, current_a, voltage_v, dt_s):
+        self.calls.append(("step", current_a, voltage_v, dt_s))
+        if self.fail_next == "raise":
+            self.fail_next = None
+            raise ValueError("boom")
+        self.soc += current_a * dt_s / 28800.0
+        std = float("nan") if self.fail_next == "nan" else 0.01
+        self.fail_next = None
+        return SimpleNamespace(soc=self.soc, soc_std=std, up_v=0.001, wp=0.2, rp_ohm=0.003,
+                               innovation_v=0.0005)
+
+
+@pytest.fixture
+def codec():
+    return BmsCodec()
+
+
+def make(codec, initial_soc=None):
+    cfg = dataclasses.replace(load_config(NODE_YAML), initial_soc=initial_soc)
+    est = RecordingEstimator()
+    return EstimatorNode(est, codec, cfg, start_s=0.0), est
+
+
+def meas(codec, counter, current_a=8.0, voltage_v=3.3):
+    return codec.encode_measurement(Measurement(counter, current_a, voltage_v))
+
+
+def decoded(codec, frames):
+    return {name: sig for name, sig in map(codec.decode, frames)}
+
+
+def test_each_accepted_sample_steps_once_and_publishes_four_frames(codec):
+    node, est = make(codec)
+    out = node.on_frame(meas(codec, 0), 0.05)
+    assert [f.arbitration_id for f in out] == [0x320, 0x321, 0x322, 0x323]
+    out = node.on_frame(meas(codec, 1), 0.15)
+    d = decoded(codec, out)
+    assert est.calls[0] == ("init", pytest.approx(3.3))
+    assert [c[0] for c in est.calls] == ["init", "step", "step"]
+    assert d["BMS_SOC"]["SOC"] == pytest.approx(100 * est.soc, abs=0.006)
+    assert d["BMS_SOC"]["Status"] == Status.TRACKING  # std 0.01 <= 0.02
+    assert d["BMS_Diag"]["RxAccepted"] == 2 and d["BMS_SOC"]["Counter"] == 1
+
+
+def test_dt_comes_from_the_counter_not_the_clock(codec):
+    node, est = make(codec, initial_soc=0.5)
+    for counter, now in ((0, 0.0), (1, 0.001), (3, 0.002), (4, 50.0)):
+        node.on_frame(meas(codec, counter), now)
+    assert [c[3] for c in est.calls] == pytest.approx([0.1, 0.1, 0.2, 0.1])
+    assert not any(c[0] == "init" for c in est.calls)
+    assert node.diag.missed_cycles == 1
+
+
+def test_rejected_frames_are_counted_and_publish_nothing(codec):
+    node, est = make(codec)
+    bad = meas(codec, 0)
+    bad = can.Message(arbitration_id=0x120, is_extended_id=False,
+                      data=bytes([bad.data[0] ^ 0xFF]) + bytes(bad.data[1:]))
+    assert node.on_frame(bad, 0.0) == []
+    assert node.on_frame(meas(codec, 0, voltage_v=9.0), 0.0) == []
+    assert not est.calls
+    node.on_frame(meas(codec, 1), 0.1)
+    rx = decoded(codec, node.on_frame(meas(codec, 2), 0.2))["BMS_DiagRx"]
+    assert (rx["RejCrc"], rx["RejRange"], rx["RejDlc"], rx["RejCounter"]) == (1, 1, 0, 0)
+
+
+def test_watchdog_initializing_then_stale_then_recovery(codec):
+    node, _ = make(codec)
+    assert node.on_tick(0.1) == []  # < 1.5 periods since start
+    assert decoded(codec, node.on_tick(0.2))["BMS_SOC"]["Status"] == Status.INITIALIZING
+    assert decoded(codec, node.on_tick(0.4))["BMS_SOC"]["Status"] == Status.INPUT_STALE
+    node.on_frame(meas(codec, 0), 0.45)
+    assert node.on_tick(0.5) == []  # samples are publishing
+    assert decoded(codec, node.on_tick(0.65))["BMS_SOC"]["Status"] == Status.TRACKING
+    assert node.on_tick(0.7) == []  # published at 0.65
+    d = decoded(codec, node.on_tick(0.8))  # 0.35 s since the last sample
+    assert d["BMS_SOC"]["Status"] == Status.INPUT_STALE
+    assert d["BMS_Diag"]["MissedCycles"] == node.diag.missed_cycles >= 2
+    assert decoded(codec, node.on_frame(meas(codec, 9), 1.0))["BMS_SOC"]["Status"] == (
+        Status.TRACKING)  # counter resynchronised after the stale period
+
+
+def test_rejections_during_silence_mean_input_invalid(codec):
+    node, _ = make(codec)
+    node.on_frame(meas(codec, 0), 0.0)
+    node.on_frame(meas(codec, 1, voltage_v=0.5), 0.2)
+    assert decoded(codec, node.on_tick(0.4))["BMS_SOC"]["Status"] == Status.INPUT_INVALID
+
+
+@pytest.mark.parametrize("failure", ["raise", "nan"])
+def test_failed_step_is_fault_then_reinitialises(codec, failure):
+    node, est = make(codec, initial_soc=0.5)
+    node.on_frame(meas(codec, 0), 0.0)
+    est.fail_next = failure
+    out = decoded(codec, node.on_frame(meas(codec, 1), 0.1))
+    assert out["BMS_SOC"]["Status"] == Status.FAULT
+    out = decoded(codec, node.on_frame(meas(codec, 2, voltage_v=3.4), 0.2))
+    assert out["BMS_SOC"]["Status"] == Status.TRACKING
+    assert est.calls[-2] == ("init", pytest.approx(3.4))

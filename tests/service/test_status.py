@@ -1,0 +1,31 @@
+"""Status rules: priorities and hysteresis."""
+
+from bms_node.service.status import Status, StatusLogic
+
+
+def update(logic, **kw):
+    args = {"fault": False, "stale": False, "rejected_while_stale": False,
+            "initialized": True, "soc_std": 0.1}
+    args.update(kw)
+    return logic.update(**args)
+
+
+def test_priorities():
+    logic = StatusLogic(0.02)
+    assert update(logic, initialized=False) is Status.INITIALIZING
+    assert update(logic, initialized=False, stale=True) is Status.INPUT_STALE
+    assert update(logic, stale=True, rejected_while_stale=True) is Status.INPUT_INVALID
+    assert update(logic, stale=True, fault=True) is Status.FAULT
+    assert update(logic) is Status.CONVERGING
+
+
+def test_tracking_with_hysteresis():
+    logic = StatusLogic(0.02)
+    seq = [0.05, 0.02, 0.03, 0.039, 0.041, 0.03, 0.019]
+    got = [update(logic, soc_std=s) for s in seq]
+    C, T = Status.CONVERGING, Status.TRACKING
+    assert got == [C, T, T, T, C, C, T]
+
+
+def test_status_values_are_the_dbc_enum():
+    assert [s.value for s in Status] == list(range(6))

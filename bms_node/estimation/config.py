@@ -1,0 +1,217 @@
+"""Estimator configurations (``config/estimators/<name>.yaml``): schema and validation.
+
+Every error names the file and the key. A configuration is referred to by name (a file in
+``config/estimators/``) or by path.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "config" / "estimators"
+FORMAT_VERSION = 1
+FILTERS = ("ekf", "ekpf")
+MODELS = ("dpr", "thevenin")
+WEIGHTINGS = ("likelihood", "full")
+
+
+class EstimatorConfigError(ValueError):
+    """An estimator configuration is malformed; the message names the file and the key."""
+
+
+@dataclass(frozen=True)
+class ParticleConfig:
+    """EKPF settings.
+
+    :param count: number of particles M.
+    :param weighting: ``likelihood`` (paper Eq. 21: w ∝ likelihood of this sample alone) or
+        ``full`` (previous weight × likelihood × transition prior / proposal).
+    :param likelihood_std_v: √Qp of Eq. 21 in V (added in quadrature to the measurement
+        noise of the step, so it never claims more precision than the EKF does).
+    :param proposal_scale: particles are drawn from N(x̂⁺, scale²·P⁺); 0 keeps the EKF mean.
+    :param resample_threshold: resample (systematic) when N_eff < threshold·M.
+    :param initial_spread: share of the initial variance (SOC and Up) held by the spread of
+        the cloud; the rest is each particle's own covariance (mixture variance = initial).
+    """
+
+    count: int
+    weighting: str
+    likelihood_std_v: float
+    proposal_scale: float
+    resample_threshold: float
+    initial_spread: float
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """One estimator: filter kind, model, noise and initial state (SI units).
+
+    Process noise per second: SOC variance ``soc_var_per_s`` plus ``soc_var_per_as`` per
+    ampere of |I| (current-sensor offset and gain, capacity error), Up variance
+    ``up_var_v2_per_s``. Measurement noise σ (V) per step, added in quadrature: ``voltage_std_v``
+    (sensor + steady model error), ``current_ohm``·|I| (resistance error),
+    ``transient_ohm``·z where z is |ΔI| summed with exponential decay ``transient_tau_s``
+    (unmodelled fast dynamics after current steps). ``gate_sigma`` > 0 inflates R so that
+    no innovation exceeds that many σ (robust update); 0 turns gating off.
+    """
+
+    name: str
+    source: str
+    filter: str
+    model: str
+    soc0: float
+    soc0_std: float
+    up0_v: float
+    up0_std_v: float
+    rest_voltage_std_v: float
+    soc_var_per_s: float
+    soc_var_per_as: float
+    up_var_v2_per_s: float
+    voltage_std_v: float
+    current_ohm: float
+    transient_ohm: float
+    transient_tau_s: float
+    gate_sigma: float
+    seed: int
+    particles: ParticleConfig | None = None
+
+
+SCHEMA: dict[str, tuple[str, ...]] = {
+    "": ("format_version", "name", "filter", "model", "initial", "process_noise",
+         "measurement_noise", "seed"),
+    "initial": ("soc", "soc_std", "up_v", "up_std_v", "rest_voltage_std_v"),
+    "process_noise": ("soc_var_per_s", "soc_var_per_as", "up_var_v2_per_s"),
+    "measurement_noise": ("voltage_std_v", "current_ohm", "transient_ohm", "transient_tau_s",
+                          "gate_sigma"),
+    "particles": ("count", "weighting", "likelihood_std_v", "proposal_scale",
+                  "resample_threshold", "initial_spread"),
+}
+
+
+class _Checker:
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, key: str, message: str) -> EstimatorConfigError:
+        return EstimatorConfigError(f"{self.source}: key {key!r}: {message}")
+
+    def mapping(self, data: Any, key: str, optional: tuple[str, ...] = ()) -> Mapping:
+        keys = SCHEMA[key]
+        if not isinstance(data, Mapping):
+            raise self.fail(key or "<top level>", f"expected a mapping, got {type(data).__name__}")
+        prefix = f"{key}." if key else ""
+        for name in keys:
+            if name not in data:
+                raise self.fail(prefix + name, "missing")
+        for name in data:
+            if name not in keys and name not in optional:
+                allowed = ", ".join((*keys, *optional))
+                raise self.fail(prefix + str(name), f"unknown key (allowed: {allowed})")
+        return data
+
+    def number(self, data: Mapping, section: str, name: str, low: float = 0.0,
+               high: float = float("inf"), low_open: bool = False) -> float:
+        key = f"{section}.{name}" if section else name
+        value = data[name]
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.fail(key, f"expected a number, got {type(value).__name__} {value!r}")
+        value = float(value)
+        if not (low < value if low_open else low <= value) or value > high:
+            bound = f"{'(' if low_open else '['}{low}, {high}]"
+            raise self.fail(key, f"{value!r} outside {bound}")
+        return value
+
+    def choice(self, data: Mapping, name: str, allowed: tuple[str, ...], key: str) -> str:
+        value = data[name]
+        if value not in allowed:
+            raise self.fail(key, f"expected one of {', '.join(allowed)}, got {value!r}")
+        return value
+
+    def integer(self, data: Mapping, name: str, key: str, low: int) -> int:
+        value = data[name]
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise self.fail(key, f"expected an integer >= {low}, got {value!r}")
+        return value
+
+
+def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
+    """Validate a parsed configuration; ``source`` names the file in errors."""
+    c = _Checker(source)
+    top = c.mapping(data, "", optional=("particles", "description"))
+    if top["format_version"] != FORMAT_VERSION or isinstance(top["format_version"], bool):
+        raise c.fail("format_version", f"expected {FORMAT_VERSION}, got {top['format_version']!r}")
+    if not isinstance(top["name"], str):
+        raise c.fail("name", "expected a string")
+    kind = c.choice(top, "filter", FILTERS, "filter")
+    model = c.choice(top, "model", MODELS, "model")
+    init = c.mapping(top["initial"], "initial")
+    proc = c.mapping(top["process_noise"], "process_noise")
+    meas = c.mapping(top["measurement_noise"], "measurement_noise")
+    particles = None
+    if kind == "ekpf":
+        if "particles" not in top:
+            raise c.fail("particles", "missing (required for filter: ekpf)")
+        part = c.mapping(top["particles"], "particles")
+        particles = ParticleConfig(
+            count=c.integer(part, "count", "particles.count", 1),
+            weighting=c.choice(part, "weighting", WEIGHTINGS, "particles.weighting"),
+            likelihood_std_v=c.number(part, "particles", "likelihood_std_v"),
+            proposal_scale=c.number(part, "particles", "proposal_scale", high=10.0),
+            resample_threshold=c.number(part, "particles", "resample_threshold", high=1.0),
+            initial_spread=c.number(part, "particles", "initial_spread", high=0.99),
+        )
+    elif "particles" in top:
+        raise c.fail("particles", "only allowed with filter: ekpf")
+    return EstimatorConfig(
+        name=top["name"], source=source, filter=kind, model=model,
+        soc0=c.number(init, "initial", "soc", high=1.0),
+        soc0_std=c.number(init, "initial", "soc_std", low_open=True, high=1.0),
+        up0_v=c.number(init, "initial", "up_v", low=-1.0, high=1.0),
+        up0_std_v=c.number(init, "initial", "up_std_v", low_open=True, high=1.0),
+        rest_voltage_std_v=c.number(init, "initial", "rest_voltage_std_v", low_open=True),
+        soc_var_per_s=c.number(proc, "process_noise", "soc_var_per_s"),
+        soc_var_per_as=c.number(proc, "process_noise", "soc_var_per_as"),
+        up_var_v2_per_s=c.number(proc, "process_noise", "up_var_v2_per_s"),
+        voltage_std_v=c.number(meas, "measurement_noise", "voltage_std_v", low_open=True),
+        current_ohm=c.number(meas, "measurement_noise", "current_ohm"),
+        transient_ohm=c.number(meas, "measurement_noise", "transient_ohm"),
+        transient_tau_s=c.number(meas, "measurement_noise", "transient_tau_s", low_open=True),
+        gate_sigma=c.number(meas, "measurement_noise", "gate_sigma"),
+        seed=c.integer(top, "seed", "seed", 0),
+        particles=particles,
+    )
+
+
+def resolve_config_path(config: str | Path) -> Path:
+    """A name (``ekpf-dpr``) → ``config/estimators/ekpf-dpr.yaml``; a path stays a path."""
+    path = Path(config)
+    if path.suffix in (".yaml", ".yml") or path.parent != Path("."):
+        return path
+    return CONFIG_DIR / f"{config}.yaml"
+
+
+def available_configs() -> list[str]:
+    """Names of the configurations shipped in ``config/estimators/``."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+
+
+def load_config(config: str | Path) -> EstimatorConfig:
+    """Load a configuration by name or path; raises :class:`EstimatorConfigError`."""
+    path = resolve_config_path(config)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        known = ", ".join(available_configs())
+        raise EstimatorConfigError(
+            f"{path}: cannot read estimator configuration ({exc.strerror}); "
+            f"known names: {known}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise EstimatorConfigError(f"{path}: not valid YAML: {exc}") from None
+    return config_from_dict(data, str(path))

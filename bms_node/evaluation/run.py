@@ -1,0 +1,40 @@
+"""Run an estimator over a recording, sample by sample, as the daemon would."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from bms_node.estimation import Estimator
+from bms_node.recording import Recording
+
+
+@dataclass(frozen=True)
+class Trace:
+    """Per-sample estimator outputs (SOC fractions, σ, Up in V, wp, innovation in V)."""
+
+    time_s: np.ndarray
+    soc: np.ndarray
+    soc_std: np.ndarray
+    up_v: np.ndarray
+    wp: np.ndarray
+    innovation_v: np.ndarray
+
+
+def run(estimator: Estimator, recording: Recording) -> Trace:
+    """Feed every sample of ``recording`` to ``estimator.step``.
+
+    dt of sample k is t_k − t_{k−1}; the first sample uses the first interval.
+    """
+    t = recording.time_s
+    dt = np.diff(t, prepend=t[0] - (t[1] - t[0] if len(t) > 1 else 0.1))
+    n = len(t)
+    out = np.empty((5, n))
+    step = estimator.step
+    for k, (i, v, d) in enumerate(zip(recording.current_a.tolist(),
+                                      recording.voltage_v.tolist(), dt.tolist(), strict=True)):
+        e = step(i, v, d)
+        out[0, k], out[1, k], out[2, k], out[3, k], out[4, k] = (
+            e.soc, e.soc_std, e.up_v, e.wp, e.innovation_v)
+    return Trace(t, out[0], out[1], out[2], out[3], out[4])

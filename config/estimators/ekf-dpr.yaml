@@ -1,0 +1,23 @@
+# EKF on the DPR model: the paper's Table 7 row 2.
+format_version: 1
+name: ekf-dpr
+description: "EKF, DPR model (Eq. 4, wp by Eq. 6), improved-Euler time update"
+filter: ekf
+model: dpr
+initial:
+  soc: 0.5                    # default start; evaluate/daemon usually pass soc0
+  soc_std: 0.3
+  up_v: 0.0
+  up_std_v: 0.02
+  rest_voltage_std_v: 0.01    # hysteresis + incomplete relaxation after rest
+process_noise:
+  soc_var_per_s: 2.0e-9       # (current offset ~20 mA → 0.25 %/h) as a random walk
+  soc_var_per_as: 2.0e-10     # grows with |I|: gain and capacity error
+  up_var_v2_per_s: 1.0e-6
+measurement_noise:
+  voltage_std_v: 0.005        # sensor (1 mV) plus steady model error
+  current_ohm: 0.001          # resistance error: σ grows 1 mV per A
+  transient_ohm: 0.001        # unmodelled fast dynamics after current steps
+  transient_tau_s: 5.0
+  gate_sigma: 3.0
+seed: 0

@@ -1,0 +1,106 @@
+"""The single-cell estimator facade: step, predict_only, init_from_voltage, snapshots."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from conftest import model_recording
+
+from bms_node.estimation import Estimate, make_estimator
+from bms_node.evaluation.run import run
+
+
+@pytest.mark.parametrize("name", ["ekf-thevenin", "ekf-dpr", "ekpf-dpr"])
+def test_step_returns_estimate_in_range(cell, name):
+    est = make_estimator(name, cell, soc0=0.5, seed=1)
+    e = est.step(-8.0, 3.25, 0.1)
+    assert isinstance(e, Estimate)
+    assert 0.0 <= e.soc <= 1.0 and e.soc_std > 0 and math.isfinite(e.innovation_v)
+    assert (e.wp == 0.0) if name == "ekf-thevenin" else (0.0 <= e.wp <= 1.0)
+
+
+@pytest.mark.parametrize("name", ["ekf-dpr", "ekpf-dpr"])
+def test_converges_from_40_percent_error(cell, name):
+    rec = model_recording(cell, duration_s=1200.0, soc0=0.15)
+    est = make_estimator(name, cell, soc0=0.55, seed=3)
+    trace = run(est, rec)
+    error = np.abs(trace.soc - rec.soc_true)
+    assert np.max(error[-3000:]) < 0.02  # the last 300 s
+    assert np.all(trace.soc_std[-3000:] > 0)
+
+
+def test_predict_only_grows_uncertainty_and_counts_coulombs(cell):
+    est = make_estimator("ekf-dpr", cell, soc0=0.5)
+    before = est.step(-8.0, 3.28, 0.1)
+    after = None
+    for _ in range(100):
+        after = est.predict_only(-8.0, 0.1)
+    assert after.soc_std > before.soc_std
+    assert after.soc == pytest.approx(before.soc - 8.0 * 10.0 / 28800.0, abs=1e-4)
+    assert math.isnan(after.innovation_v)
+
+
+def test_init_from_voltage_inverts_ocv_and_widens_sigma_on_plateau(cell):
+    est = make_estimator("ekf-dpr", cell)
+    steep = est.init_from_voltage(3.05)      # between 2.9 V at 0 % and 3.2 V at 10 %
+    assert steep.soc == pytest.approx(0.05, abs=1e-9)
+    flat = est.init_from_voltage(3.295)      # 0.05 V over 40 % SOC
+    assert flat.soc == pytest.approx(0.5, abs=1e-9)
+    assert flat.soc_std > 5 * steep.soc_std
+
+
+@pytest.mark.parametrize("name", ["ekf-dpr", "ekpf-dpr"])
+def test_snapshot_is_json_and_resumes_exactly(cell, name):
+    rec = model_recording(cell, duration_s=120.0)
+    a = make_estimator(name, cell, soc0=0.4, seed=5)
+    for k in range(600):
+        a.step(rec.current_a[k], rec.voltage_v[k], 0.1)
+    snap = json.loads(json.dumps(a.snapshot()))
+    b = make_estimator(name, cell, soc0=0.9, seed=99)
+    b.restore(snap)
+    for k in range(600, 1200):
+        ea = a.step(rec.current_a[k], rec.voltage_v[k], 0.1)
+        eb = b.step(rec.current_a[k], rec.voltage_v[k], 0.1)
+        assert ea == eb
+
+
+def test_restore_rejects_bad_snapshots_and_keeps_state(cell):
+    est = make_estimator("ekpf-dpr", cell, soc0=0.4)
+    good = est.snapshot()
+    before = est.step(-1.0, 3.27, 0.1)
+    ekf = make_estimator("ekf-dpr", cell).snapshot()
+    bad_shape = dict(good, state=[row[:10] for row in good["state"]])
+    bad_soc = dict(good, state=[[1.5] * 200, *good["state"][1:]])
+    bad_cov = dict(good, state=[*good["state"][:2], [-1.0] * 200, *good["state"][3:]])
+    for snap, message in [(ekf, "particles"), (bad_shape, "shape"), (bad_soc, "SOC"),
+                          (bad_cov, "positive definite"), ({"version": 1}, "malformed")]:
+        with pytest.raises(ValueError, match=message):
+            est.restore(snap)
+    est.restore(good)
+    assert est.step(-1.0, 3.27, 0.1) == before
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    ((float("nan"), 3.3, 0.1), "current_a"),
+    ((1.0, float("inf"), 0.1), "voltage_v"),
+    ((1.0, 3.3, 0.0), "dt_s"),
+    ((1.0, 3.3, -0.1), "dt_s"),
+])
+def test_bad_inputs_raise_and_leave_state_alone(cell, args, message):
+    est = make_estimator("ekpf-dpr", cell, soc0=0.4)
+    snap = est.snapshot()
+    with pytest.raises(ValueError, match=message):
+        est.step(*args)
+    assert est.snapshot() == snap
+
+
+def test_long_gap_is_integrated_in_substeps(cell):
+    est = make_estimator("ekf-dpr", cell, soc0=0.5)
+    est.step(0.0, 3.295, 0.1)
+    e = est.predict_only(-8.0, 900.0)  # 15 min at -1 C: a = dt/(Rp·Cp) ≫ 2 without substeps
+    # the current ramps from 0 to -8 A over the gap (trapezoid, as every Heun step)
+    assert e.soc == pytest.approx(0.5 - 4.0 * 900.0 / 28800.0, abs=1e-9)
+    assert -0.2 < e.up_v < 0.0

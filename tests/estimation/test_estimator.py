@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import model_recording
+from estimation_data import model_recording
 
 from bms_node.estimation import Estimate, make_estimator
 from bms_node.evaluation.run import run

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from conftest import make_cell
+from model_cells import make_cell
 
 from bms_node.model import CellFileError, dump_cell, load_cell, to_dict
 

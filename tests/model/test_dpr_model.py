@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from conftest import make_cell
+from model_cells import make_cell
 
 from bms_node.model import dpr, lookup, simulate_voltage
 

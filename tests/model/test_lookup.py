@@ -41,7 +41,7 @@ def test_rpc_bilinear_sign_respecting_and_clamped(cell):
 def test_rpc_interpolates_in_soc(cell):
     table = np.array([[1, 2, 3, 4, 5], [2, 3, 4, 5, 6], [3, 4, 5, 6, 7], [4, 5, 6, 7, 8]],
                      dtype=float) * 1e-3
-    from conftest import make_cell
+    from model_cells import make_cell
     c = make_cell(rpc_ohm=table)
     # SOC 0.3 is halfway between knots 0.1 and 0.5 (columns 1, 2); I = 10 A halfway 4..16 A
     assert lookup.rpc(c, 0.3, 10.0) == pytest.approx(0.5 * (4.5e-3 + 5.5e-3))

@@ -14,6 +14,7 @@ import asyncio
 import contextlib
 import logging
 import signal
+import threading
 import time
 from collections.abc import Callable, Iterable
 
@@ -42,11 +43,14 @@ class Daemon:
         self.bus: can.BusABC | None = None
         self._send_log = RateLimitedLog(log)
         self._stop: asyncio.Event | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop_requested = False
 
     def stop(self) -> None:
-        """Ask the running loop to finish (safe from a signal handler on the loop)."""
-        if self._stop is not None:
-            self._stop.set()
+        """Ask the daemon to finish; safe from any thread and from signal handlers."""
+        self._stop_requested = True
+        if self._loop is not None and self._stop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
 
     def run(self) -> int:
         """Open the bus, serve until stopped, shut down. Returns the exit status."""
@@ -65,18 +69,24 @@ class Daemon:
         return 0
 
     async def _serve(self) -> None:
-        loop = asyncio.get_running_loop()
+        loop = self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, self.stop)
+        if self._stop_requested:
+            self._stop.set()
+        handle_signals = threading.current_thread() is threading.main_thread()
+        if handle_signals:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.add_signal_handler(sig, self.stop)
         self.node = EstimatorNode(self.estimator, self.codec, self.cfg, time.monotonic())
         notifier = can.Notifier(self.bus, [self._on_frame], loop=loop)
         try:
             await self._watchdog()
         finally:
             notifier.stop()
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                loop.remove_signal_handler(sig)
+            self._loop = None
+            if handle_signals:
+                for sig in (signal.SIGINT, signal.SIGTERM):
+                    loop.remove_signal_handler(sig)
 
     async def _watchdog(self) -> None:
         """Tick on absolute deadlines (no drift); skip ticks missed while the loop was busy."""

@@ -134,7 +134,8 @@ class EstimatorNode:
                             now_s - self._last_valid_s,
                             "invalid" if self._rejected_since_valid else "stale")
             self._stale = True
-            self.diag.missed_cycles += 1
+            if self.initialized:  # before the first sample no cycle is expected
+                self.diag.missed_cycles += 1
             self.validator.resync()
         return self._publish(now_s, stale=stale)
 

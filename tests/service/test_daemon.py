@@ -1,0 +1,75 @@
+"""The daemon in-process on python-can's ``virtual`` bus with the real estimator: bus SOC
+equals the same estimator stepped offline over the same samples (Δt 0.1 s), sample for
+sample."""
+
+import dataclasses
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from bms_node.can.codec import BmsCodec, Status
+from bms_node.can.cycles import CycleAssembler
+from bms_node.estimation import make_estimator
+from bms_node.model.cell import load_cell
+from bms_node.service.config import load_config, with_overrides
+from bms_node.service.daemon import Daemon
+from sim.node import PackNode
+from sim.scenario import make_recording
+
+NODE_YAML = Path(__file__).resolve().parents[2] / "config" / "node.yaml"
+SAMPLES = 150
+
+
+@pytest.fixture
+def channel():
+    return f"bms-test-{uuid.uuid4().hex[:8]}"
+
+
+def collect(bus, cycles, asm, until, timeout_s):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not until():
+        frame = bus.recv(0.05)
+        if frame is not None and (c := asm.add(frame)) is not None:
+            cycles.append(c)
+
+
+@pytest.mark.parametrize("estimator", ["ekf-dpr", "ekpf-dpr"])
+def test_bus_soc_equals_offline_run(channel, estimator):
+    cfg = with_overrides(load_config(NODE_YAML), interface="virtual", channel=channel,
+                         estimator=estimator, initial_soc=0.5, seed=3)
+    cfg = dataclasses.replace(cfg, log_level="warning")
+    cell = load_cell(cfg.cell)
+    daemon = Daemon(cfg, lambda: make_estimator(estimator, cell, soc0=0.5, seed=3))
+    monitor = can.Bus(interface="virtual", channel=channel)
+    pack = can.Bus(interface="virtual", channel=channel)
+    thread = threading.Thread(target=daemon.run)
+    thread.start()
+    codec, cycles = BmsCodec(), []
+    asm = CycleAssembler(codec)
+    try:
+        collect(monitor, cycles, asm, lambda: cycles, 5.0)
+        assert cycles and cycles[0].status is Status.INITIALIZING
+        rec = make_recording("udds", seed=1).slice(0, SAMPLES)
+        PackNode(pack, codec, rec, time_scale=20).play()
+        collect(monitor, cycles, asm, lambda: cycles[-1].rx_accepted == SAMPLES, 10.0)
+    finally:
+        daemon.stop()
+        thread.join(10.0)
+        monitor.shutdown()
+        pack.shutdown()
+    assert not thread.is_alive()
+    fresh = [c for c in cycles if c.rx_accepted > 0]
+    assert [c.rx_accepted for c in fresh] == list(range(1, SAMPLES + 1))
+    assert asm.bad_frames == 0 and asm.broken_cycles == 0
+    assert all(c.missed_cycles == 0 and not any(c.rejected.values()) for c in fresh)
+    offline = make_estimator(estimator, cell, soc0=0.5, seed=3)
+    trace = [offline.step(i, v, 0.1) for i, v in zip(rec.current_a, rec.voltage_v, strict=True)]
+    bus_soc = np.array([c.soc for c in fresh])
+    np.testing.assert_allclose(bus_soc, [e.soc for e in trace], atol=0.5e-4 + 1e-9)  # 0.01 %
+    np.testing.assert_allclose([c.wp for c in fresh], [e.wp for e in trace], atol=0.5e-3 + 1e-9)
+    assert {c.status for c in fresh} <= {Status.CONVERGING, Status.TRACKING}

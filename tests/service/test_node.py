@@ -102,7 +102,7 @@ def test_watchdog_initializing_then_stale_then_recovery(codec):
     assert node.on_tick(0.7) == []  # published at 0.65
     d = decoded(codec, node.on_tick(0.8))  # 0.35 s since the last sample
     assert d["BMS_SOC"]["Status"] == Status.INPUT_STALE
-    assert d["BMS_Diag"]["MissedCycles"] == node.diag.missed_cycles >= 2
+    assert d["BMS_Diag"]["MissedCycles"] == node.diag.missed_cycles == 1  # not before 1st sample
     assert decoded(codec, node.on_frame(meas(codec, 9), 1.0))["BMS_SOC"]["Status"] == (
         Status.TRACKING)  # counter resynchronised after the stale period
 

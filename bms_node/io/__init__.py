@@ -1,0 +1,1 @@
+"""Log formats: recordings from bus logs (candump ``-L``)."""

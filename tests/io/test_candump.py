@@ -1,0 +1,59 @@
+"""candump -L logs → Recording: the daemon's acceptance rules and time base."""
+
+import can
+import numpy as np
+import pytest
+
+from bms_node.can.codec import BmsCodec, Measurement, Truth
+from bms_node.io.candump import read_candump
+from bms_node.recording import RecordingError
+
+
+@pytest.fixture
+def codec():
+    return BmsCodec()
+
+
+def write_log(path, frames):
+    with can.CanutilsLogWriter(path, channel="vcan0") as writer:
+        for k, frame in enumerate(frames):
+            frame.timestamp = 1700000000.0 + 0.01 * k  # log timestamps are not the time base
+            writer.on_message_received(frame)
+
+
+def test_measurements_truth_and_time_from_counter(codec, tmp_path):
+    frames = []
+    for k in (0, 1, 2, 4, 5):  # sample 3 lost
+        frames.append(codec.encode_measurement(Measurement(k, -1.0 * k, 3.2 + 0.001 * k)))
+        frames.append(codec.encode_truth(Truth(k, 0.5 - 0.01 * k, 0.001 * k)))
+    bad = frames[2]
+    frames.insert(2, can.Message(arbitration_id=0x120, is_extended_id=False,
+                                 data=bytes([bad.data[0] ^ 1]) + bytes(bad.data[1:])))
+    frames.append(can.Message(arbitration_id=0x320, is_extended_id=False, data=bytes(8)))
+    write_log(tmp_path / "run.log", frames)
+    rec = read_candump(tmp_path / "run.log", codec)
+    np.testing.assert_allclose(rec.time_s, [0.0, 0.1, 0.2, 0.4, 0.5], atol=1e-12)
+    np.testing.assert_allclose(rec.current_a, [0, -1, -2, -4, -5])
+    np.testing.assert_allclose(rec.voltage_v, [3.2, 3.201, 3.202, 3.204, 3.205])
+    np.testing.assert_allclose(rec.soc_true, [0.5, 0.49, 0.48, 0.46, 0.45], atol=1e-5)
+    np.testing.assert_allclose(rec.up_true_v, [0, 0.001, 0.002, 0.004, 0.005], atol=1e-4)
+
+
+def test_log_without_truth_has_no_soc_true(codec, tmp_path):
+    write_log(tmp_path / "m.log", [codec.encode_measurement(Measurement(k, 1.0, 3.3))
+                                   for k in range(3)])
+    rec = read_candump(tmp_path / "m.log", codec)
+    assert len(rec) == 3 and rec.soc_true is None
+
+
+def test_errors_name_the_file(codec, tmp_path):
+    with pytest.raises(RecordingError, match="no such file"):
+        read_candump(tmp_path / "absent.log", codec)
+    empty = tmp_path / "other.log"
+    write_log(empty, [can.Message(arbitration_id=0x555, data=b"\x01")])
+    with pytest.raises(RecordingError, match=r"other\.log: no valid PACK_Measurement"):
+        read_candump(empty, codec)
+    garbage = tmp_path / "garbage.log"
+    garbage.write_text("this is not a candump line\n")
+    with pytest.raises(RecordingError, match=r"garbage\.log"):
+        read_candump(garbage, codec)

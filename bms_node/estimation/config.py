@@ -53,7 +53,10 @@ class EstimatorConfig:
 
     Process noise per second: SOC variance ``soc_var_per_s`` plus ``soc_var_per_as`` per
     ampere of |I| (current-sensor offset and gain, capacity error), Up variance
-    ``up_var_v2_per_s``. Measurement noise σ (V) per step, added in quadrature: ``voltage_std_v``
+    ``up_var_v2_per_s``; the output bias b (slow model error, see
+    :mod:`bms_node.estimation.gaussian`) is Gauss–Markov with stationary σ ``bias_std_v``
+    and time constant ``bias_tau_s`` (σ 0 turns it off: the paper's two-state filter).
+    Measurement noise σ (V) per step, added in quadrature: ``voltage_std_v``
     (sensor + steady model error), ``current_ohm``·|I| (resistance error),
     ``transient_ohm``·z where z is |ΔI| summed with exponential decay ``transient_tau_s``
     (unmodelled fast dynamics after current steps). ``gate_sigma`` > 0 inflates R so that
@@ -72,6 +75,8 @@ class EstimatorConfig:
     soc_var_per_s: float
     soc_var_per_as: float
     up_var_v2_per_s: float
+    bias_std_v: float
+    bias_tau_s: float
     voltage_std_v: float
     current_ohm: float
     transient_ohm: float
@@ -85,7 +90,8 @@ SCHEMA: dict[str, tuple[str, ...]] = {
     "": ("format_version", "name", "filter", "model", "initial", "process_noise",
          "measurement_noise", "seed"),
     "initial": ("soc", "soc_std", "up_v", "up_std_v", "rest_voltage_std_v"),
-    "process_noise": ("soc_var_per_s", "soc_var_per_as", "up_var_v2_per_s"),
+    "process_noise": ("soc_var_per_s", "soc_var_per_as", "up_var_v2_per_s", "bias_std_v",
+                      "bias_tau_s"),
     "measurement_noise": ("voltage_std_v", "current_ohm", "transient_ohm", "transient_tau_s",
                           "gate_sigma"),
     "particles": ("count", "weighting", "likelihood_std_v", "proposal_scale",
@@ -177,6 +183,8 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         soc_var_per_s=c.number(proc, "process_noise", "soc_var_per_s"),
         soc_var_per_as=c.number(proc, "process_noise", "soc_var_per_as"),
         up_var_v2_per_s=c.number(proc, "process_noise", "up_var_v2_per_s"),
+        bias_std_v=c.number(proc, "process_noise", "bias_std_v", high=1.0),
+        bias_tau_s=c.number(proc, "process_noise", "bias_tau_s", low_open=True),
         voltage_std_v=c.number(meas, "measurement_noise", "voltage_std_v", low_open=True),
         current_ohm=c.number(meas, "measurement_noise", "current_ohm"),
         transient_ohm=c.number(meas, "measurement_noise", "transient_ohm"),

@@ -3,7 +3,7 @@
 :class:`Estimator` is fed one measurement at a time (current in A, charge > 0; voltage in V;
 ``dt_s`` from the measurement's own time base) and returns an :class:`Estimate`. It keeps
 the previous sample's current for the improved-Euler step (Eqs. 8–10) and the wp tracker
-(Eq. 6) for the DPR model. No clocks, no I/O.
+(Eq. 6) for the DPR model. No clocks, no I/O. State layout: :mod:`.gaussian`.
 """
 
 from __future__ import annotations
@@ -16,7 +16,19 @@ import numpy as np
 
 from bms_node.estimation import gaussian, resampling
 from bms_node.estimation.config import EstimatorConfig
-from bms_node.estimation.gaussian import P00, P01, P11, SOC, UP, ModelTables
+from bms_node.estimation.gaussian import (
+    BIAS,
+    P00,
+    P01,
+    P02,
+    P11,
+    P12,
+    P22,
+    ROWS,
+    SOC,
+    UP,
+    ModelTables,
+)
 from bms_node.model.params import CellParams
 from bms_node.model.wp import WpTracker
 
@@ -24,6 +36,7 @@ SNAPSHOT_VERSION = 1
 MAX_SUBSTEP_S = 1.0
 MAX_DT_S = 3600.0
 LOG_2PI = math.log(2.0 * math.pi)
+TINY_STD = 1e-150  # stands in for a zero Cholesky pivot (a state with no variance)
 
 
 @dataclass(frozen=True)
@@ -59,7 +72,7 @@ class Estimator:
         self._particles = config.particles
         self._count = config.particles.count if config.particles else 1
         self._rng = np.random.default_rng(config.seed if seed is None else seed)
-        self._state = np.zeros((5, self._count))
+        self._state = np.zeros((ROWS, self._count))
         self._log_w = np.full(self._count, -math.log(self._count))
         self._tracker = (WpTracker(cell.wp_law, cell.capacity_ah)
                          if config.model == "dpr" else None)
@@ -69,7 +82,7 @@ class Estimator:
         start = config.soc0 if soc0 is None else soc0
         if not 0.0 <= start <= 1.0:
             raise ValueError(f"initial SOC {start!r} outside [0, 1]")
-        self._draw(start, config.soc0_std, config.up0_v, config.up0_std_v)
+        self._draw(start, config.soc0_std, config.up0_v)
         self.last: Estimate | None = None
 
     # -- public API ---------------------------------------------------------------------
@@ -111,8 +124,9 @@ class Estimator:
         _, slope = t.output(np.array([soc]), 0.0)
         std = self.config.rest_voltage_std_v / max(float(slope[0]), 1e-9)
         std = min(max(std, 1e-3), self.config.soc0_std)
-        self._draw(soc, std, 0.0, self.config.up0_std_v)
+        self._draw(soc, std, 0.0)
         self._log_w[:] = -math.log(self._count)
+        self._transient_a = 0.0
         rp_ohm = float(np.interp(soc, t.soc_axis, t.rpt))
         self.last = self._estimate(rp_ohm, voltage_v, np.nan)
         return self.last
@@ -159,15 +173,14 @@ class Estimator:
             if isinstance(exc, ValueError) and str(exc).startswith("estimator snapshot"):
                 raise
             raise bad(f"malformed ({exc!r})") from None
-        if state.shape != (5, self._count) or log_w.shape != (self._count,):
+        if state.shape != (ROWS, self._count) or log_w.shape != (self._count,):
             raise bad(f"state shape {state.shape} / weights {log_w.shape}, expected "
-                      f"(5, {self._count}) / ({self._count},)")
+                      f"({ROWS}, {self._count}) / ({self._count},)")
         if not (np.all(np.isfinite(state)) and np.all(np.isfinite(log_w))):
             raise bad("non-finite values")
         if np.any((state[SOC] < 0) | (state[SOC] > 1)):
             raise bad("SOC outside [0, 1]")
-        if np.any(state[P00] <= 0) or np.any(state[P11] <= 0) or np.any(
-                state[P01] ** 2 >= state[P00] * state[P11]):
+        if not _positive_semidefinite(state):
             raise bad("covariance not positive definite")
         tracker = None
         if self._tracker is not None:
@@ -189,45 +202,49 @@ class Estimator:
             raise ValueError(f"dt_s must be in (0, {MAX_DT_S}] s, got {dt_s!r}")
         return current_a, dt_s
 
-    def _draw(self, soc: float, soc_std: float, up_v: float, up_std_v: float) -> None:
-        """Place the particles: spread share of the variance in the cloud, rest in each P."""
-        s = self._state
-        if self._particles is None or self._count == 1:
-            s[SOC], s[UP], s[P00], s[P01], s[P11] = soc, up_v, soc_std**2, 0.0, up_std_v**2
-            return
-        spread = self._particles.initial_spread
-        z = self._rng.standard_normal((2, self._count))
-        s[SOC] = np.clip(soc + math.sqrt(spread) * soc_std * z[0], 0.0, 1.0)
-        s[UP] = up_v + math.sqrt(spread) * up_std_v * z[1]
+    def _draw(self, soc: float, soc_std: float, up_v: float) -> None:
+        """Place the particles: ``initial_spread`` of the SOC and Up variance in the cloud,
+        the rest in each particle's covariance; the bias starts at 0 with its stationary σ."""
+        cfg, s = self.config, self._state
+        spread = self._particles.initial_spread if self._particles and self._count > 1 else 0.0
+        s[:] = 0.0
+        s[SOC], s[UP] = soc, up_v
+        if spread > 0.0:
+            z = self._rng.standard_normal((2, self._count))
+            s[SOC] = np.clip(soc + math.sqrt(spread) * soc_std * z[0], 0.0, 1.0)
+            s[UP] = up_v + math.sqrt(spread) * cfg.up0_std_v * z[1]
         s[P00] = (1.0 - spread) * soc_std**2
-        s[P01] = 0.0
-        s[P11] = (1.0 - spread) * up_std_v**2
+        s[P11] = (1.0 - spread) * cfg.up0_std_v**2
+        s[P22] = cfg.bias_std_v**2
 
     def _advance(self, current_a: float, dt_s: float, voltage_v: float | None) -> Estimate:
         cfg = self.config
         previous = current_a if self._previous_current_a is None else self._previous_current_a
         wp = 0.0 if self._tracker is None else self._tracker.wp
         state = self._state.copy()  # commit only at the end: a failure leaves state intact
-        prior_w = self._weights()
+        prior_w = resampling.normalize_log_weights(self._log_w)
         substeps = max(1, math.ceil(dt_s / MAX_SUBSTEP_S - 1e-9))
         h = dt_s / substeps
         q_soc = (cfg.soc_var_per_s + cfg.soc_var_per_as * abs(current_a)) * h
         q_up = cfg.up_var_v2_per_s * h
+        beta = math.exp(-h / cfg.bias_tau_s)
+        q_bias = cfg.bias_std_v**2 * (1.0 - beta * beta)
         for n in range(substeps):
             i0 = previous + (current_a - previous) * n / substeps
             i1 = previous + (current_a - previous) * (n + 1) / substeps
-            rp = gaussian.time_update(state, self._tables, i0, i1, h, wp, q_soc, q_up)
+            rp = gaussian.time_update(state, self._tables, i0, i1, h, wp, q_soc, q_up,
+                                      beta, q_bias)
         transient = (self._transient_a * math.exp(-dt_s / cfg.transient_tau_s)
                      + abs(current_a - previous))
         log_w = self._log_w
         if voltage_v is None:
-            predicted, _ = self._tables.output(state[SOC], current_a)
-            predicted = predicted + state[UP]
+            value, _ = self._tables.output(state[SOC], current_a)
+            predicted = value + state[UP] + state[BIAS]
             innovation = np.full(self._count, np.nan)
         else:
             r_v2 = (cfg.voltage_std_v**2 + (cfg.current_ohm * current_a) ** 2
                     + (cfg.transient_ohm * transient) ** 2)
-            prior = state.copy() if self._particles is not None else None
+            prior = state.copy() if self._particles is not None else state
             predicted, s_var, r_used = gaussian.measurement_update(
                 state, self._tables, current_a, voltage_v, r_v2, cfg.gate_sigma)
             innovation = voltage_v - predicted
@@ -241,52 +258,38 @@ class Estimator:
         self._transient_a = transient
         if self._tracker is not None:
             self._tracker.update(current_a, dt_s)
-        rp_mean = float(np.dot(prior_w, rp))
-        self.last = self._estimate(rp_mean, float(np.dot(prior_w, predicted)),
-                                   float(np.dot(prior_w, innovation)))
+        self.last = self._estimate(float(prior_w @ rp), float(prior_w @ predicted),
+                                   float(prior_w @ innovation))
         return self.last
-
-    def _weights(self) -> np.ndarray:
-        return resampling.normalize_log_weights(self._log_w)
 
     def _reweight(self, prior: np.ndarray, post: np.ndarray, log_w: np.ndarray,
                   current_a: float, voltage_v: float, innovation: np.ndarray,
                   s_var: np.ndarray, r_used: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """EKPF: sample from each particle's EKF posterior, weight, resample if needed."""
+        """EKPF: draw each particle from its EKF posterior, weight it, resample if needed."""
         part = self._particles
         assert part is not None
         scale = part.proposal_scale
-        q_p = r_used + part.likelihood_std_v**2
         if scale > 0.0:
-            mean_soc, mean_up = post[SOC].copy(), post[UP].copy()
-            l00 = np.sqrt(post[P00])
-            l10 = post[P01] / l00
-            l11 = np.sqrt(np.maximum(post[P11] - l10 * l10, 0.0))
-            z = self._rng.standard_normal((2, self._count))
-            post[SOC] = np.clip(mean_soc + scale * l00 * z[0], 0.0, 1.0)
-            post[UP] = mean_up + scale * (l10 * z[0] + l11 * z[1])
-            value, _ = self._tables.output(post[SOC], current_a)
-            residual = voltage_v - value - post[UP]
-            log_lik = -0.5 * residual * residual / q_p - 0.5 * np.log(q_p)
-            if part.weighting == "full":
-                log_prior = _log_normal2(post[SOC] - prior[SOC], post[UP] - prior[UP],
-                                         prior[P00], prior[P01], prior[P11])
-                log_proposal = _log_normal2(
-                    post[SOC] - mean_soc, post[UP] - mean_up, scale**2 * post[P00],
-                    scale**2 * post[P01], scale**2 * post[P11])
-                log_w = log_w + log_lik + log_prior - log_proposal
-            else:
-                log_w = log_lik
+            z = self._rng.standard_normal((3, self._count))
+            chol = _cholesky(post)
+            post[:3] += scale * _lower_times(chol, z)
+            np.maximum(post[SOC], 0.0, out=post[SOC])
+            np.minimum(post[SOC], 1.0, out=post[SOC])
+        if part.weighting == "full" and scale > 0.0:
+            # prev × likelihood(y | x) × N(x; x̂⁻, P⁻) / N(x; x̂⁺, scale²·P⁺); the proposal
+            # density of x = x̂⁺ + scale·L·z is N(z; 0, I)/(scale³·|L|) (SOC clipping at the
+            # [0, 1] bounds is ignored there)
+            log_proposal = -0.5 * (z * z).sum(axis=0) - np.log(chol[0] * chol[2] * chol[5])
+            log_w = (log_w + self._log_likelihood(post, current_a, voltage_v, r_used)
+                     + _log_normal3(post[:3] - prior[:3], _cholesky(prior)) - log_proposal)
         elif part.weighting == "full":
-            # Proposal = the EKF mean itself: prior × likelihood / proposal integrates to the
-            # predictive likelihood N(y; ŷ⁻, S) (the Gaussian-sum weight).
+            # proposal = the EKF mean: prior × likelihood / proposal integrates to the
+            # predictive likelihood N(y; ŷ⁻, S) (the Gaussian-sum weight)
             q_s = s_var + part.likelihood_std_v**2
             log_w = log_w - 0.5 * innovation * innovation / q_s - 0.5 * np.log(q_s)
-        else:
-            value, _ = self._tables.output(post[SOC], current_a)
-            residual = voltage_v - value - post[UP]
-            log_w = -0.5 * residual * residual / q_p - 0.5 * np.log(q_p)
-        log_w = log_w - np.max(log_w)
+        else:  # paper Eq. 21: this step's likelihood alone
+            log_w = self._log_likelihood(post, current_a, voltage_v, r_used)
+        log_w = log_w - log_w.max()
         weights = resampling.normalize_log_weights(log_w)
         if resampling.effective_sample_size(weights) < part.resample_threshold * self._count:
             index = resampling.systematic_resample(weights, float(self._rng.random()))
@@ -295,25 +298,66 @@ class Estimator:
             self._resamples += 1
         return post, log_w
 
+    def _log_likelihood(self, state: np.ndarray, current_a: float, voltage_v: float,
+                        r_used: np.ndarray) -> np.ndarray:
+        """log N(y; h(x_i), Qp) per particle, Qp = step's R + likelihood_std_v² (Eq. 21)."""
+        assert self._particles is not None
+        q_p = r_used + self._particles.likelihood_std_v**2
+        value, _ = self._tables.output(state[SOC], current_a)
+        residual = voltage_v - value - state[UP] - state[BIAS]
+        return -0.5 * residual * residual / q_p - 0.5 * np.log(q_p)
+
     def _estimate(self, rp_ohm: float, voltage_pred_v: float,
                   innovation_v: float) -> Estimate:
-        w = self._weights()
+        w = resampling.normalize_log_weights(self._log_w)
         s = self._state
-        soc = float(np.dot(w, s[SOC]))
+        soc = float(w @ s[SOC])
         spread = s[SOC] - soc
-        var = float(np.dot(w, s[P00] + spread * spread))
+        var = float(w @ (s[P00] + spread * spread))
         return Estimate(
             soc=min(max(soc, 0.0), 1.0), soc_std=math.sqrt(max(var, 0.0)),
-            up_v=float(np.dot(w, s[UP])),
+            up_v=float(w @ s[UP]),
             wp=0.0 if self._tracker is None else self._tracker.wp,
-            rp_ohm=rp_ohm,
-            voltage_pred_v=voltage_pred_v, innovation_v=innovation_v,
+            rp_ohm=rp_ohm, voltage_pred_v=voltage_pred_v, innovation_v=innovation_v,
         )
 
 
-def _log_normal2(d0: np.ndarray, d1: np.ndarray, p00: np.ndarray, p01: np.ndarray,
-                 p11: np.ndarray) -> np.ndarray:
-    """log N(d; 0, P) for 2-vectors d = (d0, d1) and P = [[p00, p01], [p01, p11]]."""
-    det = np.maximum(p00 * p11 - p01 * p01, 1e-300)
-    quad = (p11 * d0 * d0 - 2.0 * p01 * d0 * d1 + p00 * d1 * d1) / det
-    return -0.5 * quad - 0.5 * np.log(det) - LOG_2PI
+def _cholesky(state: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Lower Cholesky factor (l00, l10, l11, l20, l21, l22) of each row's 3×3 covariance."""
+    l00 = np.sqrt(state[P00])
+    l10 = state[P01] / l00
+    l20 = state[P02] / l00
+    l11 = np.sqrt(np.maximum(state[P11] - l10 * l10, 0.0))
+    np.maximum(l11, TINY_STD, out=l11)
+    l21 = (state[P12] - l20 * l10) / l11
+    l22 = np.sqrt(np.maximum(state[P22] - l20 * l20 - l21 * l21, 0.0))
+    np.maximum(l22, TINY_STD, out=l22)
+    return l00, l10, l11, l20, l21, l22
+
+
+def _lower_times(chol: tuple[np.ndarray, ...], z: np.ndarray) -> np.ndarray:
+    """L·z per row for the Cholesky factor of :func:`_cholesky` (a draw from N(0, P))."""
+    l00, l10, l11, l20, l21, l22 = chol
+    l22 = np.where(l22 > TINY_STD, l22, 0.0)
+    return np.stack((l00 * z[0], l10 * z[0] + l11 * z[1],
+                     l20 * z[0] + l21 * z[1] + l22 * z[2]))
+
+
+def _log_normal3(d: np.ndarray, chol: tuple[np.ndarray, ...]) -> np.ndarray:
+    """log N(d; 0, L·Lᵀ) per row (up to the constant shared by prior and proposal)."""
+    l00, l10, l11, l20, l21, l22 = chol
+    y0 = d[0] / l00
+    y1 = (d[1] - l10 * y0) / l11
+    y2 = (d[2] - l20 * y0 - l21 * y1) / l22
+    return -0.5 * (y0 * y0 + y1 * y1 + y2 * y2) - np.log(l00 * l11 * l22)
+
+
+def _positive_semidefinite(state: np.ndarray) -> bool:
+    """True where every row's covariance is PSD with positive SOC and Up variances."""
+    p00, p01, p02, p11, p12, p22 = (state[i] for i in (P00, P01, P02, P11, P12, P22))
+    minor2 = p00 * p11 - p01 * p01
+    det = (p00 * (p11 * p22 - p12 * p12) - p01 * (p01 * p22 - p12 * p02)
+           + p02 * (p01 * p12 - p11 * p02))
+    tol = 1e-12 * (p00 * p11 * np.maximum(p22, 1e-30))
+    return bool(np.all(p00 > 0) and np.all(p11 > 0) and np.all(p22 >= 0)
+                and np.all(minor2 > 0) and np.all(det >= -tol))

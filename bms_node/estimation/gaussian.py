@@ -1,10 +1,21 @@
-"""Batched EKF for the two-state battery model, with the 2×2 algebra written out.
+"""Batched EKF for the battery model, with the small matrix algebra written out.
 
-The batch is one array ``state`` of shape (5, N): rows SOC, Up (V), and the covariance
-entries P_SOC,SOC, P_SOC,Up, P_Up,Up (symmetric, stored once). Functions update it in place.
-Time update: improved Euler (Eqs. 8–10) and Eq. 17, P⁻ = (A+F)·P·(A+F)ᵀ/4 + Q_w, where
-(A+F)/2 = diag(1, 1 − a + a²/2). Measurement update: nonlinear output for the innovation,
-C = [dUocv/dSOC + I·dRb/dSOC, 1], Joseph-form covariance (Eqs. 18–20).
+State per row of the batch: SOC (fraction), Up (V) and a voltage bias b (V). b is a
+first-order Gauss–Markov process (time constant τ_b, stationary σ_b) that stands for slowly
+varying model error the one-RC model cannot express (slow diffusion, hysteresis, table
+error); it is added to the output. With σ_b = 0 it stays exactly 0 and the filter is the
+paper's two-state EKF.
+
+The batch is one array ``state`` of shape (9, N): rows SOC, Up, b and the covariance
+entries P00, P01, P02, P11, P12, P22 (symmetric, stored once). Functions update it in place.
+
+Time update: improved Euler (Eqs. 8–10) for SOC and Up and Eq. 17 for P, extended by the
+bias: P⁻ = Φ·P·Φᵀ + Q_w with Φ = diag((A+F)/2, β) = diag(1, 1 − a + a²/2, e^(−Δt/τ_b)).
+Measurement update: nonlinear output ŷ = Uocv(SOC) + I·Rb(SOC) + Up + b for the
+innovation, C = [dUocv/dSOC + I·dRb/dSOC, 1, 1] (Eq. 15), gain of Eq. 18, and the Joseph
+form P⁺ = (I − K·C)·P·(I − K·C)ᵀ + K·R·Kᵀ. For a scalar measurement K·C has rank one, so
+with h = P·Cᵀ and S = C·P·Cᵀ + R the Joseph form is P − K·hᵀ − h·Kᵀ + S·K·Kᵀ exactly (for
+any gain), which is what is computed entry by entry.
 """
 
 from __future__ import annotations
@@ -14,8 +25,10 @@ import numpy as np
 from bms_node.model import dpr, lookup
 from bms_node.model.params import CellParams
 
-SOC, UP, P00, P01, P11 = range(5)
-VAR_FLOOR = 1e-14  # smallest variance kept on the diagonal (keeps P positive definite)
+SOC, UP, BIAS, P00, P01, P02, P11, P12, P22 = range(9)
+ROWS = 9
+VAR_FLOOR = 1e-14  # smallest SOC and Up variance kept (keeps P positive definite)
+CORR_MAX = 0.999999
 
 
 class ModelTables:
@@ -33,6 +46,7 @@ class ModelTables:
         self._ocv_slope = np.diff(self.ocv) / step
         self._rb_slope = np.diff(self.rb) / step
         self._last_segment = len(self.soc_axis) - 2
+        self._full_axis = self.soc_axis[0] <= 0.0 and self.soc_axis[-1] >= 1.0
 
     def rp_row(self, current_a: float, wp: float) -> np.ndarray:
         """Rp (Eq. 4) over the SOC axis at this current and wp (Rp,t for Thevenin)."""
@@ -41,21 +55,24 @@ class ModelTables:
         return wp * lookup.rpc_row(self.cell, current_a) + (1.0 - wp) * self.rpt
 
     def output(self, soc: np.ndarray, current_a: float) -> tuple[np.ndarray, np.ndarray]:
-        """(Uocv + I·Rb, dUocv/dSOC + I·dRb/dSOC) at each SOC, for one current (A)."""
+        """(Uocv + I·Rb, dUocv/dSOC + I·dRb/dSOC) at each SOC in [0, 1], for one current."""
         value = np.interp(soc, self.soc_axis, self.ocv + current_a * self.rb)
-        segment = np.searchsorted(self.soc_axis, soc, side="right") - 1
-        np.clip(segment, 0, self._last_segment, out=segment)
+        segment = np.searchsorted(self.soc_axis, soc, side="right")
+        segment -= 1
+        np.minimum(segment, self._last_segment, out=segment)
         slope = (self._ocv_slope + current_a * self._rb_slope)[segment]
+        if not self._full_axis:  # SOC beyond the table: the clamped table has no slope
+            slope[(soc < self.soc_axis[0]) | (soc > self.soc_axis[-1])] = 0.0
         return value, slope
 
 
 def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
                 next_current_a: float, dt_s: float, wp: float, q_soc: float,
-                q_up_v2: float) -> np.ndarray:
-    """Advance SOC, Up and P from k to k+1 in place; return Rp (Ω) used per row.
+                q_up_v2: float, bias_decay: float, q_bias_v2: float) -> np.ndarray:
+    """Advance the batch from k to k+1 in place; return Rp (Ω) used per row.
 
     ``current_a`` is I_k, ``next_current_a`` I_{k+1}; Rp(SOC_k, I_k, wp_k) and Cp(SOC_k);
-    ``q_soc`` and ``q_up_v2`` are the process-noise variances of this step.
+    ``q_*`` are this step's process-noise variances, ``bias_decay`` = e^(−Δt/τ_b).
     """
     soc = state[SOC]
     rp = np.interp(soc, tables.soc_axis, tables.rp_row(current_a, wp))
@@ -64,53 +81,74 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
                                           next_current_a, dt_s, rp, cp)
     a = dt_s / (cp * rp)
     phi = 1.0 - a + 0.5 * a * a
+    beta = bias_decay
+    state[BIAS] *= beta
     state[P00] += q_soc
     state[P01] *= phi
+    state[P02] *= beta
     state[P11] *= phi * phi
     state[P11] += q_up_v2
+    state[P12] *= phi * beta
+    state[P22] *= beta * beta
+    state[P22] += q_bias_v2
     return rp
 
 
 def measurement_update(state: np.ndarray, tables: ModelTables, current_a: float,
                        voltage_v: float, r_v2: float,
                        gate_sigma: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Correct SOC, Up and P in place with one voltage measurement (V).
+    """Correct the batch in place with one voltage measurement (V).
 
     Returns (predicted voltage ŷ⁻ per row, innovation variance S per row, measurement
-    variance actually used per row). With ``gate_sigma`` > 0 the measurement variance is
-    raised so that |y − ŷ| ≤ gate_sigma·√S (a robust update, not a rejection).
+    variance used per row). With ``gate_sigma`` > 0 the measurement variance is raised so
+    that |y − ŷ| ≤ gate_sigma·√S (a robust update, not a rejection).
     """
-    soc, up = state[SOC], state[UP]
-    p00, p01, p11 = state[P00], state[P01], state[P11]
+    soc = state[SOC]
+    p00, p01, p02, p11, p12, p22 = state[P00:]
     value, c0 = tables.output(soc, current_a)
-    predicted = value + up
+    predicted = value + state[UP] + state[BIAS]
     innovation = voltage_v - predicted
-    pc0 = p00 * c0 + p01
-    pc1 = p01 * c0 + p11
-    s = c0 * pc0 + pc1 + r_v2
-    r = np.full_like(s, r_v2)
+    h0 = p00 * c0 + p01 + p02
+    h1 = p01 * c0 + p11 + p12
+    h2 = p02 * c0 + p12 + p22
+    cpc = c0 * h0 + h1 + h2
+    s = cpc + r_v2
     if gate_sigma > 0.0:
-        s_gated = np.maximum(s, innovation * innovation / (gate_sigma * gate_sigma))
-        r += s_gated - s
-        s = s_gated
-    k0 = pc0 / s
-    k1 = pc1 / s
+        s = np.maximum(s, innovation * innovation / (gate_sigma * gate_sigma))
+    r_used = s - cpc
+    k0, k1, k2 = h0 / s, h1 / s, h2 / s
     soc += k0 * innovation
-    up += k1 * innovation
-    np.clip(soc, 0.0, 1.0, out=soc)
-    # Joseph form: P⁺ = (I − K·C)·P·(I − K·C)ᵀ + K·R·Kᵀ
-    m00 = 1.0 - k0 * c0
-    m10 = -k1 * c0
-    m11 = 1.0 - k1
-    r00 = m00 * p00 - k0 * p01
-    r01 = m00 * p01 - k0 * p11
-    r10 = m10 * p00 + m11 * p01
-    r11 = m10 * p01 + m11 * p11
-    n00 = r00 * m00 - r01 * k0 + r * k0 * k0
-    n01 = r00 * m10 + r01 * m11 + r * k0 * k1
-    n11 = r10 * m10 + r11 * m11 + r * k1 * k1
-    np.maximum(n00, VAR_FLOOR, out=p00)
-    np.maximum(n11, VAR_FLOOR, out=p11)
-    bound = 0.999999 * np.sqrt(p00 * p11)
-    np.clip(n01, -bound, bound, out=p01)
-    return predicted, s, r
+    state[UP] += k1 * innovation
+    state[BIAS] += k2 * innovation
+    np.maximum(soc, 0.0, out=soc)
+    np.minimum(soc, 1.0, out=soc)
+    # Joseph form, rank-one expansion: P − k·hᵀ − h·kᵀ + S·k·kᵀ, all six entries at once
+    k = np.stack((k0, k1, k2))
+    h = np.stack((h0, h1, h2))
+    ki, kj, hi, hj = k[_I], k[_J], h[_I], h[_J]
+    cov = state[P00:]
+    cov -= ki * hj
+    cov -= hi * kj
+    ki *= kj
+    ki *= s
+    cov += ki
+    _guard(cov)
+    return predicted, s, r_used
+
+
+_I = np.array([0, 0, 0, 1, 1, 2])  # row and column of P00, P01, P02, P11, P12, P22
+_J = np.array([0, 1, 2, 1, 2, 2])
+_PAIRS_A = np.array([0, 0, 3])  # diagonal entries paired with the off-diagonals P01, P02, P12
+_PAIRS_B = np.array([3, 5, 5])
+_OFF = np.array([1, 2, 4])
+
+
+def _guard(cov: np.ndarray) -> None:
+    """Keep each covariance (rows P00..P22 of ``cov``) positive definite in place: SOC and
+    Up variances at least VAR_FLOOR, bias variance >= 0, |correlations| < 1."""
+    np.maximum(cov[0], VAR_FLOOR, out=cov[0])
+    np.maximum(cov[3], VAR_FLOOR, out=cov[3])
+    np.maximum(cov[5], 0.0, out=cov[5])
+    bound = np.sqrt(cov[_PAIRS_A] * cov[_PAIRS_B])
+    bound *= CORR_MAX
+    cov[_OFF] = np.clip(cov[_OFF], -bound, bound)

@@ -74,7 +74,7 @@ def test_restore_rejects_bad_snapshots_and_keeps_state(cell):
     ekf = make_estimator("ekf-dpr", cell).snapshot()
     bad_shape = dict(good, state=[row[:10] for row in good["state"]])
     bad_soc = dict(good, state=[[1.5] * 200, *good["state"][1:]])
-    bad_cov = dict(good, state=[*good["state"][:2], [-1.0] * 200, *good["state"][3:]])
+    bad_cov = dict(good, state=[*good["state"][:3], [-1.0] * 200, *good["state"][4:]])
     for snap, message in [(ekf, "particles"), (bad_shape, "shape"), (bad_soc, "SOC"),
                           (bad_cov, "positive definite"), ({"version": 1}, "malformed")]:
         with pytest.raises(ValueError, match=message):

@@ -1,0 +1,89 @@
+"""The batched EKF against a textbook linear Kalman filter on a linear cell."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from estimation_data import make_cell
+
+from bms_node.estimation import load_config, make_estimator
+from bms_node.estimation.gaussian import ROWS
+
+
+def linear_cell():
+    """OCV linear in SOC and constant resistances: the model is linear (Thevenin)."""
+    n = 2
+    return make_cell(
+        soc_axis=np.array([0.0, 1.0]), ocv_v=np.array([3.0, 3.6]),
+        rb_ohm=np.full(n, 0.01), rpt_ohm=np.full(n, 0.005), cp_f=np.full(n, 3000.0),
+        rpc_ohm=np.full((4, n), 0.008))
+
+
+def linear_config():
+    cfg = load_config("ekf-thevenin")
+    return dataclasses.replace(cfg, soc_var_per_as=0.0, current_ohm=0.0, transient_ohm=0.0,
+                               gate_sigma=0.0, bias_std_v=0.004, bias_tau_s=200.0)
+
+
+def kalman_reference(cell, cfg, soc0, current, voltage, dt):
+    """Linear KF in matrix form: x = [SOC, Up, b], Heun transition, affine output."""
+    q_c, rb, rp, cp = cell.capacity_c, 0.01, 0.005, 3000.0
+    slope, ocv0 = 0.6, 3.0
+    a, b_up = dt / (cp * rp), dt / cp
+    beta = np.exp(-dt / cfg.bias_tau_s)
+    phi = np.diag([1.0, 1.0 - a + a * a / 2, beta])
+    q = np.diag([cfg.soc_var_per_s * dt, cfg.up_var_v2_per_s * dt,
+                 cfg.bias_std_v**2 * (1 - beta**2)])
+    h = np.array([slope, 1.0, 1.0])
+    r = cfg.voltage_std_v**2
+    x = np.array([soc0, cfg.up0_v, 0.0])
+    p = np.diag([cfg.soc0_std**2, cfg.up0_std_v**2, cfg.bias_std_v**2])
+    out = []
+    previous = current[0]
+    for i, y in zip(current, voltage, strict=True):
+        u = np.array([dt * (previous + i) / (2 * q_c),
+                      0.5 * b_up * (previous + i) - 0.5 * a * b_up * previous, 0.0])
+        x = phi @ x + u
+        p = phi @ p @ phi.T + q
+        s = h @ p @ h + r
+        k = p @ h / s
+        x = x + k * (y - (ocv0 + h @ x + rb * i))
+        m = np.eye(3) - np.outer(k, h)
+        p = m @ p @ m.T + r * np.outer(k, k)
+        out.append((x.copy(), p.copy()))
+        previous = i
+    return out
+
+
+def test_ekf_equals_linear_kalman_filter():
+    cell, cfg = linear_cell(), linear_config()
+    rng = np.random.default_rng(0)
+    n, dt = 3000, 0.1
+    current = np.repeat(rng.uniform(-16, 16, n // 50), 50)
+    voltage = 3.0 + 0.6 * 0.5 + rng.normal(0, 0.02, n)
+    est = make_estimator(cfg, cell, soc0=0.45)
+    reference = kalman_reference(cell, cfg, 0.45, current, voltage, dt)
+    for k in range(n):
+        est.step(current[k], voltage[k], dt)
+        state = np.array(est.snapshot()["state"])[:, 0]
+        x, p = reference[k]
+        assert state.shape == (ROWS,)
+        np.testing.assert_allclose(state[:3], x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(state[3:], p[[0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]],
+                                   rtol=1e-9, atol=1e-15)
+
+
+def test_ekpf_with_one_particle_and_no_sampling_is_the_ekf():
+    cell = make_cell()
+    ekf_cfg = load_config("ekf-dpr")
+    ekpf_cfg = load_config("ekpf-dpr")
+    for weighting in ("likelihood", "full"):
+        particles = dataclasses.replace(ekpf_cfg.particles, count=1, proposal_scale=0.0,
+                                        resample_threshold=0.0, weighting=weighting)
+        cfg = dataclasses.replace(ekf_cfg, filter="ekpf", particles=particles)
+        ekf, ekpf = make_estimator(ekf_cfg, cell, 0.3), make_estimator(cfg, cell, 0.3)
+        rng = np.random.default_rng(2)
+        for _ in range(2000):
+            i, v = float(rng.uniform(-16, 16)), float(rng.uniform(3.1, 3.4))
+            assert ekf.step(i, v, 0.1) == ekpf.step(i, v, 0.1)

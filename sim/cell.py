@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import yaml
 
+from bms_node.identification.recursion import linear_recursion
 from bms_node.recording import Recording
 
 if TYPE_CHECKING:
@@ -37,7 +38,6 @@ if TYPE_CHECKING:
 
 DEFAULT_PARAMS = Path(__file__).parent / "cells" / "lfp-8ah-sim.yaml"
 _SOC_TOLERANCE = 1e-9
-_MAX_DECAY = 700.0  # largest cumulative log-decay per block of the linear recursion
 
 
 class SimCellError(ValueError):
@@ -138,29 +138,6 @@ def resistance_ohm(p: SimCellParams, law: Resistance, soc: np.ndarray,
     direction = np.where(current_a < 0, law.discharge_factor, 1.0)
     magnitude = 1.0 + law.current_coeff_per_c * np.abs(current_a) / p.capacity_ah
     return law.r_ohm * _shape(p, soc) * direction / magnitude
-
-
-def linear_recursion(log_a: np.ndarray, b: np.ndarray, x0: float) -> np.ndarray:
-    """Solve ``x[k] = exp(log_a[k])·x[k−1] + b[k]`` for k = 0..n−1 with ``x[−1] = x0``.
-
-    Vectorized in blocks (closed form via cumulative sums), each block short enough that
-    its cumulative decay stays representable; ``log_a`` must be <= 0.
-    """
-    n = len(log_a)
-    out = np.empty(n)
-    log_a = np.maximum(log_a, -_MAX_DECAY / 2)  # exp(-350) is exactly 0 for our purposes
-    total = np.cumsum(-log_a)
-    edges = np.searchsorted(total, np.arange(_MAX_DECAY / 2, total[-1] if n else 0,
-                                             _MAX_DECAY / 2))
-    start, x = 0, x0
-    for stop in (*np.unique(edges), n):
-        if stop <= start:
-            continue
-        cum = np.cumsum(log_a[start:stop])  # log of the product a[start..k]
-        out[start:stop] = np.exp(cum) * (x + np.cumsum(b[start:stop] * np.exp(-cum)))
-        x = out[stop - 1]
-        start = stop
-    return out
 
 
 @dataclass(frozen=True)

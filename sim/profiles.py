@@ -19,9 +19,11 @@ Names and options (all keyword, all optional unless marked):
   ``0.9, 0.8, …, 0.1``: step down 10 % at 0.5C, rest ``step_rest_s`` (1800), then for each
   rate in ``rates_c`` (0.5, 1, 2, 3): discharge pulse 30 s, rest ``pulse_rest_s`` (300),
   charge pulse 30 s, rest ``pulse_rest_s`` (net zero charge per pair).
-- ``ident-cc``: constant-current runs. Start full and rested. For each rate in ``rates_c``
-  (0.5, 1, 2): a 30 s ±1.5C dither (so the run starts from a fluctuating current, as after
-  driving), discharge 95 % of capacity, rest ``rest_s`` (1800), dither, charge 95 %, rest.
+- ``ident-cc``: constant-current runs between SOC 0.9 and 0.1 (clear of the steep OCV
+  ends). Start full and rested; discharge 10 % at 0.5C and rest. For each rate in
+  ``rates_c`` (0.5, 1, 2): a 30 s ±1.5C dither (so the run starts from a fluctuating
+  current, as after driving), discharge 80 % of capacity, rest ``rest_s`` (1800), dither,
+  charge 80 %, rest.
 - ``ident-ocv``: low-rate OCV run. Start full and rested. Rest ``rest_s`` (3600), discharge
   at ``rate_c`` (0.05) from full to empty, rest, charge back to full, rest.
 """
@@ -136,9 +138,9 @@ def _ident_pulse(capacity_ah: float, rates_c: Sequence[float] = (0.5, 1.0, 2.0, 
 
 def _ident_cc(capacity_ah: float, rates_c: Sequence[float] = (0.5, 1.0, 2.0),
               rest_s: float = 1800.0) -> list[Segment]:
-    out = [rest(rest_s)]
+    out = [rest(rest_s), constant(-0.5 * capacity_ah, 720, "step_discharge"), rest(rest_s)]
     for rate in rates_c:
-        duration = 0.95 * 3600.0 / rate
+        duration = 0.8 * 3600.0 / rate
         out += [*_dither(capacity_ah), constant(-rate * capacity_ah, duration,
                                                 _label("cc_discharge", rate)), rest(rest_s),
                 *_dither(capacity_ah), constant(rate * capacity_ah, duration,

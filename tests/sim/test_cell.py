@@ -3,15 +3,9 @@ import dataclasses
 import numpy as np
 import pytest
 
+from bms_node.identification.recursion import linear_recursion
 from sim import profiles
-from sim.cell import (
-    Branch,
-    SimCell,
-    SimCellError,
-    linear_recursion,
-    load_params,
-    simulate,
-)
+from sim.cell import Branch, SimCell, SimCellError, load_params, simulate
 
 
 @pytest.fixture(scope="module")

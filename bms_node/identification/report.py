@@ -1,0 +1,67 @@
+"""Plain-text report of an :class:`~bms_node.identification.pipeline.Identification`."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bms_node.identification.pipeline import Identification
+from bms_node.identification.wp_fit import at_bound
+
+
+def _per_current_table(result: Identification, attribute: str, scale: float) -> list[str]:
+    fits = result.single_fits
+    currents = sorted({round(f.currents_a[0] / result.capacity_ah, 2) for f in fits})
+    lines = ["    SOC  " + "".join(f"{c:>+8.1f}C" for c in currents)]
+    for group in result.pulse_fits:
+        row = {round(f.currents_a[0] / result.capacity_ah, 2): getattr(f, attribute)
+               for f in fits if abs(f.soc - group.soc) <= 0.03}
+        lines.append(f"  {group.soc:5.3f}" + "".join(
+            f"{row[c] * scale:9.2f}" if c in row else "        -" for c in currents))
+    return lines
+
+
+def format_report(result: Identification) -> str:
+    """The fit quality and identified values, for a terminal."""
+    cell = result.cell
+    out = [f"cell {cell.name!r}: capacity {result.capacity_ah:.4f} Ah"]
+    if result.capacity_measured_ah is not None:
+        out.append(f"  low-rate run: capacity {result.capacity_measured_ah:.4f} Ah, current "
+                   f"offset {result.current_offset_a * 1e3:+.2f} mA (charge Ah − discharge "
+                   "Ah over both branches' time)")
+    out.append(f"OCV: {result.ocv.method}; {cell.ocv_v[0]:.3f} V at SOC "
+               f"{cell.soc_axis[0]:g} … {cell.ocv_v[-1]:.3f} V at SOC {cell.soc_axis[-1]:g}")
+    out.append("pulse fits, all pulses at a SOC point jointly (these go into the cell file):")
+    out.append("    SOC   Rb mΩ  Rp,t mΩ     Cp F     τ s  pulses  RMSE mV  max mV")
+    for f in result.pulse_fits:
+        out.append(f"  {f.soc:5.3f} {f.rb_ohm * 1e3:7.3f} {f.rpt_ohm * 1e3:8.3f} "
+                   f"{f.cp_f:8.0f} {f.tau_s:7.1f} {len(f.currents_a):7d} "
+                   f"{f.rmse_v * 1e3:8.2f} {f.max_error_v * 1e3:7.2f}")
+    out.append("each pulse alone, Rp,t in mΩ by pulse current (shows the current and "
+               "direction dependence the per-SOC table averages over):")
+    out += _per_current_table(result, "rpt_ohm", 1e3)
+    out.append("each pulse alone, Rb in mΩ by pulse current:")
+    out += _per_current_table(result, "rb_ohm", 1e3)
+    out.append("Rp,c (Eq. 3) rows:")
+    for row in result.rpc_rows:
+        out.append(f"  {row.current_a:+8.3f} A: {np.count_nonzero(row.covered)}/"
+                   f"{len(row.covered)} SOC points measured, "
+                   f"{row.rpc_ohm.min() * 1e3:.2f}–{row.rpc_ohm.max() * 1e3:.2f} mΩ")
+    out.append("wp rise rate per constant-current run (transition window):")
+    out.append("    I (C)   rate 1/s  DPR RMSE mV  max mV  Thevenin RMSE mV")
+    for r in result.run_rates:
+        note = "  (at search bound: not used)" if at_bound(r) else ""
+        out.append(f"  {r.current_a / result.capacity_ah:+7.2f} {r.rate_per_s:10.3e} "
+                   f"{r.rmse_v * 1e3:12.2f} {r.max_error_v * 1e3:7.2f} "
+                   f"{r.rmse_thevenin_v * 1e3:17.2f}{note}")
+    a, b, c = cell.wp_law.rise_poly
+    out.append(f"wp rise law: dwp/dt = {a:.3e}·I² + {b:+.3e}·I + {c:+.3e} /s (I in C); "
+               "thresholds and fall rates: the paper's")
+    if result.errors:
+        out.append("open-loop voltage error, whole recording (SOC given; DPR with the fitted "
+                   "law vs Thevenin Rp = Rp,t):")
+        out.append("  kind   samples   DPR RMSE mV  max mV   Thevenin RMSE mV  max mV  file")
+        for e in result.errors:
+            out.append(f"  {e.kind:5s} {e.samples:9d} {e.rmse_dpr_v * 1e3:12.2f} "
+                       f"{e.max_dpr_v * 1e3:7.2f} {e.rmse_thevenin_v * 1e3:18.2f} "
+                       f"{e.max_thevenin_v * 1e3:7.2f}  {e.source}")
+    return "\n".join(out)

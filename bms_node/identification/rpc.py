@@ -1,0 +1,96 @@
+"""Rp,c(SOC, I) from constant-current runs by Eq. 3: ``Rp,c = (Ut − Uocv)/I − Rb``.
+
+Eq. 3 holds once the polarization has settled, so each run's first ``settle_s`` are left
+out. Where Rp,c changes with SOC along the run, Up lags it by the RC time constant; the
+lag is removed with the model's own RC equation, ``Rp = Up/(I − Cp·dUp/dt)`` with
+``Up = Ut − Uocv − Rb·I`` (``dUp/dt`` of a 30 s moving average), which is Eq. 3 exactly
+when Up is steady. Each SOC point takes a straight-line fit of the run's values within
+``soc_halfwidth`` of it, evaluated at the point (unbiased where the run ends inside the
+bin). Points the settled part of a run never reaches take the value of the nearest point
+it does reach, scaled by the pulse-derived SOC shape ``Rp,t(SOC)/Rp,t(nearest)``
+(reported as not covered). One table row per distinct run current.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from bms_node.identification.segments import IdentificationError, Run
+
+
+@dataclass(frozen=True)
+class RpcRow:
+    """Rp,c over the SOC axis (Ω) at one current (A); ``covered`` marks measured points."""
+
+    current_a: float
+    rpc_ohm: np.ndarray
+    covered: np.ndarray
+
+
+def eq3_values(time_s: np.ndarray, soc: np.ndarray, voltage: np.ndarray,
+               current: np.ndarray, run: Run, ocv: Callable, rb: Callable, cp: Callable,
+               settle_samples: int, smooth_samples: int = 301
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(SOC, Rp,c) at every settled sample of one run (see module docstring)."""
+    sl = slice(run.start, run.stop)
+    t, s, v, i = time_s[sl], soc[sl], voltage[sl], current[sl]
+    up = v - ocv(s) - rb(s) * i
+    if len(up) > smooth_samples:
+        kernel = np.ones(smooth_samples) / smooth_samples
+        smooth = np.convolve(up, kernel, mode="same")
+        half = smooth_samples // 2
+        smooth[:half], smooth[-half:] = up[:half], up[-half:]  # edges: unsmoothed
+        dup = np.gradient(smooth, t)
+    else:
+        dup = np.zeros_like(up)
+    rp = up / (i - cp(s) * dup)
+    keep = slice(settle_samples, len(up) - smooth_samples // 2)
+    return s[keep], rp[keep]
+
+
+def table_row(run_soc: np.ndarray, run_rpc: np.ndarray, soc_axis: np.ndarray,
+              current_a: float, soc_halfwidth: float, source: str,
+              shape: np.ndarray | None = None) -> RpcRow:
+    """Bin one run's Eq. 3 values onto ``soc_axis``; ``shape`` (e.g. Rp,t on the axis)
+    scales the values carried to uncovered points."""
+    values = np.full(len(soc_axis), np.nan)
+    for j, point in enumerate(soc_axis):
+        near = np.abs(run_soc - point) <= soc_halfwidth
+        if np.count_nonzero(near) >= 10:
+            _, intercept = np.polyfit(run_soc[near] - point, run_rpc[near], 1)
+            values[j] = intercept
+    covered = ~np.isnan(values)
+    if not covered.any():
+        raise IdentificationError(
+            f"{source}: the constant-current run at {current_a:.2f} A has no settled samples "
+            "near any SOC point (run too short for --settle-s?)")
+    idx = np.flatnonzero(covered)
+    nearest = idx[np.argmin(np.abs(soc_axis[:, None] - soc_axis[idx][None, :]), axis=1)]
+    filled = values[nearest]
+    if shape is not None:
+        filled = filled * shape / shape[nearest]
+    return RpcRow(current_a, np.maximum(filled, 0.0), covered)
+
+
+def merge_rows(rows: list[RpcRow], capacity_ah: float, tolerance_c: float = 0.05
+               ) -> list[RpcRow]:
+    """Average rows whose currents agree within ``tolerance_c``; sort by current."""
+    rows = sorted(rows, key=lambda r: r.current_a)
+    merged: list[list[RpcRow]] = []
+    for row in rows:
+        if merged and abs(row.current_a - merged[-1][0].current_a) <= tolerance_c * capacity_ah:
+            merged[-1].append(row)
+        else:
+            merged.append([row])
+    out = []
+    for group in merged:
+        covered = np.array([r.covered for r in group])
+        values = np.array([r.rpc_ohm for r in group])
+        weights = np.where(covered.any(axis=0), covered, 1.0)
+        out.append(RpcRow(float(np.mean([r.current_a for r in group])),
+                          np.sum(values * weights, axis=0) / np.sum(weights, axis=0),
+                          covered.any(axis=0)))
+    return out

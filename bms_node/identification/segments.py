@@ -1,0 +1,114 @@
+"""Find the parts of a test recording: rests, pulses, constant-current and low-rate runs.
+
+Works from the current alone (no labels), so it reads data this project did not make. A
+*run* is a stretch of samples whose current stays within a tolerance of its neighbours;
+its current is the median. Sign: current positive = charge.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from bms_node.recording import Recording
+
+
+class IdentificationError(ValueError):
+    """The test data cannot give what was asked; the message names the file and why."""
+
+
+@dataclass(frozen=True)
+class Run:
+    """Samples ``start:stop`` of a recording at a near-constant ``current_a`` (A)."""
+
+    start: int
+    stop: int
+    current_a: float
+    duration_s: float
+
+    def is_rest(self, rest_a: float) -> bool:
+        """True if the run's current magnitude is below ``rest_a``."""
+        return abs(self.current_a) < rest_a
+
+
+@dataclass(frozen=True)
+class Detection:
+    """Thresholds for :func:`find_runs` and the run classifiers (A, s, C-rates)."""
+
+    step_tolerance: float = 0.02       # relative current change that starts a new run
+    noise_factor: float = 8.0          # ... or above this many σ of the sample-to-sample noise
+    rest_c: float = 0.01               # |I| below this is a rest
+    pulse_min_s: float = 5.0
+    pulse_max_s: float = 120.0
+    pulse_rest_before_s: float = 60.0  # a pulse needs a rest this long before it
+    cc_min_s: float = 600.0
+    cc_min_c: float = 0.2
+    low_rate_max_c: float = 0.1
+    low_rate_min_s: float = 3 * 3600.0
+
+
+def find_runs(recording: Recording, detection: Detection) -> list[Run]:
+    """Split a recording into runs of near-constant current: a new run starts where the
+    current changes by more than ``step_tolerance`` of its size or ``noise_factor`` times
+    the robust σ of the sample-to-sample change (at least 1 mA)."""
+    current = np.asarray(recording.current_a, float)
+    if len(current) < 2:
+        raise IdentificationError(f"{recording.source}: fewer than 2 samples")
+    step = np.abs(np.diff(current))
+    noise = 1.4826 * np.median(np.abs(step - np.median(step)))
+    level = np.maximum(np.abs(current[1:]), np.abs(current[:-1]))
+    tolerance = np.maximum(detection.step_tolerance * level,
+                           max(detection.noise_factor * noise, 1e-3))
+    breaks = np.flatnonzero(step > tolerance) + 1
+    edges = np.concatenate(([0], breaks, [len(current)]))
+    time = np.asarray(recording.time_s, float)
+    dt = np.median(np.diff(time))
+    runs = []
+    for start, stop in itertools.pairwise(edges):
+        runs.append(Run(int(start), int(stop), float(np.median(current[start:stop])),
+                        float(time[stop - 1] - time[start] + dt)))
+    return runs
+
+
+def pulses(runs: list[Run], capacity_ah: float, d: Detection) -> list[tuple[Run, Run]]:
+    """(pulse, following rest) pairs: a short non-rest run between two rests, the one
+    before at least ``pulse_rest_before_s`` long."""
+    rest_a = d.rest_c * capacity_ah
+    out = []
+    for before, run, after in zip(runs, runs[1:], runs[2:], strict=False):
+        if (not run.is_rest(rest_a) and d.pulse_min_s <= run.duration_s <= d.pulse_max_s
+                and before.is_rest(rest_a) and before.duration_s >= d.pulse_rest_before_s
+                and after.is_rest(rest_a)):
+            out.append((run, after))
+    return out
+
+
+def constant_current_runs(runs: list[Run], capacity_ah: float, d: Detection) -> list[Run]:
+    """Runs at or above ``cc_min_c`` lasting at least ``cc_min_s``."""
+    return [r for r in runs if abs(r.current_a) >= d.cc_min_c * capacity_ah
+            and r.duration_s >= d.cc_min_s]
+
+
+def low_rate_runs(runs: list[Run], capacity_ah: float, d: Detection) -> list[Run]:
+    """Non-rest runs at or below ``low_rate_max_c`` lasting at least ``low_rate_min_s``."""
+    return [r for r in runs if d.rest_c * capacity_ah <= abs(r.current_a)
+            <= d.low_rate_max_c * capacity_ah and r.duration_s >= d.low_rate_min_s]
+
+
+def soc_series(recording: Recording, capacity_ah: float, soc0: float | None,
+               efficiency: float = 1.0, offset_a: float = 0.0) -> np.ndarray:
+    """SOC per sample: trapezoidal ampere-hour counting from ``soc0`` (of the current
+    less a known sensor ``offset_a``) if given, else the recording's ``soc_true`` column."""
+    if soc0 is None:
+        if recording.soc_true is None:
+            raise IdentificationError(
+                f"{recording.source}: no soc_true column; give the start SOC (--soc0) so "
+                "SOC can be counted from the current")
+        return np.asarray(recording.soc_true, float)
+    time = np.asarray(recording.time_s, float)
+    current = np.asarray(recording.current_a, float) - offset_a
+    steps = 0.5 * (current[1:] + current[:-1]) * np.diff(time)
+    gain = np.where(current[1:] + current[:-1] > 0, efficiency, 1.0) / (capacity_ah * 3600)
+    return soc0 + np.concatenate(([0.0], np.cumsum(gain * steps)))

@@ -1,0 +1,128 @@
+"""``bms-node identify``: cell parameters from test recordings (CSV) → a cell YAML file."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+
+import numpy as np
+
+from bms_node.identification.pipeline import Options, identify
+from bms_node.identification.report import format_report
+from bms_node.identification.segments import IdentificationError
+from bms_node.model import dump_cell
+from bms_node.recording import RecordingError, read_csv
+
+COLUMN_KEYS = ("time_s", "current_a", "voltage_v", "soc_true", "segment")
+
+
+def _columns(pairs: list[str]) -> dict[str, str]:
+    out = {}
+    for pair in pairs:
+        ours, sep, theirs = pair.partition("=")
+        if not sep or ours not in COLUMN_KEYS or not theirs:
+            raise argparse.ArgumentTypeError(
+                f"--column {pair!r}: expected OURS=THEIRS with OURS one of "
+                f"{', '.join(COLUMN_KEYS)}")
+        out[ours] = theirs
+    return out
+
+
+def add_subparser(subparsers: argparse._SubParsersAction) -> None:
+    """Register ``identify``."""
+    p = subparsers.add_parser(
+        "identify", help="identify DPR cell parameters from test CSVs",
+        description="Fit Rb, Rp,t, Cp (pulses), Rp,c (constant-current runs, Eq. 3), OCV "
+        "(low-rate run) and the wp rise law (Eq. 6) from test recordings; write a cell "
+        "YAML and print the fit quality. CSV columns: time_s, current_a (charge > 0), "
+        "voltage_v[, soc_true]; other names via --column.")
+    p.add_argument("--pulse", nargs="+", required=True, metavar="CSV",
+                   help="pulse-test recordings (30 s pulses between rests)")
+    p.add_argument("--cc", nargs="+", required=True, metavar="CSV",
+                   help="constant-current runs, both directions")
+    p.add_argument("--ocv", nargs="*", default=[], metavar="CSV",
+                   help="low-rate run: a full discharge and a full charge (else the OCV "
+                        "comes from long rests in the pulse tests and --capacity-ah is "
+                        "needed)")
+    p.add_argument("--check", nargs="*", default=[], metavar="CSV",
+                   help="extra recordings (e.g. a drive profile) to report the open-loop "
+                        "DPR and Thevenin voltage error on")
+    p.add_argument("-o", "--output", required=True, help="cell YAML file to write")
+    p.add_argument("--name", default="identified-cell", help="cell name in the file")
+    p.add_argument("--capacity-ah", type=float, help="capacity (default: from --ocv)")
+    p.add_argument("--soc0", type=float,
+                   help="SOC at the start of every recording, for ampere-hour counting "
+                        "(default: each file's soc_true column)")
+    p.add_argument("--column", action="append", default=[], metavar="OURS=THEIRS",
+                   help="column name mapping, e.g. --column current_a=I_A (repeatable)")
+    p.add_argument("--soc-step", type=float, default=0.025,
+                   help="spacing of the cell file's SOC axis (default 0.025)")
+    p.add_argument("--relax-s", type=float, default=Options.relax_s,
+                   help="seconds of rest after each pulse included in its fit (default 60)")
+    p.add_argument("--settle-s", type=float, default=Options.settle_s,
+                   help="seconds at the start of each constant-current run left out of "
+                        "Eq. 3 (default 900)")
+    p.add_argument("--no-offset-correction", action="store_true",
+                   help="do not subtract the current offset found in the low-rate run")
+    p.add_argument("--no-report", action="store_true",
+                   help="skip the open-loop errors on the pulse and CC tests (slow)")
+    p.add_argument("--note", default="", help="comment lines for the top of the YAML file")
+    p.add_argument("--plot", metavar="PNG", help="also save a figure of the fits")
+    p.set_defaults(func=run, argv=None)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Read the CSVs, identify, write the YAML, print the report."""
+    try:
+        columns = _columns(args.column)
+    except argparse.ArgumentTypeError as exc:
+        print(f"bms-node identify: {exc}", file=sys.stderr)
+        return 2
+    if not 0 < args.soc_step <= 0.5:
+        print(f"bms-node identify: --soc-step {args.soc_step} must be in (0, 0.5]",
+              file=sys.stderr)
+        return 2
+    n = round(1.0 / args.soc_step)
+    if abs(n * args.soc_step - 1.0) > 1e-9:
+        print(f"bms-node identify: --soc-step {args.soc_step} must divide 1",
+              file=sys.stderr)
+        return 2
+    command = "bms-node identify " + shlex.join(sys.argv[2:] if args.argv is None
+                                                 else args.argv)
+    options = Options(
+        name=args.name, source=command, capacity_ah=args.capacity_ah, soc0=args.soc0,
+        soc_axis=np.round(np.linspace(0.0, 1.0, n + 1), 9), relax_s=args.relax_s,
+        settle_s=args.settle_s, correct_offset=not args.no_offset_correction)
+    try:
+        load = [[read_csv(f, columns) for f in files]
+                for files in (args.pulse, args.cc, args.ocv, args.check)]
+        result = identify(*load[:3], options, check_recs=load[3], report=not args.no_report)
+    except (RecordingError, IdentificationError) as exc:
+        print(f"bms-node identify: {exc}", file=sys.stderr)
+        return 1
+    header = args.note + ("\n" if args.note else "") + (
+        "Written by `bms-node identify` (bms_node/identification); the command is in "
+        "'source'.")
+    dump_cell(result.cell, args.output, header)
+    print(format_report(result))
+    print(f"wrote {args.output}")
+    if args.plot:
+        from bms_node.identification.plot import plot_identification
+
+        plot_identification(result, args.plot)
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def main(argv: list[str]) -> int:
+    """Run ``identify`` with an explicit argument list (for tests and scripts)."""
+    from bms_node.cli import build_parser
+
+    args = build_parser().parse_args(["identify", *argv])
+    args.argv = argv
+    return args.func(args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main(sys.argv[1:]))

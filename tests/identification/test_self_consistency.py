@@ -1,0 +1,55 @@
+"""identify recovers the parameters of data made by the estimator's own DPR model."""
+
+import numpy as np
+import pytest
+
+from bms_node.identification.pipeline import Options, identify
+from bms_node.model import lookup
+
+
+@pytest.fixture(scope="module")
+def result(model_data):
+    return identify([model_data["ident-pulse"]], [model_data["ident-cc"]],
+                    [model_data["ident-ocv"]], Options(soc0=1.0), report=False)
+
+
+def test_capacity_and_ocv(result, true_cell):
+    assert result.capacity_ah == pytest.approx(true_cell.capacity_ah, rel=1e-4)
+    assert result.current_offset_a == pytest.approx(0.0, abs=1e-4)
+    axis = result.cell.soc_axis
+    want = lookup.ocv(true_cell, axis)
+    np.testing.assert_allclose(result.cell.ocv_v, want, rtol=0.02)
+    # inside the run the branch mean is exact to a fraction of a mV; at SOC 0 and 1 one
+    # branch has only just started (no polarization yet), which leaves a few mV
+    inner = (axis > 0.03) & (axis < 0.97)
+    np.testing.assert_allclose(result.cell.ocv_v[inner], want[inner], atol=5e-4)
+
+
+def test_pulse_parameters_within_two_percent(result, true_cell):
+    assert len(result.pulse_fits) == 9
+    for fit in result.pulse_fits:
+        for name, got in (("rb", fit.rb_ohm), ("rpt", fit.rpt_ohm), ("cp", fit.cp_f)):
+            want = float(getattr(lookup, name)(true_cell, fit.soc))
+            assert got == pytest.approx(want, rel=0.02), (name, fit.soc)
+        print(f"SOC {fit.soc:.3f}: rmse {fit.rmse_v * 1e3:.3f} mV")
+        assert fit.rmse_v < 2e-3
+
+
+def test_rpc_within_two_percent_where_measured(result, true_cell):
+    assert [round(r.current_a) for r in result.rpc_rows] == [-16, -8, -4, 4, 8, 16]
+    checked = 0
+    for row in result.rpc_rows:
+        want = lookup.rpc(true_cell, result.cell.soc_axis, np.full(41, row.current_a))
+        np.testing.assert_allclose(row.rpc_ohm[row.covered], want[row.covered], rtol=0.02)
+        checked += np.count_nonzero(row.covered)
+    assert checked > 100
+
+
+def test_wp_rise_rates_recovered(result, true_cell, rate_of):
+    for run in result.run_rates:
+        assert run.rate_per_s == pytest.approx(rate_of(true_cell, run.current_a), rel=0.05)
+    fitted = result.cell.wp_law.rise_poly
+    for current in (-16.0, -8.0, 8.0, 16.0):
+        a, b, c = fitted
+        i = current / 8.0
+        assert (a * i + b) * i + c == pytest.approx(rate_of(true_cell, current), rel=0.05)

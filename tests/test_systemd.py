@@ -2,24 +2,28 @@
 
 from __future__ import annotations
 
+import base64
 import logging
 import os
 import re
 import shutil
+import signal
 import socket
+import stat
 import struct
 import subprocess
 import sys
 import sysconfig
 import tempfile
 import threading
+import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 
-from bms_node import systemd
+from bms_node import persistence, systemd
 
 UNIT = Path(__file__).resolve().parents[1] / "deploy" / "bms-node.service"
 UNIT_BINARY = "/opt/bms-node/venv/bin/bms-node"
@@ -369,3 +373,189 @@ def test_daemon_like_workload_passes_the_units_filters(tmp_path: Path) -> None:
     families = set(re.findall(r"^\d+\s+socket\((AF_[A-Z0-9]+)", text, re.MULTILINE))
     assert families == {"AF_CAN", "AF_NETLINK", "AF_UNIX"}
     assert families <= set(unit_settings()["Service.RestrictAddressFamilies"][0].split())
+
+
+# -- the unit under a real systemd service manager -----------------------------------------
+
+# Runs as the service, with the system Python (stdlib only: /root's interpreters are hidden
+# by ProtectHome=): a raw CAN frame on vcan0, the state file, READY/STATUS, watchdog feeding.
+# Its first run stalls after 2 s so that systemd's watchdog must kill and restart it.
+SERVICE_WORKLOAD = """
+import os, signal, socket, sys, time
+sys.path.insert(0, ROOT)
+from bms_node import persistence, systemd
+can = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+can.bind(("vcan0",))
+store = persistence.StateStore(os.path.join(os.environ["STATE_DIRECTORY"], "state.json"))
+try:
+    run = store.load()["run"] + 1
+except persistence.StateFileMissing:
+    run = 1
+store.save({"run": run, "uid": os.getuid()})
+can.send(bytes([0x23, 0x01, 0, 0, 1, 0, 0, 0, run, 0, 0, 0, 0, 0, 0, 0]))
+stopping = []
+signal.signal(signal.SIGTERM, lambda *_: stopping.append(1))
+feeder = systemd.WatchdogFeeder(systemd.watchdog_interval_s())
+systemd.ready(f"run {run}")
+start = time.monotonic()
+while not stopping:
+    if run == 1 and time.monotonic() - start > 2.0:
+        time.sleep(3600)
+    feeder.tick(time.monotonic())
+    time.sleep(0.05)
+systemd.stopping()
+"""
+
+
+def wait_for(condition: Callable[[], bool], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, f"timed out after {timeout_s} s"
+        time.sleep(0.05)
+
+
+@pytest.fixture
+def uml_as_if_booted_with_systemd() -> Iterator[None]:
+    """Inside the UML sandbox only: what systemd PID 1 would have set up for a service
+    manager (cgroup2, /run/systemd/system, the inaccessible nodes), undone afterwards."""
+    if os.environ.get("BMS_VCAN_SANDBOX") != "uml":
+        message = ("needs the UML sandbox (tools/vcan-sandbox, BMS_VCAN_MODE=uml): it starts "
+                   "a systemd manager, which must not touch this host's /run and cgroups")
+        if os.environ.get("CI") == "true":
+            pytest.fail(message)
+        pytest.skip(message)
+    mounted = "cgroup2" not in Path("/proc/mounts").read_text()
+    if mounted:
+        subprocess.run(["mount", "-t", "cgroup2", "cgroup2", "/sys/fs/cgroup"], check=True)
+    created: list[Path] = []
+    booted = Path("/run/systemd/system")  # sd_booted()'s test
+    if not booted.is_dir():
+        booted.mkdir(parents=True)
+        created.append(booted)
+    nodes = Path("/run/systemd/inaccessible")
+    if not nodes.is_dir():
+        nodes.mkdir(parents=True)
+        created.append(nodes)
+        (nodes / "dir").mkdir()
+        (nodes / "reg").touch()
+        os.mknod(nodes / "chr", stat.S_IFCHR, os.makedev(0, 0))
+        os.mknod(nodes / "blk", stat.S_IFBLK, os.makedev(0, 0))
+        os.mkfifo(nodes / "fifo")
+        with socket.socket(socket.AF_UNIX) as sock:
+            sock.bind(str(nodes / "sock"))
+        for node in nodes.iterdir():
+            os.chmod(node, 0)
+    try:
+        yield
+    finally:
+        for path in created:
+            shutil.rmtree(path)
+        if mounted:
+            subprocess.run(["umount", "/sys/fs/cgroup"], check=False)
+
+
+@pytest.mark.vcan
+@pytest.mark.usefixtures("uml_as_if_booted_with_systemd")
+def test_unit_runs_under_systemd_watchdog_restarts_and_state_survives(
+    vcan_channel: str, tmp_path: Path
+) -> None:
+    """The shipped unit under a real systemd 252 manager, inside the UML sandbox.
+
+    A user manager (``systemd --user``; this machine has no systemd PID 1) runs the unit with
+    a drop-in that changes only: ExecStart (the workload above), WatchdogSec 2 s and
+    RestartSec 0.2 s (speed), ConfigurationDirectory= emptied (a user manager maps it and
+    StateDirectory= to the same $XDG_CONFIG_HOME directory) and stderr to a file. Every
+    hardening setting stays as shipped.
+    """
+    root = Path(__file__).resolve().parents[1]
+    # The manager's directories live on the VM's own /run tmpfs: not under /tmp (PrivateTmp=
+    # hides it from the service, and $NOTIFY_SOCKET is in $XDG_RUNTIME_DIR), not on hostfs
+    # (which records every file as created by root, so the dynamic user could not read back
+    # its own state file).
+    top = Path("/run") / f"bms-node-test-{uuid.uuid4().hex[:8]}"
+    runtime, config = top / "runtime", top / "config"
+    for directory in (top, runtime, config):
+        directory.mkdir(mode=0o755)  # like /run/systemd: the dynamic user reaches notify
+    env = dict(os.environ)
+    env.update(XDG_RUNTIME_DIR=str(runtime), XDG_CONFIG_HOME=str(config))
+    units = config / "systemd" / "user"
+    (units / "bms-node.service.d").mkdir(parents=True)
+    shutil.copy(UNIT, units / UNIT.name)
+    code = f"ROOT = {str(root)!r}\n{SERVICE_WORKLOAD}"
+    workload = base64.b64encode(code.encode()).decode()
+    stderr_log = tmp_path / "service-stderr.log"
+    (units / "bms-node.service.d" / "test.conf").write_text(
+        "[Service]\nExecStart=\n"
+        "ExecStart=/usr/bin/python3 -X faulthandler -c "
+        f"\"import base64; exec(base64.b64decode('{workload}'))\"\n"
+        "WatchdogSec=2s\nRestartSec=1s\nConfigurationDirectory=\n"
+        f"StandardError=append:{stderr_log}\n"
+    )
+
+    def systemctl(*args: str, check: bool = True) -> str:
+        proc = subprocess.run(["systemctl", "--user", *args], env=env, capture_output=True,
+                              text=True, timeout=30)
+        if check:
+            assert proc.returncode == 0, f"systemctl {' '.join(args)}: {proc.stderr}"
+        return proc.stdout.strip()
+
+    def show(*props: str) -> dict[str, str]:
+        out = systemctl("show", "bms-node.service", *(f"--property={p}" for p in props))
+        return dict(line.split("=", 1) for line in out.splitlines())
+
+    manager_log = tmp_path / "manager.log"
+    with (socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as can_rx,
+          manager_log.open("w") as log_file):
+        can_rx.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER,
+                          struct.pack("=II", 0x123, 0x7FF))
+        can_rx.bind((vcan_channel,))
+        can_rx.settimeout(5.0)
+        manager = subprocess.Popen(
+            ["/lib/systemd/systemd", "--user", "--log-target=console", "--log-level=info"],
+            env=env, stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True,
+        )
+        try:
+            deadline = time.monotonic() + 20
+            while systemctl("is-system-running", check=False) not in ("running", "degraded"):
+                assert manager.poll() is None and time.monotonic() < deadline, (
+                    manager_log.read_text())
+                time.sleep(0.1)
+            # A user manager's notify socket is for its own uid; the system manager's
+            # (/run/systemd/notify) is writable by all, as the DynamicUser service needs.
+            os.chmod(runtime / "systemd" / "notify", 0o777)
+            # Type=notify: start returns once the service has sent READY=1.
+            systemctl("start", "bms-node.service")
+            assert show("ActiveState", "StatusText", "NRestarts") == {
+                "ActiveState": "active", "StatusText": "run 1", "NRestarts": "0"}
+            frame = can_rx.recv(16)
+            assert frame[0] == 0x23 and frame[8] == 1  # sent from inside the sandboxed unit
+            # Run 1 stalls after 2 s: WatchdogSec=2s ends it with SIGABRT (faulthandler
+            # prints where it hung), Restart=on-failure starts run 2, which resumes from
+            # the state file.
+            wait_for(lambda: show("Result", "SubState") == {"Result": "watchdog",
+                                                           "SubState": "auto-restart"}, 10)
+            wait_for(lambda: show("StatusText")["StatusText"] == "run 2", 10)
+            assert can_rx.recv(16)[8] == 2
+            assert show("NRestarts", "ActiveState") == {"NRestarts": "1",
+                                                        "ActiveState": "active"}
+            aborted = stderr_log.read_text()
+            stall_line = code.splitlines().index("        time.sleep(3600)") + 1
+            assert "Fatal Python error: Aborted" in aborted
+            assert f'File "<string>", line {stall_line} in <module>' in aborted
+            state = persistence.StateStore(config / "private" / "bms-node" / "state.json")
+            assert state.load()["run"] == 2 and state.load()["uid"] != 0  # DynamicUser
+            time.sleep(3.0)  # run 2 keeps feeding: no further restart
+            assert show("ActiveState", "NRestarts") == {"ActiveState": "active",
+                                                        "NRestarts": "1"}
+            systemctl("stop", "bms-node.service")
+            assert show("ActiveState", "Result") == {"ActiveState": "inactive",
+                                                     "Result": "success"}
+        finally:
+            systemctl("exit", check=False)
+            try:
+                manager.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(manager.pid, signal.SIGKILL)
+                manager.wait()
+            shutil.rmtree(top, ignore_errors=True)
+    assert "Traceback" not in stderr_log.read_text()

@@ -463,9 +463,11 @@ def test_unit_runs_under_systemd_watchdog_restarts_and_state_survives(
 
     A user manager (``systemd --user``; this machine has no systemd PID 1) runs the unit with
     a drop-in that changes only: ExecStart (the workload above), WatchdogSec 2 s and
-    RestartSec 0.2 s (speed), ConfigurationDirectory= emptied (a user manager maps it and
+    RestartSec 1 s (speed), ConfigurationDirectory= emptied (a user manager maps it and
     StateDirectory= to the same $XDG_CONFIG_HOME directory) and stderr to a file. Every
-    hardening setting stays as shipped.
+    hardening setting stays as shipped. The numpy/python-can syscalls are covered by the
+    strace test above; this workload is stdlib-only because the venv's interpreter lives
+    under /root on this machine.
     """
     root = Path(__file__).resolve().parents[1]
     # The manager's directories live on the VM's own /run tmpfs: not under /tmp (PrivateTmp=

@@ -16,7 +16,8 @@ payload round-trips bit for bit; NaN and infinities are refused on save.
 temporary file in the same directory, flushes and fsyncs it, ``os.replace``\\ s it over the
 old file and fsyncs the directory. A crash at any point leaves either the old file or the
 new one; leftover temporary files (``.<name>.*.tmp``) are ignored by :meth:`~StateStore.load`
-and removed by the first :meth:`~StateStore.save`.
+and removed by the first :meth:`~StateStore.save`. :class:`BackgroundSaver` does the
+writing on a worker thread, so a slow fsync never delays the estimator's cycle.
 
 This module knows nothing of the estimator; the payload is any JSON object with string keys
 (numbers, lists, nested objects; objects with a ``tolist()`` method such as numpy arrays are
@@ -32,8 +33,9 @@ import json
 import math
 import os
 import tempfile
+import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -301,6 +303,13 @@ class StateStore:
         last = self._last_attempt_s
         return last is None or now_s - last >= self.min_interval_s or now_s < last
 
+    def take_due(self, now_s: float) -> bool:
+        """If a save is due at ``now_s``, count ``now_s`` as the latest attempt; say whether."""
+        if not self.due(now_s):
+            return False
+        self._last_attempt_s = now_s
+        return True
+
     def save_if_due(
         self, snapshot: Mapping[str, Any], now_s: float, saved_at_unix_s: float | None = None
     ) -> bool:
@@ -311,8 +320,69 @@ class StateStore:
 
         :param now_s: the caller's monotonic clock (s); a clock that went backwards saves.
         """
-        if not self.due(now_s):
+        if not self.take_due(now_s):
             return False
-        self._last_attempt_s = now_s
         self.save(snapshot, saved_at_unix_s)
         return True
+
+
+class BackgroundSaver:
+    """Writes a :class:`StateStore`'s snapshots on a worker thread, off the caller's cycle.
+
+    A save costs about 1.6 ms of CPU, but its wall time is set by the two fsyncs and can
+    reach tens of ms on a busy or slow disk; here it does not delay the caller. Only the
+    newest snapshot matters: one submitted while an older one still waits replaces it.
+
+    :param store: where to write.
+    :param on_error: called on the worker thread with each exception a save raises
+        (normally a :class:`StateFileError`); it must not raise.
+    """
+
+    def __init__(self, store: StateStore, on_error: Callable[[Exception], None]) -> None:
+        self.store = store
+        self._on_error = on_error
+        self._wake = threading.Condition()
+        self._pending: tuple[Mapping[str, Any], float | None] | None = None
+        self._closing = False
+        self._thread = threading.Thread(
+            target=self._run, name=f"state-saver:{store.path.name}", daemon=True
+        )
+        self._thread.start()
+
+    def submit(self, snapshot: Mapping[str, Any], saved_at_unix_s: float | None = None) -> None:
+        """Queue ``snapshot`` (a fresh object the caller no longer changes); never blocks."""
+        with self._wake:
+            if self._closing:
+                raise RuntimeError(f"{self.store.path}: BackgroundSaver is closed")
+            self._pending = (snapshot, saved_at_unix_s)
+            self._wake.notify()
+
+    def save_if_due(
+        self, snapshot: Mapping[str, Any], now_s: float, saved_at_unix_s: float | None = None
+    ) -> bool:
+        """:meth:`StateStore.save_if_due`, with the write done on the worker."""
+        if not self.store.take_due(now_s):
+            return False
+        self.submit(snapshot, saved_at_unix_s)
+        return True
+
+    def close(self, timeout_s: float | None = 10.0) -> bool:
+        """Write the pending snapshot, stop the worker; return whether it finished in time."""
+        with self._wake:
+            self._closing = True
+            self._wake.notify()
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
+
+    def _run(self) -> None:
+        while True:
+            with self._wake:
+                while self._pending is None and not self._closing:
+                    self._wake.wait()
+                job, self._pending = self._pending, None
+            if job is None:
+                return
+            try:
+                self.store.save(*job)
+            except Exception as exc:  # the worker must outlive any one failed save
+                self._on_error(exc)

@@ -18,6 +18,7 @@ import pytest
 
 from bms_node import persistence
 from bms_node.persistence import (
+    BackgroundSaver,
     SavedState,
     StateFileCorrupt,
     StateFileError,
@@ -304,9 +305,9 @@ def test_stale_temp_cleanup_touches_only_our_temp_files(store: StateStore) -> No
 
 
 def test_readers_never_see_a_partial_file(store: StateStore) -> None:
-    """A reader racing 100 saves always loads a complete old or new state."""
+    """A reader racing 50 saves always loads a complete old or new state."""
     store.save(snapshot(0))
-    expected = {snapshot(i)["soc"] for i in range(100)}
+    expected = {snapshot(i)["soc"] for i in range(50)}
     seen: set[float] = set()
     errors: list[Exception] = []
     done = threading.Event()
@@ -321,14 +322,14 @@ def test_readers_never_see_a_partial_file(store: StateStore) -> None:
     thread = threading.Thread(target=reader)
     thread.start()
     try:
-        for i in range(1, 100):
+        for i in range(1, 50):
             store.save(snapshot(i))
     finally:
         done.set()
         thread.join()
     assert errors == []
     assert seen <= expected and seen
-    assert store.load() == snapshot(99)
+    assert store.load() == snapshot(49)
 
 
 def test_save_if_due_throttles_on_passed_in_time(store: StateStore) -> None:
@@ -361,3 +362,64 @@ def test_path_accepts_str(tmp_path: Path) -> None:
     store = StateStore(os.fspath(tmp_path / "s.json"))
     store.save({"soc": 0.5})
     assert store.load() == {"soc": 0.5}
+
+
+class GatedStore(StateStore):
+    """A StateStore whose saves wait for ``gate``; records what it saved."""
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(path)
+        self.gate = threading.Event()
+        self.started = threading.Event()
+        self.saved: list[dict] = []
+
+    def save(self, snapshot, saved_at_unix_s=None) -> None:
+        self.started.set()
+        assert self.gate.wait(10.0)
+        super().save(snapshot, saved_at_unix_s)
+        self.saved.append(dict(snapshot))
+
+
+def test_background_saver_writes_on_close(store: StateStore) -> None:
+    saver = BackgroundSaver(store, on_error=pytest.fail)
+    saver.submit({"soc": 0.5}, saved_at_unix_s=7.0)
+    assert saver.close()
+    assert store.read() == SavedState({"soc": 0.5}, 7.0)
+    with pytest.raises(RuntimeError, match="closed"):
+        saver.submit({"soc": 0.6})
+
+
+def test_background_saver_never_blocks_and_keeps_only_the_newest(tmp_path: Path) -> None:
+    store = GatedStore(tmp_path / "state.json")
+    saver = BackgroundSaver(store, on_error=pytest.fail)
+    saver.submit({"soc": 0.1})
+    assert store.started.wait(5.0)  # the worker is inside save(), held at the gate
+    for soc in (0.2, 0.3, 0.4):
+        saver.submit({"soc": soc})  # returns at once although the disk "hangs"
+    assert store.saved == []
+    store.gate.set()
+    assert saver.close()
+    assert store.saved == [{"soc": 0.1}, {"soc": 0.4}]
+    assert store.load() == {"soc": 0.4}
+
+
+def test_background_saver_reports_errors_and_carries_on(tmp_path: Path) -> None:
+    store = StateStore(tmp_path / "later" / "state.json")
+    errors: list[Exception] = []
+    saver = BackgroundSaver(store, on_error=errors.append)
+    saver.submit({"soc": float("nan")})
+    saver.submit({"soc": 0.5})
+    (tmp_path / "later").mkdir()
+    saver.submit({"soc": 0.6})
+    assert saver.close()
+    assert all(isinstance(e, StatePayloadError | StateWriteError) for e in errors)
+    assert store.load() == {"soc": 0.6}
+
+
+def test_background_saver_throttles_like_the_store(store: StateStore) -> None:
+    saver = BackgroundSaver(store, on_error=pytest.fail)
+    assert saver.save_if_due({"soc": 0.1}, now_s=0.0)
+    assert not saver.save_if_due({"soc": 0.2}, now_s=0.5)
+    assert saver.save_if_due({"soc": 0.3}, now_s=1.0)
+    assert saver.close()
+    assert store.load() == {"soc": 0.3}

@@ -35,6 +35,9 @@ class ParticleConfig:
         noise of the step, so it never claims more precision than the EKF does).
     :param proposal_scale: particles are drawn from N(x̂⁺, scale²·P⁺); 0 keeps the EKF mean.
     :param resample_threshold: resample (systematic) when N_eff < threshold·M.
+    :param likelihood_tau_s: correlation time of the model error; each sample's
+        log-likelihood enters the weights scaled by min(1, Δt/τ) (samples 0.1 s apart are not
+        independent evidence); 0 = unscaled, as in the paper.
     :param initial_spread: share of the initial variance (SOC and Up) held by the spread of
         the cloud; the rest is each particle's own covariance (mixture variance = initial).
     """
@@ -45,6 +48,7 @@ class ParticleConfig:
     proposal_scale: float
     resample_threshold: float
     initial_spread: float
+    likelihood_tau_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -54,8 +58,10 @@ class EstimatorConfig:
     Process noise per second: SOC variance ``soc_var_per_s`` plus ``soc_var_per_as`` per
     ampere of |I| (current-sensor offset and gain, capacity error), Up variance
     ``up_var_v2_per_s``; the output bias b (slow model error, see
-    :mod:`bms_node.estimation.gaussian`) is Gauss–Markov with stationary σ ``bias_std_v``
-    and time constant ``bias_tau_s`` (σ 0 turns it off: the paper's two-state filter).
+    :mod:`bms_node.estimation.gaussian`) is Gauss–Markov with stationary σ ``bias_std_v``,
+    decorrelating with time (``bias_tau_s``) and with charge throughput (over
+    ``bias_soc_length`` of SOC: table errors differ from one SOC to another); σ 0 turns it
+    off (the paper's two-state filter).
     Measurement noise σ (V) per step, added in quadrature: ``voltage_std_v``
     (sensor + steady model error), ``current_ohm``·|I| (resistance error),
     ``transient_ohm``·z where z is |ΔI| summed with exponential decay ``transient_tau_s``
@@ -77,6 +83,7 @@ class EstimatorConfig:
     up_var_v2_per_s: float
     bias_std_v: float
     bias_tau_s: float
+    bias_soc_length: float
     voltage_std_v: float
     current_ohm: float
     transient_ohm: float
@@ -91,11 +98,11 @@ SCHEMA: dict[str, tuple[str, ...]] = {
          "measurement_noise", "seed"),
     "initial": ("soc", "soc_std", "up_v", "up_std_v", "rest_voltage_std_v"),
     "process_noise": ("soc_var_per_s", "soc_var_per_as", "up_var_v2_per_s", "bias_std_v",
-                      "bias_tau_s"),
+                      "bias_tau_s", "bias_soc_length"),
     "measurement_noise": ("voltage_std_v", "current_ohm", "transient_ohm", "transient_tau_s",
                           "gate_sigma"),
     "particles": ("count", "weighting", "likelihood_std_v", "proposal_scale",
-                  "resample_threshold", "initial_spread"),
+                  "resample_threshold", "initial_spread", "likelihood_tau_s"),
 }
 
 
@@ -170,6 +177,7 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
             proposal_scale=c.number(part, "particles", "proposal_scale", high=10.0),
             resample_threshold=c.number(part, "particles", "resample_threshold", high=1.0),
             initial_spread=c.number(part, "particles", "initial_spread", high=0.99),
+            likelihood_tau_s=c.number(part, "particles", "likelihood_tau_s"),
         )
     elif "particles" in top:
         raise c.fail("particles", "only allowed with filter: ekpf")
@@ -185,6 +193,7 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         up_var_v2_per_s=c.number(proc, "process_noise", "up_var_v2_per_s"),
         bias_std_v=c.number(proc, "process_noise", "bias_std_v", high=1.0),
         bias_tau_s=c.number(proc, "process_noise", "bias_tau_s", low_open=True),
+        bias_soc_length=c.number(proc, "process_noise", "bias_soc_length", low_open=True),
         voltage_std_v=c.number(meas, "measurement_noise", "voltage_std_v", low_open=True),
         current_ohm=c.number(meas, "measurement_noise", "current_ohm"),
         transient_ohm=c.number(meas, "measurement_noise", "transient_ohm"),

@@ -74,6 +74,7 @@ class Estimator:
         self._rng = np.random.default_rng(config.seed if seed is None else seed)
         self._state = np.zeros((ROWS, self._count))
         self._log_w = np.full(self._count, -math.log(self._count))
+        self._w = np.full(self._count, 1.0 / self._count)
         self._tracker = (WpTracker(cell.wp_law, cell.capacity_ah)
                          if config.model == "dpr" else None)
         self._previous_current_a: float | None = None
@@ -125,7 +126,8 @@ class Estimator:
         std = self.config.rest_voltage_std_v / max(float(slope[0]), 1e-9)
         std = min(max(std, 1e-3), self.config.soc0_std)
         self._draw(soc, std, 0.0)
-        self._log_w[:] = -math.log(self._count)
+        self._log_w = np.full(self._count, -math.log(self._count))
+        self._w = np.full(self._count, 1.0 / self._count)
         self._transient_a = 0.0
         rp_ohm = float(np.interp(soc, t.soc_axis, t.rpt))
         self.last = self._estimate(rp_ohm, voltage_v, np.nan)
@@ -189,6 +191,7 @@ class Estimator:
             tracker = WpTracker(self.cell.wp_law, self.cell.capacity_ah)
             tracker.set_state(tracker_state)
         self._state, self._log_w, self._rng = state, log_w, rng
+        self._w = resampling.normalize_log_weights(log_w)
         self._previous_current_a, self._transient_a = prev, transient
         self._resamples, self._tracker = resamples, tracker
 
@@ -222,12 +225,14 @@ class Estimator:
         previous = current_a if self._previous_current_a is None else self._previous_current_a
         wp = 0.0 if self._tracker is None else self._tracker.wp
         state = self._state.copy()  # commit only at the end: a failure leaves state intact
-        prior_w = resampling.normalize_log_weights(self._log_w)
+        prior_w = self._w
         substeps = max(1, math.ceil(dt_s / MAX_SUBSTEP_S - 1e-9))
         h = dt_s / substeps
         q_soc = (cfg.soc_var_per_s + cfg.soc_var_per_as * abs(current_a)) * h
         q_up = cfg.up_var_v2_per_s * h
-        beta = math.exp(-h / cfg.bias_tau_s)
+        throughput = (self.cell.coulombic_efficiency * 0.5 * abs(previous + current_a) * h
+                      / self.cell.capacity_c)
+        beta = math.exp(-h / cfg.bias_tau_s - throughput / cfg.bias_soc_length)
         q_bias = cfg.bias_std_v**2 * (1.0 - beta * beta)
         for n in range(substeps):
             i0 = previous + (current_a - previous) * n / substeps
@@ -236,7 +241,7 @@ class Estimator:
                                       beta, q_bias)
         transient = (self._transient_a * math.exp(-dt_s / cfg.transient_tau_s)
                      + abs(current_a - previous))
-        log_w = self._log_w
+        log_w, weights = self._log_w, self._w
         if voltage_v is None:
             value, _ = self._tables.output(state[SOC], current_a)
             predicted = value + state[UP] + state[BIAS]
@@ -249,11 +254,12 @@ class Estimator:
                 state, self._tables, current_a, voltage_v, r_v2, cfg.gate_sigma)
             innovation = voltage_v - predicted
             if self._particles is not None:
-                state, log_w = self._reweight(prior, state, log_w, current_a, voltage_v,
-                                              innovation, s_var, r_used)
+                state, log_w, weights = self._reweight(prior, state, log_w, current_a,
+                                                       voltage_v, innovation, s_var, r_used,
+                                                       dt_s)
         if not np.all(np.isfinite(state)):
             raise FloatingPointError("estimator produced non-finite state; step discarded")
-        self._state, self._log_w = state, log_w
+        self._state, self._log_w, self._w = state, log_w, weights
         self._previous_current_a = current_a
         self._transient_a = transient
         if self._tracker is not None:
@@ -264,11 +270,13 @@ class Estimator:
 
     def _reweight(self, prior: np.ndarray, post: np.ndarray, log_w: np.ndarray,
                   current_a: float, voltage_v: float, innovation: np.ndarray,
-                  s_var: np.ndarray, r_used: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                  s_var: np.ndarray, r_used: np.ndarray, dt_s: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """EKPF: draw each particle from its EKF posterior, weight it, resample if needed."""
         part = self._particles
         assert part is not None
         scale = part.proposal_scale
+        temper = 1.0 if part.likelihood_tau_s <= 0.0 else min(1.0, dt_s / part.likelihood_tau_s)
         if scale > 0.0:
             z = self._rng.standard_normal((3, self._count))
             chol = _cholesky(post)
@@ -280,23 +288,25 @@ class Estimator:
             # density of x = x̂⁺ + scale·L·z is N(z; 0, I)/(scale³·|L|) (SOC clipping at the
             # [0, 1] bounds is ignored there)
             log_proposal = -0.5 * (z * z).sum(axis=0) - np.log(chol[0] * chol[2] * chol[5])
-            log_w = (log_w + self._log_likelihood(post, current_a, voltage_v, r_used)
+            log_w = (log_w + temper * self._log_likelihood(post, current_a, voltage_v, r_used)
                      + _log_normal3(post[:3] - prior[:3], _cholesky(prior)) - log_proposal)
         elif part.weighting == "full":
             # proposal = the EKF mean: prior × likelihood / proposal integrates to the
             # predictive likelihood N(y; ŷ⁻, S) (the Gaussian-sum weight)
             q_s = s_var + part.likelihood_std_v**2
-            log_w = log_w - 0.5 * innovation * innovation / q_s - 0.5 * np.log(q_s)
+            log_w = log_w - temper * (0.5 * innovation * innovation / q_s + 0.5 * np.log(q_s))
         else:  # paper Eq. 21: this step's likelihood alone
-            log_w = self._log_likelihood(post, current_a, voltage_v, r_used)
-        log_w = log_w - log_w.max()
-        weights = resampling.normalize_log_weights(log_w)
+            log_w = temper * self._log_likelihood(post, current_a, voltage_v, r_used)
+        log_w -= log_w.max()
+        weights = np.exp(log_w)
+        weights /= weights.sum()
         if resampling.effective_sample_size(weights) < part.resample_threshold * self._count:
             index = resampling.systematic_resample(weights, float(self._rng.random()))
             post = post[:, index]
             log_w = np.full(self._count, -math.log(self._count))
+            weights = np.full(self._count, 1.0 / self._count)
             self._resamples += 1
-        return post, log_w
+        return post, log_w, weights
 
     def _log_likelihood(self, state: np.ndarray, current_a: float, voltage_v: float,
                         r_used: np.ndarray) -> np.ndarray:
@@ -309,8 +319,7 @@ class Estimator:
 
     def _estimate(self, rp_ohm: float, voltage_pred_v: float,
                   innovation_v: float) -> Estimate:
-        w = resampling.normalize_log_weights(self._log_w)
-        s = self._state
+        w, s = self._w, self._state
         soc = float(w @ s[SOC])
         spread = s[SOC] - soc
         var = float(w @ (s[P00] + spread * spread))

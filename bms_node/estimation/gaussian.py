@@ -108,23 +108,28 @@ def measurement_update(state: np.ndarray, tables: ModelTables, current_a: float,
     value, c0 = tables.output(soc, current_a)
     predicted = value + state[UP] + state[BIAS]
     innovation = voltage_v - predicted
-    h0 = p00 * c0 + p01 + p02
-    h1 = p01 * c0 + p11 + p12
-    h2 = p02 * c0 + p12 + p22
-    cpc = c0 * h0 + h1 + h2
+    h = np.empty((3, len(soc)))  # h = P·Cᵀ
+    np.multiply(p00, c0, out=h[0])
+    h[0] += p01
+    h[0] += p02
+    np.multiply(p01, c0, out=h[1])
+    h[1] += p11
+    h[1] += p12
+    np.multiply(p02, c0, out=h[2])
+    h[2] += p12
+    h[2] += p22
+    cpc = c0 * h[0]
+    cpc += h[1]
+    cpc += h[2]
     s = cpc + r_v2
     if gate_sigma > 0.0:
         s = np.maximum(s, innovation * innovation / (gate_sigma * gate_sigma))
     r_used = s - cpc
-    k0, k1, k2 = h0 / s, h1 / s, h2 / s
-    soc += k0 * innovation
-    state[UP] += k1 * innovation
-    state[BIAS] += k2 * innovation
+    k = h / s
+    state[:3] += k * innovation
     np.maximum(soc, 0.0, out=soc)
     np.minimum(soc, 1.0, out=soc)
     # Joseph form, rank-one expansion: P − k·hᵀ − h·kᵀ + S·k·kᵀ, all six entries at once
-    k = np.stack((k0, k1, k2))
-    h = np.stack((h0, h1, h2))
     ki, kj, hi, hj = k[_I], k[_J], h[_I], h[_J]
     cov = state[P00:]
     cov -= ki * hj

@@ -15,7 +15,8 @@ process_noise:
   soc_var_per_as: 2.0e-10     # grows with |I|: gain and capacity error
   up_var_v2_per_s: 1.0e-6
   bias_std_v: 0.015           # slow model error (diffusion, hysteresis, OCV table) ...
-  bias_tau_s: 1800.0          # ... correlated over half an hour
+  bias_tau_s: 1800.0          # ... correlated over half an hour at rest
+  bias_soc_length: 0.05       # ... and over 5 % of SOC throughput while current flows
 measurement_noise:
   voltage_std_v: 0.005        # sensor (1 mV) plus steady model error
   current_ohm: 0.001          # resistance error: σ grows 1 mV per A

@@ -15,7 +15,8 @@ process_noise:
   soc_var_per_as: 2.0e-10     # grows with |I|: gain and capacity error
   up_var_v2_per_s: 1.0e-6
   bias_std_v: 0.015           # slow model error (diffusion, hysteresis, OCV table) ...
-  bias_tau_s: 1800.0          # ... correlated over half an hour
+  bias_tau_s: 1800.0          # ... correlated over half an hour at rest
+  bias_soc_length: 0.05       # ... and over 5 % of SOC throughput while current flows
 measurement_noise:
   voltage_std_v: 0.005        # sensor (1 mV) plus steady model error
   current_ohm: 0.001          # resistance error: σ grows 1 mV per A
@@ -30,3 +31,4 @@ particles:
   proposal_scale: 0.0         # draw from N(x̂⁺, scale²·P⁺); 0 = keep the EKF mean
   resample_threshold: 0.5     # resample when N_eff < 0.5·M
   initial_spread: 0.5
+  likelihood_tau_s: 10.0      # model error correlated over ~10 s: temper the weights

@@ -23,7 +23,8 @@ def linear_cell():
 def linear_config():
     cfg = load_config("ekf-thevenin")
     return dataclasses.replace(cfg, soc_var_per_as=0.0, current_ohm=0.0, transient_ohm=0.0,
-                               gate_sigma=0.0, bias_std_v=0.004, bias_tau_s=200.0)
+                               gate_sigma=0.0, bias_std_v=0.004, bias_tau_s=200.0,
+                               bias_soc_length=0.02)
 
 
 def kalman_reference(cell, cfg, soc0, current, voltage, dt):
@@ -31,10 +32,6 @@ def kalman_reference(cell, cfg, soc0, current, voltage, dt):
     q_c, rb, rp, cp = cell.capacity_c, 0.01, 0.005, 3000.0
     slope, ocv0 = 0.6, 3.0
     a, b_up = dt / (cp * rp), dt / cp
-    beta = np.exp(-dt / cfg.bias_tau_s)
-    phi = np.diag([1.0, 1.0 - a + a * a / 2, beta])
-    q = np.diag([cfg.soc_var_per_s * dt, cfg.up_var_v2_per_s * dt,
-                 cfg.bias_std_v**2 * (1 - beta**2)])
     h = np.array([slope, 1.0, 1.0])
     r = cfg.voltage_std_v**2
     x = np.array([soc0, cfg.up0_v, 0.0])
@@ -42,6 +39,11 @@ def kalman_reference(cell, cfg, soc0, current, voltage, dt):
     out = []
     previous = current[0]
     for i, y in zip(current, voltage, strict=True):
+        throughput = abs(previous + i) / 2 * dt / q_c
+        beta = np.exp(-dt / cfg.bias_tau_s - throughput / cfg.bias_soc_length)
+        phi = np.diag([1.0, 1.0 - a + a * a / 2, beta])
+        q = np.diag([cfg.soc_var_per_s * dt, cfg.up_var_v2_per_s * dt,
+                     cfg.bias_std_v**2 * (1 - beta**2)])
         u = np.array([dt * (previous + i) / (2 * q_c),
                       0.5 * b_up * (previous + i) - 0.5 * a * b_up * previous, 0.0])
         x = phi @ x + u

@@ -1,0 +1,250 @@
+"""Speed benchmark: µs per step of the EKF and the EKPF, and the 7-hour Table 6 run.
+
+Each figure stands next to a straightforward per-particle Python-loop EKPF (the reference
+below: the same filter written the obvious way, one small numpy matrix per particle),
+measured in the same run on the same input; the ratio is the point. Run as
+``bms-node bench`` or ``python -m bms_node.bench`` (``--json`` for machines).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bms_node.estimation import EstimatorConfig, load_config, make_estimator
+from bms_node.estimation.config import ParticleConfig
+from bms_node.evaluation.run import run
+from bms_node.model import load_cell, lookup
+from bms_node.model.params import CellParams
+from bms_node.model.wp import WpTracker
+from bms_node.recording import Recording
+
+DEFAULT_CELL = Path(__file__).resolve().parents[1] / "config" / "cells" / "lfp-8ah.yaml"
+
+
+class LoopEKPF:
+    """Reference EKPF: a Python loop over particles, 3×3 numpy matrices per particle.
+
+    Same filter as :class:`bms_node.estimation.Estimator` with proposal sampling off
+    (improved-Euler time update, bias state, Joseph update, ``full`` weights = predictive
+    likelihood, systematic resampling), for timing and as an independent cross-check.
+    """
+
+    def __init__(self, config: EstimatorConfig, cell: CellParams, soc0: float,
+                 seed: int) -> None:
+        part = config.particles
+        assert part is not None and part.proposal_scale == 0.0 and part.weighting == "full"
+        self.cfg, self.cell, self.part = config, cell, part
+        self.rng = np.random.default_rng(seed)
+        self.tracker = WpTracker(cell.wp_law, cell.capacity_ah)
+        m = part.count
+        spread = part.initial_spread if m > 1 else 0.0
+        z = self.rng.standard_normal((2, m)) if spread > 0 else np.zeros((2, m))
+        self.x = [np.array([min(max(soc0 + math.sqrt(spread) * config.soc0_std * z[0, i], 0.0),
+                                1.0),
+                            config.up0_v + math.sqrt(spread) * config.up0_std_v * z[1, i], 0.0])
+                  for i in range(m)]
+        p0 = np.diag([(1 - spread) * config.soc0_std**2, (1 - spread) * config.up0_std_v**2,
+                      config.bias_std_v**2])
+        self.p = [p0.copy() for _ in range(m)]
+        self.log_w = [-math.log(m)] * m
+        self.previous: float | None = None
+        self.transient = 0.0
+
+    def step(self, current_a: float, voltage_v: float, dt_s: float) -> tuple[float, float]:
+        """One sample; returns (SOC, SOC σ)."""
+        cfg, cell = self.cfg, self.cell
+        prev = current_a if self.previous is None else self.previous
+        wp = self.tracker.wp
+        q = np.diag([(cfg.soc_var_per_s + cfg.soc_var_per_as * abs(current_a)) * dt_s,
+                     cfg.up_var_v2_per_s * dt_s, 0.0])
+        throughput = cell.coulombic_efficiency * 0.5 * abs(prev + current_a) * dt_s \
+            / cell.capacity_c
+        beta = math.exp(-dt_s / cfg.bias_tau_s - throughput / cfg.bias_soc_length)
+        q[2, 2] = cfg.bias_std_v**2 * (1 - beta * beta)
+        self.transient = self.transient * math.exp(-dt_s / cfg.transient_tau_s) \
+            + abs(current_a - prev)
+        r = (cfg.voltage_std_v**2 + (cfg.current_ohm * current_a) ** 2
+             + (cfg.transient_ohm * self.transient) ** 2)
+        c_row = np.array([0.0, 1.0, 1.0])
+        tau = self.part.likelihood_tau_s
+        temper = 1.0 if tau <= 0 else min(1.0, dt_s / tau)
+        for i in range(len(self.x)):
+            soc, up, bias = self.x[i]
+            rp = float(wp * lookup.rpc(cell, soc, prev) + (1 - wp) * lookup.rpt(cell, soc)
+                       if cfg.model == "dpr" else lookup.rpt(cell, soc))
+            cp = float(lookup.cp(cell, soc))
+            a = dt_s / (cp * rp)
+            soc += cell.coulombic_efficiency * dt_s * (prev + current_a) / (2 * cell.capacity_c)
+            up = (1 - a + a * a / 2) * up + dt_s / cp * 0.5 * (prev + current_a) \
+                - 0.5 * a * dt_s / cp * prev
+            phi = np.diag([1.0, 1 - a + a * a / 2, beta])
+            p = phi @ self.p[i] @ phi.T + q
+            x = np.array([soc, up, bias * beta])
+            c_row[0] = float(lookup.docv_dsoc(cell, soc) + current_a * lookup.drb_dsoc(cell, soc))
+            predicted = float(lookup.ocv(cell, soc) + current_a * lookup.rb(cell, soc)) \
+                + x[1] + x[2]
+            s = float(c_row @ p @ c_row) + r
+            innovation = voltage_v - predicted
+            if cfg.gate_sigma > 0:
+                s = max(s, innovation**2 / cfg.gate_sigma**2)
+            r_used = s - float(c_row @ p @ c_row)
+            k = p @ c_row / s
+            x = x + k * innovation
+            x[0] = min(max(x[0], 0.0), 1.0)
+            m = np.eye(3) - np.outer(k, c_row)
+            self.p[i] = m @ p @ m.T + r_used * np.outer(k, k)
+            self.x[i] = x
+            q_s = s + self.part.likelihood_std_v**2
+            self.log_w[i] -= temper * (0.5 * innovation**2 / q_s + 0.5 * math.log(q_s))
+        top = max(self.log_w)
+        w = [math.exp(v - top) for v in self.log_w]
+        total = sum(w)
+        w = [v / total for v in w]
+        m = len(w)
+        if 1.0 / sum(v * v for v in w) < self.part.resample_threshold * m:
+            u, cumulative, j, keep = float(self.rng.random()), 0.0, 0, []
+            for n in range(m):
+                pointer = (u + n) / m
+                while j < m - 1 and cumulative + w[j] <= pointer:
+                    cumulative += w[j]
+                    j += 1
+                keep.append(j)
+            self.x = [self.x[j].copy() for j in keep]
+            self.p = [self.p[j].copy() for j in keep]
+            self.log_w = [-math.log(m)] * m
+            w = [1.0 / m] * m
+        else:
+            self.log_w = [v - top for v in self.log_w]
+        self.previous = current_a
+        self.tracker.update(current_a, dt_s)
+        mean = sum(wi * xi[0] for wi, xi in zip(w, self.x, strict=True))
+        var = sum(wi * (pi[0, 0] + (xi[0] - mean) ** 2)
+                  for wi, xi, pi in zip(w, self.x, self.p, strict=True))
+        return mean, math.sqrt(var)
+
+
+def _steps_us(step, recording: Recording, start: int, count: int) -> float:
+    """Wall time per step in µs over ``count`` samples from ``start``."""
+    current = recording.current_a[start:start + count].tolist()
+    voltage = recording.voltage_v[start:start + count].tolist()
+    began = time.perf_counter()
+    for i, v in zip(current, voltage, strict=True):
+        step(i, v, 0.1)
+    return (time.perf_counter() - began) / count * 1e6
+
+
+def _particle_config(config: EstimatorConfig, particles: int) -> EstimatorConfig:
+    import dataclasses
+
+    part = config.particles or ParticleConfig(particles, "full", 0.0, 0.0, 0.5, 0.5)
+    return dataclasses.replace(config, filter="ekpf",
+                               particles=dataclasses.replace(part, count=particles))
+
+
+def bench(cell: CellParams, steps: int = 2000, repeats: int = 5, particles: int = 200,
+          reference_steps: int = 100, full_run: bool = True, seed: int = 0) -> dict:
+    """Measure and return the figures (see module docstring)."""
+    from sim.scenario import make_recording
+
+    recording = make_recording("validation", soc0=0.1, seed=seed)
+    ekf_cfg = load_config("ekf-dpr")
+    ekpf_cfg = _particle_config(load_config("ekpf-dpr"), particles)
+    start = 3000  # skip the first 5 minutes (convergence), time a steady stretch
+    out: dict = {"particles": particles, "steps": steps, "repeats": repeats,
+                 "reference_steps": reference_steps}
+    for label, cfg in (("ekf", ekf_cfg), ("ekpf", ekpf_cfg)):
+        times = []
+        for _ in range(repeats):
+            est = make_estimator(cfg, cell, soc0=0.5, seed=seed)
+            _steps_us(est.step, recording, 0, start)  # warm up and converge
+            times.append(_steps_us(est.step, recording, start, steps))
+        out[f"{label}_us_per_step"] = statistics.median(times)
+    ref_times = []
+    loop = None
+    for _ in range(max(1, repeats // 2)):
+        loop = LoopEKPF(ekpf_cfg, cell, 0.5, seed)
+        ref_times.append(_steps_us(loop.step, recording, 0, reference_steps))
+    out["loop_ekpf_us_per_step"] = statistics.median(ref_times)
+    out["ekpf_speedup"] = out["loop_ekpf_us_per_step"] / out["ekpf_us_per_step"]
+    # cross-check: the vectorized EKPF and the loop reference agree on the same samples
+    est = make_estimator(ekpf_cfg, cell, soc0=0.5, seed=seed)
+    loop = LoopEKPF(ekpf_cfg, cell, 0.5, seed)
+    diff = 0.0
+    for k in range(reference_steps):
+        i, v = float(recording.current_a[k]), float(recording.voltage_v[k])
+        diff = max(diff, abs(est.step(i, v, 0.1).soc - loop.step(i, v, 0.1)[0]))
+    out["loop_vs_vectorized_max_soc_diff"] = diff
+    if full_run:
+        est = make_estimator(ekpf_cfg, cell, soc0=0.5, seed=seed)
+        began = time.perf_counter()
+        run(est, recording)
+        out["full_run_samples"] = len(recording)
+        out["full_run_s"] = time.perf_counter() - began
+        out["loop_full_run_s_extrapolated"] = out["loop_ekpf_us_per_step"] * len(recording) / 1e6
+        out["full_run_speedup"] = out["loop_full_run_s_extrapolated"] / out["full_run_s"]
+    return out
+
+
+def format_report(r: dict) -> str:
+    """Human-readable report of :func:`bench` output."""
+    lines = [
+        f"per step (median of {r['repeats']} repeats of {r['steps']} steps, validation "
+        "profile, 10 Hz):",
+        f"  EKF  (ekf-dpr)                 {r['ekf_us_per_step']:10.1f} µs",
+        f"  EKPF (ekpf-dpr, M={r['particles']})       {r['ekpf_us_per_step']:10.1f} µs",
+        f"  loop EKPF reference (M={r['particles']})  {r['loop_ekpf_us_per_step']:10.1f} µs "
+        f"(median over {r['reference_steps']} steps)",
+        f"  speed-up vs loop               {r['ekpf_speedup']:10.0f} ×",
+        f"  agreement vectorized vs loop   {r['loop_vs_vectorized_max_soc_diff']:10.2e} "
+        "max |ΔSOC|",
+    ]
+    if "full_run_s" in r:
+        lines += [
+            f"7-hour Table 6 run ({r['full_run_samples']} samples), EKPF M={r['particles']}:",
+            f"  vectorized                     {r['full_run_s']:10.1f} s",
+            f"  loop reference (extrapolated)  {r['loop_full_run_s_extrapolated']:10.0f} s",
+            f"  speed-up                       {r['full_run_speedup']:10.0f} ×",
+        ]
+    return "\n".join(lines)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options shared by ``bms-node bench`` and ``python -m bms_node.bench``."""
+    p.add_argument("--cell", type=Path, default=DEFAULT_CELL, help="cell parameter file")
+    p.add_argument("--steps", type=int, default=2000, help="timed steps per repeat")
+    p.add_argument("--repeats", type=int, default=5, help="repeats (median reported)")
+    p.add_argument("--particles", type=int, default=200, help="EKPF particle count M")
+    p.add_argument("--reference-steps", type=int, default=100,
+                   help="steps timed for the loop reference (slow)")
+    p.add_argument("--no-full-run", action="store_true",
+                   help="skip the 7-hour Table 6 run")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print JSON")
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """Run the benchmark with parsed options; prints the report."""
+    cell = load_cell(args.cell)
+    result = bench(cell, args.steps, args.repeats, args.particles, args.reference_steps,
+                   not args.no_full_run, args.seed)
+    print(json.dumps(result, indent=2) if args.json else format_report(result))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m bms_node.bench``."""
+    parser = argparse.ArgumentParser(prog="python -m bms_node.bench", description=__doc__)
+    add_arguments(parser)
+    return run_from_args(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

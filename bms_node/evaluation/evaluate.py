@@ -1,0 +1,85 @@
+"""Run estimator configurations over one recording and score them (Table 7 style)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from bms_node.estimation import EstimatorConfig, load_config, make_estimator
+from bms_node.evaluation import metrics
+from bms_node.evaluation.run import Trace, run
+from bms_node.model.params import CellParams
+from bms_node.recording import Recording
+
+DEFAULT_CONFIGS = ("ekf-thevenin", "ekf-dpr", "ekpf-dpr")
+
+
+@dataclass(frozen=True)
+class Result:
+    """One configuration's run: its trace, metrics (None without a true SOC), wall time."""
+
+    config: EstimatorConfig
+    trace: Trace
+    metrics: metrics.Metrics | None
+    elapsed_s: float
+
+
+def evaluate(configs: Sequence[str | EstimatorConfig], cell: CellParams, recording: Recording,
+             soc0_est: float, seed: int | None = None, band_pct: float = metrics.BAND_PCT,
+             hold_s: float = metrics.HOLD_S) -> list[Result]:
+    """Run each configuration from ``soc0_est`` over ``recording``; score against
+    ``recording.soc_true`` where present."""
+    results = []
+    for config in configs:
+        cfg = config if isinstance(config, EstimatorConfig) else load_config(config)
+        estimator = make_estimator(cfg, cell, soc0=soc0_est, seed=seed)
+        start = time.perf_counter()
+        trace = run(estimator, recording)
+        elapsed = time.perf_counter() - start
+        score = None
+        if recording.soc_true is not None:
+            score = metrics.compute(trace.time_s, trace.soc, recording.soc_true,
+                                    trace.soc_std, band_pct, hold_s)
+        results.append(Result(cfg, trace, score, elapsed))
+    return results
+
+
+def format_table(results: Sequence[Result], band_pct: float = metrics.BAND_PCT,
+                 hold_s: float = metrics.HOLD_S) -> str:
+    """Table 7 style text table with the metric definitions underneath."""
+    def num(value: float | None, fmt: str) -> str:
+        return "—" if value is None else format(value, fmt)
+
+    header = (f"{'config':<14} {'filter':<6} {'model':<9} {'converge s':>10} {'mean %':>7} "
+              f"{'max %':>6} {'RMS z':>6} {'|z|<=2':>7} {'mean 1σ %':>9} {'run s':>6}")
+    lines = [header, "-" * len(header)]
+    for r in results:
+        m = r.metrics
+        lines.append(
+            f"{r.config.name:<14} {r.config.filter:<6} {r.config.model:<9} "
+            f"{num(m and m.convergence_s, '.0f'):>10} {num(m and m.mean_error_pct, '.2f'):>7} "
+            f"{num(m and m.max_error_pct, '.2f'):>6} {num(m and m.rms_z, '.2f'):>6} "
+            f"{num(m and m.within_2sigma and 100 * m.within_2sigma, '.0f'):>6}% "
+            f"{num(m and m.mean_soc_std_pct, '.2f'):>9} {r.elapsed_s:>6.1f}")
+    lines += [
+        "",
+        f"SOC error e = estimate − true SOC (percentage points). converge s: first time |e| < "
+        f"{band_pct:g} % and stays",
+        f"below it for {hold_s:g} s (or to the end). mean %, max %: mean and max of |e| from "
+        "then on. z = e/σ",
+        "(σ: the filter's 1σ) from then on: RMS z ≈ 1 and ~95 % of |z| <= 2 when σ is honest.",
+    ]
+    return "\n".join(lines)
+
+
+def to_json(results: Sequence[Result]) -> list[dict]:
+    """Machine-readable form of the results (metrics and settings, no traces)."""
+    return [{
+        "config": r.config.name, "filter": r.config.filter, "model": r.config.model,
+        "particles": r.config.particles.count if r.config.particles else 1,
+        "weighting": r.config.particles.weighting if r.config.particles else None,
+        "elapsed_s": r.elapsed_s,
+        "final_soc": float(r.trace.soc[-1]), "final_soc_std": float(r.trace.soc_std[-1]),
+        "metrics": None if r.metrics is None else r.metrics.to_dict(),
+    } for r in results]

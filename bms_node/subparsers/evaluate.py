@@ -1,0 +1,93 @@
+"""``bms-node evaluate``: run estimator configurations over a profile or a recording."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from bms_node.estimation import EstimatorConfigError, available_configs
+from bms_node.evaluation import metrics
+from bms_node.evaluation.evaluate import DEFAULT_CONFIGS, evaluate, format_table, to_json
+from bms_node.evaluation.inputs import PROFILE_PREFIX, load_recording
+from bms_node.model import CellFileError, load_cell
+from bms_node.recording import RecordingError
+
+DEFAULT_CELL = Path(__file__).resolve().parents[2] / "config" / "cells" / "lfp-8ah.yaml"
+
+
+def add_subparser(subparsers: argparse._SubParsersAction) -> None:
+    """Register ``evaluate``."""
+    p = subparsers.add_parser(
+        "evaluate", help="score estimators against the true SOC (Table 7 style)",
+        description="Run estimator configurations over a simulated profile or a recorded "
+        "CSV (time_s,current_a,voltage_v[,soc_true]) and print convergence time and SOC "
+        "errors (definitions under the table).")
+    p.add_argument("--config", action="append", metavar="NAME|PATH",
+                   help=f"estimator configuration (repeatable; default: all of "
+                        f"{', '.join(DEFAULT_CONFIGS)}; shipped: "
+                        f"{', '.join(available_configs())})")
+    source = p.add_mutually_exclusive_group()
+    source.add_argument("--profile", default="validation",
+                        help="simulated profile from sim.profiles (default: validation, "
+                             "the paper's Table 6)")
+    source.add_argument("--csv", type=Path, help="recorded input instead of a profile")
+    p.add_argument("--cell", type=Path, default=DEFAULT_CELL,
+                   help="cell parameter file (default: config/cells/lfp-8ah.yaml)")
+    p.add_argument("--soc0-est", type=float, default=0.5,
+                   help="estimator's initial SOC (default 0.5, the paper's 50 %%)")
+    p.add_argument("--soc0-true", type=float, default=0.1,
+                   help="simulated cell's initial SOC for --profile (default 0.1)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the sensor noise and of the particle filter (default 0)")
+    p.add_argument("--no-noise", action="store_true",
+                   help="simulate without sensor noise, offset and quantization")
+    p.add_argument("--band", type=float, default=metrics.BAND_PCT,
+                   help="convergence band in SOC %% (default %(default)s)")
+    p.add_argument("--hold", type=float, default=metrics.HOLD_S,
+                   help="time the error must stay in the band, s (default %(default)s)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    p.add_argument("--plot", type=Path, metavar="PNG",
+                   help="write a Fig. 14 style plot (needs the 'plot' extra)")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run ``evaluate``; returns the exit code."""
+    if not 0.0 <= args.soc0_est <= 1.0 or not 0.0 <= args.soc0_true <= 1.0:
+        print("bms-node evaluate: --soc0-est and --soc0-true must be in [0, 1]",
+              file=sys.stderr)
+        return 2
+    source = args.csv if args.csv is not None else PROFILE_PREFIX + args.profile
+    try:
+        cell = load_cell(args.cell)
+        recording = load_recording(source, soc0_true=args.soc0_true, seed=args.seed,
+                                   noise=not args.no_noise)
+        results = evaluate(args.config or DEFAULT_CONFIGS, cell, recording, args.soc0_est,
+                           seed=args.seed, band_pct=args.band, hold_s=args.hold)
+    except (CellFileError, EstimatorConfigError, RecordingError) as exc:
+        print(f"bms-node evaluate: {exc}", file=sys.stderr)
+        return 2
+    if args.plot is not None:
+        from bms_node.evaluation.plot import PlotUnavailableError, plot_results
+
+        try:
+            plot_results(results, recording, args.plot,
+                         title=f"{source}: start {100 * args.soc0_est:.0f} % (estimate)")
+        except PlotUnavailableError as exc:
+            print(f"bms-node evaluate: {exc}", file=sys.stderr)
+            return 2
+    if args.json:
+        print(json.dumps({"source": str(source), "cell": str(args.cell),
+                          "soc0_est": args.soc0_est,
+                          "soc0_true": None if args.csv else args.soc0_true,
+                          "seed": args.seed, "band_pct": args.band, "hold_s": args.hold,
+                          "results": to_json(results)}, indent=2))
+    else:
+        print(f"input: {source}   cell: {args.cell}   estimator start SOC: "
+              f"{100 * args.soc0_est:.0f} %   seed: {args.seed}")
+        if recording.soc_true is None:
+            print("(no soc_true column: accuracy cannot be scored)")
+        print(format_table(results, args.band, args.hold))
+    return 0

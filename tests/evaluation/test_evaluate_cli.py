@@ -1,0 +1,101 @@
+"""``bms-node evaluate`` on a CSV made by the DPR model (fast; no simulator needed)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bms_node.cli import main
+from bms_node.evaluation.inputs import load_recording
+from bms_node.model import dump_cell, simulate_voltage
+from bms_node.model.params import CellParams, Limits
+from bms_node.recording import Recording, RecordingError, write_csv
+
+
+def small_cell() -> CellParams:
+    soc = np.array([0.0, 0.1, 0.3, 0.7, 0.9, 1.0])
+    return CellParams(
+        "test", "tests", 8.0, 1.0, Limits(2.5, 3.65, -32.0, 16.0), soc,
+        np.array([2.9, 3.2, 3.27, 3.32, 3.36, 3.5]), np.full(6, 0.01), np.full(6, 0.005),
+        np.full(6, 3000.0), np.array([-16.0, -4.0, 4.0, 16.0]), np.full((4, 6), 0.008))
+
+
+@pytest.fixture
+def files(tmp_path) -> tuple[Path, Path]:
+    cell = small_cell()
+    t = np.arange(0.0, 600.0, 0.1)
+    current = np.where((t // 60) % 2 == 0, -16.0, 8.0)
+    sim = simulate_voltage(cell, t, current, 0.15)
+    rng = np.random.default_rng(0)
+    rec = Recording(t, current, sim.voltage_v + rng.normal(0, 0.001, len(t)), sim.soc)
+    write_csv(rec, tmp_path / "run.csv")
+    dump_cell(cell, tmp_path / "cell.yaml")
+    return tmp_path / "run.csv", tmp_path / "cell.yaml"
+
+
+def test_table_lists_every_config_with_definitions(files, capsys):
+    csv, cell = files
+    assert main(["evaluate", "--csv", str(csv), "--cell", str(cell), "--soc0-est", "0.55",
+                 "--config", "ekf-thevenin", "--config", "ekf-dpr", "--hold", "60"]) == 0
+    out = capsys.readouterr().out
+    assert "ekf-thevenin" in out and "ekf-dpr" in out and "ekpf-dpr" not in out
+    assert "stays" in out and "z = e/σ" in out
+
+
+def test_json_output_and_scores(files, capsys):
+    csv, cell = files
+    assert main(["evaluate", "--csv", str(csv), "--cell", str(cell), "--soc0-est", "0.55",
+                 "--config", "ekf-dpr", "--hold", "60", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    [row] = data["results"]
+    assert row["config"] == "ekf-dpr" and row["particles"] == 1
+    assert row["metrics"]["convergence_s"] < 300
+    assert row["metrics"]["max_error_pct"] < 2.0
+
+
+def test_plot_is_written(files, tmp_path):
+    csv, cell = files
+    png = tmp_path / "fig.png"
+    assert main(["evaluate", "--csv", str(csv), "--cell", str(cell), "--config", "ekf-dpr",
+                 "--plot", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_plot_without_matplotlib_names_the_extra(files, tmp_path):
+    csv, cell = files
+    code = ("import sys; sys.modules['matplotlib'] = None; from bms_node.cli import main; "
+            f"sys.exit(main(['evaluate', '--csv', {str(csv)!r}, '--cell', {str(cell)!r}, "
+            f"'--config', 'ekf-dpr', '--plot', {str(tmp_path / 'x.png')!r}]))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "'plot' extra" in proc.stderr
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--config", "ekf-nope"], "known names"),
+    (["--cell", "missing.yaml"], "missing.yaml: cannot read"),
+    (["--csv", "missing.csv"], "missing.csv: no such file"),
+])
+def test_bad_input_is_a_clear_error(files, capsys, args, message):
+    csv, cell = files
+    base = {"--csv": str(csv), "--cell": str(cell)}
+    for key, value in zip(args[::2], args[1::2], strict=True):
+        base[key] = value
+    argv = ["evaluate"] + [x for kv in base.items() for x in kv]
+    if "--config" in base:
+        argv = ["evaluate", "--csv", base["--csv"], "--cell", base["--cell"],
+                "--config", base["--config"]]
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_load_recording_rejects_unknown_format(tmp_path):
+    path = tmp_path / "run.mf4"
+    path.write_text("x")
+    with pytest.raises(RecordingError, match=r"run\.mf4: unsupported input format"):
+        load_recording(path)

@@ -9,10 +9,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
+from bms_node.io.candump import read_candump
 from bms_node.recording import Recording, RecordingError, read_csv
 
 PROFILE_PREFIX = "profile:"
-READERS: dict[str, Callable[[Path], Recording]] = {".csv": read_csv}
+#: ``.log``: a candump ``-L`` log of the bus (measurement frames, plus truth frames if any).
+READERS: dict[str, Callable[[Path], Recording]] = {".csv": read_csv, ".log": read_candump}
 
 
 def load_recording(source: str | Path, *, soc0_true: float | None = None, seed: int = 0,

@@ -57,3 +57,13 @@ def test_errors_name_the_file(codec, tmp_path):
     garbage.write_text("this is not a candump line\n")
     with pytest.raises(RecordingError, match=r"garbage\.log"):
         read_candump(garbage, codec)
+
+
+def test_evaluate_reads_candump_logs_by_suffix(codec, tmp_path):
+    from bms_node.evaluation.inputs import load_recording
+
+    write_log(tmp_path / "bus.log", [codec.encode_measurement(Measurement(k, 2.0, 3.3))
+                                     for k in range(4)])
+    rec = load_recording(tmp_path / "bus.log")
+    np.testing.assert_allclose(rec.time_s, [0, 0.1, 0.2, 0.3], atol=1e-12)
+    assert rec.source == str(tmp_path / "bus.log")

@@ -43,7 +43,7 @@ class Options:
     coulombic_efficiency: float = 1.0
     soc_axis: np.ndarray = field(default_factory=lambda: DEFAULT_SOC_AXIS.copy())
     pre_s: float = 5.0                    # pulse window before the pulse
-    relax_s: float = 60.0                 # pulse window after the pulse
+    relax_s: float = 300.0                # pulse window after the pulse (to the next step)
     soc_group_gap: float = 0.03
     settle_s: float = 900.0               # Eq. 3 skips this much of each CC run
     rpc_soc_halfwidth: float = 0.0125
@@ -57,7 +57,7 @@ class Options:
 
 
 @dataclass(frozen=True)
-class TestError:
+class VoltageFit:
     """Open-loop voltage errors (V) of the identified model on one recording."""
 
     source: str
@@ -82,7 +82,7 @@ class Identification:
     single_fits: list[pulse_mod.PulseFit]
     rpc_rows: list[rpc_mod.RpcRow]
     run_rates: list[wp_fit.RunRate]
-    errors: list[TestError]
+    errors: list[VoltageFit]
     pulse_windows: list[pulse_mod.PulseWindow] = field(repr=False)
 
 
@@ -223,7 +223,7 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
                       cell.ocv_v, rb_tab, rpt_tab, cp_tab, currents, cell.rpc_ohm,
                       WpLaw(rise_poly=poly))
 
-    errors = [test_error(cell, rec, soc[id(rec)], kind)
+    errors = [open_loop_error(cell, rec, soc[id(rec)], kind)
               for kind, recs in ((("pulse", pulse_recs), ("cc", cc_recs)) if report else ())
               + (("check", check_recs),)
               for rec in recs]
@@ -231,11 +231,12 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
                           errors, all_windows)
 
 
-def test_error(cell: CellParams, rec: Recording, soc: np.ndarray, kind: str) -> TestError:
+def open_loop_error(cell: CellParams, rec: Recording, soc: np.ndarray, kind: str
+                    ) -> VoltageFit:
     """Open-loop DPR and Thevenin voltage errors over a whole recording with a given SOC."""
     out = []
     for model in ("dpr", "thevenin"):
         sim = simulate_voltage_given_soc(cell, rec.time_s, rec.current_a, soc, model)
         err = sim.voltage_v - rec.voltage_v
         out += [float(np.sqrt(np.mean(err**2))), float(np.max(np.abs(err)))]
-    return TestError(rec.source, kind, len(rec), *out)
+    return VoltageFit(rec.source, kind, len(rec), *out)

@@ -83,29 +83,28 @@ def _design(w: PulseWindow, tau_s: float, ocv: Callable) -> tuple[np.ndarray, ..
 
 def _solve(group: list[PulseWindow], tau_s: float, ocv: Callable
            ) -> tuple[float, np.ndarray, list[np.ndarray], list[np.ndarray]]:
-    n_rows = sum(len(w.time_s) for w in group)
-    n_cols = 2 + 2 * len(group)
-    matrix = np.zeros((n_rows, n_cols))
-    target = np.empty(n_rows)
-    row = 0
-    parts = []
+    """Least squares for one τ: shared (Rb, Rp,t), per-pulse (V0, U0). The normal
+    equations are assembled block by block (each pulse's own columns are zero elsewhere)."""
+    n = 2 + 2 * len(group)
+    normal = np.zeros((n, n))
+    rhs = np.zeros(n)
+    blocks = []
     for j, w in enumerate(group):
         y, i, x, decay = _design(w, tau_s, ocv)
-        rows = slice(row, row + len(y))
-        matrix[rows, 0], matrix[rows, 1] = i, x
-        matrix[rows, 2 + 2 * j], matrix[rows, 3 + 2 * j] = 1.0, decay
-        target[rows] = y
-        parts.append((rows, y))
-        row += len(y)
-    scale = np.maximum(np.abs(matrix).max(axis=0), 1e-12)
-    scaled = matrix / scale
-    coef = np.linalg.solve(scaled.T @ scaled, scaled.T @ target) / scale
-    fitted = matrix @ coef
-    residual = target - fitted
-    offsets = [w.voltage_v - y for w, (_, y) in zip(group, parts, strict=True)]
-    return (float(np.sum(residual**2)), coef,
-            [residual[r] for r, _ in parts],
-            [fitted[r] + off for (r, _), off in zip(parts, offsets, strict=True)])
+        columns = np.column_stack((i, x, np.ones_like(y), decay))
+        index = [0, 1, 2 + 2 * j, 3 + 2 * j]
+        normal[np.ix_(index, index)] += columns.T @ columns
+        rhs[index] += columns.T @ y
+        blocks.append((columns, index, y, w.voltage_v - y))
+    scale = np.sqrt(np.maximum(np.diag(normal), 1e-300))
+    coef = np.linalg.solve(normal / np.outer(scale, scale), rhs / scale) / scale
+    residuals, fitted = [], []
+    for columns, index, y, offset in blocks:
+        model = columns @ coef[index]
+        residuals.append(y - model)
+        fitted.append(model + offset)
+    total = float(sum(np.sum(r**2) for r in residuals))
+    return total, coef, residuals, fitted
 
 
 def fit_group(group: list[PulseWindow], ocv: Callable) -> PulseFit:

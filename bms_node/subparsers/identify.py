@@ -59,7 +59,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--soc-step", type=float, default=0.025,
                    help="spacing of the cell file's SOC axis (default 0.025)")
     p.add_argument("--relax-s", type=float, default=Options.relax_s,
-                   help="seconds of rest after each pulse included in its fit (default 60)")
+                   help="seconds of rest after each pulse included in its fit, at most up to "
+                        "the next current change (default 300)")
     p.add_argument("--settle-s", type=float, default=Options.settle_s,
                    help="seconds at the start of each constant-current run left out of "
                         "Eq. 3 (default 900)")
@@ -67,7 +68,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                    help="do not subtract the current offset found in the low-rate run")
     p.add_argument("--no-report", action="store_true",
                    help="skip the open-loop errors on the pulse and CC tests (slow)")
-    p.add_argument("--note", default="", help="comment lines for the top of the YAML file")
+    p.add_argument("--note", default="",
+                   help="comment lines for the top of the YAML file (not copied into "
+                        "'source', which holds the rest of the command)")
     p.add_argument("--plot", metavar="PNG", help="also save a figure of the fits")
     p.set_defaults(func=run, argv=None)
 
@@ -88,8 +91,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"bms-node identify: --soc-step {args.soc_step} must divide 1",
               file=sys.stderr)
         return 2
-    command = "bms-node identify " + shlex.join(sys.argv[2:] if args.argv is None
-                                                 else args.argv)
+    argv = list(sys.argv[2:] if args.argv is None else args.argv)
+    if "--note" in argv:  # the note is comment text, not part of how the file was made
+        k = argv.index("--note")
+        del argv[k:k + 2]
+    command = "bms-node identify " + shlex.join(argv)
     options = Options(
         name=args.name, source=command, capacity_ah=args.capacity_ah, soc0=args.soc0,
         soc_axis=np.round(np.linspace(0.0, 1.0, n + 1), 9), relax_s=args.relax_s,

@@ -1,0 +1,44 @@
+"""config/cells/lfp-8ah.yaml is what `bms-node identify` makes of the simulated cell's
+Section 3.1 tests; on the Table 6 profile the identified DPR model beats Thevenin."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bms_node.identification.pipeline import Options, identify, open_loop_error
+from bms_node.model import load_cell
+from sim.scenario import make_recording
+
+DEFAULT_CELL = Path(__file__).parents[2] / "config" / "cells" / "lfp-8ah.yaml"
+TABLES = ("soc_axis", "ocv_v", "rb_ohm", "rpt_ohm", "cp_f", "rpc_current_axis_a", "rpc_ohm")
+
+
+@pytest.fixture(scope="module")
+def regenerated():
+    # the same recordings as the CSVs named in the file's header (seeds 1, 2, 3), in memory
+    recs = [make_recording(name, seed=seed)
+            for seed, name in enumerate(("ident-pulse", "ident-cc", "ident-ocv"), start=1)]
+    return identify([recs[0]], [recs[1]], [recs[2]], Options(name="lfp-8ah", soc0=1.0),
+                    report=False).cell
+
+
+def test_committed_default_cell_matches_regeneration(regenerated):
+    committed = load_cell(DEFAULT_CELL)
+    assert committed.source.startswith("bms-node identify ")
+    assert committed.capacity_ah == pytest.approx(regenerated.capacity_ah, rel=1e-9)
+    for name in TABLES:  # CSV rounding of time stamps only
+        np.testing.assert_allclose(getattr(committed, name), getattr(regenerated, name),
+                                   rtol=1e-6, err_msg=name)
+    np.testing.assert_allclose(committed.wp_law.rise_poly, regenerated.wp_law.rise_poly,
+                               rtol=1e-4, atol=1e-9)
+
+
+def test_dpr_beats_thevenin_open_loop_on_table6(regenerated):
+    validation = make_recording("validation", seed=4)
+    error = open_loop_error(regenerated, validation, validation.soc_true, "check")
+    print(f"\nTable 6 open loop, true SOC: DPR RMSE {error.rmse_dpr_v * 1e3:.2f} mV, max "
+          f"{error.max_dpr_v * 1e3:.2f} mV; Thevenin RMSE {error.rmse_thevenin_v * 1e3:.2f} "
+          f"mV, max {error.max_thevenin_v * 1e3:.2f} mV")
+    assert error.rmse_dpr_v < error.rmse_thevenin_v
+    assert error.max_dpr_v < error.max_thevenin_v

@@ -37,30 +37,41 @@ def rise_rate(cell: CellParams, current_a: float) -> float:
     return (a * i + b) * i + c
 
 
-def model_recording(cell: CellParams, name: str) -> Recording:
-    """A test profile through the DPR model: pulses in the transient regime (wp = 0), each
-    constant-current run with wp rising from 0 at the law's rate once the e30 window holds
-    only the run's current, the low-rate run at wp = 1."""
-    p = profiles.build(name)
-    soc = coulomb_count(cell, p.time_s, p.current_a, 1.0)
-    if name == "ident-pulse":
+def model_recording(cell: CellParams, name: str | profiles.Profile, soc0: float = 1.0
+                    ) -> Recording:
+    """A test profile through the DPR model: pulse tests in the transient regime (wp = 0),
+    each constant-current run (segments ``cc_*``) with wp rising from 0 at the law's rate
+    once the e30 window holds only the run's current, the low-rate run (``ocv_*``) at
+    wp = 1."""
+    p = profiles.build(name) if isinstance(name, str) else name
+    soc = coulomb_count(cell, p.time_s, p.current_a, soc0)
+    labels = p.segment.astype(str)
+    ramps = np.char.startswith(labels, "cc_") | np.char.startswith(labels, "ocv_")
+    if name == "ident-pulse" or not ramps.any():
         v = simulate_voltage_given_soc(cell, p.time_s, p.current_a, soc, "thevenin").voltage_v
     else:
         wp = np.zeros(len(p))
-        labels = p.segment.astype(str)
-        kind = "cc_" if name == "ident-cc" else "ocv_"
-        edges = np.flatnonzero(np.diff(np.char.startswith(labels, kind).astype(int))) + 1
-        for start, stop in zip(edges[::2], edges[1::2], strict=True):
-            t = p.time_s[start:stop] - p.time_s[start] - cell.wp_law.window_s
-            rate = 1.0 if kind == "ocv_" else rise_rate(cell, p.current_a[start])
-            wp[start:stop] = np.clip(rate * t, 0.0, 1.0)
+        for kind in ("cc_", "ocv_"):
+            inside = np.concatenate(([0], np.char.startswith(labels, kind).astype(int), [0]))
+            edges = np.flatnonzero(np.diff(inside))
+            for start, stop in zip(edges[::2], edges[1::2], strict=True):
+                t = p.time_s[start:stop] - p.time_s[start] - cell.wp_law.window_s
+                rate = 1.0 if kind == "ocv_" else rise_rate(cell, p.current_a[start])
+                wp[start:stop] = np.clip(rate * t, 0.0, 1.0)
         v, _ = dpr_voltage(cell, p.time_s, p.current_a, soc, wp)
-    return Recording(p.time_s, p.current_a, v, soc, None, p.segment, source=f"model:{name}")
+    return Recording(p.time_s, p.current_a, v, soc, None, p.segment,
+                     source=f"model:{name if isinstance(name, str) else 'profile'}")
 
 
 @pytest.fixture(scope="session")
 def model_data(true_cell):
     return {n: model_recording(true_cell, n) for n in ("ident-pulse", "ident-cc", "ident-ocv")}
+
+
+@pytest.fixture(scope="session")
+def make_model_recording():
+    """:func:`model_recording` as a fixture."""
+    return model_recording
 
 
 @pytest.fixture(scope="session")

@@ -1,0 +1,79 @@
+"""`bms-node identify` on CSVs with foreign column names, made by no part of this project's
+test generators (a compact protocol: 3 SOC points, ±1C/±2C pulses, one ±1C CC pair, no
+low-rate run: OCV from the rests, capacity given)."""
+
+import numpy as np
+import pytest
+
+from bms_node.model import load_cell, lookup
+from bms_node.subparsers.identify import main
+from sim import profiles
+
+
+def write(path, recording, names=("Time", "I_A", "U_V")):
+    table = np.column_stack([recording.time_s, recording.current_a, recording.voltage_v])
+    np.savetxt(path, table, delimiter=",", header=",".join(names), comments="",
+               fmt=["%.1f", "%.4f", "%.6f"])
+
+
+@pytest.fixture(scope="module")
+def csvs(tmp_path_factory, true_cell, make_model_recording):
+    c = true_cell.capacity_ah
+    pulse = [profiles.rest(600)]
+    for _ in range(3):
+        pulse += [profiles.constant(-0.5 * c, 1440, "step"), profiles.rest(1200)]
+        for rate in (1.0, 2.0):
+            pulse += [profiles.constant(-rate * c, 30, "p"), profiles.rest(300),
+                      profiles.constant(rate * c, 30, "p"), profiles.rest(300)]
+    cc = [profiles.rest(300), profiles.constant(-c, 2880, "cc_discharge"), profiles.rest(600),
+          profiles.constant(c, 2880, "cc_charge"), profiles.rest(300)]
+    folder = tmp_path_factory.mktemp("identify")
+    for name, parts in (("pulse", pulse), ("cc", cc)):
+        write(folder / f"{name}.csv",
+              make_model_recording(true_cell, profiles.concatenate(parts), soc0=0.9))
+    return folder
+
+
+def test_identify_foreign_columns(csvs, capsys, true_cell):
+    out = csvs / "cell.yaml"
+    code = main(["--pulse", str(csvs / "pulse.csv"), "--cc", str(csvs / "cc.csv"),
+                 "--capacity-ah", "8", "--soc0", "0.9", "--column", "time_s=Time",
+                 "--column", "current_a=I_A", "--column", "voltage_v=U_V", "-o", str(out),
+                 "--name", "foreign", "--no-report", "--plot", str(csvs / "fits.png")])
+    printed = capsys.readouterr().out
+    assert code == 0, printed
+    cell = load_cell(out)
+    assert cell.name == "foreign" and "--column time_s=Time" in cell.source
+    assert "rested points" in printed and "pulse fits" in printed
+    for soc in (0.3, 0.5, 0.7):
+        assert float(lookup.rb(cell, soc)) == pytest.approx(float(lookup.rb(true_cell, soc)),
+                                                            rel=0.02)
+        assert float(lookup.rpt(cell, soc)) == pytest.approx(
+            float(lookup.rpt(true_cell, soc)), rel=0.02)
+    assert (csvs / "fits.png").stat().st_size > 50_000
+
+
+def test_missing_column_names_file_and_column(csvs, capsys):
+    code = main(["--pulse", str(csvs / "pulse.csv"), "--cc", str(csvs / "cc.csv"),
+                 "--capacity-ah", "8", "--soc0", "0.9", "-o", str(csvs / "x.yaml")])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "pulse.csv: missing column 'time_s'" in err
+
+
+def test_bad_column_option(csvs, capsys):
+    code = main(["--pulse", "a.csv", "--cc", "b.csv", "--column", "volts=U", "-o", "x.yaml"])
+    assert code == 2
+    assert "--column 'volts=U'" in capsys.readouterr().err
+
+
+def test_cc_runs_in_one_direction_only_is_an_error(csvs, tmp_path, capsys):
+    lines = (csvs / "cc.csv").read_text().splitlines()
+    keep = [lines[0]] + [ln for ln in lines[1:] if float(ln.split(",")[1]) <= 0]
+    (tmp_path / "half.csv").write_text("\n".join(keep) + "\n")
+    code = main(["--pulse", str(csvs / "pulse.csv"), "--cc", str(tmp_path / "half.csv"),
+                 "--capacity-ah", "8", "--soc0", "0.9", "--column", "time_s=Time",
+                 "--column", "current_a=I_A", "--column", "voltage_v=U_V",
+                 "-o", str(tmp_path / "x.yaml")])
+    assert code == 1
+    assert "both directions" in capsys.readouterr().err

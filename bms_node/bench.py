@@ -57,6 +57,7 @@ class LoopEKPF:
         self.log_w = [-math.log(m)] * m
         self.previous: float | None = None
         self.transient = 0.0
+        self.excess = [0.0, 0.0]
 
     def step(self, current_a: float, voltage_v: float, dt_s: float) -> tuple[float, float]:
         """One sample; returns (SOC, SOC σ)."""
@@ -69,11 +70,16 @@ class LoopEKPF:
             / cell.capacity_c
         beta = math.exp(-dt_s / cfg.bias_tau_s - throughput / cfg.bias_soc_length)
         q[2, 2] = cfg.bias_std_v**2 * (1 - beta * beta)
+        if cfg.bias_adapt_tau_s > 0:
+            q[2, 2] += max(0.0, self.excess[0] - self.excess[1]) * dt_s / cfg.bias_adapt_tau_s
         self.transient = self.transient * math.exp(-dt_s / cfg.transient_tau_s) \
             + abs(current_a - prev)
         r = (cfg.voltage_std_v**2 + (cfg.current_ohm * current_a) ** 2
              + (cfg.transient_ohm * self.transient) ** 2)
         c_row = np.array([0.0, 1.0, 1.0])
+        w_prior = np.exp(np.array(self.log_w) - max(self.log_w))
+        w_prior /= w_prior.sum()
+        e_mean = s_mean = 0.0
         tau = self.part.likelihood_tau_s
         temper = 1.0 if tau <= 0 else min(1.0, dt_s / tau)
         for i in range(len(self.x)):
@@ -96,6 +102,8 @@ class LoopEKPF:
             if cfg.gate_sigma > 0:
                 s = max(s, innovation**2 / cfg.gate_sigma**2)
             r_used = s - float(c_row @ p @ c_row)
+            e_mean += w_prior[i] * innovation
+            s_mean += w_prior[i] * (float(c_row @ p @ c_row) + r)
             k = p @ c_row / s
             x = x + k * innovation
             x[0] = min(max(x[0], 0.0), 1.0)
@@ -104,6 +112,10 @@ class LoopEKPF:
             self.x[i] = x
             q_s = s + self.part.likelihood_std_v**2
             self.log_w[i] -= temper * (0.5 * innovation**2 / q_s + 0.5 * math.log(q_s))
+        if cfg.bias_adapt_tau_s > 0:
+            lam = min(1.0, dt_s / cfg.bias_adapt_tau_s)
+            self.excess = [(1 - lam) * self.excess[0] + lam * e_mean * e_mean,
+                           (1 - lam) * self.excess[1] + lam * s_mean]
         top = max(self.log_w)
         w = [math.exp(v - top) for v in self.log_w]
         total = sum(w)

@@ -61,7 +61,9 @@ class EstimatorConfig:
     :mod:`bms_node.estimation.gaussian`) is Gauss–Markov with stationary σ ``bias_std_v``,
     decorrelating with time (``bias_tau_s``) and with charge throughput (over
     ``bias_soc_length`` of SOC: table errors differ from one SOC to another); σ 0 turns it
-    off (the paper's two-state filter).
+    off (the paper's two-state filter). With ``bias_adapt_tau_s`` > 0 the bias also gets
+    the innovation power the filter did not expect (smoothed e² − S over that time,
+    covariance matching), so a persistent model error moves the bias, not SOC.
     Measurement noise σ (V) per step, added in quadrature: ``voltage_std_v``
     (sensor + steady model error), ``current_ohm``·|I| (resistance error),
     ``transient_ohm``·z where z is |ΔI| summed with exponential decay ``transient_tau_s``
@@ -84,6 +86,7 @@ class EstimatorConfig:
     bias_std_v: float
     bias_tau_s: float
     bias_soc_length: float
+    bias_adapt_tau_s: float
     voltage_std_v: float
     current_ohm: float
     transient_ohm: float
@@ -98,7 +101,7 @@ SCHEMA: dict[str, tuple[str, ...]] = {
          "measurement_noise", "seed"),
     "initial": ("soc", "soc_std", "up_v", "up_std_v", "rest_voltage_std_v"),
     "process_noise": ("soc_var_per_s", "soc_var_per_as", "up_var_v2_per_s", "bias_std_v",
-                      "bias_tau_s", "bias_soc_length"),
+                      "bias_tau_s", "bias_soc_length", "bias_adapt_tau_s"),
     "measurement_noise": ("voltage_std_v", "current_ohm", "transient_ohm", "transient_tau_s",
                           "gate_sigma"),
     "particles": ("count", "weighting", "likelihood_std_v", "proposal_scale",
@@ -194,6 +197,7 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         bias_std_v=c.number(proc, "process_noise", "bias_std_v", high=1.0),
         bias_tau_s=c.number(proc, "process_noise", "bias_tau_s", low_open=True),
         bias_soc_length=c.number(proc, "process_noise", "bias_soc_length", low_open=True),
+        bias_adapt_tau_s=c.number(proc, "process_noise", "bias_adapt_tau_s"),
         voltage_std_v=c.number(meas, "measurement_noise", "voltage_std_v", low_open=True),
         current_ohm=c.number(meas, "measurement_noise", "current_ohm"),
         transient_ohm=c.number(meas, "measurement_noise", "transient_ohm"),

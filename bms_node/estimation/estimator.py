@@ -79,6 +79,7 @@ class Estimator:
                          if config.model == "dpr" else None)
         self._previous_current_a: float | None = None
         self._transient_a = 0.0
+        self._excess = [0.0, 0.0]  # smoothed innovation² and innovation variance S (V²)
         self._resamples = 0
         start = config.soc0 if soc0 is None else soc0
         if not 0.0 <= start <= 1.0:
@@ -129,6 +130,7 @@ class Estimator:
         self._log_w = np.full(self._count, -math.log(self._count))
         self._w = np.full(self._count, 1.0 / self._count)
         self._transient_a = 0.0
+        self._excess = [0.0, 0.0]
         rp_ohm = float(np.interp(soc, t.soc_axis, t.rpt))
         self.last = self._estimate(rp_ohm, voltage_v, np.nan)
         return self.last
@@ -144,6 +146,7 @@ class Estimator:
             "log_weights": self._log_w.tolist(),
             "previous_current_a": self._previous_current_a,
             "transient_a": self._transient_a,
+            "excess_v2": list(self._excess),
             "resamples": self._resamples,
             "wp_tracker": None if self._tracker is None else self._tracker.state(),
             "rng": self._rng.bit_generator.state,
@@ -167,6 +170,9 @@ class Estimator:
             prev = snapshot["previous_current_a"]
             prev = None if prev is None else float(prev)
             transient = float(snapshot["transient_a"])
+            excess = [float(v) for v in snapshot["excess_v2"]]
+            if len(excess) != 2:
+                raise bad("excess_v2 must hold 2 numbers")
             resamples = int(snapshot["resamples"])
             rng = np.random.default_rng()
             rng.bit_generator.state = snapshot["rng"]
@@ -193,6 +199,7 @@ class Estimator:
         self._state, self._log_w, self._rng = state, log_w, rng
         self._w = resampling.normalize_log_weights(log_w)
         self._previous_current_a, self._transient_a = prev, transient
+        self._excess = excess
         self._resamples, self._tracker = resamples, tracker
 
     # -- internals ------------------------------------------------------------------------
@@ -234,6 +241,8 @@ class Estimator:
                       / self.cell.capacity_c)
         beta = math.exp(-h / cfg.bias_tau_s - throughput / cfg.bias_soc_length)
         q_bias = cfg.bias_std_v**2 * (1.0 - beta * beta)
+        if cfg.bias_adapt_tau_s > 0.0:  # covariance matching: persistent excess → bias
+            q_bias += max(0.0, self._excess[0] - self._excess[1]) * h / cfg.bias_adapt_tau_s
         for n in range(substeps):
             i0 = previous + (current_a - previous) * n / substeps
             i1 = previous + (current_a - previous) * (n + 1) / substeps
@@ -241,7 +250,7 @@ class Estimator:
                                       beta, q_bias)
         transient = (self._transient_a * math.exp(-dt_s / cfg.transient_tau_s)
                      + abs(current_a - previous))
-        log_w, weights = self._log_w, self._w
+        log_w, weights, excess = self._log_w, self._w, self._excess
         if voltage_v is None:
             value, _ = self._tables.output(state[SOC], current_a)
             predicted = value + state[UP] + state[BIAS]
@@ -249,10 +258,17 @@ class Estimator:
         else:
             r_v2 = (cfg.voltage_std_v**2 + (cfg.current_ohm * current_a) ** 2
                     + (cfg.transient_ohm * transient) ** 2)
-            prior = state.copy() if self._particles is not None else state
+            sampling = self._particles is not None and self._particles.proposal_scale > 0.0
+            prior = state.copy() if sampling else state  # the prior is only read when sampling
             predicted, s_var, r_used = gaussian.measurement_update(
                 state, self._tables, current_a, voltage_v, r_v2, cfg.gate_sigma)
             innovation = voltage_v - predicted
+            if cfg.bias_adapt_tau_s > 0.0:
+                lam = min(1.0, dt_s / cfg.bias_adapt_tau_s)
+                e_mean = float(prior_w @ innovation)
+                s_mean = float(prior_w @ (s_var - r_used)) + r_v2  # S before gating
+                excess = [(1.0 - lam) * excess[0] + lam * e_mean * e_mean,
+                          (1.0 - lam) * excess[1] + lam * s_mean]
             if self._particles is not None:
                 state, log_w, weights = self._reweight(prior, state, log_w, current_a,
                                                        voltage_v, innovation, s_var, r_used,
@@ -262,6 +278,7 @@ class Estimator:
         self._state, self._log_w, self._w = state, log_w, weights
         self._previous_current_a = current_a
         self._transient_a = transient
+        self._excess = excess
         if self._tracker is not None:
             self._tracker.update(current_a, dt_s)
         self.last = self._estimate(float(prior_w @ rp), float(prior_w @ predicted),

@@ -156,4 +156,7 @@ def _guard(cov: np.ndarray) -> None:
     np.maximum(cov[5], 0.0, out=cov[5])
     bound = np.sqrt(cov[_PAIRS_A] * cov[_PAIRS_B])
     bound *= CORR_MAX
-    cov[_OFF] = np.clip(cov[_OFF], -bound, bound)
+    off = np.minimum(cov[_OFF], bound)
+    np.negative(bound, out=bound)
+    np.maximum(off, bound, out=off)
+    cov[_OFF] = off

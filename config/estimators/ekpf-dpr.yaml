@@ -14,11 +14,12 @@ process_noise:
   soc_var_per_s: 2.0e-9       # (current offset ~20 mA → 0.25 %/h) as a random walk
   soc_var_per_as: 2.0e-10     # grows with |I|: gain and capacity error
   up_var_v2_per_s: 1.0e-6
-  bias_std_v: 0.015           # slow model error (diffusion, hysteresis, OCV table) ...
+  bias_std_v: 0.020           # slow model error (diffusion, hysteresis, OCV table) ...
   bias_tau_s: 1800.0          # ... correlated over half an hour at rest
   bias_soc_length: 0.05       # ... and over 5 % of SOC throughput while current flows
+  bias_adapt_tau_s: 10.0      # unexpected innovation power (over 10 s) feeds the bias
 measurement_noise:
-  voltage_std_v: 0.005        # sensor (1 mV) plus steady model error
+  voltage_std_v: 0.010        # sensor (1 mV) + quantization + unmodelled fast dynamics
   current_ohm: 0.001          # resistance error: σ grows 1 mV per A
   transient_ohm: 0.001        # unmodelled fast dynamics after current steps
   transient_tau_s: 5.0
@@ -31,4 +32,4 @@ particles:
   proposal_scale: 0.0         # draw from N(x̂⁺, scale²·P⁺); 0 = keep the EKF mean
   resample_threshold: 0.5     # resample when N_eff < 0.5·M
   initial_spread: 0.5
-  likelihood_tau_s: 10.0      # model error correlated over ~10 s: temper the weights
+  likelihood_tau_s: 1.0       # 10 Hz samples are not independent: weights tempered by dt/1 s

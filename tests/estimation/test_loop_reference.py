@@ -16,7 +16,10 @@ def test_vectorized_ekpf_matches_loop_reference():
     cfg = load_config("ekpf-dpr")
     cfg = dataclasses.replace(cfg, particles=dataclasses.replace(
         cfg.particles, count=20, resample_threshold=0.9, likelihood_tau_s=0.0))  # resample often
-    rec = model_recording(cell, duration_s=60.0, soc0=0.2)
+    # data from a different cell (OCV 15 mV higher): innovations beyond S drive the
+    # adaptive bias, weights spread, resampling happens
+    other = make_cell(ocv_v=cell.ocv_v + 0.015)
+    rec = model_recording(other, duration_s=60.0, soc0=0.2)
     est, loop = make_estimator(cfg, cell, soc0=0.5, seed=4), LoopEKPF(cfg, cell, 0.5, 4)
     for i, v in zip(rec.current_a, rec.voltage_v, strict=True):
         e = est.step(i, v, 0.1)

@@ -1,0 +1,16 @@
+"""``bms-node run`` exits with a clear message before touching the bus on bad input."""
+
+import pytest
+
+from bms_node.cli import main
+
+
+@pytest.mark.parametrize(("argv", "status", "words"), [
+    (["--config", "/nonexistent/node.yaml"], 2, "/nonexistent/node.yaml: no such file"),
+    (["--initial-soc", "2"], 2, "key 'initial_soc': must be in [0, 1]"),
+    (["--estimator", "nope", "--interface", "virtual"], 2, "known names: "),
+    (["--interface", "nosuch"], 1, 'bus nosuch vcan0: Unknown interface type "nosuch"'),
+])
+def test_errors(argv, status, words, capsys):
+    assert main(["run", *argv]) == status
+    assert words in capsys.readouterr().err

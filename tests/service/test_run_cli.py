@@ -1,8 +1,19 @@
 """``bms-node run`` exits with a clear message before touching the bus on bad input."""
 
+import logging
+
 import pytest
 
 from bms_node.cli import main
+
+
+@pytest.fixture(autouse=True)
+def restore_logging():
+    """``bms-node run`` configures the bms_node logger; undo it for the other tests."""
+    logger = logging.getLogger("bms_node")
+    saved = logger.handlers[:], logger.level, logger.propagate
+    yield
+    logger.handlers[:], logger.level, logger.propagate = saved
 
 
 @pytest.mark.parametrize(("argv", "status", "words"), [

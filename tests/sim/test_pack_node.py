@@ -1,5 +1,6 @@
 """bms-sim's PackNode on python-can's virtual bus: frames, counters, schedule, inputs."""
 
+import logging
 import time
 import uuid
 
@@ -67,7 +68,16 @@ def test_csv_inputs(tmp_path):
         load_samples(str(slow), None, 0, True)
 
 
-def test_bad_arguments_exit_2_before_touching_the_bus(capsys):
+@pytest.fixture
+def restore_logging():
+    """``bms-sim`` configures the bms_node logger; undo it for the other tests."""
+    logger = logging.getLogger("bms_node")
+    saved = logger.handlers[:], logger.level, logger.propagate
+    yield
+    logger.handlers[:], logger.level, logger.propagate = saved
+
+
+def test_bad_arguments_exit_2_before_touching_the_bus(capsys, restore_logging):
     assert main(["--profile", "nope", "--interface", "virtual"]) == 2
     assert "unknown profile 'nope'" in capsys.readouterr().err
     assert main(["--time-scale", "0", "--interface", "virtual"]) == 2

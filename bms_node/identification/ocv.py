@@ -66,6 +66,18 @@ def _branch(time_s: np.ndarray, current_a: np.ndarray, voltage: np.ndarray, run:
     return s[order], voltage[run.start:run.stop][order]
 
 
+def _binned(soc: np.ndarray, voltage: np.ndarray) -> np.ndarray:
+    """Branch voltage on :data:`FINE_SOC`: the mean of the samples within half a grid step
+    of each point (sensor noise averages out), by interpolation where a bin is empty."""
+    step = FINE_SOC[1] - FINE_SOC[0]
+    index = np.clip(np.rint(soc / step).astype(int), 0, len(FINE_SOC) - 1)
+    count = np.bincount(index, minlength=len(FINE_SOC))
+    total = np.bincount(index, weights=voltage, minlength=len(FINE_SOC))
+    filled = count > 0
+    means = total[filled] / count[filled]
+    return np.interp(FINE_SOC, FINE_SOC[filled], means)
+
+
 def _monotone(values: np.ndarray) -> tuple[np.ndarray, bool]:
     """Make strictly increasing by the least upward nudge (1 µV steps); say if changed."""
     out = np.maximum.accumulate(values)
@@ -89,7 +101,7 @@ def ocv_from_low_rate(time_s: np.ndarray, current_a: np.ndarray, voltage: np.nda
     branches = []
     for group in (dis, chg):
         s, v = _branch(time_s, current_a, voltage, max(group, key=lambda r: r.duration_s))
-        branches.append(np.interp(FINE_SOC, s, v))
+        branches.append(_binned(s, v))
     ocv, _ = _monotone(0.5 * (branches[0] + branches[1]))
     return OcvCurve(ocv, "mean of low-rate charge and discharge branches")
 

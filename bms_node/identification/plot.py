@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from bms_node.identification.pipeline import Identification
+from bms_node.identification.wp_fit import at_bound
 
 
 def plot_identification(result: Identification, path: str | Path) -> None:
@@ -75,8 +76,12 @@ def plot_identification(result: Identification, path: str | Path) -> None:
     a, b, c = cell.wp_law.rise_poly
     ic = currents / result.capacity_ah
     ax.plot(ic, (a * ic + b) * ic + c, label="fitted rise law")
-    ax.plot([r.current_a / result.capacity_ah for r in result.run_rates],
-            [r.rate_per_s for r in result.run_rates], "o", label="best rate per run")
+    for used, marker, label in ((True, "o", "best rate per run"),
+                                (False, "x", "at search bound (not used)")):
+        runs = [r for r in result.run_rates if at_bound(r) != used]
+        if runs:
+            ax.plot([r.current_a / result.capacity_ah for r in runs],
+                    [r.rate_per_s for r in runs], marker, ls="", label=label)
     ax.set_yscale("log")
     ax.set_xlabel("I (C)")
     ax.set_ylabel("dwp/dt (1/s)")

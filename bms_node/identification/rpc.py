@@ -3,7 +3,7 @@
 Eq. 3 holds once the polarization has settled, so each run's first ``settle_s`` are left
 out. Where Rp,c changes with SOC along the run, Up lags it by the RC time constant; the
 lag is removed with the model's own RC equation, ``Rp = Up/(I − Cp·dUp/dt)`` with
-``Up = Ut − Uocv − Rb·I`` (``dUp/dt`` of a 30 s moving average), which is Eq. 3 exactly
+``Up = Ut − Uocv − Rb·I`` (``dUp/dt`` a 60 s least-squares slope), which is Eq. 3 exactly
 when Up is steady. Each SOC point takes a straight-line fit of the run's values within
 ``soc_halfwidth`` of it, evaluated at the point (unbiased where the run ends inside the
 bin). Points the settled part of a run never reaches take the value of the nearest point
@@ -32,23 +32,24 @@ class RpcRow:
 
 def eq3_values(time_s: np.ndarray, soc: np.ndarray, voltage: np.ndarray,
                current: np.ndarray, run: Run, ocv: Callable, rb: Callable, cp: Callable,
-               settle_samples: int, smooth_samples: int = 301
+               settle_samples: int, slope_samples: int = 601
                ) -> tuple[np.ndarray, np.ndarray]:
-    """(SOC, Rp,c) at every settled sample of one run (see module docstring)."""
+    """(SOC, Rp,c) at every settled sample of one run (see module docstring); ``dUp/dt``
+    is the least-squares slope over ``slope_samples`` centred on each sample."""
     sl = slice(run.start, run.stop)
     t, s, v, i = time_s[sl], soc[sl], voltage[sl], current[sl]
     up = v - ocv(s) - rb(s) * i
-    if len(up) > smooth_samples:
-        kernel = np.ones(smooth_samples) / smooth_samples
-        smooth = np.convolve(up, kernel, mode="same")
-        half = smooth_samples // 2
-        smooth[:half], smooth[-half:] = up[:half], up[-half:]  # edges: unsmoothed
-        dup = np.gradient(smooth, t)
-    else:
-        dup = np.zeros_like(up)
-    rp = up / (i - cp(s) * dup)
-    keep = slice(settle_samples, len(up) - smooth_samples // 2)
-    return s[keep], rp[keep]
+    half = slope_samples // 2
+    if len(up) <= 2 * half + 2:
+        return s[:0], up[:0]
+    dt = float(np.median(np.diff(t)))
+    offsets = (np.arange(2 * half + 1) - half) * dt
+    kernel = offsets / np.sum(offsets**2)
+    dup = np.convolve(up, kernel[::-1], mode="valid")  # the slope at each centre sample
+    centre = slice(half, len(up) - half)
+    rp = up[centre] / (i[centre] - cp(s[centre]) * dup)
+    keep = slice(max(settle_samples - half, 0), None)
+    return s[centre][keep], rp[keep]
 
 
 def table_row(run_soc: np.ndarray, run_rpc: np.ndarray, soc_axis: np.ndarray,

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from bms_node.estimation import EstimatorConfig, load_config, make_estimator
-from bms_node.estimation.config import ParticleConfig
+from bms_node.estimation.config import SPLIT_PASSES, ParticleConfig
 from bms_node.evaluation.run import run
 from bms_node.model import load_cell, lookup
 from bms_node.model.params import CellParams
@@ -52,7 +52,7 @@ class LoopEKPF:
                             config.up0_v + math.sqrt(spread) * config.up0_std_v * z[1, i], 0.0])
                   for i in range(m)]
         p0 = np.diag([(1 - spread) * config.soc0_std**2, (1 - spread) * config.up0_std_v**2,
-                      config.bias_std_v**2])
+                      config.bias0_std_v**2])
         self.p = [p0.copy() for _ in range(m)]
         self.log_w = [-math.log(m)] * m
         self.previous: float | None = None
@@ -82,7 +82,8 @@ class LoopEKPF:
         e_mean = s_mean = 0.0
         tau = self.part.likelihood_tau_s
         temper = 1.0 if tau <= 0 else min(1.0, dt_s / tau)
-        for i in range(len(self.x)):
+        predicted_x, predicted_p = [], []
+        for i in range(len(self.x)):  # time update of every particle
             soc, up, bias = self.x[i]
             rp = float(wp * lookup.rpc(cell, soc, prev) + (1 - wp) * lookup.rpt(cell, soc)
                        if cfg.model == "dpr" else lookup.rpt(cell, soc))
@@ -92,24 +93,34 @@ class LoopEKPF:
             up = (1 - a + a * a / 2) * up + dt_s / cp * 0.5 * (prev + current_a) \
                 - 0.5 * a * dt_s / cp * prev
             phi = np.diag([1.0, 1 - a + a * a / 2, beta])
-            p = phi @ self.p[i] @ phi.T + q
-            x = np.array([soc, up, bias * beta])
-            c_row[0] = float(lookup.docv_dsoc(cell, soc) + current_a * lookup.drb_dsoc(cell, soc))
-            predicted = float(lookup.ocv(cell, soc) + current_a * lookup.rb(cell, soc)) \
-                + x[1] + x[2]
-            s = float(c_row @ p @ c_row) + r
-            innovation = voltage_v - predicted
-            if cfg.gate_sigma > 0:
-                s = max(s, innovation**2 / cfg.gate_sigma**2)
-            r_used = s - float(c_row @ p @ c_row)
+            predicted_p.append(phi @ self.p[i] @ phi.T + q)
+            predicted_x.append(np.array([soc, up, bias * beta]))
+        split = max(p[0, 0] for p in predicted_p) > cfg.split_above_soc_std**2
+        passes = SPLIT_PASSES if split else 1
+        for i in range(len(self.x)):  # measurement update, in passes with passes·R
+            x, p = predicted_x[i], predicted_p[i]
+            for n in range(passes):
+                c_row[0] = float(lookup.docv_dsoc(cell, x[0])
+                                 + current_a * lookup.drb_dsoc(cell, x[0]))
+                predicted = float(lookup.ocv(cell, x[0]) + current_a * lookup.rb(cell, x[0])) \
+                    + x[1] + x[2]
+                cpc = float(c_row @ p @ c_row)
+                s = cpc + r * passes
+                innovation = voltage_v - predicted
+                if cfg.gate_sigma > 0:
+                    s = max(s, innovation**2 / cfg.gate_sigma**2)
+                r_used = s - cpc
+                if n == 0:
+                    first = (innovation, cpc + r_used / passes, cpc)
+                k = p @ c_row / s
+                x = x + k * innovation
+                x[0] = min(max(x[0], 0.0), 1.0)
+                m = np.eye(3) - np.outer(k, c_row)
+                p = m @ p @ m.T + r_used * np.outer(k, k)
+            self.p[i], self.x[i] = p, x
+            innovation, s, cpc = first
             e_mean += w_prior[i] * innovation
-            s_mean += w_prior[i] * (float(c_row @ p @ c_row) + r)
-            k = p @ c_row / s
-            x = x + k * innovation
-            x[0] = min(max(x[0], 0.0), 1.0)
-            m = np.eye(3) - np.outer(k, c_row)
-            self.p[i] = m @ p @ m.T + r_used * np.outer(k, k)
-            self.x[i] = x
+            s_mean += w_prior[i] * (cpc + r)
             q_s = s + self.part.likelihood_std_v**2
             self.log_w[i] -= temper * (0.5 * innovation**2 / q_s + 0.5 * math.log(q_s))
         if cfg.bias_adapt_tau_s > 0:

@@ -18,6 +18,7 @@ FORMAT_VERSION = 1
 FILTERS = ("ekf", "ekpf")
 MODELS = ("dpr", "thevenin")
 WEIGHTINGS = ("likelihood", "full")
+SPLIT_PASSES = 8
 
 
 class EstimatorConfigError(ValueError):
@@ -68,7 +69,9 @@ class EstimatorConfig:
     (sensor + steady model error), ``current_ohm``·|I| (resistance error),
     ``transient_ohm``·z where z is |ΔI| summed with exponential decay ``transient_tau_s``
     (unmodelled fast dynamics after current steps). ``gate_sigma`` > 0 inflates R so that
-    no innovation exceeds that many σ (robust update); 0 turns gating off.
+    no innovation exceeds that many σ (robust update); 0 turns gating off. While any SOC
+    σ exceeds ``split_above_soc_std`` the update is split into ``SPLIT_PASSES`` relinearized
+    passes (progressive correction, for the start from a far-off SOC).
     """
 
     name: str
@@ -79,6 +82,7 @@ class EstimatorConfig:
     soc0_std: float
     up0_v: float
     up0_std_v: float
+    bias0_std_v: float
     rest_voltage_std_v: float
     soc_var_per_s: float
     soc_var_per_as: float
@@ -92,6 +96,7 @@ class EstimatorConfig:
     transient_ohm: float
     transient_tau_s: float
     gate_sigma: float
+    split_above_soc_std: float
     seed: int
     particles: ParticleConfig | None = None
 
@@ -99,11 +104,11 @@ class EstimatorConfig:
 SCHEMA: dict[str, tuple[str, ...]] = {
     "": ("format_version", "name", "filter", "model", "initial", "process_noise",
          "measurement_noise", "seed"),
-    "initial": ("soc", "soc_std", "up_v", "up_std_v", "rest_voltage_std_v"),
+    "initial": ("soc", "soc_std", "up_v", "up_std_v", "bias_std_v", "rest_voltage_std_v"),
     "process_noise": ("soc_var_per_s", "soc_var_per_as", "up_var_v2_per_s", "bias_std_v",
                       "bias_tau_s", "bias_soc_length", "bias_adapt_tau_s"),
     "measurement_noise": ("voltage_std_v", "current_ohm", "transient_ohm", "transient_tau_s",
-                          "gate_sigma"),
+                          "gate_sigma", "split_above_soc_std"),
     "particles": ("count", "weighting", "likelihood_std_v", "proposal_scale",
                   "resample_threshold", "initial_spread", "likelihood_tau_s"),
 }
@@ -190,6 +195,7 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         soc0_std=c.number(init, "initial", "soc_std", low_open=True, high=1.0),
         up0_v=c.number(init, "initial", "up_v", low=-1.0, high=1.0),
         up0_std_v=c.number(init, "initial", "up_std_v", low_open=True, high=1.0),
+        bias0_std_v=c.number(init, "initial", "bias_std_v", high=1.0),
         rest_voltage_std_v=c.number(init, "initial", "rest_voltage_std_v", low_open=True),
         soc_var_per_s=c.number(proc, "process_noise", "soc_var_per_s"),
         soc_var_per_as=c.number(proc, "process_noise", "soc_var_per_as"),
@@ -203,6 +209,8 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         transient_ohm=c.number(meas, "measurement_noise", "transient_ohm"),
         transient_tau_s=c.number(meas, "measurement_noise", "transient_tau_s", low_open=True),
         gate_sigma=c.number(meas, "measurement_noise", "gate_sigma"),
+        split_above_soc_std=c.number(meas, "measurement_noise", "split_above_soc_std",
+                                     low_open=True, high=1.0),
         seed=c.integer(top, "seed", "seed", 0),
         particles=particles,
     )

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from bms_node.estimation import gaussian, resampling
-from bms_node.estimation.config import EstimatorConfig
+from bms_node.estimation.config import SPLIT_PASSES, EstimatorConfig
 from bms_node.estimation.gaussian import (
     BIAS,
     P00,
@@ -214,7 +214,8 @@ class Estimator:
 
     def _draw(self, soc: float, soc_std: float, up_v: float) -> None:
         """Place the particles: ``initial_spread`` of the SOC and Up variance in the cloud,
-        the rest in each particle's covariance; the bias starts at 0 with its stationary σ."""
+        the rest in each particle's covariance; the bias starts at 0 with σ
+        ``initial.bias_std_v`` and grows toward its stationary σ by its process noise."""
         cfg, s = self.config, self._state
         spread = self._particles.initial_spread if self._particles and self._count > 1 else 0.0
         s[:] = 0.0
@@ -225,7 +226,7 @@ class Estimator:
             s[UP] = up_v + math.sqrt(spread) * cfg.up0_std_v * z[1]
         s[P00] = (1.0 - spread) * soc_std**2
         s[P11] = (1.0 - spread) * cfg.up0_std_v**2
-        s[P22] = cfg.bias_std_v**2
+        s[P22] = cfg.bias0_std_v**2
 
     def _advance(self, current_a: float, dt_s: float, voltage_v: float | None) -> Estimate:
         cfg = self.config
@@ -260,8 +261,9 @@ class Estimator:
                     + (cfg.transient_ohm * transient) ** 2)
             sampling = self._particles is not None and self._particles.proposal_scale > 0.0
             prior = state.copy() if sampling else state  # the prior is only read when sampling
+            passes = (SPLIT_PASSES if state[P00].max() > cfg.split_above_soc_std**2 else 1)
             predicted, s_var, r_used = gaussian.measurement_update(
-                state, self._tables, current_a, voltage_v, r_v2, cfg.gate_sigma)
+                state, self._tables, current_a, voltage_v, r_v2, cfg.gate_sigma, passes)
             innovation = voltage_v - predicted
             if cfg.bias_adapt_tau_s > 0.0:
                 lam = min(1.0, dt_s / cfg.bias_adapt_tau_s)

@@ -95,14 +95,28 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
 
 
 def measurement_update(state: np.ndarray, tables: ModelTables, current_a: float,
-                       voltage_v: float, r_v2: float,
-                       gate_sigma: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                       voltage_v: float, r_v2: float, gate_sigma: float = 0.0,
+                       passes: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Correct the batch in place with one voltage measurement (V).
 
     Returns (predicted voltage ŷ⁻ per row, innovation variance S per row, measurement
     variance used per row). With ``gate_sigma`` > 0 the measurement variance is raised so
-    that |y − ŷ| ≤ gate_sigma·√S (a robust update, not a rejection).
+    that |y − ŷ| ≤ gate_sigma·√S (a robust update, not a rejection). ``passes`` > 1 splits
+    the update into that many updates with ``passes``·R, relinearizing the output between
+    them (progressive correction: identical for a linear output, but a large SOC
+    uncertainty no longer jumps along one tangent of the curved OCV).
     """
+    first = _correct(state, tables, current_a, voltage_v, r_v2 * passes, gate_sigma)
+    for _ in range(passes - 1):
+        _correct(state, tables, current_a, voltage_v, r_v2 * passes, gate_sigma)
+    predicted, s_pass, r_pass = first
+    r_used = r_pass / passes
+    return predicted, s_pass - r_pass + r_used, r_used
+
+
+def _correct(state: np.ndarray, tables: ModelTables, current_a: float, voltage_v: float,
+             r_v2: float, gate_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One EKF correction (see :func:`measurement_update`)."""
     soc = state[SOC]
     p00, p01, p02, p11, p12, p22 = state[P00:]
     value, c0 = tables.output(soc, current_a)

@@ -9,6 +9,7 @@ initial:
   soc_std: 0.3
   up_v: 0.0
   up_std_v: 0.02
+  bias_std_v: 0.0             # the model is taken as right at the start; the bias σ grows
   rest_voltage_std_v: 0.01    # hysteresis + incomplete relaxation after rest
 process_noise:
   soc_var_per_s: 2.0e-9       # (current offset ~20 mA → 0.25 %/h) as a random walk
@@ -24,4 +25,5 @@ measurement_noise:
   transient_ohm: 0.001        # unmodelled fast dynamics after current steps
   transient_tau_s: 5.0
   gate_sigma: 3.0
+  split_above_soc_std: 0.05   # SOC σ above 5 %: update in 8 relinearized passes
 seed: 0

@@ -36,7 +36,7 @@ def kalman_reference(cell, cfg, soc0, current, voltage, dt):
     h = np.array([slope, 1.0, 1.0])
     r = cfg.voltage_std_v**2
     x = np.array([soc0, cfg.up0_v, 0.0])
-    p = np.diag([cfg.soc0_std**2, cfg.up0_std_v**2, cfg.bias_std_v**2])
+    p = np.diag([cfg.soc0_std**2, cfg.up0_std_v**2, cfg.bias0_std_v**2])
     out = []
     previous = current[0]
     for i, y in zip(current, voltage, strict=True):

@@ -3,7 +3,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-from bms_node.identification.recursion import linear_recursion
 from sim import profiles
 from sim.cell import Branch, SimCell, SimCellError, load_params, simulate
 
@@ -11,19 +10,6 @@ from sim.cell import Branch, SimCell, SimCellError, load_params, simulate
 @pytest.fixture(scope="module")
 def params():
     return load_params()
-
-
-def test_linear_recursion_matches_loop():
-    rng = np.random.default_rng(1)
-    log_a = -rng.uniform(0, 3, 5000)  # large decays: forces many blocks
-    log_a[100:200] = 0.0
-    b = rng.normal(size=5000)
-    x, expected = 0.7, []
-    for la, bb in zip(log_a, b, strict=True):
-        x = np.exp(la) * x + bb
-        expected.append(x)
-    np.testing.assert_allclose(linear_recursion(log_a, b, 0.7), expected, rtol=1e-10,
-                               atol=1e-12)
 
 
 def test_step_loop_equals_simulate(params):

@@ -6,7 +6,8 @@ length, E2E CRC, alive counter, value range), and time comes from the same place
 daemon's Δt: alive-counter steps × the sample period, not the log's timestamps. So
 ``bms-node evaluate`` on a log and a daemon fed the log by ``canplayer`` see the same
 samples with the same Δt. SIM_Truth frames, where present, give ``soc_true`` and
-``up_true_v`` (matched by alive counter to the measurement just before them).
+``up_true_v`` (matched by alive counter to the measurement just before them); if the log
+ends between a measurement and its truth frame, that last measurement is dropped.
 """
 
 from __future__ import annotations
@@ -67,10 +68,13 @@ def read_candump(path: str | Path, codec: BmsCodec | None = None,
     if not current:
         raise RecordingError(f"{path}: no valid {MEASUREMENT} frame (0x{meas_id:X}); "
                              f"rejected: {dict(rejected) or 'none'}")
-    time_s = (np.cumsum(periods) - periods[0]) * sample_period_s
-    soc = np.array(soc_true)
-    up = np.array(up_true)
-    has_truth = not np.isnan(soc).any()
-    return Recording(time_s, np.array(current), np.array(voltage),
-                     soc if has_truth else None, up if has_truth else None,
+    soc, up = np.array(soc_true), np.array(up_true)
+    n = len(current)
+    missing = np.flatnonzero(np.isnan(soc))
+    if 0 < missing.size < n and (missing == np.arange(n - missing.size, n)).all():
+        n -= missing.size  # the log ends between a measurement and its truth frame
+    has_truth = not np.isnan(soc[:n]).any()
+    time_s = (np.cumsum(periods[:n]) - periods[0]) * sample_period_s
+    return Recording(time_s, np.array(current[:n]), np.array(voltage[:n]),
+                     soc[:n] if has_truth else None, up[:n] if has_truth else None,
                      source=str(path))

@@ -146,10 +146,9 @@ def run_inner(args: argparse.Namespace) -> int:
                 display.show(format_cycle(cycle, asm.truth))
     finally:
         display.close()
-        for proc in reversed(procs):  # pack node, daemon, then candump
+        for proc in reversed(procs):  # pack node, daemon, then candump, one after the other
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
-        for proc in reversed(procs):
             try:
                 proc.wait(timeout=10)
             except subprocess.TimeoutExpired:

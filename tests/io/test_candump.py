@@ -67,3 +67,13 @@ def test_evaluate_reads_candump_logs_by_suffix(codec, tmp_path):
     rec = load_recording(tmp_path / "bus.log")
     np.testing.assert_allclose(rec.time_s, [0, 0.1, 0.2, 0.3], atol=1e-12)
     assert rec.source == str(tmp_path / "bus.log")
+
+
+def test_log_cut_before_the_last_truth_frame_keeps_truth(codec, tmp_path):
+    frames = []
+    for k in range(3):
+        frames.append(codec.encode_measurement(Measurement(k, 1.0, 3.3)))
+        frames.append(codec.encode_truth(Truth(k, 0.5, 0.0)))
+    write_log(tmp_path / "cut.log", frames[:-1])
+    rec = read_candump(tmp_path / "cut.log", codec)
+    assert len(rec) == 2 and rec.soc_true is not None

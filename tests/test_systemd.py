@@ -463,7 +463,8 @@ def test_unit_runs_under_systemd_watchdog_restarts_and_state_survives(
 
     A user manager (``systemd --user``; this machine has no systemd PID 1) runs the unit with
     a drop-in that changes only: ExecStart (the workload above), WatchdogSec 2 s and
-    RestartSec 1 s (speed), ConfigurationDirectory= emptied (a user manager maps it and
+    RestartSec 1 s (speed), BindReadOnlyPaths= for the checkout (CI clones under /tmp,
+    which PrivateTmp= hides), ConfigurationDirectory= emptied (a user manager maps it and
     StateDirectory= to the same $XDG_CONFIG_HOME directory) and stderr to a file. Every
     hardening setting stays as shipped. The numpy/python-can syscalls are covered by the
     strace test above; this workload is stdlib-only because the venv's interpreter lives
@@ -492,6 +493,8 @@ def test_unit_runs_under_systemd_watchdog_restarts_and_state_survives(
         f"\"import base64; exec(base64.b64decode('{workload}'))\"\n"
         "WatchdogSec=2s\nRestartSec=1s\nConfigurationDirectory=\n"
         f"StandardError=append:{stderr_log}\n"
+        # The checkout plays /opt/bms-node: CI clones under /tmp, which PrivateTmp= hides.
+        f"BindReadOnlyPaths={root}\n"
     )
 
     def systemctl(*args: str, check: bool = True) -> str:

@@ -72,6 +72,8 @@ class LoopEKPF:
         q[2, 2] = cfg.bias_std_v**2 * (1 - beta * beta)
         if cfg.bias_adapt_tau_s > 0:
             q[2, 2] += max(0.0, self.excess[0] - self.excess[1]) * dt_s / cfg.bias_adapt_tau_s
+        q[2, 2] += (cfg.bias_step_ohm * (current_a - prev)) ** 2
+        self.bias_cap = 4.0 * cfg.bias_std_v**2
         self.transient = self.transient * math.exp(-dt_s / cfg.transient_tau_s) \
             + abs(current_a - prev)
         r = (cfg.voltage_std_v**2 + (cfg.current_ohm * current_a) ** 2
@@ -93,7 +95,13 @@ class LoopEKPF:
             up = (1 - a + a * a / 2) * up + dt_s / cp * 0.5 * (prev + current_a) \
                 - 0.5 * a * dt_s / cp * prev
             phi = np.diag([1.0, 1 - a + a * a / 2, beta])
-            predicted_p.append(phi @ self.p[i] @ phi.T + q)
+            p = phi @ self.p[i] @ phi.T + q
+            if q[2, 2] > 0 and p[2, 2] > self.bias_cap:  # cap the bias variance
+                p[2, 2] = self.bias_cap
+                for j in (0, 1):
+                    bound = 0.999999 * math.sqrt(p[j, j] * p[2, 2])
+                    p[j, 2] = p[2, j] = min(max(p[j, 2], -bound), bound)
+            predicted_p.append(p)
             predicted_x.append(np.array([soc, up, bias * beta]))
         split = max(p[0, 0] for p in predicted_p) > cfg.split_above_soc_std**2
         passes = SPLIT_PASSES if split else 1

@@ -64,7 +64,9 @@ class EstimatorConfig:
     ``bias_soc_length`` of SOC: table errors differ from one SOC to another); σ 0 turns it
     off (the paper's two-state filter). With ``bias_adapt_tau_s`` > 0 the bias also gets
     the innovation power the filter did not expect (smoothed e² − S over that time,
-    covariance matching), so a persistent model error moves the bias, not SOC.
+    covariance matching), so a persistent model error moves the bias, not SOC. Each
+    current change ΔI adds (``bias_step_ohm``·ΔI)² to the bias variance: the slow
+    polarization a one-RC model cannot follow after a step (capped at (2·``bias_std_v``)²).
     Measurement noise σ (V) per step, added in quadrature: ``voltage_std_v``
     (sensor + steady model error), ``current_ohm``·|I| (resistance error),
     ``transient_ohm``·z where z is |ΔI| summed with exponential decay ``transient_tau_s``
@@ -91,6 +93,7 @@ class EstimatorConfig:
     bias_tau_s: float
     bias_soc_length: float
     bias_adapt_tau_s: float
+    bias_step_ohm: float
     voltage_std_v: float
     current_ohm: float
     transient_ohm: float
@@ -106,7 +109,7 @@ SCHEMA: dict[str, tuple[str, ...]] = {
          "measurement_noise", "seed"),
     "initial": ("soc", "soc_std", "up_v", "up_std_v", "bias_std_v", "rest_voltage_std_v"),
     "process_noise": ("soc_var_per_s", "soc_var_per_as", "up_var_v2_per_s", "bias_std_v",
-                      "bias_tau_s", "bias_soc_length", "bias_adapt_tau_s"),
+                      "bias_tau_s", "bias_soc_length", "bias_adapt_tau_s", "bias_step_ohm"),
     "measurement_noise": ("voltage_std_v", "current_ohm", "transient_ohm", "transient_tau_s",
                           "gate_sigma", "split_above_soc_std"),
     "particles": ("count", "weighting", "likelihood_std_v", "proposal_scale",
@@ -204,6 +207,7 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         bias_tau_s=c.number(proc, "process_noise", "bias_tau_s", low_open=True),
         bias_soc_length=c.number(proc, "process_noise", "bias_soc_length", low_open=True),
         bias_adapt_tau_s=c.number(proc, "process_noise", "bias_adapt_tau_s"),
+        bias_step_ohm=c.number(proc, "process_noise", "bias_step_ohm"),
         voltage_std_v=c.number(meas, "measurement_noise", "voltage_std_v", low_open=True),
         current_ohm=c.number(meas, "measurement_noise", "current_ohm"),
         transient_ohm=c.number(meas, "measurement_noise", "transient_ohm"),

@@ -244,11 +244,12 @@ class Estimator:
         q_bias = cfg.bias_std_v**2 * (1.0 - beta * beta)
         if cfg.bias_adapt_tau_s > 0.0:  # covariance matching: persistent excess → bias
             q_bias += max(0.0, self._excess[0] - self._excess[1]) * h / cfg.bias_adapt_tau_s
+        step_var = (cfg.bias_step_ohm * (current_a - previous)) ** 2 / substeps
         for n in range(substeps):
             i0 = previous + (current_a - previous) * n / substeps
             i1 = previous + (current_a - previous) * (n + 1) / substeps
             rp = gaussian.time_update(state, self._tables, i0, i1, h, wp, q_soc, q_up,
-                                      beta, q_bias)
+                                      beta, q_bias + step_var, 4.0 * cfg.bias_std_v**2)
         transient = (self._transient_a * math.exp(-dt_s / cfg.transient_tau_s)
                      + abs(current_a - previous))
         log_w, weights, excess = self._log_w, self._w, self._excess

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bms_node.model import dpr, lookup
+from bms_node.model import lookup
 from bms_node.model.params import CellParams
 
 SOC, UP, BIAS, P00, P01, P02, P11, P12, P22 = range(9)
@@ -68,19 +68,26 @@ class ModelTables:
 
 def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
                 next_current_a: float, dt_s: float, wp: float, q_soc: float,
-                q_up_v2: float, bias_decay: float, q_bias_v2: float) -> np.ndarray:
+                q_up_v2: float, bias_decay: float, q_bias_v2: float,
+                bias_var_max_v2: float = np.inf) -> np.ndarray:
     """Advance the batch from k to k+1 in place; return Rp (Ω) used per row.
 
     ``current_a`` is I_k, ``next_current_a`` I_{k+1}; Rp(SOC_k, I_k, wp_k) and Cp(SOC_k);
-    ``q_*`` are this step's process-noise variances, ``bias_decay`` = e^(−Δt/τ_b).
+    ``q_*`` are this step's process-noise variances, ``bias_decay`` = e^(−Δt/τ_b); the
+    bias variance is capped at ``bias_var_max_v2`` (correlations clipped to match).
     """
     soc = state[SOC]
     rp = np.interp(soc, tables.soc_axis, tables.rp_row(current_a, wp))
     cp = np.interp(soc, tables.soc_axis, tables.cp)
-    state[SOC], state[UP] = dpr.heun_step(tables.cell, soc, state[UP], current_a,
-                                          next_current_a, dt_s, rp, cp)
     a = dt_s / (cp * rp)
-    phi = 1.0 - a + 0.5 * a * a
+    phi = 1.0 - a + 0.5 * a * a  # Heun's Up transition, = ((A + F)/2)[1, 1]
+    # improved Euler, Eqs. 8–10 averaged out: SOC by the trapezoid, Up_{k+1} =
+    # phi·Up_k + (Δt/Cp)·((I_k + I_{k+1})/2 − a·I_k/2)  (same as dpr.heun_step)
+    soc += tables.cell.coulombic_efficiency * dt_s * 0.5 * (current_a + next_current_a) \
+        / tables.cell.capacity_c
+    up = state[UP]
+    up *= phi
+    up += (dt_s * 0.5) * ((current_a + next_current_a) - a * current_a) / cp
     beta = bias_decay
     state[BIAS] *= beta
     state[P00] += q_soc
@@ -91,6 +98,9 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
     state[P12] *= phi * beta
     state[P22] *= beta * beta
     state[P22] += q_bias_v2
+    if q_bias_v2 > 0.0 and state[P22].max() > bias_var_max_v2:
+        np.minimum(state[P22], bias_var_max_v2, out=state[P22])
+        _guard(state[P00:])
     return rp
 
 

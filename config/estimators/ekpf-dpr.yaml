@@ -19,6 +19,7 @@ process_noise:
   bias_tau_s: 1800.0          # ... correlated over half an hour at rest
   bias_soc_length: 0.05       # ... and over 5 % of SOC throughput while current flows
   bias_adapt_tau_s: 10.0      # unexpected innovation power (over 10 s) feeds the bias
+  bias_step_ohm: 0.001        # a current step ΔI leaves ~1 mΩ·ΔI of untracked slow polarization
 measurement_noise:
   voltage_std_v: 0.010        # sensor (1 mV) + quantization + unmodelled fast dynamics
   current_ohm: 0.001          # resistance error: σ grows 1 mV per A
@@ -33,5 +34,5 @@ particles:
   likelihood_std_v: 0.0       # √Qp added in quadrature to the step's measurement σ
   proposal_scale: 0.0         # draw from N(x̂⁺, scale²·P⁺); 0 = keep the EKF mean
   resample_threshold: 0.5     # resample when N_eff < 0.5·M
-  initial_spread: 0.5
+  initial_spread: 0.1         # 10 % of the initial variance as cloud spread, 90 % in each P
   likelihood_tau_s: 1.0       # 10 Hz samples are not independent: weights tempered by dt/1 s

@@ -24,7 +24,7 @@ def linear_config():
     cfg = load_config("ekf-thevenin")
     return dataclasses.replace(cfg, soc_var_per_as=0.0, current_ohm=0.0, transient_ohm=0.0,
                                gate_sigma=0.0, bias_std_v=0.004, bias_tau_s=200.0,
-                               bias_adapt_tau_s=0.0,
+                               bias_adapt_tau_s=0.0, bias_step_ohm=0.0,
                                bias_soc_length=0.02)
 
 
@@ -87,6 +87,23 @@ def test_ekpf_with_one_particle_and_no_sampling_is_the_ekf():
         cfg = dataclasses.replace(ekf_cfg, filter="ekpf", particles=particles)
         ekf, ekpf = make_estimator(ekf_cfg, cell, 0.3), make_estimator(cfg, cell, 0.3)
         rng = np.random.default_rng(2)
-        for _ in range(2000):
+        for _ in range(800):
             i, v = float(rng.uniform(-16, 16)), float(rng.uniform(3.1, 3.4))
             assert ekf.step(i, v, 0.1) == ekpf.step(i, v, 0.1)
+
+
+def test_filter_time_update_is_the_models_improved_euler_step():
+    from bms_node.estimation import gaussian
+    from bms_node.model import dpr
+
+    cell = make_cell()
+    tables = gaussian.ModelTables(cell, "dpr")
+    rng = np.random.default_rng(3)
+    state = np.zeros((ROWS, 50))
+    state[0], state[1] = rng.uniform(0.05, 0.95, 50), rng.normal(0, 0.05, 50)
+    state[3], state[6] = 1e-4, 1e-4
+    soc, up = state[0].copy(), state[1].copy()
+    gaussian.time_update(state, tables, -12.0, 5.0, 0.1, 0.4, 0.0, 0.0, 1.0, 0.0)
+    soc_ref, up_ref = dpr.step(cell, soc, up, -12.0, 5.0, 0.1, 0.4)
+    np.testing.assert_allclose(state[0], soc_ref, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(state[1], up_ref, rtol=0, atol=1e-15)

@@ -1,8 +1,9 @@
 """Sensor model: what the pack node measures, given the cell's true current and voltage.
 
-Current: ``true + offset + N(0, σ_I)``, voltage: ``true + N(0, σ_V)``, each then
-quantized to its CAN signal resolution. Seeded (``numpy.random.Generator``): the same seed
-gives the same numbers whether samples are measured one at a time or as a whole recording.
+Current: ``(1 + gain_error)·true + offset + N(0, σ_I)``, voltage: ``true + N(0, σ_V)``,
+each then quantized to its CAN signal resolution. Seeded (``numpy.random.Generator``): the
+same seed gives the same numbers whether samples are measured one at a time or as a whole
+recording.
 """
 
 from __future__ import annotations
@@ -17,10 +18,12 @@ from bms_node.recording import Recording
 
 @dataclass(frozen=True)
 class SensorParams:
-    """Noise (1σ), offset and resolution of the current (A) and voltage (V) sensors."""
+    """Noise (1σ), offset, gain error and resolution of the current (A) and voltage (V)
+    sensors. ``current_gain_error`` is fractional (0.01: reads 1 % high in both directions)."""
 
     current_noise_a: float = 10e-3
     current_offset_a: float = 5e-3
+    current_gain_error: float = 0.0
     current_resolution_a: float = 1e-3
     voltage_noise_v: float = 1e-3
     voltage_resolution_v: float = 1e-3
@@ -43,7 +46,8 @@ class Sensor:
                  ) -> tuple[np.ndarray, np.ndarray]:
         p = self.params
         noise = self._rng.standard_normal((len(current_a), 2))
-        current = current_a + p.current_offset_a + p.current_noise_a * noise[:, 0]
+        current = ((1.0 + p.current_gain_error) * current_a + p.current_offset_a
+                   + p.current_noise_a * noise[:, 0])
         voltage = voltage_v + p.voltage_noise_v * noise[:, 1]
         return (quantize(current, p.current_resolution_a),
                 quantize(voltage, p.voltage_resolution_v))

@@ -20,6 +20,7 @@ Metrics are :mod:`bms_node.evaluation.metrics`'s, exactly as ``bms-node evaluate
 them (definitions under the table). Run from the repository root::
 
     nice python benchmarks/heldout.py [--json] [--configs ...] [--variants ...] [--quick]
+    python benchmarks/heldout.py --load run.json     # the table of a saved --json run
 """
 
 from __future__ import annotations
@@ -269,6 +270,26 @@ def to_json(rows: Sequence[Row]) -> list[dict]:
              "metrics": r.metrics.to_dict(), "whole_run": r.whole_run.to_dict()} for r in rows]
 
 
+def rows_from_json(report: dict) -> list[Row]:
+    """Rows back from this script's ``--json`` output (for ``--load``)."""
+    return [Row(**{**r, "metrics": metrics.Metrics(**r["metrics"]),
+                   "whole_run": metrics.Metrics(**r["whole_run"])}) for r in report["rows"]]
+
+
+def format_report(report: dict) -> str:
+    """The text form of a run (the ``--json`` dict): settings, table, wall time."""
+    lines = [f"held-out accuracy — code {report['code']}, estimator cell file "
+             f"{report['cell']}, seed {report['seed']}"]
+    lines += [f"  variant {v['name']}: {v['stresses']}" for v in report["variants"]]
+    lines += [f"  profile {p['name']}: {p['description']} ({p['samples']} samples)"
+              for p in report["profiles"]]
+    rows = rows_from_json(report)
+    lines += ["", format_table(rows), "",
+              f"total wall time {report['wall_s']:.1f} s ({len(rows)} runs, "
+              f"jobs {report.get('jobs', '?')})"]
+    return "\n".join(lines)
+
+
 def _code_version() -> str:
     try:
         out = subprocess.run(["git", "-C", str(ROOT), "describe", "--always", "--dirty"],
@@ -298,9 +319,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--jobs", type=int, default=1,
                    help="variant × profile cases run in parallel processes (default 1)")
     p.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    p.add_argument("--load", type=Path, metavar="JSON",
+                   help="print the table of a saved --json run instead of running")
     args = p.parse_args(argv)
     if args.duration is not None and args.duration <= 0:
         p.error("--duration must be > 0")
+    if args.load is not None:
+        try:
+            report = json.loads(args.load.read_text())
+            text = format_report(report)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            print(f"heldout: {args.load}: not a saved --json run: {exc}", file=sys.stderr)
+            return 2
+        print(text)
+        return 0
 
     start = time.perf_counter()
     try:
@@ -312,28 +344,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (VariantError, CellFileError, EstimatorConfigError, SimCellError) as exc:
         print(f"heldout: {exc}", file=sys.stderr)
         return 2
-    wall_s = time.perf_counter() - start
-    if args.json:
-        print(json.dumps({
-            "code": _code_version(), "cell": str(args.cell), "seed": args.seed,
-            "band_pct": metrics.BAND_PCT, "hold_s": metrics.HOLD_S,
-            "variants": [{"name": v.name, "stresses": v.stresses, "path": str(v.path)}
-                         for v in variants],
-            "profiles": [{"name": s.name, "description": s.description,
-                          "samples": len(s.profile)} for s in scenarios],
-            "rows": to_json(rows), "wall_s": wall_s}, indent=2))
-        return 0
-    print(f"held-out accuracy — code {_code_version()}, estimator cell file {args.cell}, "
-          f"seed {args.seed}")
-    for v in variants:
-        print(f"  variant {v.name}: {v.stresses}")
-    for s in scenarios:
-        print(f"  profile {s.name}: {s.description}")
-    print()
-    print(format_table(rows))
-    print(f"\ntotal wall time {wall_s:.1f} s ({len(rows)} runs, jobs {args.jobs})")
+    report = {
+        "code": _code_version(), "cell": str(args.cell), "seed": args.seed,
+        "band_pct": metrics.BAND_PCT, "hold_s": metrics.HOLD_S, "jobs": args.jobs,
+        "variants": [{"name": v.name, "stresses": v.stresses, "path": str(v.path)}
+                     for v in variants],
+        "profiles": [{"name": s.name, "description": s.description,
+                      "samples": len(s.profile)} for s in scenarios],
+        "rows": to_json(rows), "wall_s": time.perf_counter() - start}
+    print(json.dumps(report, indent=2) if args.json else format_report(report))
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -78,7 +78,7 @@ def test_run_benchmark_gives_a_row_per_variant_profile_and_config():
     assert "Summary over the held-out rows" in table
 
 
-def test_cli_table_and_json():
+def test_cli_table_json_and_load(tmp_path):
     out = _run("--duration", "20", "--variants", "shifted-ocv", "--configs", "ekf-dpr")
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
@@ -93,6 +93,13 @@ def test_cli_table_and_json():
     assert data["profiles"][0]["samples"] == 201
     assert set(data["rows"][0]["metrics"]) >= {"convergence_s", "within_2sigma", "rms_z"}
     assert data["wall_s"] > 0
+
+    saved = tmp_path / "run.json"
+    saved.write_text(out.stdout)
+    out = _run("--load", str(saved))
+    assert out.returncode == 0, out.stderr
+    assert [line.split()[2] for line in out.stdout.splitlines()
+            if line.startswith("nominal ")] == ["ekf-thevenin", "ekf-dpr", "ekpf-dpr"]
 
 
 def test_cli_errors_name_what_is_wrong(tmp_path):
@@ -109,3 +116,6 @@ def test_cli_errors_name_what_is_wrong(tmp_path):
 
     out = _run("--configs", "no-such-config", "--duration", "5", "--variants", "nominal")
     assert out.returncode == 2 and "no-such-config" in out.stderr
+
+    out = _run("--load", str(bad))
+    assert out.returncode == 2 and "not a saved --json run" in out.stderr

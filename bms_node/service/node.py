@@ -95,6 +95,7 @@ class EstimatorNode:
                                     cfg.initial_soc if cfg.initial_soc is not None else 0.0,
                                     1.0, 0.0, 0.0, 0.0, 0.0)
         self._needs_voltage_init = cfg.initial_soc is None
+        self._sample_index = -1  # of the last accepted sample, counted in sample periods
         self._last_valid_s = start_s
         self._last_publish_s = start_s
         self._rejected_since_valid = False
@@ -118,7 +119,13 @@ class EstimatorNode:
         self.diag.missed_cycles += periods - 1
         self._last_valid_s = now_s
         self._rejected_since_valid = False
-        self._step(sample, periods * self.cfg.timing.sample_period_s)
+        # sample time t = (sample index) × period, Δt = t_k − t_(k−1): the same floats as
+        # a recording's time_s = k × period gives bms-node evaluate, so both agree exactly
+        period = self.cfg.timing.sample_period_s
+        previous = self._sample_index
+        self._sample_index += periods
+        dt_s = (self._sample_index * period - previous * period) if previous >= 0 else period
+        self._step(sample, dt_s)
         return self._publish(now_s, stale=False)
 
     def on_tick(self, now_s: float) -> list[can.Message]:

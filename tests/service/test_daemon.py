@@ -1,6 +1,6 @@
 """The daemon in-process on python-can's ``virtual`` bus with the real estimator: bus SOC
-equals the same estimator stepped offline over the same samples (Δt 0.1 s), sample for
-sample."""
+is what ``bms-node evaluate``'s runner computes on the same samples, to the last bit that
+the frame carries."""
 
 import dataclasses
 import threading
@@ -15,6 +15,7 @@ import pytest
 from bms_node.can.codec import BmsCodec, Status
 from bms_node.can.cycles import CycleAssembler
 from bms_node.estimation import make_estimator
+from bms_node.evaluation.run import run as run_offline
 from bms_node.model.cell import load_cell
 from bms_node.service.config import load_config, with_overrides
 from bms_node.service.daemon import Daemon
@@ -67,9 +68,8 @@ def test_bus_soc_equals_offline_run(channel, estimator):
     assert [c.rx_accepted for c in fresh] == list(range(1, SAMPLES + 1))
     assert asm.bad_frames == 0 and asm.broken_cycles == 0
     assert all(c.missed_cycles == 0 and not any(c.rejected.values()) for c in fresh)
-    offline = make_estimator(estimator, cell, soc0=0.5, seed=3)
-    trace = [offline.step(i, v, 0.1) for i, v in zip(rec.current_a, rec.voltage_v, strict=True)]
+    trace = run_offline(make_estimator(estimator, cell, soc0=0.5, seed=3), rec)
     bus_soc = np.array([c.soc for c in fresh])
-    np.testing.assert_allclose(bus_soc, [e.soc for e in trace], atol=0.5e-4 + 1e-9)  # 0.01 %
-    np.testing.assert_allclose([c.wp for c in fresh], [e.wp for e in trace], atol=0.5e-3 + 1e-9)
+    np.testing.assert_array_equal(np.round(bus_soc * 1e4), np.round(trace.soc * 1e4))  # 0.01 %
+    np.testing.assert_array_equal(np.round([c.wp * 1e3 for c in fresh]), np.round(trace.wp * 1e3))
     assert {c.status for c in fresh} <= {Status.CONVERGING, Status.TRACKING}

@@ -6,6 +6,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import can
+import numpy as np
 import pytest
 
 from bms_node.can.codec import BmsCodec, Measurement, Status
@@ -74,6 +75,8 @@ def test_dt_comes_from_the_counter_not_the_clock(codec):
     for counter, now in ((0, 0.0), (1, 0.001), (3, 0.002), (4, 50.0)):
         node.on_frame(meas(codec, counter), now)
     assert [c[3] for c in est.calls] == pytest.approx([0.1, 0.1, 0.2, 0.1])
+    t = np.arange(6) * 0.1  # a recording's time_s: Δt are exactly its differences
+    assert [c[3] for c in est.calls] == [0.1, t[1] - t[0], t[3] - t[1], t[4] - t[3]]
     assert not any(c[0] == "init" for c in est.calls)
     assert node.diag.missed_cycles == 1
 

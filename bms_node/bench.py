@@ -125,6 +125,7 @@ class LoopEKPF:
                 x[0] = min(max(x[0], 0.0), 1.0)
                 m = np.eye(3) - np.outer(k, c_row)
                 p = m @ p @ m.T + r_used * np.outer(k, k)
+            p[2, 2] = max(p[2, 2], cfg.bias_floor_std_v**2)
             self.p[i], self.x[i] = p, x
             innovation, s, cpc = first
             e_mean += w_prior[i] * innovation

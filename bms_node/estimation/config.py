@@ -67,6 +67,8 @@ class EstimatorConfig:
     covariance matching), so a persistent model error moves the bias, not SOC. Each
     current change ΔI adds (``bias_step_ohm``·ΔI)² to the bias variance: the slow
     polarization a one-RC model cannot follow after a step (capped at (2·``bias_std_v``)²).
+    The bias σ never drops below ``bias_floor_std_v`` (e.g. LFP hysteresis): the voltage
+    can never pin SOC tighter than that error allows.
     Measurement noise σ (V) per step, added in quadrature: ``voltage_std_v``
     (sensor + steady model error), ``current_ohm``·|I| (resistance error),
     ``transient_ohm``·z where z is |ΔI| summed with exponential decay ``transient_tau_s``
@@ -94,6 +96,7 @@ class EstimatorConfig:
     bias_soc_length: float
     bias_adapt_tau_s: float
     bias_step_ohm: float
+    bias_floor_std_v: float
     voltage_std_v: float
     current_ohm: float
     transient_ohm: float
@@ -109,7 +112,8 @@ SCHEMA: dict[str, tuple[str, ...]] = {
          "measurement_noise", "seed"),
     "initial": ("soc", "soc_std", "up_v", "up_std_v", "bias_std_v", "rest_voltage_std_v"),
     "process_noise": ("soc_var_per_s", "soc_var_per_as", "up_var_v2_per_s", "bias_std_v",
-                      "bias_tau_s", "bias_soc_length", "bias_adapt_tau_s", "bias_step_ohm"),
+                      "bias_tau_s", "bias_soc_length", "bias_adapt_tau_s", "bias_step_ohm",
+                      "bias_floor_std_v"),
     "measurement_noise": ("voltage_std_v", "current_ohm", "transient_ohm", "transient_tau_s",
                           "gate_sigma", "split_above_soc_std"),
     "particles": ("count", "weighting", "likelihood_std_v", "proposal_scale",
@@ -208,6 +212,7 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         bias_soc_length=c.number(proc, "process_noise", "bias_soc_length", low_open=True),
         bias_adapt_tau_s=c.number(proc, "process_noise", "bias_adapt_tau_s"),
         bias_step_ohm=c.number(proc, "process_noise", "bias_step_ohm"),
+        bias_floor_std_v=c.number(proc, "process_noise", "bias_floor_std_v", high=1.0),
         voltage_std_v=c.number(meas, "measurement_noise", "voltage_std_v", low_open=True),
         current_ohm=c.number(meas, "measurement_noise", "current_ohm"),
         transient_ohm=c.number(meas, "measurement_noise", "transient_ohm"),

@@ -106,7 +106,8 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
 
 def measurement_update(state: np.ndarray, tables: ModelTables, current_a: float,
                        voltage_v: float, r_v2: float, gate_sigma: float = 0.0,
-                       passes: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                       passes: int = 1, bias_var_min_v2: float = 0.0
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Correct the batch in place with one voltage measurement (V).
 
     Returns (predicted voltage ŷ⁻ per row, innovation variance S per row, measurement
@@ -114,11 +115,15 @@ def measurement_update(state: np.ndarray, tables: ModelTables, current_a: float,
     that |y − ŷ| ≤ gate_sigma·√S (a robust update, not a rejection). ``passes`` > 1 splits
     the update into that many updates with ``passes``·R, relinearizing the output between
     them (progressive correction: identical for a linear output, but a large SOC
-    uncertainty no longer jumps along one tangent of the curved OCV).
+    uncertainty no longer jumps along one tangent of the curved OCV). Afterwards the bias
+    variance is raised to at least ``bias_var_min_v2`` (raising a variance keeps P
+    positive definite).
     """
     first = _correct(state, tables, current_a, voltage_v, r_v2 * passes, gate_sigma)
     for _ in range(passes - 1):
         _correct(state, tables, current_a, voltage_v, r_v2 * passes, gate_sigma)
+    if bias_var_min_v2 > 0.0:
+        np.maximum(state[P22], bias_var_min_v2, out=state[P22])
     predicted, s_pass, r_pass = first
     r_used = r_pass / passes
     return predicted, s_pass - r_pass + r_used, r_used

@@ -12,7 +12,10 @@ from bms_node import __version__, subparsers
 
 def build_parser() -> argparse.ArgumentParser:
     """Return the top-level parser with every subcommand module registered."""
-    parser = argparse.ArgumentParser(prog="bms-node", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="bms-node",
+        description="Battery SOC estimation (DPR model + EKPF) as a SocketCAN service.",
+    )
     parser.add_argument("--version", action="version", version=f"bms-node {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for info in sorted(pkgutil.iter_modules(subparsers.__path__), key=lambda m: m.name):

@@ -8,8 +8,10 @@ with ``canplayer`` into a fresh daemon.
 
 from __future__ import annotations
 
+import json
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -21,15 +23,17 @@ import numpy as np
 import pytest
 
 from bms_node.can import e2e
-from bms_node.can.codec import MEASUREMENT, OUTPUTS, BmsCodec, Status
+from bms_node.can.codec import DIAG, MEASUREMENT, OUTPUTS, BmsCodec, Status
 from bms_node.can.cycles import Cycle, CycleAssembler
 
 pytestmark = pytest.mark.vcan
 
 ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent
-PROFILE, SEED, SIM_SEED, INITIAL_SOC, ESTIMATOR = "udds", 0, 1, 0.5, "ekpf-dpr"
+# bms-node evaluate uses one seed for the sensor noise and the particle filter: so do we
+PROFILE, SEED, TRUE_SOC0, INITIAL_SOC, ESTIMATOR = "udds", 1, 0.9, 0.5, "ekpf-dpr"
 TIME_SCALE = 10.0
+REPLAY_PERIOD_S = 0.007
 UDDS_SAMPLES = 13690  # the whole UDDS profile (1369 s at 10 Hz)
 SAMPLES = UDDS_SAMPLES
 DAEMON_ARGS = ["--initial-soc", str(INITIAL_SOC), "--seed", str(SEED),
@@ -46,18 +50,37 @@ class Run:
 
 
 class Capture(can.Listener):
-    """Keeps every frame (with its kernel receive timestamp) and the assembled cycles."""
+    """Keeps every frame with its kernel receive timestamp; decoding happens afterwards, so
+    the receive thread stays light."""
 
     def __init__(self, codec: BmsCodec) -> None:
+        self.codec = codec
         self.frames: list[can.Message] = []
-        self.cycles: list[Cycle] = []
-        self.assembler = CycleAssembler(codec)
+        self.last_diag: can.Message | None = None
+        self.diag_id = codec.frame_id(DIAG)
 
     def on_message_received(self, msg: can.Message) -> None:
         self.frames.append(msg)
-        cycle = self.assembler.add(msg)
-        if cycle is not None:
-            self.cycles.append(cycle)
+        if msg.arbitration_id == self.diag_id:
+            self.last_diag = msg
+
+    def rx_accepted(self) -> int | None:
+        """RxAccepted of the latest BMS_Diag frame (None before the first one)."""
+        if self.last_diag is None:
+            return None
+        return int(self.codec.decode(self.last_diag)[1]["RxAccepted"])
+
+    def cycles(self) -> list[Cycle]:
+        asm = CycleAssembler(self.codec)
+        return [c for c in map(asm.add, self.frames) if c is not None]
+
+
+def listen(channel: str = "vcan0") -> can.BusABC:
+    """A python-can socketcan bus with a receive buffer for ~10 s of this test's traffic
+    (UML has one CPU; a busy moment must not overflow the default ~200 kB buffer)."""
+    bus = can.Bus(interface="socketcan", channel=channel)
+    bus.socket.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", 33), 1 << 24)
+    return bus
 
 
 def wait_for(predicate, timeout_s: float, what: str, procs=()) -> None:
@@ -108,17 +131,21 @@ def serve(procs: Procs, feed, expected_samples: int, timeout_s: float) -> tuple[
     accepted ``expected_samples`` samples, stop it with SIGTERM. Returns (capture, stderr)."""
     codec = BmsCodec()
     capture = Capture(codec)
-    bus = can.Bus(interface="socketcan", channel="vcan0")
+    bus = listen()
     notifier = can.Notifier(bus, [capture])
     try:
         daemon = procs.spawn([str(BIN / "bms-node"), "run", *DAEMON_ARGS],
                              stderr=subprocess.PIPE)
-        wait_for(lambda: capture.cycles, 60, "the daemon's first BMS_SOC cycle", [daemon])
-        assert capture.cycles[0].status is Status.INITIALIZING
+        wait_for(lambda: capture.rx_accepted() is not None, 60,
+                 "the daemon's first BMS_Diag frame", [daemon])
+        assert capture.cycles()[0].status is Status.INITIALIZING
         feed()
-        wait_for(lambda: capture.cycles[-1].rx_accepted == expected_samples, timeout_s,
-                 f"{expected_samples} accepted samples", [daemon])
+        deadline = time.monotonic() + timeout_s
+        while capture.rx_accepted() != expected_samples and time.monotonic() < deadline:
+            time.sleep(0.05)
         rc, err = stop(daemon)
+        assert capture.rx_accepted() == expected_samples, (
+            f"daemon accepted {capture.rx_accepted()} of {expected_samples} samples: {err}")
     finally:
         notifier.stop()
         bus.shutdown()
@@ -138,7 +165,8 @@ def udds_run(tmp_path_factory) -> Run:
         pipeline.append(procs.spawn(
             ["sh", "-c", f"candump -L -n 400 vcan0 | {BIN}/cantools decode {ROOT}/dbc/bms.dbc"],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE))
-        sim = procs.spawn([str(BIN / "bms-sim"), "--profile", PROFILE, "--seed", str(SIM_SEED),
+        sim = procs.spawn([str(BIN / "bms-sim"), "--profile", PROFILE, "--seed", str(SEED),
+                           "--soc0", str(TRUE_SOC0),
                            "--time-scale", str(TIME_SCALE), "--duration", str(SAMPLES / 10)],
                           stderr=subprocess.PIPE)
         _, err = sim.communicate(timeout=SAMPLES * 0.1 / TIME_SCALE + 120)
@@ -147,14 +175,15 @@ def udds_run(tmp_path_factory) -> Run:
 
     try:
         with log.open("w") as fh:
-            candump = procs.spawn(["candump", "-L", "vcan0"], stdout=fh, stderr=subprocess.PIPE)
+            candump = procs.spawn(["candump", "-L", "-r", str(1 << 24), "vcan0"], stdout=fh,
+                                  stderr=subprocess.PIPE)
         time.sleep(0.2)
         capture, err = serve(procs, feed, SAMPLES, 30)
         decoded, _ = pipeline[0].communicate(timeout=60)
         stop(candump)
     finally:
         procs.close()
-    return Run(capture.frames, capture.cycles, log, err, decoded)
+    return Run(capture.frames, capture.cycles(), log, err, decoded)
 
 
 def sample_cycles(cycles: list[Cycle]) -> list[Cycle]:
@@ -167,17 +196,25 @@ def sample_cycles(cycles: list[Cycle]) -> list[Cycle]:
 
 
 def test_soc_period_is_the_measurement_period_in_bus_time(udds_run):
-    meas = np.array([f.timestamp for f in udds_run.frames
-                     if f.arbitration_id == 0x120])
-    soc = np.array([f.timestamp for f in udds_run.frames
-                    if f.arbitration_id == 0x320 and meas[0] <= f.timestamp <= meas[-1] + 0.05])
-    assert len(meas) == SAMPLES
+    meas = np.array([f.timestamp for f in udds_run.frames if f.arbitration_id == 0x120])
+    cycles = sample_cycles(udds_run.cycles)  # the SOC frame published for each sample
+    soc = np.array([c.timestamp for c in cycles])
+    assert len(meas) == len(soc) == SAMPLES
     meas_period = (meas[-1] - meas[0]) / (len(meas) - 1)
     soc_period = (soc[-1] - soc[0]) / (len(soc) - 1)
+    d_meas, d_soc = np.diff(meas), np.diff(soc)
+    latency = soc - meas
+    step = np.array([c.step_time_s for c in cycles])
+    print(f"\nmeasurement period {1e3 * meas_period:.3f} ms (sd {1e3 * d_meas.std():.3f}); "
+          f"SOC period {1e3 * soc_period:.3f} ms (sd {1e3 * d_soc.std():.3f}, median "
+          f"{1e3 * np.median(d_soc):.3f}, p1/p99 {1e3 * np.percentile(d_soc, 1):.3f}/"
+          f"{1e3 * np.percentile(d_soc, 99):.3f}); measurement->SOC latency median "
+          f"{1e3 * np.median(latency):.2f} ms, p99 {1e3 * np.percentile(latency, 99):.2f}, "
+          f"max {1e3 * latency.max():.2f}; step time median {1e3 * np.median(step):.2f} ms, "
+          f"p99 {1e3 * np.percentile(step, 99):.2f}")
     assert meas_period == pytest.approx(0.1 / TIME_SCALE, rel=0.05)
     assert soc_period == pytest.approx(meas_period, rel=0.10)
-    assert np.median(np.diff(soc)) == pytest.approx(meas_period, rel=0.10)
-    assert len(soc) == pytest.approx(len(meas), abs=5)  # one cycle per sample
+    assert (latency > 0).all()  # each SOC frame follows its own measurement
 
 
 def test_every_frame_decodes_counters_step_and_crcs_check(udds_run):
@@ -202,7 +239,7 @@ def test_every_frame_decodes_counters_step_and_crcs_check(udds_run):
 def test_every_sample_is_estimated_and_published(udds_run):
     cycles = sample_cycles(udds_run.cycles)
     assert [c.rx_accepted for c in cycles] == list(range(1, SAMPLES + 1))
-    last = udds_run.cycles[-1]
+    last = cycles[-1]  # after it the input is stale: the pack node has finished
     assert last.missed_cycles == 0 and not any(last.rejected.values())
     assert {c.status for c in cycles} <= {Status.CONVERGING, Status.TRACKING}
     soc = np.array([c.soc for c in cycles])
@@ -216,3 +253,87 @@ def test_candump_piped_into_cantools_decode_shows_soc(udds_run):
     assert len(socs) >= 50
     assert re.search(r"Status: (CONVERGING|TRACKING)", text)
     assert all(0 <= v <= 100 for v in socs)
+
+
+def test_canplayer_replay_into_a_fresh_daemon_reproduces_the_soc_trace(udds_run, tmp_path):
+    # The run's measurement frames only (its BMS frames would mix with the fresh daemon's),
+    # re-timed to one per REPLAY_PERIOD_S: faster than recorded (10 ms), which changes nothing
+    # because the daemon's time base is the alive counter, not the arrival time.
+    lines = [x for x in udds_run.log.read_text().splitlines() if " 120#" in x]
+    assert len(lines) == SAMPLES
+    replay = tmp_path / "measurements.log"
+    replay.write_text("".join(f"({1e9 + k * REPLAY_PERIOD_S:.6f}) {x.split(') ', 1)[1]}\n"
+                              for k, x in enumerate(lines)))
+    procs = Procs()
+
+    def feed() -> None:
+        player = procs.spawn(["canplayer", "-I", str(replay)], stderr=subprocess.PIPE)
+        _, err = player.communicate(timeout=SAMPLES * REPLAY_PERIOD_S * 2 + 60)
+        assert player.returncode == 0, err
+
+    try:
+        capture, _ = serve(procs, feed, SAMPLES, 30)
+    finally:
+        procs.close()
+    original = sample_cycles(udds_run.cycles)
+    replayed = sample_cycles(capture.cycles())
+    assert [c.rx_accepted for c in replayed] == list(range(1, SAMPLES + 1))
+    assert [c.soc for c in replayed] == [c.soc for c in original]  # bit for bit
+    assert [c.wp for c in replayed] == [c.wp for c in original]
+    assert [c.up_v for c in replayed] == [c.up_v for c in original]
+
+
+def evaluate_json(*source: str) -> dict:
+    """``bms-node evaluate --json`` with this module's estimator, start SOC and seed."""
+    proc = subprocess.run(
+        [str(BIN / "bms-node"), "evaluate", *source, "--config", ESTIMATOR,
+         "--soc0-est", str(INITIAL_SOC), "--soc0-true", str(TRUE_SOC0), "--seed", str(SEED),
+         "--json"], capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
+    assert proc.returncode == 0, proc.stderr
+    (result,) = json.loads(proc.stdout)["results"]
+    return result
+
+
+@pytest.fixture(scope="module")
+def profile_evaluation() -> dict:
+    """``bms-node evaluate --profile udds`` (the CLI, a subprocess)."""
+    return evaluate_json("--profile", PROFILE)
+
+
+def test_bus_soc_matches_evaluate_at_every_cycle(udds_run, profile_evaluation):
+    from bms_node.evaluation import metrics
+    from bms_node.evaluation.evaluate import evaluate
+    from bms_node.evaluation.inputs import PROFILE_PREFIX, load_recording
+    from bms_node.model import load_cell
+
+    # the traces evaluate computes (the CLI prints only their summary) ...
+    recording = load_recording(PROFILE_PREFIX + PROFILE, soc0_true=TRUE_SOC0, seed=SEED)
+    recording = recording.slice(0, SAMPLES)
+    cell = load_cell(ROOT / "config" / "cells" / "lfp-8ah.yaml")
+    (result,) = evaluate([ESTIMATOR], cell, recording, INITIAL_SOC, seed=SEED)
+    bus = np.array([c.soc for c in sample_cycles(udds_run.cycles)])
+    error = np.abs(bus - result.trace.soc)
+    print(f"\nmax |bus SOC - evaluate SOC| = {100 * error.max():.4f} % SOC over {len(bus)} "
+          f"cycles (mean {100 * error.mean():.5f} %)")
+    assert error.max() <= 0.002  # 0.2 % SOC at every cycle
+    # ... and the figures the CLI prints, scored on the bus trace instead
+    if SAMPLES == UDDS_SAMPLES:
+        assert bus[-1] == pytest.approx(profile_evaluation["final_soc"], abs=0.002)
+        std = np.array([c.soc_std for c in sample_cycles(udds_run.cycles)])
+        scored = metrics.compute(recording.time_s, bus, recording.soc_true, std).to_dict()
+        print(f"bus: {scored}\nevaluate: {profile_evaluation['metrics']}")
+        for key, value in profile_evaluation["metrics"].items():
+            assert scored[key] == (None if value is None else pytest.approx(value, abs=0.2)), key
+
+
+def test_evaluate_on_the_candump_log_prints_the_same_numbers(udds_run, profile_evaluation):
+    from_log = evaluate_json("--csv", str(udds_run.log))
+    bus_final = sample_cycles(udds_run.cycles)[-1].soc
+    assert from_log["final_soc"] == pytest.approx(bus_final, abs=0.5e-4 + 1e-9)
+    if SAMPLES == UDDS_SAMPLES:
+        for key in ("final_soc", "final_soc_std"):  # same samples, same time base
+            assert from_log[key] == pytest.approx(profile_evaluation[key], abs=1e-9), key
+        # soc_true from the truth frames is rounded to 0.001 %: metrics agree to that
+        for key, value in profile_evaluation["metrics"].items():
+            expected = None if value is None else pytest.approx(value, abs=2e-3)
+            assert from_log["metrics"][key] == expected, key

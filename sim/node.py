@@ -117,7 +117,10 @@ class PackNode:
 
 def build_parser() -> argparse.ArgumentParser:
     """Command-line parser of ``bms-sim``."""
-    p = argparse.ArgumentParser(prog="bms-sim", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="bms-sim", description="The simulated pack node: plays a profile through the "
+        "simulated cell onto a CAN bus, one PACK_Measurement and one SIM_Truth frame per "
+        "0.1 s sample.")
     p.add_argument("--interface", default="socketcan", help="python-can interface")
     p.add_argument("--channel", default="vcan0", help="bus channel")
     p.add_argument("--profile", default="udds",

@@ -210,7 +210,10 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     """Register ``demo``."""
     p = subparsers.add_parser(
         "demo", help="live demo on vcan0: pack node + daemon, SOC in the terminal",
-        description=__doc__.split("\n\n")[0])
+        description="Run the pack node and the daemon on vcan0 (inside tools/vcan-sandbox "
+        "where this machine has no vcan), log the bus with candump -L, and show the decoded "
+        "SOC, true SOC, w_p and status live. Stops at the profile's end, after --duration, "
+        "or on Ctrl-C.")
     p.add_argument("--profile", default="udds", help="pack node profile (default udds)")
     p.add_argument("--time-scale", type=float, default=1.0,
                    help="run the profile N times faster than real time (default 1)")

@@ -59,6 +59,32 @@ class LoopEKPF:
         self.transient = 0.0
         self.excess = [0.0, 0.0]
 
+    def _correct(self, x: np.ndarray, p: np.ndarray, current_a: float, voltage_v: float,
+                 r: float, passes: int) -> tuple:
+        """EKF correction of one particle in ``passes`` relinearized passes with passes·R;
+        returns (x, P, first innovation, S with R, C·P·Cᵀ of the first pass)."""
+        cell, gate = self.cell, self.cfg.gate_sigma
+        c_row = np.array([0.0, 1.0, 1.0])
+        for n in range(passes):
+            c_row[0] = float(lookup.docv_dsoc(cell, x[0])
+                             + current_a * lookup.drb_dsoc(cell, x[0]))
+            predicted = float(lookup.ocv(cell, x[0]) + current_a * lookup.rb(cell, x[0])) \
+                + x[1] + x[2]
+            cpc = float(c_row @ p @ c_row)
+            s = cpc + r * passes
+            innovation = voltage_v - predicted
+            if gate > 0:
+                s = max(s, innovation**2 / gate**2)
+            r_used = s - cpc
+            if n == 0:
+                first = (innovation, cpc + r_used / passes, cpc)
+            k = p @ c_row / s
+            x = x + k * innovation
+            x[0] = min(max(x[0], 0.0), 1.0)
+            m = np.eye(3) - np.outer(k, c_row)
+            p = m @ p @ m.T + r_used * np.outer(k, k)
+        return (x, p, *first)
+
     def step(self, current_a: float, voltage_v: float, dt_s: float) -> tuple[float, float]:
         """One sample; returns (SOC, SOC σ)."""
         cfg, cell = self.cfg, self.cell
@@ -78,7 +104,6 @@ class LoopEKPF:
             + abs(current_a - prev)
         r = (cfg.voltage_std_v**2 + (cfg.current_ohm * current_a) ** 2
              + (cfg.transient_ohm * self.transient) ** 2)
-        c_row = np.array([0.0, 1.0, 1.0])
         w_prior = np.exp(np.array(self.log_w) - max(self.log_w))
         w_prior /= w_prior.sum()
         e_mean = s_mean = 0.0
@@ -103,31 +128,16 @@ class LoopEKPF:
                     p[j, 2] = p[2, j] = min(max(p[j, 2], -bound), bound)
             predicted_p.append(p)
             predicted_x.append(np.array([soc, up, bias * beta]))
-        split = max(p[0, 0] for p in predicted_p) > cfg.split_above_soc_std**2
-        passes = SPLIT_PASSES if split else 1
-        for i in range(len(self.x)):  # measurement update, in passes with passes·R
-            x, p = predicted_x[i], predicted_p[i]
-            for n in range(passes):
-                c_row[0] = float(lookup.docv_dsoc(cell, x[0])
-                                 + current_a * lookup.drb_dsoc(cell, x[0]))
-                predicted = float(lookup.ocv(cell, x[0]) + current_a * lookup.rb(cell, x[0])) \
-                    + x[1] + x[2]
-                cpc = float(c_row @ p @ c_row)
-                s = cpc + r * passes
-                innovation = voltage_v - predicted
-                if cfg.gate_sigma > 0:
-                    s = max(s, innovation**2 / cfg.gate_sigma**2)
-                r_used = s - cpc
-                if n == 0:
-                    first = (innovation, cpc + r_used / passes, cpc)
-                k = p @ c_row / s
-                x = x + k * innovation
-                x[0] = min(max(x[0], 0.0), 1.0)
-                m = np.eye(3) - np.outer(k, c_row)
-                p = m @ p @ m.T + r_used * np.outer(k, k)
+        single = [self._correct(x, p, current_a, voltage_v, r, 1)
+                  for x, p in zip(predicted_x, predicted_p, strict=True)]
+        split = max(abs(out[0][0] - x[0])
+                    for out, x in zip(single, predicted_x, strict=True)) > cfg.split_soc_step
+        results = ([self._correct(x, p, current_a, voltage_v, r, SPLIT_PASSES)
+                    for x, p in zip(predicted_x, predicted_p, strict=True)] if split
+                   else single)
+        for i, (x, p, innovation, s, cpc) in enumerate(results):
             p[2, 2] = max(p[2, 2], cfg.bias_floor_std_v**2)
             self.p[i], self.x[i] = p, x
-            innovation, s, cpc = first
             e_mean += w_prior[i] * innovation
             s_mean += w_prior[i] * (cpc + r)
             q_s = s + self.part.likelihood_std_v**2

@@ -73,9 +73,9 @@ class EstimatorConfig:
     (sensor + steady model error), ``current_ohm``·|I| (resistance error),
     ``transient_ohm``·z where z is |ΔI| summed with exponential decay ``transient_tau_s``
     (unmodelled fast dynamics after current steps). ``gate_sigma`` > 0 inflates R so that
-    no innovation exceeds that many σ (robust update); 0 turns gating off. While any SOC
-    σ exceeds ``split_above_soc_std`` the update is split into ``SPLIT_PASSES`` relinearized
-    passes (progressive correction, for the start from a far-off SOC).
+    no innovation exceeds that many σ (robust update); 0 turns gating off. An update that
+    would move SOC by more than ``split_soc_step`` is redone in ``SPLIT_PASSES``
+    relinearized passes (progressive correction, for a start from a far-off SOC).
     """
 
     name: str
@@ -102,7 +102,7 @@ class EstimatorConfig:
     transient_ohm: float
     transient_tau_s: float
     gate_sigma: float
-    split_above_soc_std: float
+    split_soc_step: float
     seed: int
     particles: ParticleConfig | None = None
 
@@ -115,7 +115,7 @@ SCHEMA: dict[str, tuple[str, ...]] = {
                       "bias_tau_s", "bias_soc_length", "bias_adapt_tau_s", "bias_step_ohm",
                       "bias_floor_std_v"),
     "measurement_noise": ("voltage_std_v", "current_ohm", "transient_ohm", "transient_tau_s",
-                          "gate_sigma", "split_above_soc_std"),
+                          "gate_sigma", "split_soc_step"),
     "particles": ("count", "weighting", "likelihood_std_v", "proposal_scale",
                   "resample_threshold", "initial_spread", "likelihood_tau_s"),
 }
@@ -218,8 +218,8 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         transient_ohm=c.number(meas, "measurement_noise", "transient_ohm"),
         transient_tau_s=c.number(meas, "measurement_noise", "transient_tau_s", low_open=True),
         gate_sigma=c.number(meas, "measurement_noise", "gate_sigma"),
-        split_above_soc_std=c.number(meas, "measurement_noise", "split_above_soc_std",
-                                     low_open=True, high=1.0),
+        split_soc_step=c.number(meas, "measurement_noise", "split_soc_step", low_open=True,
+                                high=1.0),
         seed=c.integer(top, "seed", "seed", 0),
         particles=particles,
     )

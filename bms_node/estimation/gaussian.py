@@ -106,27 +106,33 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
 
 def measurement_update(state: np.ndarray, tables: ModelTables, current_a: float,
                        voltage_v: float, r_v2: float, gate_sigma: float = 0.0,
-                       passes: int = 1, bias_var_min_v2: float = 0.0
+                       split_soc_step: float = np.inf, passes: int = 8,
+                       bias_var_min_v2: float = 0.0
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Correct the batch in place with one voltage measurement (V).
 
     Returns (predicted voltage ŷ⁻ per row, innovation variance S per row, measurement
     variance used per row). With ``gate_sigma`` > 0 the measurement variance is raised so
-    that |y − ŷ| ≤ gate_sigma·√S (a robust update, not a rejection). ``passes`` > 1 splits
-    the update into that many updates with ``passes``·R, relinearizing the output between
-    them (progressive correction: identical for a linear output, but a large SOC
-    uncertainty no longer jumps along one tangent of the curved OCV). Afterwards the bias
-    variance is raised to at least ``bias_var_min_v2`` (raising a variance keeps P
-    positive definite).
+    that |y − ŷ| ≤ gate_sigma·√S (a robust update, not a rejection). If the update would
+    move any row's SOC by more than ``split_soc_step``, it is redone as ``passes`` updates
+    with ``passes``·R, relinearizing the output between them (progressive correction:
+    identical for a linear output, but a far-off SOC no longer jumps along one tangent of
+    the curved OCV). Afterwards the bias variance is raised to at least
+    ``bias_var_min_v2`` (raising a variance keeps P positive definite).
     """
-    first = _correct(state, tables, current_a, voltage_v, r_v2 * passes, gate_sigma)
-    for _ in range(passes - 1):
-        _correct(state, tables, current_a, voltage_v, r_v2 * passes, gate_sigma)
+    backup = state.copy() if np.isfinite(split_soc_step) else None
+    first = _correct(state, tables, current_a, voltage_v, r_v2, gate_sigma)
+    if backup is not None and np.abs(state[SOC] - backup[SOC]).max() > split_soc_step:
+        state[:] = backup
+        first = _correct(state, tables, current_a, voltage_v, r_v2 * passes, gate_sigma)
+        for _ in range(passes - 1):
+            _correct(state, tables, current_a, voltage_v, r_v2 * passes, gate_sigma)
+        predicted, s_pass, r_pass = first
+        r_used = r_pass / passes
+        first = (predicted, s_pass - r_pass + r_used, r_used)
     if bias_var_min_v2 > 0.0:
         np.maximum(state[P22], bias_var_min_v2, out=state[P22])
-    predicted, s_pass, r_pass = first
-    r_used = r_pass / passes
-    return predicted, s_pass - r_pass + r_used, r_used
+    return first
 
 
 def _correct(state: np.ndarray, tables: ModelTables, current_a: float, voltage_v: float,

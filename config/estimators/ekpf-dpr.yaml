@@ -20,14 +20,14 @@ process_noise:
   bias_soc_length: 0.05       # ... and over 5 % of SOC throughput while current flows
   bias_adapt_tau_s: 10.0      # unexpected innovation power (over 10 s) feeds the bias
   bias_step_ohm: 0.001        # a current step ΔI leaves ~1 mΩ·ΔI of untracked slow polarization
-  bias_floor_std_v: 0.005     # never trust the model better than ~LFP hysteresis (5 mV)
+  bias_floor_std_v: 0.010     # never trust the model better than ~10 mV (LFP hysteresis, relaxation)
 measurement_noise:
   voltage_std_v: 0.010        # sensor (1 mV) + quantization + unmodelled fast dynamics
   current_ohm: 0.001          # resistance error: σ grows 1 mV per A
   transient_ohm: 0.001        # unmodelled fast dynamics after current steps
   transient_tau_s: 5.0
   gate_sigma: 3.0
-  split_above_soc_std: 0.05   # SOC σ above 5 %: update in 8 relinearized passes
+  split_soc_step: 0.02        # an update moving SOC > 2 %: redo it in 8 relinearized passes
 seed: 0
 particles:
   count: 200

@@ -107,3 +107,14 @@ def test_filter_time_update_is_the_models_improved_euler_step():
     soc_ref, up_ref = dpr.step(cell, soc, up, -12.0, 5.0, 0.1, 0.4)
     np.testing.assert_allclose(state[0], soc_ref, rtol=0, atol=1e-15)
     np.testing.assert_allclose(state[1], up_ref, rtol=0, atol=1e-15)
+
+
+def test_far_off_start_is_corrected_in_relinearized_passes():
+    cell = make_cell()  # OCV steep below 10 %, flat above
+    cfg = load_config("ekf-dpr")
+    voltage = float(np.interp(0.05, cell.soc_axis, cell.ocv_v))  # at rest, SOC 5 %
+    one_tangent = make_estimator(dataclasses.replace(cfg, split_soc_step=1.0), cell, 0.5)
+    split = make_estimator(cfg, cell, 0.5)
+    e1, e2 = one_tangent.step(0.0, voltage, 0.1), split.step(0.0, voltage, 0.1)
+    assert abs(e2.soc - 0.05) < 0.01
+    assert abs(e2.soc - 0.05) < abs(e1.soc - 0.05) / 3

@@ -35,5 +35,5 @@ particles:
   likelihood_std_v: 0.0       # √Qp added in quadrature to the step's measurement σ
   proposal_scale: 0.0         # draw from N(x̂⁺, scale²·P⁺); 0 = keep the EKF mean
   resample_threshold: 0.5     # resample when N_eff < 0.5·M
-  initial_spread: 0.1         # 10 % of the initial variance as cloud spread, 90 % in each P
-  likelihood_tau_s: 1.0       # 10 Hz samples are not independent: weights tempered by dt/1 s
+  initial_spread: 0.02        # 2 % of the initial variance as cloud spread, 98 % in each P
+  likelihood_tau_s: 300.0     # model error stays correlated for minutes: weights tempered by dt/300 s

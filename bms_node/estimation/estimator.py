@@ -276,7 +276,7 @@ class Estimator:
                 state, log_w, weights = self._reweight(prior, state, log_w, current_a,
                                                        voltage_v, innovation, s_var, r_used,
                                                        dt_s)
-        if not np.all(np.isfinite(state)):
+        if not math.isfinite(state.sum()):  # NaN/inf anywhere propagates into the sum
             raise FloatingPointError("estimator produced non-finite state; step discarded")
         self._state, self._log_w, self._w = state, log_w, weights
         self._previous_current_a = current_a

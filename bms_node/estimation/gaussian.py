@@ -20,9 +20,10 @@ any gain), which is what is computed entry by entry.
 
 from __future__ import annotations
 
+import bisect
+
 import numpy as np
 
-from bms_node.model import lookup
 from bms_node.model.params import CellParams
 
 SOC, UP, BIAS, P00, P01, P02, P11, P12, P22 = range(9)
@@ -47,12 +48,31 @@ class ModelTables:
         self._rb_slope = np.diff(self.rb) / step
         self._last_segment = len(self.soc_axis) - 2
         self._full_axis = self.soc_axis[0] <= 0.0 and self.soc_axis[-1] >= 1.0
+        axis = [float(v) for v in cell.rpc_current_axis_a]
+        n_dis = sum(1 for v in axis if v < 0)
+        self._rpc_rows = np.asarray(cell.rpc_ohm)
+        self._rpc_sides = (axis[:n_dis], 0), (axis[n_dis:], n_dis)  # (sub-axis, first row)
+        self._rpc_zero = 0.5 * (self._rpc_rows[n_dis - 1] + self._rpc_rows[n_dis])
 
     def rp_row(self, current_a: float, wp: float) -> np.ndarray:
-        """Rp (Eq. 4) over the SOC axis at this current and wp (Rp,t for Thevenin)."""
+        """Rp (Eq. 4) over the SOC axis at this current and wp (Rp,t for Thevenin); the
+        Rp,c row is :func:`bms_node.model.lookup.rpc_row`, in scalar arithmetic."""
         if not self.dpr or wp == 0.0:
             return self.rpt
-        return wp * lookup.rpc_row(self.cell, current_a) + (1.0 - wp) * self.rpt
+        if current_a == 0.0:
+            row = self._rpc_zero
+        else:
+            sub, first = self._rpc_sides[1] if current_a > 0 else self._rpc_sides[0]
+            if current_a <= sub[0] or len(sub) == 1:
+                row = self._rpc_rows[first]
+            elif current_a >= sub[-1]:
+                row = self._rpc_rows[first + len(sub) - 1]
+            else:
+                j = bisect.bisect_right(sub, current_a) - 1
+                frac = (current_a - sub[j]) / (sub[j + 1] - sub[j])
+                row = (1.0 - frac) * self._rpc_rows[first + j] \
+                    + frac * self._rpc_rows[first + j + 1]
+        return wp * row + (1.0 - wp) * self.rpt
 
     def output(self, soc: np.ndarray, current_a: float) -> tuple[np.ndarray, np.ndarray]:
         """(Uocv + I·Rb, dUocv/dSOC + I·dRb/dSOC) at each SOC in [0, 1], for one current."""
@@ -98,7 +118,7 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
     state[P12] *= phi * beta
     state[P22] *= beta * beta
     state[P22] += q_bias_v2
-    if q_bias_v2 > 0.0 and state[P22].max() > bias_var_max_v2:
+    if state[P22].max() > bias_var_max_v2:
         np.minimum(state[P22], bias_var_max_v2, out=state[P22])
         _guard(state[P00:])
     return rp
@@ -120,10 +140,8 @@ def measurement_update(state: np.ndarray, tables: ModelTables, current_a: float,
     the curved OCV). Afterwards the bias variance is raised to at least
     ``bias_var_min_v2`` (raising a variance keeps P positive definite).
     """
-    backup = state.copy() if np.isfinite(split_soc_step) else None
-    first = _correct(state, tables, current_a, voltage_v, r_v2, gate_sigma)
-    if backup is not None and np.abs(state[SOC] - backup[SOC]).max() > split_soc_step:
-        state[:] = backup
+    first = _correct(state, tables, current_a, voltage_v, r_v2, gate_sigma, split_soc_step)
+    if first is None:  # one tangent step would move SOC too far: progressive passes
         first = _correct(state, tables, current_a, voltage_v, r_v2 * passes, gate_sigma)
         for _ in range(passes - 1):
             _correct(state, tables, current_a, voltage_v, r_v2 * passes, gate_sigma)
@@ -136,8 +154,10 @@ def measurement_update(state: np.ndarray, tables: ModelTables, current_a: float,
 
 
 def _correct(state: np.ndarray, tables: ModelTables, current_a: float, voltage_v: float,
-             r_v2: float, gate_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One EKF correction (see :func:`measurement_update`)."""
+             r_v2: float, gate_sigma: float, max_soc_step: float = np.inf
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """One EKF correction (see :func:`measurement_update`); returns None, leaving the
+    state untouched, if it would move some SOC by more than ``max_soc_step``."""
     soc = state[SOC]
     p00, p01, p02, p11, p12, p22 = state[P00:]
     value, c0 = tables.output(soc, current_a)
@@ -161,7 +181,10 @@ def _correct(state: np.ndarray, tables: ModelTables, current_a: float, voltage_v
         s = np.maximum(s, innovation * innovation / (gate_sigma * gate_sigma))
     r_used = s - cpc
     k = h / s
-    state[:3] += k * innovation
+    step = k * innovation
+    if np.abs(step[0]).max() > max_soc_step:
+        return None
+    state[:3] += step
     np.maximum(soc, 0.0, out=soc)
     np.minimum(soc, 1.0, out=soc)
     # Joseph form, rank-one expansion: P − k·hᵀ − h·kᵀ + S·k·kᵀ, all six entries at once
@@ -181,6 +204,7 @@ _J = np.array([0, 1, 2, 1, 2, 2])
 _PAIRS_A = np.array([0, 0, 3])  # diagonal entries paired with the off-diagonals P01, P02, P12
 _PAIRS_B = np.array([3, 5, 5])
 _OFF = np.array([1, 2, 4])
+CORR_MAX2 = CORR_MAX * CORR_MAX
 
 
 def _guard(cov: np.ndarray) -> None:
@@ -189,9 +213,12 @@ def _guard(cov: np.ndarray) -> None:
     np.maximum(cov[0], VAR_FLOOR, out=cov[0])
     np.maximum(cov[3], VAR_FLOOR, out=cov[3])
     np.maximum(cov[5], 0.0, out=cov[5])
-    bound = np.sqrt(cov[_PAIRS_A] * cov[_PAIRS_B])
-    bound *= CORR_MAX
-    off = np.minimum(cov[_OFF], bound)
-    np.negative(bound, out=bound)
-    np.maximum(off, bound, out=off)
-    cov[_OFF] = off
+    limit = cov[_PAIRS_A] * cov[_PAIRS_B]
+    limit *= CORR_MAX2
+    off = cov[_OFF]
+    if (off * off > limit).any():  # rare: clip the correlations into (−1, 1)
+        bound = np.sqrt(limit)
+        off = np.minimum(off, bound)
+        np.negative(bound, out=bound)
+        np.maximum(off, bound, out=off)
+        cov[_OFF] = off

@@ -118,3 +118,14 @@ def test_far_off_start_is_corrected_in_relinearized_passes():
     e1, e2 = one_tangent.step(0.0, voltage, 0.1), split.step(0.0, voltage, 0.1)
     assert abs(e2.soc - 0.05) < 0.01
     assert abs(e2.soc - 0.05) < abs(e1.soc - 0.05) / 3
+
+
+def test_filter_rp_row_equals_model_lookup():
+    from bms_node.estimation import gaussian
+    from bms_node.model import lookup
+
+    cell = make_cell()
+    tables = gaussian.ModelTables(cell, "dpr")
+    for current in (-40.0, -16.0, -9.5, -4.0, -1.0, 0.0, 0.5, 4.0, 7.0, 16.0, 30.0):
+        expected = 0.3 * lookup.rpc_row(cell, current) + 0.7 * cell.rpt_ohm
+        np.testing.assert_allclose(tables.rp_row(current, 0.3), expected, rtol=1e-12)

@@ -183,6 +183,18 @@ def _steps_us(step, recording: Recording, start: int, count: int) -> float:
     return (time.perf_counter() - began) / count * 1e6
 
 
+def _numpy_add_us() -> float:
+    """Machine-speed reference: µs for one numpy add of two 200-element arrays."""
+    a, b = np.ones(200), np.ones(200)
+    best = math.inf
+    for _ in range(5):
+        began = time.perf_counter()
+        for _ in range(2000):
+            a + b
+        best = min(best, (time.perf_counter() - began) / 2000 * 1e6)
+    return best
+
+
 def _particle_config(config: EstimatorConfig, particles: int) -> EstimatorConfig:
     import dataclasses
 
@@ -201,7 +213,7 @@ def bench(cell: CellParams, steps: int = 2000, repeats: int = 5, particles: int 
     ekpf_cfg = _particle_config(load_config("ekpf-dpr"), particles)
     start = 3000  # skip the first 5 minutes (convergence), time a steady stretch
     out: dict = {"particles": particles, "steps": steps, "repeats": repeats,
-                 "reference_steps": reference_steps}
+                 "reference_steps": reference_steps, "numpy_add_200_us": _numpy_add_us()}
     for label, cfg in (("ekf", ekf_cfg), ("ekpf", ekpf_cfg)):
         times = []
         for _ in range(repeats):
@@ -238,6 +250,7 @@ def bench(cell: CellParams, steps: int = 2000, repeats: int = 5, particles: int 
 def format_report(r: dict) -> str:
     """Human-readable report of :func:`bench` output."""
     lines = [
+        f"machine reference: one numpy add of 200 floats takes {r['numpy_add_200_us']:.2f} µs",
         f"per step (median of {r['repeats']} repeats of {r['steps']} steps, validation "
         "profile, 10 Hz):",
         f"  EKF  (ekf-dpr)                 {r['ekf_us_per_step']:10.1f} µs",

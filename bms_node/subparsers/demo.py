@@ -214,13 +214,14 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         "where this machine has no vcan), log the bus with candump -L, and show the decoded "
         "SOC, true SOC, w_p and status live. Stops at the profile's end, after --duration, "
         "or on Ctrl-C.")
-    p.add_argument("--profile", default="udds", help="pack node profile (default udds)")
+    p.add_argument("--profile", default="validation",
+                   help="pack node profile: validation (default; the paper's Table 6, 7 h, "
+                   "from a true 10 %%), udds, us06, hwfet, or a CSV")
     p.add_argument("--time-scale", type=float, default=1.0,
                    help="run the profile N times faster than real time (default 1)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (wall clock)")
     p.add_argument("--initial-soc", type=float, default=0.5,
-                   help="the daemon's initial SOC estimate (default 0.5, the paper's; "
-                   "the UDDS starts at a true 0.9)")
+                   help="the daemon's initial SOC estimate (default 0.5, the paper's)")
     p.add_argument("--soc0", type=float, help="true start SOC of the simulated cell")
     p.add_argument("--estimator", default="ekpf-dpr", help="estimator configuration")
     p.add_argument("--seed", type=int, default=0, help="noise and estimator seed")

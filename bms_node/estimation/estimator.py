@@ -262,10 +262,9 @@ class Estimator:
                     + (cfg.transient_ohm * transient) ** 2)
             sampling = self._particles is not None and self._particles.proposal_scale > 0.0
             prior = state.copy() if sampling else state  # the prior is only read when sampling
-            predicted, s_var, r_used = gaussian.measurement_update(
+            predicted, innovation, s_var, r_used = gaussian.measurement_update(
                 state, self._tables, current_a, voltage_v, r_v2, cfg.gate_sigma,
                 cfg.split_soc_step, SPLIT_PASSES, cfg.bias_floor_std_v**2)
-            innovation = voltage_v - predicted
             if cfg.bias_adapt_tau_s > 0.0:
                 lam = min(1.0, dt_s / cfg.bias_adapt_tau_s)
                 e_mean = float(prior_w @ innovation)

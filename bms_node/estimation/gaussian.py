@@ -16,6 +16,12 @@ innovation, C = [dUocv/dSOC + I·dRb/dSOC, 1, 1] (Eq. 15), gain of Eq. 18, and t
 form P⁺ = (I − K·C)·P·(I − K·C)ᵀ + K·R·Kᵀ. For a scalar measurement K·C has rank one, so
 with h = P·Cᵀ and S = C·P·Cᵀ + R the Joseph form is P − K·hᵀ − h·Kᵀ + S·K·Kᵀ exactly (for
 any gain), which is what is computed entry by entry.
+
+Speed: a step is a few dozen numpy calls on arrays of N, so the cost is numpy's per-call
+overhead. Rows that get the same factor are updated by one call on a strided view (rows
+1::3 are Up, P01, P12; rows 2::3 are b, P02, P22), products of entries are gathered with
+one ``take``, and the tables are stored per segment as (intercept, slope) lines so that one
+segment search and one ``take`` interpolate several tables at once.
 """
 
 from __future__ import annotations
@@ -32,57 +38,106 @@ VAR_FLOOR = 1e-14  # smallest SOC and Up variance kept (keeps P positive definit
 CORR_MAX = 0.999999
 
 
+def _lines(axis: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """(2, n − 1) intercepts and slopes of the linear interpolant of ``values`` on ``axis``:
+    on segment j, value(x) = line[0, j] + line[1, j]·x."""
+    slope = np.diff(values) / np.diff(axis)
+    return np.stack((values[:-1] - slope * axis[:-1], slope))
+
+
 class ModelTables:
-    """Per-cell tables the filter steps interpolate, built once from :class:`CellParams`."""
+    """Per-cell tables the filter steps interpolate, built once from :class:`CellParams`.
+
+    All lookups are linear in SOC, clamped to the SOC axis (as ``np.interp``); slopes are
+    those of the segment the SOC lies in (the right-hand one on a knot).
+    """
 
     def __init__(self, cell: CellParams, model: str) -> None:
         self.cell = cell
         self.dpr = model == "dpr"
-        self.soc_axis = np.asarray(cell.soc_axis)
+        self.soc_axis = axis = np.asarray(cell.soc_axis, dtype=float)
         self.ocv = np.asarray(cell.ocv_v)
         self.rb = np.asarray(cell.rb_ohm)
         self.rpt = np.asarray(cell.rpt_ohm)
         self.cp = np.asarray(cell.cp_f)
-        step = np.diff(self.soc_axis)
-        self._ocv_slope = np.diff(self.ocv) / step
-        self._rb_slope = np.diff(self.rb) / step
-        self._last_segment = len(self.soc_axis) - 2
-        self._full_axis = self.soc_axis[0] <= 0.0 and self.soc_axis[-1] >= 1.0
-        axis = [float(v) for v in cell.rpc_current_axis_a]
-        n_dis = sum(1 for v in axis if v < 0)
-        self._rpc_rows = np.asarray(cell.rpc_ohm)
-        self._rpc_sides = (axis[:n_dis], 0), (axis[n_dis:], n_dis)  # (sub-axis, first row)
-        self._rpc_zero = 0.5 * (self._rpc_rows[n_dis - 1] + self._rpc_rows[n_dis])
+        self._knots = axis[1:-1].copy()  # searchsorted(knots, x, "right") = segment of x
+        self._soc_min, self._soc_max = float(axis[0]), float(axis[-1])
+        self._full_axis = self._soc_min <= 0.0 and self._soc_max >= 1.0
+        self._ocv_lines = _lines(axis, self.ocv)
+        self._rb_lines = _lines(axis, self.rb)
+        currents = [float(v) for v in cell.rpc_current_axis_a]
+        n_dis = sum(1 for v in currents if v < 0)
+        self._rpc_sides = (currents[:n_dis], 0), (currents[n_dis:], n_dis)  # (sub-axis, row)
+        self._rpc_zero_rows = n_dis - 1, n_dis
+        # rows the Rp of Eq. 4 blends: every Rp,c row (one per current), then Rp,t
+        self._rp_rows = np.vstack((np.asarray(cell.rpc_ohm), self.rpt))
+        self._rp_row_lines = np.stack([_lines(axis, row).ravel() for row in self._rp_rows])
+        self._rp_weights_buf = np.zeros(len(self._rp_rows))
+        # time-update table per segment: rows Rp intercept, Rp slope, Cp intercept, Cp slope
+        self._dynamics = np.empty((4, len(axis) - 1))
+        self._dynamics[2:] = _lines(axis, self.cp)
+        self._dynamics_rpt = self._dynamics.copy()  # Rp = Rp,t (Thevenin, or wp = 0)
+        self._dynamics_rpt[:2] = _lines(axis, self.rpt)
 
-    def rp_row(self, current_a: float, wp: float) -> np.ndarray:
-        """Rp (Eq. 4) over the SOC axis at this current and wp (Rp,t for Thevenin); the
-        Rp,c row is :func:`bms_node.model.lookup.rpc_row`, in scalar arithmetic."""
-        if not self.dpr or wp == 0.0:
-            return self.rpt
+    def _rp_weights(self, current_a: float, wp: float) -> np.ndarray:
+        """Weights of the rows [Rp,c rows..., Rp,t] whose sum is Rp at this current (A) and
+        wp (Eq. 4): Rp,c interpolated linearly in current, clamped to the axis entries of
+        the current's sign, the mean of the two innermost rows at exactly zero current
+        (as :func:`bms_node.model.lookup.rpc_row`). Returns a shared buffer."""
+        weights = self._rp_weights_buf
+        weights[:] = 0.0
         if current_a == 0.0:
-            row = self._rpc_zero
+            weights[list(self._rpc_zero_rows)] = 0.5 * wp
         else:
             sub, first = self._rpc_sides[1] if current_a > 0 else self._rpc_sides[0]
             if current_a <= sub[0] or len(sub) == 1:
-                row = self._rpc_rows[first]
+                weights[first] = wp
             elif current_a >= sub[-1]:
-                row = self._rpc_rows[first + len(sub) - 1]
+                weights[first + len(sub) - 1] = wp
             else:
                 j = bisect.bisect_right(sub, current_a) - 1
                 frac = (current_a - sub[j]) / (sub[j + 1] - sub[j])
-                row = (1.0 - frac) * self._rpc_rows[first + j] \
-                    + frac * self._rpc_rows[first + j + 1]
-        return wp * row + (1.0 - wp) * self.rpt
+                weights[first + j] = (1.0 - frac) * wp
+                weights[first + j + 1] = frac * wp
+        weights[-1] = 1.0 - wp
+        return weights
+
+    def rp_row(self, current_a: float, wp: float) -> np.ndarray:
+        """Rp (Eq. 4, Ω) over the SOC axis at this current (A) and wp (Rp,t for Thevenin)."""
+        if not self.dpr or wp == 0.0:
+            return self.rpt
+        return self._rp_weights(current_a, wp) @ self._rp_rows
+
+    def _locate(self, soc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(segment index, SOC clamped to the axis) for each SOC."""
+        x = np.maximum(soc, self._soc_min)
+        np.minimum(x, self._soc_max, out=x)
+        return self._knots.searchsorted(x, "right"), x
+
+    def dynamics(self, soc: np.ndarray, current_a: float, wp: float) -> np.ndarray:
+        """(2, N) array: Rp (Ω, Eq. 4 at this current in A and wp) and Cp (F) at each SOC."""
+        table = self._dynamics_rpt
+        if self.dpr and wp != 0.0:
+            table = self._dynamics
+            np.dot(self._rp_weights(current_a, wp), self._rp_row_lines,
+                   out=table[:2].reshape(-1))
+        segment, x = self._locate(soc)
+        lines = table.take(segment, axis=1)
+        values = lines[1::2] * x
+        values += lines[0::2]
+        return values
 
     def output(self, soc: np.ndarray, current_a: float) -> tuple[np.ndarray, np.ndarray]:
-        """(Uocv + I·Rb, dUocv/dSOC + I·dRb/dSOC) at each SOC in [0, 1], for one current."""
-        value = np.interp(soc, self.soc_axis, self.ocv + current_a * self.rb)
-        segment = np.searchsorted(self.soc_axis, soc, side="right")
-        segment -= 1
-        np.minimum(segment, self._last_segment, out=segment)
-        slope = (self._ocv_slope + current_a * self._rb_slope)[segment]
+        """(Uocv + I·Rb in V, dUocv/dSOC + I·dRb/dSOC in V per unit SOC) at each SOC, for
+        one current in A. Beyond an axis that does not span [0, 1] the slope is 0."""
+        segment, x = self._locate(soc)
+        lines = self._rb_lines * current_a
+        lines += self._ocv_lines
+        intercept, slope = lines.take(segment, axis=1)
+        value = slope * x
+        value += intercept
         if not self._full_axis:  # SOC beyond the table: the clamped table has no slope
-            slope[(soc < self.soc_axis[0]) | (soc > self.soc_axis[-1])] = 0.0
+            slope[(soc < self._soc_min) | (soc > self._soc_max)] = 0.0
         return value, slope
 
 
@@ -96,29 +151,24 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
     ``q_*`` are this step's process-noise variances, ``bias_decay`` = e^(−Δt/τ_b); the
     bias variance is capped at ``bias_var_max_v2`` (correlations clipped to match).
     """
-    soc = state[SOC]
-    rp = np.interp(soc, tables.soc_axis, tables.rp_row(current_a, wp))
-    cp = np.interp(soc, tables.soc_axis, tables.cp)
+    rp, cp = tables.dynamics(state[SOC], current_a, wp)
     a = dt_s / (cp * rp)
     phi = 1.0 - a + 0.5 * a * a  # Heun's Up transition, = ((A + F)/2)[1, 1]
     # improved Euler, Eqs. 8–10 averaged out: SOC by the trapezoid, Up_{k+1} =
     # phi·Up_k + (Δt/Cp)·((I_k + I_{k+1})/2 − a·I_k/2)  (same as dpr.heun_step)
-    soc += tables.cell.coulombic_efficiency * dt_s * 0.5 * (current_a + next_current_a) \
-        / tables.cell.capacity_c
-    up = state[UP]
-    up *= phi
-    up += (dt_s * 0.5) * ((current_a + next_current_a) - a * current_a) / cp
+    drive = (dt_s * 0.5) * ((current_a + next_current_a) - a * current_a) / cp
     beta = bias_decay
-    state[BIAS] *= beta
-    state[P00] += q_soc
-    state[P01] *= phi
-    state[P02] *= beta
+    state[1::3] *= phi  # Up, P01, P12
+    state[2::3] *= beta  # b, P02, P22
+    state[P12:] *= beta  # P12 by phi·beta, P22 by beta²
     state[P11] *= phi * phi
-    state[P11] += q_up_v2
-    state[P12] *= phi * beta
-    state[P22] *= beta * beta
-    state[P22] += q_bias_v2
-    if state[P22].max() > bias_var_max_v2:
+    state[UP] += drive
+    increment = np.zeros((ROWS, 1))  # SOC by the trapezoid, and the process noise Q_w
+    increment[SOC] = tables.cell.coulombic_efficiency * dt_s * 0.5 \
+        * (current_a + next_current_a) / tables.cell.capacity_c
+    increment[P00], increment[P11], increment[P22] = q_soc, q_up_v2, q_bias_v2
+    state += increment
+    if np.maximum.reduce(state[P22]) > bias_var_max_v2:
         np.minimum(state[P22], bias_var_max_v2, out=state[P22])
         _guard(state[P00:])
     return rp
@@ -128,95 +178,100 @@ def measurement_update(state: np.ndarray, tables: ModelTables, current_a: float,
                        voltage_v: float, r_v2: float, gate_sigma: float = 0.0,
                        split_soc_step: float = np.inf, passes: int = 8,
                        bias_var_min_v2: float = 0.0
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Correct the batch in place with one voltage measurement (V).
 
-    Returns (predicted voltage ŷ⁻ per row, innovation variance S per row, measurement
-    variance used per row). With ``gate_sigma`` > 0 the measurement variance is raised so
-    that |y − ŷ| ≤ gate_sigma·√S (a robust update, not a rejection). If the update would
-    move any row's SOC by more than ``split_soc_step``, it is redone as ``passes`` updates
-    with ``passes``·R, relinearizing the output between them (progressive correction:
-    identical for a linear output, but a far-off SOC no longer jumps along one tangent of
-    the curved OCV). Afterwards the bias variance is raised to at least
-    ``bias_var_min_v2`` (raising a variance keeps P positive definite).
+    Returns (predicted voltage ŷ⁻ per row, innovation y − ŷ⁻ per row, innovation variance
+    S per row, measurement variance used per row). With ``gate_sigma`` > 0 the measurement
+    variance is raised so that |y − ŷ| ≤ gate_sigma·√S (a robust update, not a rejection).
+    If the update would move any row's SOC by more than ``split_soc_step``, it is redone
+    as ``passes`` updates with ``passes``·R, relinearizing the output between them
+    (progressive correction: identical for a linear output, but a far-off SOC no longer
+    jumps along one tangent of the curved OCV). Afterwards the bias variance is raised to
+    at least ``bias_var_min_v2`` (raising a variance keeps P positive definite).
     """
     first = _correct(state, tables, current_a, voltage_v, r_v2, gate_sigma, split_soc_step)
     if first is None:  # one tangent step would move SOC too far: progressive passes
         first = _correct(state, tables, current_a, voltage_v, r_v2 * passes, gate_sigma)
         for _ in range(passes - 1):
             _correct(state, tables, current_a, voltage_v, r_v2 * passes, gate_sigma)
-        predicted, s_pass, r_pass = first
+        predicted, innovation, s_pass, r_pass = first
         r_used = r_pass / passes
-        first = (predicted, s_pass - r_pass + r_used, r_used)
+        first = (predicted, innovation, s_pass - r_pass + r_used, r_used)
     if bias_var_min_v2 > 0.0:
         np.maximum(state[P22], bias_var_min_v2, out=state[P22])
     return first
 
 
+_H_TERMS = np.array([P01, P11, P12, P02, P12, P22])  # columns 1 and 2 of P, row by row
+_I = np.array([0, 0, 0, 1, 1, 2])  # row and column of P00, P01, P02, P11, P12, P22
+_J = np.array([0, 1, 2, 1, 2, 2])
+# Joseph terms from the rows [k0, k1, k2, h0, h1, h2]: left·right gives k_i·h_j, h_i·k_j
+# and k_i·k_j for the six stored entries, in one product
+_JOSEPH_LEFT = np.concatenate((_I, _I + 3, _I))
+_JOSEPH_RIGHT = np.concatenate((_J + 3, _J, _J))
+
+
 def _correct(state: np.ndarray, tables: ModelTables, current_a: float, voltage_v: float,
              r_v2: float, gate_sigma: float, max_soc_step: float = np.inf
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """One EKF correction (see :func:`measurement_update`); returns None, leaving the
     state untouched, if it would move some SOC by more than ``max_soc_step``."""
     soc = state[SOC]
-    p00, p01, p02, p11, p12, p22 = state[P00:]
     value, c0 = tables.output(soc, current_a)
-    predicted = value + state[UP] + state[BIAS]
+    predicted = value + state[UP]
+    predicted += state[BIAS]
     innovation = voltage_v - predicted
-    h = np.empty((3, len(soc)))  # h = P·Cᵀ
-    np.multiply(p00, c0, out=h[0])
-    h[0] += p01
-    h[0] += p02
-    np.multiply(p01, c0, out=h[1])
-    h[1] += p11
-    h[1] += p12
-    np.multiply(p02, c0, out=h[2])
-    h[2] += p12
-    h[2] += p22
+    kh = np.empty((6, len(soc)))  # rows: gain k (0–2), h = P·Cᵀ (3–5)
+    k, h = kh[:3], kh[3:]
+    np.multiply(state[P00:P11], c0, out=h)  # column 0 of P times C0, then columns 1 and 2
+    terms = state.take(_H_TERMS, axis=0)
+    h += terms[:3]
+    h += terms[3:]
     cpc = c0 * h[0]
     cpc += h[1]
     cpc += h[2]
     s = cpc + r_v2
     if gate_sigma > 0.0:
-        s = np.maximum(s, innovation * innovation / (gate_sigma * gate_sigma))
+        np.maximum(s, innovation * innovation / (gate_sigma * gate_sigma), out=s)
     r_used = s - cpc
-    k = h / s
+    np.divide(h, s, out=k)
     step = k * innovation
-    if np.abs(step[0]).max() > max_soc_step:
+    if max_soc_step < np.inf and np.maximum.reduce(np.abs(step[0])) > max_soc_step:
         return None
     state[:3] += step
     np.maximum(soc, 0.0, out=soc)
     np.minimum(soc, 1.0, out=soc)
     # Joseph form, rank-one expansion: P − k·hᵀ − h·kᵀ + S·k·kᵀ, all six entries at once
-    ki, kj, hi, hj = k[_I], k[_J], h[_I], h[_J]
+    terms = kh.take(_JOSEPH_LEFT, axis=0)
+    terms *= kh.take(_JOSEPH_RIGHT, axis=0)
     cov = state[P00:]
-    cov -= ki * hj
-    cov -= hi * kj
-    ki *= kj
-    ki *= s
-    cov += ki
+    cov -= terms[:6]
+    cov -= terms[6:12]
+    kk = terms[12:]
+    kk *= s
+    cov += kk
     _guard(cov)
-    return predicted, s, r_used
+    return predicted, innovation, s, r_used
 
 
-_I = np.array([0, 0, 0, 1, 1, 2])  # row and column of P00, P01, P02, P11, P12, P22
-_J = np.array([0, 1, 2, 1, 2, 2])
-_PAIRS_A = np.array([0, 0, 3])  # diagonal entries paired with the off-diagonals P01, P02, P12
-_PAIRS_B = np.array([3, 5, 5])
-_OFF = np.array([1, 2, 4])
+# for the correlation check: the first and the second variance of each off-diagonal
+# entry, then the entries themselves (indices into rows P00..P22)
+_GUARD_TERMS = np.array([0, 0, 3, 3, 5, 5, 1, 2, 4])
+_OFF = np.array([1, 2, 4])  # P01, P02, P12
 CORR_MAX2 = CORR_MAX * CORR_MAX
 
 
 def _guard(cov: np.ndarray) -> None:
     """Keep each covariance (rows P00..P22 of ``cov``) positive definite in place: SOC and
     Up variances at least VAR_FLOOR, bias variance >= 0, |correlations| < 1."""
-    np.maximum(cov[0], VAR_FLOOR, out=cov[0])
-    np.maximum(cov[3], VAR_FLOOR, out=cov[3])
+    np.maximum(cov[0::3], VAR_FLOOR, out=cov[0::3])  # P00, P11
     np.maximum(cov[5], 0.0, out=cov[5])
-    limit = cov[_PAIRS_A] * cov[_PAIRS_B]
+    terms = cov.take(_GUARD_TERMS, axis=0)
+    limit = terms[:3] * terms[3:6]
     limit *= CORR_MAX2
-    off = cov[_OFF]
-    if (off * off > limit).any():  # rare: clip the correlations into (−1, 1)
+    off = terms[6:]
+    if np.logical_or.reduce(off * off > limit, axis=None):  # rare: clip into (−1, 1)
         bound = np.sqrt(limit)
         off = np.minimum(off, bound)
         np.negative(bound, out=bound)

@@ -39,17 +39,22 @@ CORR_MAX = 0.999999
 
 
 def _lines(axis: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """(2, n − 1) intercepts and slopes of the linear interpolant of ``values`` on ``axis``:
-    on segment j, value(x) = line[0, j] + line[1, j]·x."""
+    """(2, n + 1) intercepts and slopes of the linear interpolant of ``values`` on ``axis``,
+    clamped at the ends: on segment j = searchsorted(axis, x, "right"), value(x) =
+    line[0, j] + line[1, j]·x; segments 0 and n (beyond the axis) are flat."""
     slope = np.diff(values) / np.diff(axis)
-    return np.stack((values[:-1] - slope * axis[:-1], slope))
+    return np.stack((np.concatenate(([values[0]], values[:-1] - slope * axis[:-1],
+                                     [values[-1]])),
+                     np.concatenate(([0.0], slope, [0.0]))))
 
 
 class ModelTables:
     """Per-cell tables the filter steps interpolate, built once from :class:`CellParams`.
 
     All lookups are linear in SOC, clamped to the SOC axis (as ``np.interp``); slopes are
-    those of the segment the SOC lies in (the right-hand one on a knot).
+    those of the segment the SOC lies in (the right-hand one on a knot, the end segment's
+    just beyond an axis spanning [0, 1], which a SOC leaves only between time update and
+    correction).
     """
 
     def __init__(self, cell: CellParams, model: str) -> None:
@@ -60,11 +65,10 @@ class ModelTables:
         self.rb = np.asarray(cell.rb_ohm)
         self.rpt = np.asarray(cell.rpt_ohm)
         self.cp = np.asarray(cell.cp_f)
-        self._knots = axis[1:-1].copy()  # searchsorted(knots, x, "right") = segment of x
-        self._soc_min, self._soc_max = float(axis[0]), float(axis[-1])
-        self._full_axis = self._soc_min <= 0.0 and self._soc_max >= 1.0
-        self._ocv_lines = _lines(axis, self.ocv)
-        self._rb_lines = _lines(axis, self.rb)
+        self._soc_max = float(axis[-1])
+        self._full_axis = float(axis[0]) <= 0.0 and self._soc_max >= 1.0
+        # output tables, rows: intercept, slope of the (clamped) value, slope for C
+        self._ocv_lines, self._rb_lines = (self._output_lines(v) for v in (self.ocv, self.rb))
         currents = [float(v) for v in cell.rpc_current_axis_a]
         n_dis = sum(1 for v in currents if v < 0)
         self._rpc_sides = (currents[:n_dis], 0), (currents[n_dis:], n_dis)  # (sub-axis, row)
@@ -74,10 +78,18 @@ class ModelTables:
         self._rp_row_lines = np.stack([_lines(axis, row).ravel() for row in self._rp_rows])
         self._rp_weights_buf = np.zeros(len(self._rp_rows))
         # time-update table per segment: rows Rp intercept, Rp slope, Cp intercept, Cp slope
-        self._dynamics = np.empty((4, len(axis) - 1))
+        self._dynamics = np.empty((4, len(axis) + 1))
         self._dynamics[2:] = _lines(axis, self.cp)
         self._dynamics_rpt = self._dynamics.copy()  # Rp = Rp,t (Thevenin, or wp = 0)
         self._dynamics_rpt[:2] = _lines(axis, self.rpt)
+
+    def _output_lines(self, values: np.ndarray) -> np.ndarray:
+        """:func:`_lines` of ``values`` plus a third row, the slope the C row uses."""
+        lines = _lines(self.soc_axis, values)
+        slope = lines[1].copy()
+        if self._full_axis:  # beyond [0, 1] (before the correction clips): the end tangent
+            slope[0], slope[-1] = slope[1], slope[-2]
+        return np.vstack((lines, slope))
 
     def _rp_weights(self, current_a: float, wp: float) -> np.ndarray:
         """Weights of the rows [Rp,c rows..., Rp,t] whose sum is Rp at this current (A) and
@@ -108,12 +120,6 @@ class ModelTables:
             return self.rpt
         return self._rp_weights(current_a, wp) @ self._rp_rows
 
-    def _locate(self, soc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(segment index, SOC clamped to the axis) for each SOC."""
-        x = np.maximum(soc, self._soc_min)
-        np.minimum(x, self._soc_max, out=x)
-        return self._knots.searchsorted(x, "right"), x
-
     def dynamics(self, soc: np.ndarray, current_a: float, wp: float) -> np.ndarray:
         """(2, N) array: Rp (Ω, Eq. 4 at this current in A and wp) and Cp (F) at each SOC."""
         table = self._dynamics_rpt
@@ -121,23 +127,22 @@ class ModelTables:
             table = self._dynamics
             np.dot(self._rp_weights(current_a, wp), self._rp_row_lines,
                    out=table[:2].reshape(-1))
-        segment, x = self._locate(soc)
-        lines = table.take(segment, axis=1)
-        values = lines[1::2] * x
+        lines = table.take(self.soc_axis.searchsorted(soc, "right"), axis=1)
+        values = lines[1::2] * soc
         values += lines[0::2]
         return values
 
     def output(self, soc: np.ndarray, current_a: float) -> tuple[np.ndarray, np.ndarray]:
         """(Uocv + I·Rb in V, dUocv/dSOC + I·dRb/dSOC in V per unit SOC) at each SOC, for
         one current in A. Beyond an axis that does not span [0, 1] the slope is 0."""
-        segment, x = self._locate(soc)
         lines = self._rb_lines * current_a
         lines += self._ocv_lines
-        intercept, slope = lines.take(segment, axis=1)
-        value = slope * x
+        intercept, value_slope, slope = lines.take(self.soc_axis.searchsorted(soc, "right"),
+                                                   axis=1)
+        value = value_slope * soc
         value += intercept
-        if not self._full_axis:  # SOC beyond the table: the clamped table has no slope
-            slope[(soc < self._soc_min) | (soc > self._soc_max)] = 0.0
+        if not self._full_axis:  # a SOC on the last knot takes the last segment's slope
+            slope[soc == self._soc_max] = lines[2, -2]
         return value, slope
 
 

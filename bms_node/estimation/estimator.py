@@ -256,7 +256,7 @@ class Estimator:
         if voltage_v is None:
             value, _ = self._tables.output(state[SOC], current_a)
             predicted = value + state[UP] + state[BIAS]
-            innovation = np.full(self._count, np.nan)
+            e_mean = math.nan
         else:
             r_v2 = (cfg.voltage_std_v**2 + (cfg.current_ohm * current_a) ** 2
                     + (cfg.transient_ohm * transient) ** 2)
@@ -265,9 +265,9 @@ class Estimator:
             predicted, innovation, s_var, r_used = gaussian.measurement_update(
                 state, self._tables, current_a, voltage_v, r_v2, cfg.gate_sigma,
                 cfg.split_soc_step, SPLIT_PASSES, cfg.bias_floor_std_v**2)
+            e_mean = float(prior_w @ innovation)
             if cfg.bias_adapt_tau_s > 0.0:
                 lam = min(1.0, dt_s / cfg.bias_adapt_tau_s)
-                e_mean = float(prior_w @ innovation)
                 s_mean = float(prior_w @ (s_var - r_used)) + r_v2  # S before gating
                 excess = [(1.0 - lam) * excess[0] + lam * e_mean * e_mean,
                           (1.0 - lam) * excess[1] + lam * s_mean]
@@ -283,8 +283,7 @@ class Estimator:
         self._excess = excess
         if self._tracker is not None:
             self._tracker.update(current_a, dt_s)
-        self.last = self._estimate(float(prior_w @ rp), float(prior_w @ predicted),
-                                   float(prior_w @ innovation))
+        self.last = self._estimate(float(prior_w @ rp), float(prior_w @ predicted), e_mean)
         return self.last
 
     def _reweight(self, prior: np.ndarray, post: np.ndarray, log_w: np.ndarray,
@@ -312,13 +311,17 @@ class Estimator:
         elif part.weighting == "full":
             # proposal = the EKF mean: prior × likelihood / proposal integrates to the
             # predictive likelihood N(y; ŷ⁻, S) (the Gaussian-sum weight)
-            q_s = s_var + part.likelihood_std_v**2
-            log_w = log_w - temper * (0.5 * innovation * innovation / q_s + 0.5 * np.log(q_s))
+            q_s = s_var + part.likelihood_std_v**2 if part.likelihood_std_v > 0.0 else s_var
+            log_lik = innovation * innovation
+            log_lik /= q_s
+            log_lik += np.log(q_s)
+            log_lik *= -0.5 * temper
+            log_w = log_w + log_lik
         else:  # paper Eq. 21: this step's likelihood alone
             log_w = temper * self._log_likelihood(post, current_a, voltage_v, r_used)
-        log_w -= log_w.max()
+        log_w -= np.maximum.reduce(log_w)
         weights = np.exp(log_w)
-        weights /= weights.sum()
+        weights /= np.add.reduce(weights)
         if resampling.effective_sample_size(weights) < part.resample_threshold * self._count:
             index = resampling.systematic_resample(weights, float(self._rng.random()))
             post = post[:, index]

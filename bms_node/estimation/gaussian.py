@@ -80,6 +80,8 @@ class ModelTables:
         # time-update table per segment: rows Rp intercept, Rp slope, Cp intercept, Cp slope
         self._dynamics = np.empty((4, len(axis) + 1))
         self._dynamics[2:] = _lines(axis, self.cp)
+        self._dynamics_rp_flat = self._dynamics[:2].reshape(-1)  # a view: np.dot writes Rp here
+        assert np.shares_memory(self._dynamics_rp_flat, self._dynamics)
         self._dynamics_rpt = self._dynamics.copy()  # Rp = Rp,t (Thevenin, or wp = 0)
         self._dynamics_rpt[:2] = _lines(axis, self.rpt)
 
@@ -126,7 +128,7 @@ class ModelTables:
         if self.dpr and wp != 0.0:
             table = self._dynamics
             np.dot(self._rp_weights(current_a, wp), self._rp_row_lines,
-                   out=table[:2].reshape(-1))
+                   out=self._dynamics_rp_flat)
         lines = table.take(self.soc_axis.searchsorted(soc, "right"), axis=1)
         values = lines[1::2] * soc
         values += lines[0::2]

@@ -265,17 +265,17 @@ class Estimator:
             predicted, innovation, s_var, r_used = gaussian.measurement_update(
                 state, self._tables, current_a, voltage_v, r_v2, cfg.gate_sigma,
                 cfg.split_soc_step, SPLIT_PASSES, cfg.bias_floor_std_v**2)
-            e_mean = float(prior_w @ innovation)
+            e_mean = float(prior_w.dot(innovation))
             if cfg.bias_adapt_tau_s > 0.0:
                 lam = min(1.0, dt_s / cfg.bias_adapt_tau_s)
-                s_mean = float(prior_w @ (s_var - r_used)) + r_v2  # S before gating
+                s_mean = float(prior_w.dot(s_var - r_used)) + r_v2  # S before gating
                 excess = [(1.0 - lam) * excess[0] + lam * e_mean * e_mean,
                           (1.0 - lam) * excess[1] + lam * s_mean]
             if self._particles is not None:
                 state, log_w, weights = self._reweight(prior, state, log_w, current_a,
                                                        voltage_v, innovation, s_var, r_used,
                                                        dt_s)
-        if not math.isfinite(state.sum()):  # NaN/inf anywhere propagates into the sum
+        if not math.isfinite(np.add.reduce(state, axis=None)):  # NaN/inf propagates into it
             raise FloatingPointError("estimator produced non-finite state; step discarded")
         self._state, self._log_w, self._w = state, log_w, weights
         self._previous_current_a = current_a
@@ -283,7 +283,7 @@ class Estimator:
         self._excess = excess
         if self._tracker is not None:
             self._tracker.update(current_a, dt_s)
-        self.last = self._estimate(float(prior_w @ rp), float(prior_w @ predicted), e_mean)
+        self.last = self._estimate(float(prior_w.dot(rp)), float(prior_w.dot(predicted)), e_mean)
         return self.last
 
     def _reweight(self, prior: np.ndarray, post: np.ndarray, log_w: np.ndarray,
@@ -342,12 +342,12 @@ class Estimator:
     def _estimate(self, rp_ohm: float, voltage_pred_v: float,
                   innovation_v: float) -> Estimate:
         w, s = self._w, self._state
-        soc = float(w @ s[SOC])
+        soc = float(w.dot(s[SOC]))
         spread = s[SOC] - soc
-        var = float(w @ (s[P00] + spread * spread))
+        var = float(w.dot(s[P00] + spread * spread))
         return Estimate(
             soc=min(max(soc, 0.0), 1.0), soc_std=math.sqrt(max(var, 0.0)),
-            up_v=float(w @ s[UP]),
+            up_v=float(w.dot(s[UP])),
             wp=0.0 if self._tracker is None else self._tracker.wp,
             rp_ohm=rp_ohm, voltage_pred_v=voltage_pred_v, innovation_v=innovation_v,
         )

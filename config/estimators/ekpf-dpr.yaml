@@ -12,12 +12,12 @@ initial:
   bias_std_v: 0.0             # the model is taken as right at the start; the bias σ grows
   rest_voltage_std_v: 0.01    # hysteresis + incomplete relaxation after rest
 process_noise:
-  soc_var_per_s: 2.0e-9       # (current offset ~20 mA → 0.25 %/h) as a random walk
+  soc_var_per_s: 4.0e-8       # current offset up to ~100 mA (1.25 %/h) as a random walk
   soc_var_per_as: 2.0e-10     # grows with |I|: gain and capacity error
   up_var_v2_per_s: 1.0e-6
   bias_std_v: 0.020           # slow model error (diffusion, hysteresis, OCV table) ...
   bias_tau_s: 1800.0          # ... correlated over half an hour at rest
-  bias_soc_length: 0.05       # ... and over 5 % of SOC throughput while current flows
+  bias_soc_length: 0.20       # ... and over 20 % of SOC throughput (OCV-table error, hysteresis)
   bias_adapt_tau_s: 10.0      # unexpected innovation power (over 10 s) feeds the bias
   bias_step_ohm: 0.001        # a current step ΔI leaves ~1 mΩ·ΔI of untracked slow polarization
   bias_floor_std_v: 0.010     # never trust the model better than ~10 mV (LFP hysteresis, relaxation)

@@ -3,12 +3,16 @@
 bus:
   interface: socketcan         # any python-can interface: socketcan, virtual, udp_multicast
   channel: vcan0
+  receive_buffer_bytes: 1048576  # SO_RCVBUF asked for (kernel caps it at net.core.rmem_max)
+  reopen_max_backoff_s: 0.5    # after a bus error: reopen after 0.05 s, doubling up to this
 dbc: ../dbc/bms.dbc
 cell: cells/lfp-8ah.yaml
 estimator: ekpf-dpr            # ekf-thevenin | ekf-dpr | ekpf-dpr, or a YAML path
 initial_soc: null              # fraction 0..1; null: from the first voltage sample (OCV)
 seed: 0                        # estimator random seed (particle filter)
 log_level: info                # debug | info | warning | error
+state_file: null               # estimator state file (JSON, atomic writes); null: none
+state_save_interval_s: 0.5     # save every this much measurement time (s), <= 1
 timing:
   sample_period_s: 0.1         # measurement period: estimator Δt per alive-counter step
   stale_timeout_s: 0.3         # no valid sample this long (wall clock): status input stale

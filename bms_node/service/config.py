@@ -21,10 +21,17 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class BusConfig:
-    """python-can interface and channel (e.g. ``socketcan``/``vcan0``, ``virtual``/``bms``)."""
+    """python-can interface and channel (e.g. ``socketcan``/``vcan0``, ``virtual``/``bms``).
+
+    ``receive_buffer_bytes`` is asked for with ``SO_RCVBUF`` on socketcan (the kernel caps
+    it at ``net.core.rmem_max``); ``reopen_max_backoff_s`` bounds the wait between attempts
+    to reopen the bus after an error (first 0.05 s, doubling).
+    """
 
     interface: str = "socketcan"
     channel: str = "vcan0"
+    receive_buffer_bytes: int = 1 << 20
+    reopen_max_backoff_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -74,6 +81,8 @@ class NodeConfig:
     timing: TimingConfig = field(default_factory=TimingConfig)
     input_limits: InputLimits = field(default_factory=InputLimits)
     status: StatusConfig = field(default_factory=StatusConfig)
+    state_file: Path | None = None
+    state_save_interval_s: float = 0.5
     source: str = field(default="<memory>", compare=False)
 
 
@@ -144,6 +153,11 @@ def from_dict(data: Any, source: str = "<memory>", base: Path | None = None) -> 
         kwargs["seed"] = _typed(source, "seed", data["seed"], int)
     if "log_level" in data:
         kwargs["log_level"] = _typed(source, "log_level", data["log_level"], str)
+    if data.get("state_file") is not None:
+        kwargs["state_file"] = path("state_file")
+    if "state_save_interval_s" in data:
+        kwargs["state_save_interval_s"] = _typed(source, "state_save_interval_s",
+                                                 data["state_save_interval_s"], float)
     return validate(NodeConfig(**kwargs))
 
 
@@ -168,6 +182,17 @@ def validate(cfg: NodeConfig) -> NodeConfig:
     if not 1 <= t.max_counter_jump <= 14:
         raise _fail(src, "timing.max_counter_jump",
                     f"must be 1..14 (4-bit E2E counter), got {t.max_counter_jump}")
+    if not 0 < cfg.state_save_interval_s <= 1.0:
+        raise _fail(src, "state_save_interval_s",
+                    f"must be in (0, 1] s of measurement time, got {cfg.state_save_interval_s}")
+    if cfg.state_file is not None and cfg.state_file.is_dir():
+        raise _fail(src, "state_file", f"is a directory: {cfg.state_file}")
+    if cfg.bus.receive_buffer_bytes < 0:
+        raise _fail(src, "bus.receive_buffer_bytes",
+                    f"must be >= 0 (0: kernel default), got {cfg.bus.receive_buffer_bytes}")
+    if not 0 < cfg.bus.reopen_max_backoff_s <= 10:
+        raise _fail(src, "bus.reopen_max_backoff_s",
+                    f"must be in (0, 10] s, got {cfg.bus.reopen_max_backoff_s}")
     lim = cfg.input_limits
     if not lim.current_min_a < lim.current_max_a:
         raise _fail(src, "input_limits.current_max_a", "must be > current_min_a")
@@ -194,13 +219,14 @@ def load_config(path: str | Path) -> NodeConfig:
 def with_overrides(cfg: NodeConfig, **overrides: Any) -> NodeConfig:
     """Return ``cfg`` with the non-None ``overrides`` applied (CLI flags).
 
-    Keys: ``interface``, ``channel`` (bus), ``cell``, ``dbc`` (paths, relative to the
-    working directory), ``estimator``, ``initial_soc``, ``seed``, ``log_level``.
+    Keys: ``interface``, ``channel`` (bus), ``cell``, ``dbc``, ``state_file`` (paths,
+    relative to the working directory), ``estimator``, ``initial_soc``, ``seed``,
+    ``log_level``.
     """
     given = {k: v for k, v in overrides.items() if v is not None}
     bus = dataclasses.replace(cfg.bus, **{k: given.pop(k) for k in ("interface", "channel")
                                           if k in given})
-    for key in ("cell", "dbc"):
+    for key in ("cell", "dbc", "state_file"):
         if key in given:
             given[key] = Path(given[key]).resolve()
     return validate(dataclasses.replace(cfg, bus=bus, source=f"{cfg.source} + command line",

@@ -1,25 +1,41 @@
 """The ``bms-node run`` daemon: bus ↔ :class:`EstimatorNode` on one asyncio event loop.
 
-Receive is event-driven: a python-can :class:`can.Notifier` bound to the loop (on socketcan
-the socket's file descriptor is watched by the loop, no reader thread, no polling) calls
-:meth:`EstimatorNode.on_frame` for every frame that passed the kernel filter. A watchdog
-coroutine on absolute monotonic deadlines calls :meth:`EstimatorNode.on_tick` every
-``watchdog_period_s``. Both run on the loop's thread, so the node needs no locks.
-SIGINT/SIGTERM stop the loop; the notifier is stopped and the bus shut down.
+Receive is event-driven: the bus's file descriptor is watched by the loop
+(``loop.add_reader``, no reader thread, no polling); each wake-up drains up to
+``MAX_FRAMES_PER_WAKE`` frames into :meth:`EstimatorNode.on_frame`, with one clock read per
+wake-up. On socketcan the socket is non-blocking and drained with python-can's own
+``capture_message`` (one ``recvmsg`` per frame instead of ``select`` + ``recvmsg``: measured
+111 → 71 µs per frame under UML, where system calls are slow). This replaces
+python-can's :class:`can.Notifier`, whose loop mode lets a receive error escape into
+asyncio's exception handler (``on_error`` is only called in thread mode) and has no
+reconnect. Here a receive error (interface down, device gone) closes the bus and reopens it
+after 0.05 s, doubling up to ``bus.reopen_max_backoff_s``; sends that fail while the link
+is down are logged rate-limited, and the estimator keeps its state meanwhile.
+
+A cycle coroutine on absolute monotonic deadlines calls :meth:`EstimatorNode.on_tick`
+every ``watchdog_period_s`` and feeds the systemd watchdog from there (only the cycle
+feeds it, so a stalled loop stops feeding). Everything runs on the loop's thread, so the
+node needs no locks. With a state file, the state is restored at start, saved at most every
+``state_save_interval_s`` of *measurement* time on a worker thread, and once more at exit.
+SIGINT/SIGTERM stop the loop.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import logging
 import signal
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterable
 
 import can
+from can.interfaces.socketcan.socketcan import SocketcanBus, capture_message
 
+from bms_node import persistence, systemd
 from bms_node.can.bus import open_bus
 from bms_node.can.codec import MEASUREMENT, BmsCodec
 from bms_node.service.config import NodeConfig
@@ -28,9 +44,12 @@ from bms_node.service.node import Estimator, EstimatorNode
 
 log = logging.getLogger(__name__)
 
+MAX_FRAMES_PER_WAKE = 64
+FIRST_BACKOFF_S = 0.05
+
 
 class Daemon:
-    """Owns the bus, the notifier and the node for one run.
+    """Owns the bus, the node and the state file for one run.
 
     :param make_estimator: builds the estimator (called once, before the bus is opened).
     """
@@ -42,9 +61,19 @@ class Daemon:
         self.node: EstimatorNode | None = None
         self.bus: can.BusABC | None = None
         self._send_log = RateLimitedLog(log)
+        self._bus_log = RateLimitedLog(log)
         self._stop: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop_requested = False
+        self._backoff_s = FIRST_BACKOFF_S
+        self._reopen: asyncio.TimerHandle | None = None
+        self._bus_down_since: float | None = None
+        self._store = (persistence.StateStore(cfg.state_file, cfg.state_save_interval_s)
+                       if cfg.state_file is not None else None)
+        self._saver: persistence.BackgroundSaver | None = None
+        self._status_text = ""
+        self._fd = -1
+        self._notifier: can.Notifier | None = None
 
     def stop(self) -> None:
         """Ask the daemon to finish; safe from any thread and from signal handlers."""
@@ -53,20 +82,60 @@ class Daemon:
             self._loop.call_soon_threadsafe(self._stop.set)
 
     def run(self) -> int:
-        """Open the bus, serve until stopped, shut down. Returns the exit status."""
+        """Open the bus, serve until stopped, shut down. Returns the exit status.
+
+        :raises can.CanError, OSError: the bus cannot be opened at start.
+        """
         bus_cfg = self.cfg.bus
-        self.bus = open_bus(bus_cfg.interface, bus_cfg.channel,
-                            [self.codec.frame_id(MEASUREMENT)])
+        self.bus = self._open_bus()
         log.info("listening on %s %s for %s (0x%X); estimator %s, cell %s",
                  bus_cfg.interface, bus_cfg.channel, MEASUREMENT,
                  self.codec.frame_id(MEASUREMENT), self.cfg.estimator, self.cfg.cell)
+        if self._store is not None:
+            self._saver = persistence.BackgroundSaver(self._store, self._on_save_error)
         try:
             asyncio.run(self._serve())
         finally:
-            self.bus.shutdown()
+            if self.bus is not None:
+                self.bus.shutdown()
+            if self._saver is not None:
+                if self.node is not None and self.node.initialized:
+                    self._saver.submit(self.node.snapshot())
+                self._saver.close()
+            systemd.stopping()
         if self.node is not None:
             log.info("stopped: %s", self.node.summary())
         return 0
+
+    # --- start-up ---------------------------------------------------------------------
+    def _open_bus(self) -> can.BusABC:
+        bus_cfg = self.cfg.bus
+        bus = open_bus(bus_cfg.interface, bus_cfg.channel, [self.codec.frame_id(MEASUREMENT)])
+        sock = getattr(bus, "socket", None)
+        wanted = bus_cfg.receive_buffer_bytes
+        if wanted and isinstance(sock, socket.socket):
+            # only ever raise it (Linux reports twice the asked size: bookkeeping overhead)
+            if sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) < 2 * wanted:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, wanted)
+            log.debug("receive buffer %d bytes",
+                      sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+        return bus
+
+    def _restore(self, node: EstimatorNode) -> None:
+        """Resume from the state file; any problem is logged and the node starts fresh."""
+        if self._store is None:
+            return
+        start = ("from the first voltage sample (OCV)" if self.cfg.initial_soc is None
+                 else f"from the configured initial SOC {self.cfg.initial_soc}")
+        try:
+            node.restore(self._store.load())
+        except persistence.StateFileMissing as exc:
+            log.info("%s; starting %s", exc, start)
+        except (persistence.StateFileError, ValueError) as exc:
+            log.error("cannot resume: %s; starting %s", exc, start)
+        else:
+            log.info("resumed from state file %s: SOC %.2f %%", self._store.path,
+                     100 * node.estimate.soc)
 
     async def _serve(self) -> None:
         loop = self._loop = asyncio.get_running_loop()
@@ -78,41 +147,181 @@ class Daemon:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, self.stop)
         self.node = EstimatorNode(self.estimator, self.codec, self.cfg, time.monotonic())
-        notifier = can.Notifier(self.bus, [self._on_frame], loop=loop)
+        self._restore(self.node)
+        self._send(self.node.publish_now(time.monotonic()))
+        self._watch()
+        systemd.ready(self._status())
         try:
-            await self._watchdog()
+            await self._cycle()
         finally:
-            notifier.stop()
+            self._unwatch()
+            if self._reopen is not None:
+                self._reopen.cancel()
             self._loop = None
             if handle_signals:
                 for sig in (signal.SIGINT, signal.SIGTERM):
                     loop.remove_signal_handler(sig)
 
-    async def _watchdog(self) -> None:
+    # --- the cycle --------------------------------------------------------------------
+    async def _cycle(self) -> None:
         """Tick on absolute deadlines (no drift); skip ticks missed while the loop was busy."""
         assert self._stop is not None and self.node is not None
         period = self.cfg.timing.watchdog_period_s
+        feeder = systemd.WatchdogFeeder(systemd.watchdog_interval_s())
         deadline = time.monotonic() + period
         while not self._stop.is_set():
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._stop.wait(), max(0.0, deadline - time.monotonic()))
             now = time.monotonic()
-            self._send(self.node.on_tick(now))
+            self._send(self.node.on_tick(now, publish=self.bus is not None))
+            feeder.tick(now)
+            if (text := self._status()) != self._status_text:
+                self._status_text = text
+                systemd.status(text)
             deadline += period
             if deadline < now:
                 deadline = now + period
 
-    def _on_frame(self, frame: can.Message) -> None:
+    def _status(self) -> str:
         assert self.node is not None
+        return (f"{self.node.status.name.lower().replace('_', ' ')}"
+                + (" (bus reopening)" if self.bus is None else ""))
+
+    # --- receive, bus errors, reopen ----------------------------------------------------
+    def _watch(self) -> None:
+        assert self._loop is not None and self.bus is not None
         try:
-            self._send(self.node.on_frame(frame, time.monotonic()))
-        except Exception:  # never let one frame stop the notifier
+            fd = self.bus.fileno()
+        except NotImplementedError:
+            fd = -1
+        if fd >= 0:
+            if isinstance(self.bus, SocketcanBus):
+                self.bus.socket.setblocking(False)  # sends: EAGAIN instead of blocking
+            self._loop.add_reader(fd, self._readable)
+            self._fd = fd
+        else:  # interfaces without a file descriptor: python-can's thread-mode notifier
+            self._notifier = can.Notifier(self.bus, [self._ThreadListener(self)],
+                                          loop=None)
+            self._fd = -1
+
+    def _unwatch(self) -> None:
+        if self._fd >= 0 and self._loop is not None:
+            self._loop.remove_reader(self._fd)
+        if self._notifier is not None:
+            self._notifier.stop()
+            self._notifier = None
+        self._fd = -1
+
+    class _ThreadListener(can.Listener):
+        """Hands frames and errors from python-can's reader thread to the loop."""
+
+        def __init__(self, daemon: Daemon) -> None:
+            self.daemon = daemon
+
+        def on_message_received(self, msg: can.Message) -> None:
+            loop = self.daemon._loop
+            if loop is not None:
+                loop.call_soon_threadsafe(self.daemon._on_frame, msg, time.monotonic())
+
+        def on_error(self, exc: Exception) -> None:
+            loop = self.daemon._loop
+            if loop is not None:
+                loop.call_soon_threadsafe(self.daemon._bus_failed, exc)
+
+    def _readable(self) -> None:
+        now = time.monotonic()
+        for _ in range(MAX_FRAMES_PER_WAKE):
+            bus = self.bus
+            if bus is None:
+                return
+            try:
+                frame = self._receive(bus)
+            except (can.CanError, OSError) as exc:
+                self._bus_failed(exc)
+                return
+            if frame is None:
+                return
+            self._on_frame(frame, now)
+
+    @staticmethod
+    def _receive(bus: can.BusABC) -> can.Message | None:
+        """The next frame already received, or None."""
+        if not isinstance(bus, SocketcanBus):
+            return bus.recv(0)
+        try:
+            return capture_message(bus.socket)
+        except can.CanOperationError as exc:
+            if exc.error_code in (errno.EAGAIN, errno.EWOULDBLOCK):
+                return None
+            raise
+
+    def _bus_failed(self, exc: Exception) -> None:
+        """Close the bus after a receive error and schedule a reopen (with backoff)."""
+        if self.bus is None or self._loop is None:
+            return
+        self._bus_log.warning("bus", f"bus {self.cfg.bus.interface} {self.cfg.bus.channel}: "
+                              f"{exc}; reopening")
+        if self._bus_down_since is None:
+            self._bus_down_since = time.monotonic()
+        self._unwatch()
+        with contextlib.suppress(Exception):
+            self.bus.shutdown()
+        self.bus = None
+        self._reopen = self._loop.call_later(self._backoff_s, self._try_reopen)
+        # the backoff grows until the bus works again: binding to an interface that is
+        # down succeeds but reports ENETDOWN at once, so a reopen is also the link probe
+        self._backoff_s = min(2 * self._backoff_s, self.cfg.bus.reopen_max_backoff_s)
+
+    def _try_reopen(self) -> None:
+        self._reopen = None
+        if self._loop is None:
+            return
+        try:
+            self.bus = self._open_bus()
+        except (can.CanError, OSError) as exc:
+            self._bus_log.warning("reopen", f"cannot reopen {self.cfg.bus.interface} "
+                                  f"{self.cfg.bus.channel}: {exc}")
+            self._reopen = self._loop.call_later(self._backoff_s, self._try_reopen)
+            self._backoff_s = min(2 * self._backoff_s, self.cfg.bus.reopen_max_backoff_s)
+            return
+        log.debug("bus %s %s reopened", self.cfg.bus.interface, self.cfg.bus.channel)
+        self._watch()
+
+    def _bus_works(self) -> None:
+        """A frame went out: the bus is back (if it was gone); reset the backoff."""
+        if self._bus_down_since is not None:
+            log.info("bus %s %s back after %.1f s", self.cfg.bus.interface,
+                     self.cfg.bus.channel, time.monotonic() - self._bus_down_since)
+            self._bus_down_since = None
+            self._backoff_s = FIRST_BACKOFF_S
+
+    # --- frames -----------------------------------------------------------------------
+    def _on_frame(self, frame: can.Message, now_s: float) -> None:
+        assert self.node is not None
+        node = self.node
+        try:
+            accepted = node.diag.rx_accepted
+            self._send(node.on_frame(frame, now_s))
+            if (self._saver is not None and node.diag.rx_accepted != accepted
+                    and node.initialized and self._saver.store.take_due(node.sample_time_s)):
+                self._saver.submit(node.snapshot())
+        except Exception:  # never let one frame stop the receive path
             log.exception("unexpected error handling frame %s", frame)
 
     def _send(self, frames: Iterable[can.Message]) -> None:
-        assert self.bus is not None
+        bus = self.bus
+        if bus is None:
+            return
+        sent = False
         for frame in frames:
             try:
-                self.bus.send(frame, timeout=0.01)
+                bus.send(frame, timeout=0.01)
             except can.CanError as exc:
                 self._send_log.warning("send", f"cannot send 0x{frame.arbitration_id:X}: {exc}")
+                return  # the rest of this cycle's frames would fail the same way
+            sent = True
+        if sent and self._bus_down_since is not None:
+            self._bus_works()
+
+    def _on_save_error(self, exc: Exception) -> None:
+        log.error("%s", exc)  # logging is thread-safe; the saver retries at the next due save

@@ -63,9 +63,12 @@ class RateLimitedLog:
         self._last: dict[str, float] = {}
         self._suppressed: dict[str, int] = {}
 
-    def warning(self, kind: str, message: str) -> None:
-        """Log ``message`` unless a ``kind`` event was logged less than ``interval_s`` ago."""
-        now = self.clock()
+    def warning(self, kind: str, message: str, now_s: float | None = None) -> None:
+        """Log ``message`` unless a ``kind`` event was logged less than ``interval_s`` ago.
+
+        :param now_s: the caller's monotonic time, if it has it (saves a clock read).
+        """
+        now = self.clock() if now_s is None else now_s
         last = self._last.get(kind)
         if last is not None and now - last < self.interval_s:
             self._suppressed[kind] = self._suppressed.get(kind, 0) + 1

@@ -56,6 +56,10 @@ class Estimator(Protocol):
 
     def init_from_voltage(self, voltage_v: float) -> None: ...
 
+    def snapshot(self) -> dict: ...
+
+    def restore(self, snapshot: dict) -> None: ...
+
 
 @dataclass
 class Diagnostics:
@@ -100,6 +104,7 @@ class EstimatorNode:
         self._last_publish_s = start_s
         self._rejected_since_valid = False
         self._stale = False
+        self._tick_publishing = True  # no samples: every tick publishes
         self._reject_log = RateLimitedLog(log)
 
     # --- events -----------------------------------------------------------------------
@@ -110,7 +115,8 @@ class EstimatorNode:
         except FrameError as exc:
             self.diag.rejected[exc.reason] += 1
             self._rejected_since_valid = True
-            self._reject_log.warning(exc.reason, f"rejected input frame ({exc.reason}): {exc}")
+            self._reject_log.warning(exc.reason, f"rejected input frame ({exc.reason}): {exc}",
+                                     now_s)
             return []
         if self._stale:
             log.info("input back after %.1f s", now_s - self._last_valid_s)
@@ -126,13 +132,21 @@ class EstimatorNode:
         self._sample_index += periods
         dt_s = (self._sample_index * period - previous * period) if previous >= 0 else period
         self._step(sample, dt_s)
+        self._tick_publishing = False
         return self._publish(now_s, stale=False)
 
-    def on_tick(self, now_s: float) -> list[can.Message]:
+    def on_tick(self, now_s: float, publish: bool = True) -> list[can.Message]:
         """Watchdog, every ``watchdog_period_s``: publish if the sample-driven publication
-        has lapsed (with the input-stale status once ``stale_timeout_s`` has passed)."""
+        has lapsed (with the input-stale status once ``stale_timeout_s`` has passed).
+
+        :param publish: False while there is no bus to publish on (no frames are encoded;
+            the stale bookkeeping still runs).
+        """
         timing = self.cfg.timing
-        if now_s - self._last_publish_s < 1.5 * timing.watchdog_period_s:
+        # samples publish; once they lapse (1.5 periods), every tick does (at most one
+        # publication per 0.75 period, so a tick right after a sample adds no extra cycle)
+        lapse = (0.75 if self._tick_publishing else 1.5) * timing.watchdog_period_s
+        if now_s - self._last_publish_s < lapse:
             return []
         stale = now_s - self._last_valid_s > timing.stale_timeout_s
         if stale:
@@ -144,7 +158,42 @@ class EstimatorNode:
             if self.initialized:  # before the first sample no cycle is expected
                 self.diag.missed_cycles += 1
             self.validator.resync()
+        if not publish:
+            return []
+        self._tick_publishing = True
         return self._publish(now_s, stale=stale)
+
+    @property
+    def sample_time_s(self) -> float:
+        """Measurement time of the last accepted sample since start (s; -period before one)."""
+        return self._sample_index * self.cfg.timing.sample_period_s
+
+    def publish_now(self, now_s: float) -> list[can.Message]:
+        """This cycle's frames with the current estimate (e.g. the restored one at start)."""
+        return self._publish(now_s, stale=self._stale)
+
+    def snapshot(self) -> dict:
+        """JSON-able state to resume from (estimator snapshot + last estimate)."""
+        e = self.estimate
+        return {"estimator": self.estimator.snapshot(),
+                "estimate": {"soc": e.soc, "soc_std": e.soc_std, "wp": e.wp, "up_v": e.up_v,
+                             "rp_ohm": e.rp_ohm}}
+
+    def restore(self, payload: dict) -> None:
+        """Resume from :meth:`snapshot` output. :raises ValueError: it does not fit (the
+        node is unchanged then)."""
+        try:
+            e = payload["estimate"]
+            values = [float(e[k]) for k in ("soc", "soc_std", "wp", "up_v", "rp_ohm")]
+            snapshot = payload["estimator"]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"node snapshot malformed ({exc!r})") from None
+        if not all(math.isfinite(v) for v in values) or not 0.0 <= values[0] <= 1.0:
+            raise ValueError(f"node snapshot: implausible estimate {values}")
+        self.estimator.restore(snapshot)
+        self.estimate = EstimateOut(Status.TRACKING, *values, 0.0)
+        self.initialized = True
+        self._needs_voltage_init = False
 
     def summary(self) -> str:
         """One line of the counters, for the log at exit."""

@@ -14,6 +14,7 @@ from bms_node.service.logs import setup_logging
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "config" / "node.yaml"
 log = logging.getLogger("bms_node.run")
+EXIT_CONFIG = 78  # EX_CONFIG (sysexits.h); the unit's RestartPreventExitStatus= names it
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -21,10 +22,11 @@ def _run(args: argparse.Namespace) -> int:
         cfg = with_overrides(
             load_config(args.config), interface=args.interface, channel=args.channel,
             cell=args.cell, dbc=args.dbc, estimator=args.estimator,
-            initial_soc=args.initial_soc, seed=args.seed, log_level=args.log_level)
+            initial_soc=args.initial_soc, seed=args.seed, log_level=args.log_level,
+            state_file=args.state_file)
     except ConfigError as exc:
         print(f"bms-node run: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_CONFIG
     setup_logging(cfg.log_level)
 
     from bms_node.estimation import make_estimator
@@ -37,7 +39,7 @@ def _run(args: argparse.Namespace) -> int:
                                                     soc0=cfg.initial_soc, seed=cfg.seed))
     except (CellFileError, ValueError, OSError) as exc:
         log.error("%s", exc)
-        return 2
+        return EXIT_CONFIG
     try:
         return daemon.run()
     except (can.CanError, OSError) as exc:
@@ -51,7 +53,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         "run", help="run the SOC estimator daemon on a CAN bus",
         description="Read PACK_Measurement frames, step the estimator once per sample "
         "(Δt from the sample's alive counter), publish BMS_SOC/BMS_Model/BMS_Diag/"
-        "BMS_DiagRx frames. Flags override the YAML file.")
+        "BMS_DiagRx frames. Flags override the YAML file. Exit status: 0 on SIGINT/SIGTERM, "
+        f"{EXIT_CONFIG} on a configuration error, 1 if the bus cannot be opened.")
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
                    help=f"node YAML file (default {DEFAULT_CONFIG})")
     p.add_argument("--interface", help="python-can interface (socketcan, virtual, ...)")
@@ -62,5 +65,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--initial-soc", type=float,
                    help="initial SOC estimate, fraction 0..1 (default: from first voltage)")
     p.add_argument("--seed", type=int, help="estimator random seed")
+    p.add_argument("--state-file", type=Path,
+                   help="estimator state file: restored at start, saved atomically at least "
+                   "once per second of measurement time and at exit (default: the YAML's "
+                   "state_file)")
     p.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
     p.set_defaults(func=_run)

@@ -37,6 +37,14 @@ class RecordingEstimator:
         return SimpleNamespace(soc=self.soc, soc_std=std, up_v=0.001, wp=0.2, rp_ohm=0.003,
                                innovation_v=0.0005)
 
+    def snapshot(self):
+        return {"soc": self.soc}
+
+    def restore(self, snapshot):
+        if not isinstance(snapshot.get("soc"), float):
+            raise ValueError("estimator snapshot: malformed")
+        self.soc = snapshot["soc"]
+
 
 @pytest.fixture
 def codec():
@@ -96,7 +104,8 @@ def test_rejected_frames_are_counted_and_publish_nothing(codec):
 
 def test_watchdog_initializing_then_stale_then_recovery(codec):
     node, _ = make(codec)
-    assert node.on_tick(0.1) == []  # < 1.5 periods since start
+    # no samples yet: every tick publishes
+    assert decoded(codec, node.on_tick(0.1))["BMS_SOC"]["Status"] == Status.INITIALIZING
     assert decoded(codec, node.on_tick(0.2))["BMS_SOC"]["Status"] == Status.INITIALIZING
     assert decoded(codec, node.on_tick(0.4))["BMS_SOC"]["Status"] == Status.INPUT_STALE
     node.on_frame(meas(codec, 0), 0.45)
@@ -106,6 +115,7 @@ def test_watchdog_initializing_then_stale_then_recovery(codec):
     d = decoded(codec, node.on_tick(0.8))  # 0.35 s since the last sample
     assert d["BMS_SOC"]["Status"] == Status.INPUT_STALE
     assert d["BMS_Diag"]["MissedCycles"] == node.diag.missed_cycles == 1  # not before 1st sample
+    assert decoded(codec, node.on_tick(0.9))["BMS_SOC"]["Status"] == Status.INPUT_STALE
     assert decoded(codec, node.on_frame(meas(codec, 9), 1.0))["BMS_SOC"]["Status"] == (
         Status.TRACKING)  # counter resynchronised after the stale period
 
@@ -127,3 +137,44 @@ def test_failed_step_is_fault_then_reinitialises(codec, failure):
     out = decoded(codec, node.on_frame(meas(codec, 2, voltage_v=3.4), 0.2))
     assert out["BMS_SOC"]["Status"] == Status.TRACKING
     assert est.calls[-2] == ("init", pytest.approx(3.4))
+
+
+def test_snapshot_restore_resumes_and_publishes_the_saved_estimate(codec):
+    node, _ = make(codec)
+    node.on_frame(meas(codec, 0, voltage_v=3.6), 0.0)
+    saved = node.snapshot()
+    fresh, est = make(codec)
+    fresh.restore(saved)
+    assert est.soc == node.estimator.soc
+    out = decoded(codec, fresh.publish_now(0.0))["BMS_SOC"]
+    assert out["SOC"] == pytest.approx(100 * node.estimate.soc, abs=0.01)
+    assert out["Status"] == Status.TRACKING  # σ 0.01 ≤ 0.02
+    fresh.on_frame(meas(codec, 5, voltage_v=3.6), 0.1)
+    assert ("init", 3.6) not in est.calls  # resumed: no OCV initialisation
+
+
+@pytest.mark.parametrize("payload", [
+    {}, {"estimate": {"soc": 0.5}}, {"estimator": {"soc": 0.5},
+                                     "estimate": dict(soc=1.5, soc_std=0.1, wp=0.0,
+                                                      up_v=0.0, rp_ohm=0.0)},
+    {"estimator": {"soc": "x"}, "estimate": dict(soc=0.5, soc_std=0.1, wp=0.0, up_v=0.0,
+                                                 rp_ohm=0.0)},
+])
+def test_bad_snapshot_raises_and_leaves_the_node_fresh(codec, payload):
+    node, est = make(codec)
+    with pytest.raises(ValueError):
+        node.restore(payload)
+    assert not node.initialized and est.soc == 0.5
+
+
+def test_stale_ticks_hold_the_estimate_and_publish_every_tick(codec):
+    node, est = make(codec, initial_soc=0.5)
+    node.on_frame(meas(codec, 0), 0.0)
+    held = decoded(codec, node.on_tick(0.2))["BMS_SOC"]
+    calls = len(est.calls)
+    for k in range(4, 10):
+        out = decoded(codec, node.on_tick(k / 10))["BMS_SOC"]
+        assert out["Status"] == Status.INPUT_STALE
+        assert (out["SOC"], out["SOC_Std"]) == (held["SOC"], held["SOC_Std"])
+    assert len(est.calls) == calls  # no estimator call while stale: hold
+    assert node.on_tick(1.0, publish=False) == []

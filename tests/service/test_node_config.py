@@ -23,6 +23,17 @@ def test_shipped_config_loads_and_resolves_paths_against_its_folder(monkeypatch,
     assert (cfg.bus.interface, cfg.bus.channel) == ("socketcan", "vcan0")
     assert cfg.timing.sample_period_s == 0.1 and cfg.timing.stale_timeout_s == 0.3
     assert cfg.estimator == "ekpf-dpr" and cfg.initial_soc is None
+    assert cfg.state_file is None and cfg.state_save_interval_s == 0.5
+
+
+def test_state_file_resolves_against_the_file_then_the_command_line(monkeypatch, tmp_path):
+    data = base()
+    data["state_file"] = "state/s.json"
+    assert from_dict(data, "node.yaml", NODE_YAML.parent).state_file == (
+        NODE_YAML.parent / "state" / "s.json")
+    monkeypatch.chdir(tmp_path)
+    cfg = with_overrides(load_config(NODE_YAML), state_file="s.json")
+    assert cfg.state_file == tmp_path / "s.json"
 
 
 @pytest.mark.parametrize(("edit", "key", "words"), [
@@ -39,6 +50,11 @@ def test_shipped_config_loads_and_resolves_paths_against_its_folder(monkeypatch,
     (lambda d: d.update(seed=True), "seed", "integer"),
     (lambda d: d["input_limits"].update(current_min_a=500.0), "input_limits.current_max_a",
      "> current_min_a"),
+    (lambda d: d.update(state_file="."), "state_file", "is a directory"),
+    (lambda d: d.update(state_save_interval_s=2.0), "state_save_interval_s", "(0, 1]"),
+    (lambda d: d["bus"].update(receive_buffer_bytes=-1), "bus.receive_buffer_bytes", ">= 0"),
+    (lambda d: d["bus"].update(reopen_max_backoff_s=0), "bus.reopen_max_backoff_s",
+     "(0, 10]"),
 ])
 def test_bad_values_name_file_and_key(edit, key, words):
     data = base()

@@ -17,9 +17,9 @@ def restore_logging():
 
 
 @pytest.mark.parametrize(("argv", "status", "words"), [
-    (["--config", "/nonexistent/node.yaml"], 2, "/nonexistent/node.yaml: no such file"),
-    (["--initial-soc", "2"], 2, "key 'initial_soc': must be in [0, 1]"),
-    (["--estimator", "nope", "--interface", "virtual"], 2, "known names: "),
+    (["--config", "/nonexistent/node.yaml"], 78, "/nonexistent/node.yaml: no such file"),
+    (["--initial-soc", "2"], 78, "key 'initial_soc': must be in [0, 1]"),
+    (["--estimator", "nope", "--interface", "virtual"], 78, "known names: "),
     (["--interface", "nosuch"], 1, 'bus nosuch vcan0: Unknown interface type "nosuch"'),
 ])
 def test_errors(argv, status, words, capsys):

@@ -1,0 +1,102 @@
+"""The daemon in-process on python-can's ``virtual`` bus with a state file: it resumes the
+saved SOC, survives a corrupted file (OCV start, a clear log line), and saves at exit."""
+
+import dataclasses
+import logging
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import can
+import pytest
+
+from bms_node import persistence
+from bms_node.can.codec import BmsCodec, Status
+from bms_node.can.cycles import CycleAssembler
+from bms_node.estimation import make_estimator
+from bms_node.model.cell import load_cell
+from bms_node.service.config import load_config, with_overrides
+from bms_node.service.daemon import Daemon
+from sim.node import PackNode
+from sim.scenario import make_recording
+
+NODE_YAML = Path(__file__).resolve().parents[2] / "config" / "node.yaml"
+
+
+class Running:
+    """A daemon on its own thread plus a monitor and a pack-node bus on ``channel``."""
+
+    def __init__(self, channel: str, state: Path, initial_soc: float | None) -> None:
+        cfg = with_overrides(load_config(NODE_YAML), interface="virtual", channel=channel,
+                             estimator="ekf-dpr", initial_soc=initial_soc, state_file=state)
+        self.cfg = dataclasses.replace(cfg, log_level="warning")
+        cell = load_cell(cfg.cell)
+        self.daemon = Daemon(self.cfg, lambda: make_estimator("ekf-dpr", cell,
+                                                              soc0=initial_soc))
+        self.monitor = can.Bus(interface="virtual", channel=channel)
+        self.pack = can.Bus(interface="virtual", channel=channel)
+        self.asm, self.cycles = CycleAssembler(BmsCodec()), []
+        self.thread = threading.Thread(target=self.daemon.run)
+        self.thread.start()
+
+    def collect(self, until, timeout_s: float = 10.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and not until():
+            frame = self.monitor.recv(0.05)
+            if frame is not None and (c := self.asm.add(frame)) is not None:
+                self.cycles.append(c)
+        assert until()
+
+    def play(self, samples: int, start: int = 0) -> None:
+        rec = make_recording("udds", seed=1).slice(start, start + samples)
+        PackNode(self.pack, BmsCodec(), rec, time_scale=20).play()
+
+    def stop(self) -> None:
+        self.daemon.stop()
+        self.thread.join(10.0)
+        self.monitor.shutdown()
+        self.pack.shutdown()
+        assert not self.thread.is_alive()
+
+
+@pytest.fixture
+def channel():
+    return f"bms-state-{uuid.uuid4().hex[:8]}"
+
+
+def test_resume_corrupt_and_save_at_exit(channel, tmp_path, caplog):
+    state = tmp_path / "state.json"
+    first = Running(channel, state, initial_soc=0.7)
+    try:
+        first.collect(lambda: first.cycles)
+        first.play(40)
+        first.collect(lambda: first.cycles[-1].rx_accepted == 40)
+    finally:
+        first.stop()
+    last = first.cycles[-1]
+    saved = persistence.StateStore(state).load()  # written at exit (and while running)
+    assert saved["estimate"]["soc"] == pytest.approx(last.soc, abs=1e-4)
+
+    second = Running(channel, state, initial_soc=None)
+    try:
+        second.collect(lambda: second.cycles)
+        resumed = second.cycles[0]  # published before any sample: the saved SOC
+        assert resumed.status is not Status.INITIALIZING
+        assert resumed.soc == pytest.approx(last.soc, abs=1e-4)
+    finally:
+        second.stop()
+
+    state.write_text(state.read_text().replace('"soc"', '"sOc"', 1))
+    with caplog.at_level(logging.ERROR, logger="bms_node"):
+        third = Running(channel, state, initial_soc=None)
+        try:
+            third.collect(lambda: third.cycles)
+            assert third.cycles[0].status is Status.INITIALIZING
+            third.play(5, start=40)
+            third.collect(lambda: third.cycles[-1].rx_accepted == 5)
+            assert third.cycles[-1].status in (Status.CONVERGING, Status.TRACKING)
+        finally:
+            third.stop()
+    assert any("cannot resume: state file" in r.getMessage() and "checksum" in r.getMessage()
+               and "(OCV)" in r.getMessage() for r in caplog.records), caplog.text

@@ -1,0 +1,526 @@
+"""Robustness of the bms-node daemon on real vcan0: bad frames, stale input, the link going
+down and up, kill -9 with a state file, foreign traffic. Real subprocesses (bms-node,
+bms-sim, canplayer, cangen, ip); the test listens with python-can.
+
+Each module-scoped scenario launches the daemon as few times as it can (a Python start
+with numpy and cantools costs 2-3 s under UML); the tests assert on what it recorded.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from bms_node import persistence
+from bms_node.can import e2e
+from bms_node.can.codec import MEASUREMENT, OUTPUTS, SOC, BmsCodec, Measurement, Status
+from bms_node.can.cycles import Cycle, CycleAssembler
+from bms_node.estimation.gaussian import P00, P01, P02, P11, P12, P22
+from bms_node.estimation.gaussian import SOC as SOC_ROW
+
+pytestmark = pytest.mark.vcan
+
+BIN = Path(sys.executable).parent
+CODEC = BmsCodec()
+MEAS_ID = CODEC.frame_id(MEASUREMENT)
+SOC_ID = CODEC.frame_id(SOC)
+FOREIGN_ID = 0x7E0
+STALE_TIMEOUT_S, CYCLE_S = 0.3, 0.1
+ESTIMATING = (Status.CONVERGING, Status.TRACKING)
+FUZZ_FRAMES = 100_000
+SUMMARY = re.compile(r"stopped: accepted (\d+), rejected: dlc (\d+), crc (\d+), "
+                     r"counter (\d+), range (\d+)")
+
+
+class Capture(can.Listener):
+    """The BMS output cycles (assembled as they arrive) and the measurement frames' kernel
+    timestamps (kernel-filtered; foreign IDs never arrive); bus errors (link down) are
+    recorded, not fatal."""
+
+    def __init__(self) -> None:
+        self.asm = CycleAssembler(CODEC)
+        self.all_cycles: list[Cycle] = []
+        self.soc_times: list[float] = []
+        self.meas_times: list[float] = []
+        self.errors: list[Exception] = []
+        self.lock = threading.Lock()
+
+    def on_message_received(self, msg: can.Message) -> None:
+        with self.lock:
+            if msg.arbitration_id == MEAS_ID:
+                self.meas_times.append(msg.timestamp)
+                return
+            if msg.arbitration_id == SOC_ID:
+                self.soc_times.append(msg.timestamp)
+            if (c := self.asm.add(msg)) is not None:
+                self.all_cycles.append(c)
+
+    def on_error(self, exc: Exception) -> None:
+        self.errors.append(exc)
+
+    def cycles(self, since: float = 0.0) -> list[Cycle]:
+        with self.lock:
+            return [c for c in self.all_cycles if c.timestamp >= since]
+
+    def measurements(self) -> list[float]:
+        with self.lock:
+            return list(self.meas_times)
+
+
+class Bench:
+    """The listener and the background processes of one scenario."""
+
+    def __init__(self, tmp: Path, measurements: bool = True) -> None:
+        self.tmp = tmp
+        self.procs: list[subprocess.Popen] = []
+        self.capture = Capture()
+        ids = [CODEC.frame_id(n) for n in OUTPUTS] + ([MEAS_ID] if measurements else [])
+        self.bus = can.Bus(interface="socketcan", channel="vcan0",
+                           can_filters=[{"can_id": i, "can_mask": 0x7FF} for i in ids])
+        self.notifier = can.Notifier(self.bus, [self.capture])
+
+    def spawn(self, cmd: list[str], **kwargs) -> subprocess.Popen:
+        kwargs.setdefault("stdin", subprocess.DEVNULL)
+        proc = subprocess.Popen(cmd, text=True, **kwargs)
+        self.procs.append(proc)
+        return proc
+
+    def daemon(self, *args: str) -> subprocess.Popen:
+        log = open(self.tmp / f"daemon{len(self.procs)}.log", "w+")  # noqa: SIM115
+        proc = self.spawn([str(BIN / "bms-node"), "run", "--seed", "1", *args],
+                          stderr=log)
+        proc.log = log  # type: ignore[attr-defined]
+        return proc
+
+    def sim(self, *args: str) -> subprocess.Popen:
+        return self.spawn([str(BIN / "bms-sim"), "--profile", "udds", "--seed", "1", *args],
+                          stderr=subprocess.DEVNULL)
+
+    def close(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in self.procs:
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        self.notifier.stop()
+        self.bus.shutdown()
+
+
+def stderr_of(proc: subprocess.Popen) -> str:
+    proc.log.flush()  # type: ignore[attr-defined]
+    return Path(proc.log.name).read_text()  # type: ignore[attr-defined]
+
+
+def wait_for(predicate, timeout_s: float, what: str, procs=()):
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value:
+            return value
+        for p in procs:
+            if p.poll() is not None:
+                pytest.fail(f"{p.args[0]} exited {p.returncode} waiting for {what}: "
+                            f"{stderr_of(p) if hasattr(p, 'log') else ''}", pytrace=False)
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout_s} s waiting for {what}", pytrace=False)
+        time.sleep(0.02)
+
+
+def terminate(proc: subprocess.Popen) -> str:
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=20) == 0, stderr_of(proc)
+    return stderr_of(proc)
+
+
+def cpu_s(pid: int) -> float:
+    """utime + stime of ``pid`` (s), from /proc/<pid>/stat."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def covariances_pd(payload: dict) -> tuple[bool, float, float]:
+    """(every particle's 3x3 covariance is positive definite, min SOC, max SOC)."""
+    state = np.array(payload["estimator"]["state"])
+    p00, p01, p02, p11, p12, p22 = (state[i] for i in (P00, P01, P02, P11, P12, P22))
+    cov = np.stack([np.stack([p00, p01, p02], -1), np.stack([p01, p11, p12], -1),
+                    np.stack([p02, p12, p22], -1)], -2)
+    try:
+        np.linalg.cholesky(cov)
+        pd = True
+    except np.linalg.LinAlgError:
+        pd = False
+    return pd, float(state[SOC_ROW].min()), float(state[SOC_ROW].max())
+
+
+# --- scenario 1: exact CRC/counter rejection, then 100 000 random frames -----------------
+@dataclass
+class FuzzRun:
+    sent_phase1: dict[str, int]
+    diag_phase1: Cycle
+    expected: dict[str, int]
+    totals: dict[str, int]
+    last_cycle: Cycle
+    cycles: list[Cycle]
+    state_checks: list[tuple[bool, float, float]]
+    stderr: str
+    wall_s: float
+    rc: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+def valid(counter: int, k: int) -> can.Message:
+    """A plausible measurement: small discharge, voltage near the LFP plateau."""
+    return CODEC.encode_measurement(Measurement(counter % 15, -2.0 - (k % 7),
+                                                3.30 - 1e-4 * (k % 5)))
+
+
+def write_log(path: Path, frames: list[tuple[float, bytes]]) -> None:
+    with path.open("w") as fh:
+        for t, data in frames:
+            fh.write(f"({t:.6f}) vcan0 {MEAS_ID:03X}#{data.hex().upper()}\n")
+
+
+def phase1_frames(rng: random.Random) -> tuple[list[tuple[float, bytes]], dict[str, int]]:
+    """300 valid samples, each followed at random by a CRC-corrupted copy (one bit flipped),
+    a replay (counter repeated) or a counter jump of 4..12 with a valid CRC. A jump also
+    costs the next valid frame (checked against the jumped counter; then resynchronised)."""
+    out, t = [], 0.0
+    sent = {"valid": 0, "crc": 0, "repeat": 0, "jump": 0}
+    for counter in range(300):
+        k = counter
+        frame = bytes(valid(counter, k).data)
+        out.append((t, frame))
+        sent["valid"] += 1
+        t += 0.01
+        kind = rng.choice(["none", "crc", "repeat", "jump"])
+        if kind == "crc":
+            bad = bytearray(valid(counter + 1, k + 1).data)
+            bit = rng.randrange(64)
+            bad[bit // 8] ^= 1 << (bit % 8)
+            out.append((t, bytes(bad)))
+        elif kind == "repeat":
+            out.append((t, frame))
+        elif kind == "jump":
+            out.append((t, bytes(valid(counter + rng.randint(4, 12), k + 1).data)))
+        if kind != "none":
+            sent[kind] += 1
+            t += 0.01
+    return out, sent
+
+
+def fuzz_frames(rng: random.Random, start_t: float) -> tuple[list[tuple[float, bytes]],
+                                                             dict[str, int]]:
+    """FUZZ_FRAMES random frames at 2500/s in bursts of 250 (DLC 0..8, half of them 8;
+    random payload, one in ten re-protected with a valid CRC), a valid sample every 0.1 s.
+    Returns the frames and the exact dlc/crc rejects they must cause, and how many reach the
+    counter check."""
+    data_id = CODEC.data_id(CODEC.message(MEASUREMENT))
+    out, expected = [], {"dlc": 0, "crc": 0, "checked": 0}
+    counter, k, t = 0, 0, start_t
+    for i in range(FUZZ_FRAMES):
+        if i % 250 == 0:
+            out.append((t, bytes(valid(counter, k).data)))
+            counter, k = counter + 1, k + 1
+            expected["checked"] += 1
+        dlc = 8 if rng.random() < 0.5 else rng.randint(0, 8)
+        data = bytearray(rng.randbytes(dlc))
+        if dlc == 8 and rng.random() < 0.1:
+            e2e.protect(data, data_id, data[1] & 0x0F if (data[1] & 0x0F) < 15 else 0)
+        if dlc != 8:
+            expected["dlc"] += 1
+        elif not e2e.check(data, data_id):
+            expected["crc"] += 1
+        else:
+            expected["checked"] += 1
+        out.append((t, bytes(data)))
+        if i % 250 == 249:  # bursts: one VM context switch per burst, not per frame
+            t += 0.1
+    return out, expected
+
+
+@pytest.fixture(scope="module")
+def fuzz_run(tmp_path_factory) -> FuzzRun:
+    tmp = tmp_path_factory.mktemp("fuzz")
+    bench = Bench(tmp, measurements=False)  # 100 000 frames: not into this process
+    rng = random.Random(6)
+    state = tmp / "state.json"
+    try:
+        daemon = bench.daemon("--state-file", str(state))
+        wait_for(lambda: bench.capture.cycles(), 60, "the daemon's first cycle", [daemon])
+        frames1, sent1 = phase1_frames(rng)
+        write_log(tmp / "phase1.log", frames1)
+        subprocess.run(["canplayer", "-I", str(tmp / "phase1.log")], check=True, timeout=60)
+        n1 = len(frames1)
+        diag1 = wait_for(lambda: next((c for c in reversed(bench.capture.cycles())
+                                       if c.rx_accepted + sum(c.rejected.values()) == n1),
+                                      None), 20, "phase 1 frames counted", [daemon])
+        frames2, expected = fuzz_frames(rng, 1000.0)
+        write_log(tmp / "fuzz.log", frames2)
+        checks = []
+        start = time.monotonic()
+        player = subprocess.Popen(["canplayer", "-I", str(tmp / "fuzz.log")])
+        while player.poll() is None:
+            time.sleep(1.0)
+            if state.exists():  # the daemon's state, as saved (at least twice a second)
+                checks.append(covariances_pd(persistence.StateStore(state).load()))
+        assert player.wait() == 0
+        total = n1 + len(frames2)
+        last = wait_for(lambda: next((c for c in reversed(bench.capture.cycles())
+                                      if (c.rx_accepted + sum(c.rejected.values())) % 4096
+                                      == total % 4096), None),
+                        60, "all fuzz frames counted on the bus", [daemon])
+        wall = time.monotonic() - start
+        checks.append(covariances_pd(persistence.StateStore(state).load()))
+        err = terminate(daemon)
+        m = SUMMARY.search(err)
+        assert m, err
+        totals = dict(zip(("accepted", "dlc", "crc", "counter", "range"),
+                          map(int, m.groups()), strict=True))
+        return FuzzRun(sent1, diag1, expected, totals, last, bench.capture.cycles(), checks,
+                       err, wall, extra={"phase1_frames": n1, "fuzz_frames": len(frames2)})
+    finally:
+        bench.close()
+
+
+def test_every_crc_and_counter_corrupted_frame_is_rejected(fuzz_run):
+    s, d = fuzz_run.sent_phase1, fuzz_run.diag_phase1
+    print(f"phase 1 sent {s}; daemon: accepted {d.rx_accepted}, rejected {d.rejected}")
+    assert d.rejected["crc"] == s["crc"]
+    assert d.rejected["counter"] == s["repeat"] + 2 * s["jump"]
+    assert d.rx_accepted == s["valid"] - s["jump"]
+    assert d.rejected["dlc"] == d.rejected["range"] == 0
+
+
+def test_fuzz_rejects_add_up_and_the_daemon_stays_up(fuzz_run):
+    f, e, t = fuzz_run, fuzz_run.expected, fuzz_run.totals
+    n1 = f.extra["phase1_frames"]
+    print(f"fuzz: {f.extra['fuzz_frames']} frames in {f.wall_s:.1f} s, expected {e}, "
+          f"daemon totals {t} (incl. phase 1: {n1} frames)")
+    p1 = f.diag_phase1
+    assert t["dlc"] == e["dlc"]
+    assert t["crc"] - p1.rejected["crc"] == e["crc"]
+    checked = (t["accepted"] - p1.rx_accepted + t["counter"] - p1.rejected["counter"]
+               + t["range"])
+    assert checked == e["checked"]
+    assert sum(t.values()) == n1 + f.extra["fuzz_frames"]
+    bus = f.last_cycle  # the 12-bit bus counters agree with the totals mod 4096
+    assert {r: v % 4096 for r, v in t.items() if r != "accepted"} == bus.rejected
+    assert t["accepted"] % 65536 == bus.rx_accepted
+    assert "Traceback" not in f.stderr and "unexpected error" not in f.stderr
+
+
+def test_fuzz_soc_in_range_and_covariance_positive_definite(fuzz_run):
+    cycles = fuzz_run.cycles
+    assert len(cycles) > 100
+    assert all(0.0 <= c.soc <= 1.0 for c in cycles)
+    assert not [c for c in cycles if c.status is Status.FAULT]
+    checks = fuzz_run.state_checks
+    print(f"{len(checks)} state-file checks during the fuzz; SOC range of particles "
+          f"{min(c[1] for c in checks):.4f}..{max(c[2] for c in checks):.4f}")
+    assert len(checks) >= 5 and all(c[0] and 0.0 <= c[1] <= c[2] <= 1.0 for c in checks)
+
+
+# --- scenario 2: pack node stopped and restarted, kill -9, a corrupted state file --------
+@dataclass
+class RestartRun:
+    stale_latency_s: float
+    held: tuple[float, float]
+    recovery_s: float
+    back: Cycle
+    before_kill: Cycle
+    after_restart: Cycle
+    restart_stderr: str
+    corrupt_stderr: str
+    corrupt_cycles: list[Cycle]
+
+
+def first(cycles: list[Cycle], pred) -> Cycle | None:
+    return next((c for c in cycles if pred(c)), None)
+
+
+@pytest.fixture(scope="module")
+def restart_run(tmp_path_factory) -> RestartRun:
+    tmp = tmp_path_factory.mktemp("restart")
+    bench = Bench(tmp)
+    cap = bench.capture
+    state = tmp / "state.json"
+    args = ("--state-file", str(state), "--initial-soc", "0.9")
+    try:
+        daemon = bench.daemon(*args)
+        wait_for(cap.cycles, 60, "the daemon's first cycle", [daemon])
+        sim = bench.sim()
+        # estimating: converging or tracking (σ starts at 30 % and needs minutes of UDDS on
+        # LFP's flat OCV to reach the 2 % tracking threshold)
+        wait_for(lambda: first(cap.cycles(), lambda c: c.status in ESTIMATING
+                               and c.rx_accepted >= 20), 60, "estimating", [daemon, sim])
+        # 1. pack node stopped: input stale within the timeout + one cycle
+        sim.send_signal(signal.SIGTERM)
+        sim.wait(10)
+        last_meas = cap.measurements()[-1]
+        stale = wait_for(lambda: first(cap.cycles(last_meas),
+                                       lambda c: c.status is Status.INPUT_STALE),
+                         5, "input stale", [daemon])
+        held_from = [c for c in cap.cycles() if c.timestamp < last_meas + 0.05][-1]
+        assert held_from.status in ESTIMATING
+        time.sleep(0.5)
+        stale_cycles = cap.cycles(stale.timestamp)
+        assert all(c.status is Status.INPUT_STALE for c in stale_cycles)
+        held = (max(abs(c.soc - held_from.soc) for c in stale_cycles),
+                max(abs(c.soc_std - held_from.soc_std) for c in stale_cycles))
+        # 2. restarted: tracking again
+        restart_s = time.time()
+        sim = bench.sim()
+        first_new = wait_for(lambda: next((m for m in cap.measurements() if m > restart_s),
+                                          None), 30,
+                             "the restarted pack node's first frame", [daemon, sim])
+        back = wait_for(lambda: first(cap.cycles(first_new),
+                                      lambda c: c.status is held_from.status),
+                        10, "estimating again", [daemon, sim])
+        # 3. kill -9 mid-run (pack node still sending), restart on the same state file
+        time.sleep(2.0)
+        daemon.kill()
+        daemon.wait(10)
+        killed_at = time.time()
+        before_kill = [c for c in cap.cycles() if c.timestamp < killed_at][-1]
+        daemon = bench.daemon(*args)
+        after = wait_for(lambda: first(cap.cycles(killed_at), lambda c: True), 60,
+                         "the restarted daemon's first cycle", [daemon])
+        time.sleep(1.0)
+        restart_err = terminate(daemon)
+        # 4. corrupt the state file (one payload digit changed: checksum mismatch)
+        text = state.read_text()
+        i = text.index('"payload"') + 200
+        j = next(k for k in range(i, len(text)) if text[k] in "123456789")
+        state.write_text(text[:j] + ("1" if text[j] != "1" else "2") + text[j + 1:])
+        corrupt_from = time.time()
+        daemon = bench.daemon("--state-file", str(state))  # no initial SOC: OCV start
+        wait_for(lambda: first(cap.cycles(corrupt_from), lambda c: c.rx_accepted >= 5), 60,
+                 "estimating after a corrupted state file", [daemon])
+        corrupt_err = terminate(daemon)
+        return RestartRun(stale.timestamp - last_meas, held, back.timestamp - first_new, back,
+                          before_kill, after, restart_err, corrupt_err,
+                          cap.cycles(corrupt_from))
+    finally:
+        bench.close()
+
+
+def test_pack_node_stopped_gives_input_stale_and_holds_the_estimate(restart_run):
+    r = restart_run
+    print(f"stale status {1000 * r.stale_latency_s:.0f} ms after the last measurement frame "
+          f"(timeout {1000 * STALE_TIMEOUT_S:.0f} ms + one {1000 * CYCLE_S:.0f} ms cycle); "
+          f"held SOC/σ moved by {r.held}")
+    assert STALE_TIMEOUT_S <= r.stale_latency_s <= STALE_TIMEOUT_S + CYCLE_S + 0.03
+    assert r.held == (0.0, 0.0)
+
+
+def test_pack_node_restarted_estimates_again(restart_run):
+    print(f"status back to {restart_run.back.status.name} "
+          f"{1000 * restart_run.recovery_s:.0f} ms after the first new frame")
+    assert restart_run.recovery_s <= 2 * CYCLE_S
+
+
+def test_kill_9_restart_resumes_the_soc(restart_run):
+    r = restart_run
+    jump = abs(r.after_restart.soc - r.before_kill.soc)
+    print(f"kill -9: last SOC {100 * r.before_kill.soc:.3f} %, first after restart "
+          f"{100 * r.after_restart.soc:.3f} % (jump {100 * jump:.3f} % SOC)")
+    assert "resumed from state file" in r.restart_stderr, r.restart_stderr
+    assert r.after_restart.status is not Status.INITIALIZING
+    assert jump <= 0.001
+
+
+def test_corrupted_state_file_is_reported_and_start_is_from_ocv(restart_run):
+    r = restart_run
+    line = next((ln for ln in r.corrupt_stderr.splitlines() if "cannot resume" in ln), "")
+    print(line)
+    assert "state file" in line and "checksum" in line and "first voltage sample (OCV)" in line
+    assert r.corrupt_cycles[0].status is Status.INITIALIZING
+    estimating = [c for c in r.corrupt_cycles if c.rx_accepted >= 1]
+    assert estimating and all(c.status in ESTIMATING for c in estimating)
+
+
+# --- scenario 3: the interface goes down for 3 s and comes back -------------------------
+def test_link_down_and_up(tmp_path, run_process):
+    bench = Bench(tmp_path)
+    cap = bench.capture
+    try:
+        daemon = bench.daemon()
+        wait_for(lambda: len(cap.cycles()) >= 5, 60, "five cycles", [daemon])
+        run_process(["ip", "link", "set", "vcan0", "down"])
+        cpu0, wall0 = cpu_s(daemon.pid), time.monotonic()
+        time.sleep(3.0)
+        cpu_pct = 100 * (cpu_s(daemon.pid) - cpu0) / (time.monotonic() - wall0)
+        run_process(["ip", "link", "set", "vcan0", "up"])
+        up_at = time.time()
+        back = wait_for(lambda: first(cap.cycles(up_at), lambda c: True), 5,
+                        "a cycle after link up", [daemon])
+        time.sleep(1.0)
+        after = cap.cycles(up_at)
+        err = terminate(daemon)
+    finally:
+        bench.close()
+    periods = np.diff([c.timestamp for c in after])
+    print(f"link down 3 s: daemon CPU {cpu_pct:.1f} % of wall; first cycle "
+          f"{1000 * (back.timestamp - up_at):.0f} ms after link up; then {len(after)} cycles "
+          f"in 1 s, max period {1000 * periods.max():.0f} ms")
+    assert cpu_pct < 5.0
+    assert back.timestamp - up_at <= 1.0
+    assert len(after) >= 8 and periods.max() < 2 * CYCLE_S
+    assert "Traceback" not in err
+
+
+# --- scenario 4: 10 000 foreign frames/s on the same bus --------------------------------
+def test_soc_period_under_foreign_traffic(tmp_path, run_process):
+    bench = Bench(tmp_path)
+    cap = bench.capture
+    try:
+        daemon = bench.daemon()
+        wait_for(cap.cycles, 60, "the daemon's first cycle", [daemon])
+        sim = bench.sim()
+        wait_for(lambda: first(cap.cycles(), lambda c: c.rx_accepted >= 10), 60,
+                 "samples accepted", [daemon, sim])
+        rx0 = int(Path("/sys/class/net/vcan0/statistics/rx_packets").read_text())
+        # 10 000 frames/s as bursts of 100 every 10 ms (cangen -g 0.1 manages only ~3 000/s
+        # in the VM: one context switch per frame), at nice 19: on a gateway the foreign
+        # frames come from other ECUs, not from a CPU hog on its own (here: the VM's only) CPU
+        gen = bench.spawn(["nice", "-n", "19", "cangen", "vcan0", "-g", "10", "-c", "100",
+                           "-I", f"{FOREIGN_ID:X}", "-L", "8", "-D", "r"],
+                          stderr=subprocess.PIPE)
+        t0, since = time.monotonic(), time.time()
+        time.sleep(10.0)
+        gen.send_signal(signal.SIGINT)
+        gen.wait(10)
+        foreign_rate = (int(Path("/sys/class/net/vcan0/statistics/rx_packets").read_text())
+                        - rx0) / (time.monotonic() - t0)
+        terminate(daemon)
+    finally:
+        bench.close()
+    soc = [t for t in cap.soc_times if since + 0.5 < t < since + 10]
+    meas = [t for t in cap.measurements() if since + 0.5 < t < since + 10]
+    # the daemon's own share: each SOC frame's delay after the measurement that caused it
+    delay = np.array([s - max(m for m in meas if m <= s) for s in soc if s > meas[0]])
+    dev = np.abs(np.diff(soc) - CYCLE_S)
+    mdev = np.abs(np.diff(meas) - CYCLE_S)
+    print(f"bus traffic {foreign_rate:.0f} frames/s; SOC period |deviation| p99 "
+          f"{1000 * np.percentile(dev, 99):.1f} ms, max {1000 * dev.max():.1f} ms over "
+          f"{len(dev)} periods; the pack node's own measurement period p99 "
+          f"{1000 * np.percentile(mdev, 99):.1f} ms; SOC frame after its sample: median "
+          f"{1000 * np.median(delay):.1f} ms, p99 {1000 * np.percentile(delay, 99):.1f} ms")
+    assert foreign_rate > 5000
+    assert np.percentile(dev, 99) <= 0.010

@@ -226,8 +226,10 @@ def phase1_frames(rng: random.Random) -> tuple[list[tuple[float, bytes]], dict[s
 
 def fuzz_frames(rng: random.Random, start_t: float) -> tuple[list[tuple[float, bytes]],
                                                              dict[str, int]]:
-    """FUZZ_FRAMES random frames at 2500/s in bursts of 250 (DLC 0..8, half of them 8;
-    random payload, one in ten re-protected with a valid CRC), a valid sample every 0.1 s.
+    """FUZZ_FRAMES random frames at 1250/s in bursts of 250 (DLC 0..8, half of them 8;
+    random payload, one in ten re-protected with a valid CRC), a valid sample every 0.2 s.
+    (At 2500/s the one-CPU sandbox VM sometimes could not keep up and the kernel dropped
+    frames: the counts then cannot add up.)
     Returns the frames and the exact dlc/crc rejects they must cause, and how many reach the
     counter check."""
     data_id = CODEC.data_id(CODEC.message(MEASUREMENT))
@@ -250,7 +252,7 @@ def fuzz_frames(rng: random.Random, start_t: float) -> tuple[list[tuple[float, b
             expected["checked"] += 1
         out.append((t, bytes(data)))
         if i % 250 == 249:  # bursts: one VM context switch per burst, not per frame
-            t += 0.1
+            t += 0.2
     return out, expected
 
 

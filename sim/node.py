@@ -27,7 +27,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from bms_node.can.bus import open_bus
+from bms_node.can.bus import open_bus, send
 from bms_node.can.codec import BmsCodec, Measurement, Truth
 from bms_node.recording import Recording, RecordingError, read_csv
 from bms_node.service.logs import setup_logging
@@ -106,7 +106,7 @@ class PackNode:
                 break
             self.max_late_s = max(self.max_late_s, time.monotonic() - deadline)
             for frame in self.frames(k):
-                self.bus.send(frame, timeout=1.0)
+                send(self.bus, frame, timeout_s=1.0)
             self.sent = k + 1
         return self.sent
 

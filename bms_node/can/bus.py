@@ -1,8 +1,16 @@
-"""Open a python-can bus that only lets the given input IDs through.
+"""Open a python-can bus that only lets the given input IDs through; send and receive on it.
 
 On ``socketcan`` the filters are installed in the kernel (``CAN_RAW_FILTER``), so foreign
 traffic never reaches Python; other interfaces (``virtual``, ``udp_multicast``) apply the
 same filters in python-can.
+
+:func:`send` and :func:`receive_nowait` take one system call per frame on socketcan, using
+python-can's own frame packing (``build_can_frame``, ``dissect_can_frame``).
+``SocketcanBus.send`` adds a ``time.time()`` and a ``select()`` to every frame and
+``capture_message`` a ``recvmsg`` with the timestamp as ancillary data; measured in the
+User-Mode Linux sandbox, where each system call costs 60-80 µs: 348 → 90 µs per frame sent,
+160 → 72 µs per frame received. Natively the saving is small but real. Other interfaces go
+through python-can's ``send``/``recv``.
 """
 
 from __future__ import annotations
@@ -11,6 +19,12 @@ from collections.abc import Iterable
 from typing import Any
 
 import can
+from can.interfaces.socketcan import constants
+from can.interfaces.socketcan.socketcan import (
+    SocketcanBus,
+    build_can_frame,
+    dissect_can_frame,
+)
 
 STANDARD_ID_MASK = 0x7FF
 
@@ -31,3 +45,48 @@ def open_bus(interface: str, channel: str, receive_ids: Iterable[int] | None = N
     """
     filters = input_filters(receive_ids) if receive_ids is not None else None
     return can.Bus(interface=interface, channel=channel, can_filters=filters, **kwargs)
+
+
+def send(bus: can.BusABC, frame: can.Message, timeout_s: float = 0.0) -> None:
+    """Send ``frame``; if the socket's send buffer is full, wait up to ``timeout_s``.
+
+    :raises can.CanError: the frame could not be sent (link down, queue full, ...).
+    """
+    if isinstance(bus, SocketcanBus) and frame.channel is None:
+        raw = build_can_frame(frame)
+        try:
+            if bus.socket.send(raw) == len(raw):
+                return
+        except BlockingIOError:
+            pass  # send buffer full: python-can's send waits for it (select) below
+        except OSError as exc:
+            raise can.CanOperationError(f"Failed to transmit: {exc.strerror}",
+                                        exc.errno) from exc
+    bus.send(frame, timeout=timeout_s)
+
+
+def receive_nowait(bus: can.BusABC) -> can.Message | None:
+    """The next frame already received on ``bus``, or None; never blocks.
+
+    On socketcan the socket must be non-blocking; the frame's ``timestamp`` is 0 there (no
+    receive timestamp is fetched: the caller has its own clock).
+
+    :raises can.CanError: a receive error (e.g. the interface went down).
+    """
+    if not isinstance(bus, SocketcanBus):
+        return bus.recv(0)
+    try:
+        raw = bus.socket.recv(constants.CANFD_MTU)
+    except BlockingIOError:
+        return None
+    except OSError as exc:
+        raise can.CanOperationError(f"Error receiving: {exc.strerror}", exc.errno) from exc
+    can_id, dlc, flags, data = dissect_can_frame(raw)
+    extended = bool(can_id & constants.CAN_EFF_FLAG)
+    return can.Message(
+        arbitration_id=can_id & (0x1FFFFFFF if extended else STANDARD_ID_MASK),
+        is_extended_id=extended, is_remote_frame=bool(can_id & constants.CAN_RTR_FLAG),
+        is_error_frame=bool(can_id & constants.CAN_ERR_FLAG),
+        is_fd=len(raw) == constants.CANFD_MTU, bitrate_switch=bool(flags & constants.CANFD_BRS),
+        error_state_indicator=bool(flags & constants.CANFD_ESI), dlc=dlc, data=data,
+        check=False)

@@ -2,10 +2,11 @@
 
 Receive is event-driven: the bus's file descriptor is watched by the loop
 (``loop.add_reader``, no reader thread, no polling); each wake-up drains up to
-``MAX_FRAMES_PER_WAKE`` frames into :meth:`EstimatorNode.on_frame`, with one clock read per
-wake-up. On socketcan the socket is non-blocking and drained with python-can's own
-``capture_message`` (one ``recvmsg`` per frame instead of ``select`` + ``recvmsg``: measured
-111 → 71 µs per frame under UML, where system calls are slow). This replaces
+``MAX_FRAMES_PER_WAKE`` frames into :meth:`EstimatorNode.on_frame`, each with the time it is
+handled (a frame that waited in the socket while the loop was busy is still fresh input:
+timing a whole batch from the wake-up made a busy loop look like stale input). On
+socketcan the socket is non-blocking; frames go in and out with one system call each
+(:func:`bms_node.can.bus.receive_nowait`, :func:`bms_node.can.bus.send`). This replaces
 python-can's :class:`can.Notifier`, whose loop mode lets a receive error escape into
 asyncio's exception handler (``on_error`` is only called in thread mode) and has no
 reconnect. Here a receive error (interface down, device gone) closes the bus and reopens it
@@ -24,7 +25,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import errno
 import logging
 import signal
 import socket
@@ -33,10 +33,10 @@ import time
 from collections.abc import Callable, Iterable
 
 import can
-from can.interfaces.socketcan.socketcan import SocketcanBus, capture_message
+from can.interfaces.socketcan.socketcan import SocketcanBus
 
 from bms_node import persistence, systemd
-from bms_node.can.bus import open_bus
+from bms_node.can.bus import open_bus, receive_nowait, send
 from bms_node.can.codec import MEASUREMENT, BmsCodec
 from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog
@@ -229,31 +229,18 @@ class Daemon:
                 loop.call_soon_threadsafe(self.daemon._bus_failed, exc)
 
     def _readable(self) -> None:
-        now = time.monotonic()
         for _ in range(MAX_FRAMES_PER_WAKE):
             bus = self.bus
             if bus is None:
                 return
             try:
-                frame = self._receive(bus)
+                frame = receive_nowait(bus)
             except (can.CanError, OSError) as exc:
                 self._bus_failed(exc)
                 return
             if frame is None:
                 return
-            self._on_frame(frame, now)
-
-    @staticmethod
-    def _receive(bus: can.BusABC) -> can.Message | None:
-        """The next frame already received, or None."""
-        if not isinstance(bus, SocketcanBus):
-            return bus.recv(0)
-        try:
-            return capture_message(bus.socket)
-        except can.CanOperationError as exc:
-            if exc.error_code in (errno.EAGAIN, errno.EWOULDBLOCK):
-                return None
-            raise
+            self._on_frame(frame, time.monotonic())
 
     def _bus_failed(self, exc: Exception) -> None:
         """Close the bus after a receive error and schedule a reopen (with backoff)."""
@@ -315,7 +302,7 @@ class Daemon:
         sent = False
         for frame in frames:
             try:
-                bus.send(frame, timeout=0.01)
+                send(bus, frame, timeout_s=0.01)
             except can.CanError as exc:
                 self._send_log.warning("send", f"cannot send 0x{frame.arbitration_id:X}: {exc}")
                 return  # the rest of this cycle's frames would fail the same way

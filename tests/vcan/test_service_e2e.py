@@ -1,7 +1,8 @@
 """End to end on vcan0: bms-sim and bms-node run as real subprocesses, a full UDDS at 10×.
 
 One module-scoped run feeds every test here (subprocess launches are expensive under UML):
-the test listens with python-can, can-utils' ``candump -L`` logs the bus to a file, and
+can-utils' ``candump -L`` logs the bus to a file (the frames the tests check are read back
+from it with python-can's ``CanutilsLogReader``), and
 ``candump -L vcan0 | cantools decode dbc/bms.dbc`` runs alongside. The log is then replayed
 with ``canplayer`` into a fresh daemon.
 """
@@ -11,7 +12,6 @@ from __future__ import annotations
 import json
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -49,20 +49,17 @@ class Run:
     decode_pipeline: str
 
 
-class Capture(can.Listener):
-    """Keeps every frame with its kernel receive timestamp; decoding happens afterwards, so
-    the receive thread stays light."""
+class Progress(can.Listener):
+    """Follows the daemon's BMS_Diag frames only (a kernel filter keeps the rest of the
+    traffic out of this process: the whole bus is recorded by ``candump``, in C, because a
+    Python receiver of every frame took a share of the sandbox's one CPU from the daemon)."""
 
     def __init__(self, codec: BmsCodec) -> None:
         self.codec = codec
-        self.frames: list[can.Message] = []
         self.last_diag: can.Message | None = None
-        self.diag_id = codec.frame_id(DIAG)
 
     def on_message_received(self, msg: can.Message) -> None:
-        self.frames.append(msg)
-        if msg.arbitration_id == self.diag_id:
-            self.last_diag = msg
+        self.last_diag = msg
 
     def rx_accepted(self) -> int | None:
         """RxAccepted of the latest BMS_Diag frame (None before the first one)."""
@@ -70,17 +67,10 @@ class Capture(can.Listener):
             return None
         return int(self.codec.decode(self.last_diag)[1]["RxAccepted"])
 
-    def cycles(self) -> list[Cycle]:
-        asm = CycleAssembler(self.codec)
-        return [c for c in map(asm.add, self.frames) if c is not None]
 
-
-def listen(channel: str = "vcan0") -> can.BusABC:
-    """A python-can socketcan bus with a receive buffer for ~10 s of this test's traffic
-    (UML has one CPU; a busy moment must not overflow the default ~200 kB buffer)."""
-    bus = can.Bus(interface="socketcan", channel=channel)
-    bus.socket.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", 33), 1 << 24)
-    return bus
+def cycles_of(frames: list[can.Message]) -> list[Cycle]:
+    asm = CycleAssembler(BmsCodec())
+    return [c for c in map(asm.add, frames) if c is not None]
 
 
 def wait_for(predicate, timeout_s: float, what: str, procs=()) -> None:
@@ -126,32 +116,42 @@ class Procs:
                 proc.communicate()
 
 
-def serve(procs: Procs, feed, expected_samples: int, timeout_s: float) -> tuple[Capture, str]:
-    """Start a daemon on vcan0, wait until it publishes, ``feed()`` it, wait until it has
-    accepted ``expected_samples`` samples, stop it with SIGTERM. Returns (capture, stderr)."""
+def serve(procs: Procs, feed, expected_samples: int, timeout_s: float,
+          log: Path) -> tuple[list[can.Message], str]:
+    """Record the bus with ``candump -L`` into ``log``, start a daemon on vcan0, wait until it
+    publishes, ``feed()`` it, wait until it has accepted ``expected_samples`` samples, stop
+    it with SIGTERM. Returns (every frame of the log, the daemon's stderr)."""
     codec = BmsCodec()
-    capture = Capture(codec)
-    bus = listen()
-    notifier = can.Notifier(bus, [capture])
+    progress = Progress(codec)
+    bus = can.Bus(interface="socketcan", channel="vcan0",
+                  can_filters=[{"can_id": codec.frame_id(DIAG), "can_mask": 0x7FF}])
+    notifier = can.Notifier(bus, [progress])
     try:
+        with log.open("w") as fh:
+            candump = procs.spawn(["candump", "-L", "-r", str(1 << 24), "vcan0"], stdout=fh,
+                                  stderr=subprocess.PIPE)
+        time.sleep(0.2)
         daemon = procs.spawn([str(BIN / "bms-node"), "run", *DAEMON_ARGS],
                              stderr=subprocess.PIPE)
-        wait_for(lambda: capture.rx_accepted() is not None, 60,
+        wait_for(lambda: progress.rx_accepted() is not None, 60,
                  "the daemon's first BMS_Diag frame", [daemon])
-        assert capture.cycles()[0].status is Status.INITIALIZING
         feed()
         deadline = time.monotonic() + timeout_s
-        while capture.rx_accepted() != expected_samples and time.monotonic() < deadline:
+        while progress.rx_accepted() != expected_samples and time.monotonic() < deadline:
             time.sleep(0.05)
         rc, err = stop(daemon)
-        assert capture.rx_accepted() == expected_samples, (
-            f"daemon accepted {capture.rx_accepted()} of {expected_samples} samples: {err}")
+        assert progress.rx_accepted() == expected_samples, (
+            f"daemon accepted {progress.rx_accepted()} of {expected_samples} samples: {err}")
+        time.sleep(0.2)
+        stop(candump)
     finally:
         notifier.stop()
         bus.shutdown()
     assert rc == 0, err
     assert "stopped: accepted" in err, err
-    return capture, err
+    frames = list(can.CanutilsLogReader(log))
+    assert cycles_of(frames)[0].status is Status.INITIALIZING
+    return frames, err
 
 
 @pytest.fixture(scope="module")
@@ -174,16 +174,11 @@ def udds_run(tmp_path_factory) -> Run:
         assert f"done after {SAMPLES} samples" in err, err
 
     try:
-        with log.open("w") as fh:
-            candump = procs.spawn(["candump", "-L", "-r", str(1 << 24), "vcan0"], stdout=fh,
-                                  stderr=subprocess.PIPE)
-        time.sleep(0.2)
-        capture, err = serve(procs, feed, SAMPLES, 30)
+        frames, err = serve(procs, feed, SAMPLES, 30, log)
         decoded, _ = pipeline[0].communicate(timeout=60)
-        stop(candump)
     finally:
         procs.close()
-    return Run(capture.frames, capture.cycles(), log, err, decoded)
+    return Run(frames, cycles_of(frames), log, err, decoded)
 
 
 def sample_cycles(cycles: list[Cycle]) -> list[Cycle]:
@@ -240,7 +235,8 @@ def test_every_sample_is_estimated_and_published(udds_run):
     cycles = sample_cycles(udds_run.cycles)
     assert [c.rx_accepted for c in cycles] == list(range(1, SAMPLES + 1))
     last = cycles[-1]  # after it the input is stale: the pack node has finished
-    assert last.missed_cycles == 0 and not any(last.rejected.values())
+    stale = [x for x in udds_run.daemon_stderr.splitlines() if "input" in x]
+    assert last.missed_cycles == 0 and not any(last.rejected.values()), stale
     assert {c.status for c in cycles} <= {Status.CONVERGING, Status.TRACKING}
     soc = np.array([c.soc for c in cycles])
     assert ((soc >= 0) & (soc <= 1)).all()
@@ -272,11 +268,11 @@ def test_canplayer_replay_into_a_fresh_daemon_reproduces_the_soc_trace(udds_run,
         assert player.returncode == 0, err
 
     try:
-        capture, _ = serve(procs, feed, SAMPLES, 30)
+        frames, _ = serve(procs, feed, SAMPLES, 30, tmp_path / "replayed.log")
     finally:
         procs.close()
     original = sample_cycles(udds_run.cycles)
-    replayed = sample_cycles(capture.cycles())
+    replayed = sample_cycles(cycles_of(frames))
     assert [c.rx_accepted for c in replayed] == list(range(1, SAMPLES + 1))
     assert [c.soc for c in replayed] == [c.soc for c in original]  # bit for bit
     assert [c.wp for c in replayed] == [c.wp for c in original]

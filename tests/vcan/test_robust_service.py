@@ -1,6 +1,7 @@
 """Robustness of the bms-node daemon on real vcan0: bad frames, stale input, the link going
 down and up, kill -9 with a state file, foreign traffic. Real subprocesses (bms-node,
-bms-sim, canplayer, cangen, ip); the test listens with python-can.
+bms-sim, canplayer, ip; foreign traffic from the kernel's broadcast manager); the test
+listens with python-can.
 
 Each module-scoped scenario launches the daemon as few times as it can (a Python start
 with numpy and cantools costs 2-3 s under UML); the tests assert on what it recorded.
@@ -36,7 +37,7 @@ BIN = Path(sys.executable).parent
 CODEC = BmsCodec()
 MEAS_ID = CODEC.frame_id(MEASUREMENT)
 SOC_ID = CODEC.frame_id(SOC)
-FOREIGN_ID = 0x7E0
+FOREIGN_ID, FOREIGN_IDS = 0x7E0, 12
 STALE_TIMEOUT_S, CYCLE_S = 0.3, 0.1
 ESTIMATING = (Status.CONVERGING, Status.TRACKING)
 FUZZ_FRAMES = 100_000
@@ -498,18 +499,19 @@ def test_soc_period_under_foreign_traffic(tmp_path, run_process):
         wait_for(lambda: first(cap.cycles(), lambda c: c.rx_accepted >= 10), 60,
                  "samples accepted", [daemon, sim])
         rx0 = int(Path("/sys/class/net/vcan0/statistics/rx_packets").read_text())
-        # 10 000 frames/s as bursts of 100 every 10 ms (cangen -g 0.1 manages only ~3 000/s
-        # in the VM: one context switch per frame), at nice 19: on a gateway the foreign
-        # frames come from other ECUs, not from a CPU hog on its own (here: the VM's only) CPU
-        gen = bench.spawn(["nice", "-n", "19", "cangen", "vcan0", "-g", "10", "-c", "100",
-                           "-I", f"{FOREIGN_ID:X}", "-L", "8", "-D", "r"],
-                          stderr=subprocess.PIPE)
+        # 12 foreign IDs, each every 1 ms, sent by the kernel's broadcast manager (python-can
+        # send_periodic = CAN_BCM TX_SETUP): as on a gateway, the frames come from elsewhere,
+        # not from a process on the daemon's CPU. (cangen, one system call per frame, tops
+        # out near 8 000 frames/s in the one-CPU VM, where a system call costs 60-80 us.)
+        tasks = [bench.bus.send_periodic(
+            can.Message(arbitration_id=FOREIGN_ID + i, is_extended_id=False,
+                        data=bytes(range(i, i + 8))), 0.001) for i in range(FOREIGN_IDS)]
         t0, since = time.monotonic(), time.time()
         time.sleep(10.0)
-        gen.send_signal(signal.SIGINT)
-        gen.wait(10)
-        foreign_rate = (int(Path("/sys/class/net/vcan0/statistics/rx_packets").read_text())
-                        - rx0) / (time.monotonic() - t0)
+        for task in tasks:
+            task.stop()
+        wall_s = time.monotonic() - t0
+        bus_frames = int(Path("/sys/class/net/vcan0/statistics/rx_packets").read_text()) - rx0
         terminate(daemon)
     finally:
         bench.close()
@@ -519,10 +521,12 @@ def test_soc_period_under_foreign_traffic(tmp_path, run_process):
     delay = np.array([s - max(m for m in meas if m <= s) for s in soc if s > meas[0]])
     dev = np.abs(np.diff(soc) - CYCLE_S)
     mdev = np.abs(np.diff(meas) - CYCLE_S)
-    print(f"bus traffic {foreign_rate:.0f} frames/s; SOC period |deviation| p99 "
+    own = 6 * len([t for t in cap.measurements() if since <= t <= since + wall_s])
+    foreign_rate = (bus_frames - own) / wall_s  # the pack node and daemon send 6 per sample
+    print(f"foreign traffic {foreign_rate:.0f} frames/s; SOC period |deviation| p99 "
           f"{1000 * np.percentile(dev, 99):.1f} ms, max {1000 * dev.max():.1f} ms over "
           f"{len(dev)} periods; the pack node's own measurement period p99 "
           f"{1000 * np.percentile(mdev, 99):.1f} ms; SOC frame after its sample: median "
           f"{1000 * np.median(delay):.1f} ms, p99 {1000 * np.percentile(delay, 99):.1f} ms")
-    assert foreign_rate > 5000
+    assert foreign_rate >= 10_000
     assert np.percentile(dev, 99) <= 0.010

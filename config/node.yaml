@@ -23,5 +23,7 @@ input_limits:                  # a sample outside these is rejected ("range")
   current_max_a: 100.0
   voltage_min_v: 2.0
   voltage_max_v: 4.0
+  voltage_step_v: 0.1          # plausibility: |ΔV| per sample <= this + step_resistance_ohm·|ΔI|
+  step_resistance_ohm: 0.02    # upper bound of the cell's ohmic resistance (Ω)
 status:
   tracking_soc_std: 0.02       # SOC 1σ (fraction) at or below which status is tracking

@@ -52,12 +52,20 @@ class TimingConfig:
 
 @dataclass(frozen=True)
 class InputLimits:
-    """Accepted range of a measurement sample; outside it the frame is rejected ("range")."""
+    """Accepted range of a measurement sample; outside it the frame is rejected ("range").
+
+    Plausibility (also "range"): from one accepted sample to the next, the voltage may move
+    by at most ``voltage_step_v`` plus ``step_resistance_ohm`` × the current's change (an
+    upper bound of the cell's ohmic resistance); more is a sensor or wiring fault, not a
+    cell.
+    """
 
     current_min_a: float = -100.0
     current_max_a: float = 100.0
     voltage_min_v: float = 2.0
     voltage_max_v: float = 4.0
+    voltage_step_v: float = 0.1
+    step_resistance_ohm: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -198,6 +206,9 @@ def validate(cfg: NodeConfig) -> NodeConfig:
         raise _fail(src, "input_limits.current_max_a", "must be > current_min_a")
     if not 0 <= lim.voltage_min_v < lim.voltage_max_v:
         raise _fail(src, "input_limits.voltage_max_v", "must be > voltage_min_v >= 0")
+    for key in ("voltage_step_v", "step_resistance_ohm"):
+        if not getattr(lim, key) > 0:
+            raise _fail(src, f"input_limits.{key}", f"must be > 0, got {getattr(lim, key)}")
     if not 0 < cfg.status.tracking_soc_std < 1:
         raise _fail(src, "status.tracking_soc_std",
                     f"must be in (0, 1), got {cfg.status.tracking_soc_std}")

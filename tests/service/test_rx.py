@@ -64,3 +64,15 @@ def test_crc_and_dlc_reasons_pass_through(codec):
             v.accept(frame)
         assert info.value.reason == reason
     assert v.accept(good)[1] == 1
+
+
+def test_implausible_voltage_step_is_rejected_until_resync(codec):
+    v = InputValidator(codec, InputLimits(), max_counter_jump=3)
+    v.accept(codec.encode_measurement(Measurement(0, 0.0, 3.30)))
+    v.accept(codec.encode_measurement(Measurement(1, -20.0, 3.05)))  # 0.25 V <= 0.1 + 0.4
+    with pytest.raises(FrameError, match="implausible voltage step") as info:
+        v.accept(codec.encode_measurement(Measurement(2, -20.0, 3.30)))  # 0.25 V at ΔI = 0
+    assert info.value.reason == "range"
+    assert v.accept(codec.encode_measurement(Measurement(3, -20.0, 3.10)))[1] == 2
+    v.resync()  # after a stale gap a real change is accepted
+    assert v.accept(codec.encode_measurement(Measurement(9, 0.0, 3.60)))[1] == 1

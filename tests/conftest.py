@@ -8,30 +8,14 @@ with a message saying to run them through ``tools/vcan-sandbox`` (``tools/run-te
 from __future__ import annotations
 
 import signal
-import socket
 import subprocess
 from collections.abc import Callable, Iterator, Sequence
-from pathlib import Path
 
 import pytest
 
+from bms_node.can.bus import socketcan_problem
+
 VCAN_CHANNEL = "vcan0"
-IFF_UP = 0x1
-
-
-def vcan_problem(channel: str = VCAN_CHANNEL) -> str | None:
-    """Why ``channel`` is unusable for SocketCAN, or None if a raw CAN socket binds to it, up."""
-    if not hasattr(socket, "AF_CAN"):
-        return "this Python has no socket.AF_CAN"
-    try:
-        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as sock:
-            sock.bind((channel,))
-    except OSError as exc:
-        return f"cannot bind an AF_CAN raw socket to {channel}: {exc}"
-    flags = int(Path(f"/sys/class/net/{channel}/flags").read_text(), 16)
-    if not flags & IFF_UP:
-        return f"{channel} exists but is down"
-    return None
 
 
 @pytest.hookimpl(tryfirst=True)
@@ -45,7 +29,7 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 def pytest_runtest_setup(item: pytest.Item) -> None:
     if item.get_closest_marker("vcan") is None:
         return
-    problem = vcan_problem()
+    problem = socketcan_problem(VCAN_CHANNEL)
     if problem is not None:
         pytest.fail(
             f"{item.nodeid} is a vcan test and needs a real, up {VCAN_CHANNEL} ({problem}). "
@@ -58,7 +42,7 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
 @pytest.fixture
 def vcan_channel() -> str:
     """Name of the SocketCAN interface to test on ("vcan0"), checked usable and up."""
-    problem = vcan_problem()
+    problem = socketcan_problem(VCAN_CHANNEL)
     if problem is not None:
         pytest.fail(f"{VCAN_CHANNEL} unusable: {problem}; run through tools/vcan-sandbox",
                     pytrace=False)

@@ -15,7 +15,9 @@ through python-can's ``send``/``recv``.
 
 from __future__ import annotations
 
+import socket
 from collections.abc import Iterable
+from pathlib import Path
 from typing import Any
 
 import can
@@ -27,6 +29,26 @@ from can.interfaces.socketcan.socketcan import (
 )
 
 STANDARD_ID_MASK = 0x7FF
+IFF_UP = 0x1
+
+
+def socketcan_problem(channel: str) -> str | None:
+    """Why SocketCAN ``channel`` is unusable here, or None if a raw CAN socket binds to it
+    and the interface is up."""
+    if not hasattr(socket, "AF_CAN"):
+        return "this Python has no socket.AF_CAN"
+    try:
+        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as sock:
+            sock.bind((channel,))
+    except OSError as exc:
+        return f"cannot bind an AF_CAN raw socket to {channel}: {exc}"
+    try:
+        flags = int(Path(f"/sys/class/net/{channel}/flags").read_text(), 16)
+    except (OSError, ValueError) as exc:
+        return f"cannot read {channel}'s interface flags: {exc}"
+    if not flags & IFF_UP:
+        return f"{channel} exists but is down"
+    return None
 
 
 def input_filters(frame_ids: Iterable[int]) -> list[can.typechecking.CanFilterExtended]:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -20,24 +19,12 @@ import threading
 import time
 from pathlib import Path
 
-from bms_node.can.bus import open_bus
+from bms_node.can.bus import open_bus, socketcan_problem
 from bms_node.can.codec import OUTPUTS, TRUTH, BmsCodec
 from bms_node.can.cycles import Cycle, CycleAssembler
 
 ROOT = Path(__file__).resolve().parents[2]
 SANDBOX = ROOT / "tools" / "vcan-sandbox"
-
-
-def vcan_problem(channel: str) -> str | None:
-    """Why SocketCAN ``channel`` is unusable here, or None."""
-    if not hasattr(socket, "AF_CAN"):
-        return "no AF_CAN in this Python"
-    try:
-        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as sock:
-            sock.bind((channel,))
-    except OSError as exc:
-        return f"{channel}: {exc}"
-    return None
 
 
 class Display:
@@ -201,7 +188,7 @@ def _demo(args: argparse.Namespace) -> int:
     if not args.time_scale > 0:
         print("bms-node demo: --time-scale must be > 0", file=sys.stderr)
         return 2
-    if args.inner or vcan_problem(args.channel) is None:
+    if args.inner or socketcan_problem(args.channel) is None:
         return run_inner(args)
     return run_in_sandbox(args)
 

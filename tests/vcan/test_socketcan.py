@@ -1,4 +1,5 @@
-"""Real SocketCAN on vcan0: python-can's socketcan bus, kernel filters, and can-utils."""
+"""Real SocketCAN on vcan0: python-can's socketcan bus, kernel filters, can-utils, and the
+project's one-system-call frame path next to python-can's own."""
 
 from __future__ import annotations
 
@@ -13,6 +14,8 @@ from pathlib import Path
 
 import can
 import pytest
+
+from bms_node.can.bus import receive_nowait, send
 
 pytestmark = pytest.mark.vcan
 
@@ -99,3 +102,31 @@ def test_cansend_frame_received_by_python_can(vcan_channel: str, run_process) ->
     assert bytes(msg.data) == b"\xca\xfe"
     assert msg.dlc == 2
     assert msg.channel == vcan_channel
+
+
+def test_one_syscall_send_and_receive_match_python_can(vcan_channel: str, run_process) -> None:
+    """bms_node.can.bus.send/receive_nowait (the daemon's and pack node's frame path) see
+    the same frames as python-can's own recv, for frames from cansend and from send()."""
+    cansend_frames = ["123#DEADBEEF", "123#", "123#R", "123#R3", "12345678#0102030405060708"]
+    ours = [can.Message(arbitration_id=0x7FF, data=b"\x01\x02", is_extended_id=False),
+            can.Message(arbitration_id=0x1ABCDEF, data=bytes(8), is_extended_id=True),
+            can.Message(arbitration_id=0x120, is_remote_frame=True, dlc=8,
+                        is_extended_id=False)]
+    with socketcan_bus(vcan_channel) as reference, socketcan_bus(vcan_channel) as fast, \
+            socketcan_bus(vcan_channel) as tx:
+        fast.socket.setblocking(False)
+        assert receive_nowait(fast) is None  # nothing queued: None, no blocking
+        for spec in cansend_frames:
+            run_process([can_utils("cansend"), vcan_channel, spec], timeout_s=30.0)
+        for msg in ours:
+            send(tx, msg)
+        expected = [reference.recv(RECV_TIMEOUT_S) for _ in range(len(cansend_frames)
+                                                                   + len(ours))]
+        got = [receive_nowait(fast) for _ in expected]
+        assert receive_nowait(fast) is None
+    assert None not in expected
+    for want, have in zip(expected, got, strict=True):
+        assert have is not None
+        assert have.equals(want, timestamp_delta=None, check_channel=False,
+                           check_direction=False), (want, have)
+    assert [bytes(m.data) for m in got[len(cansend_frames):]] == [b"\x01\x02", bytes(8), b""]

@@ -7,13 +7,14 @@ with a message saying to run them through ``tools/vcan-sandbox`` (``tools/run-te
 
 from __future__ import annotations
 
-import signal
 import subprocess
 from collections.abc import Callable, Iterator, Sequence
 
 import pytest
 
 from bms_node.can.bus import socketcan_problem
+
+from processes import ProcessGroup
 
 VCAN_CHANNEL = "vcan0"
 
@@ -89,25 +90,6 @@ def spawn_process() -> Iterator[SpawnProcess]:
     ``spawn_process(cmd, **popen_kwargs)`` returns the Popen (text mode, stdin /dev/null). At
     teardown each still-running process gets SIGTERM, then SIGKILL after 5 s.
     """
-    procs: list[subprocess.Popen[str]] = []
-
-    def spawn(cmd: Sequence[str], **kwargs) -> subprocess.Popen[str]:
-        kwargs.setdefault("stdin", subprocess.DEVNULL)
-        proc = subprocess.Popen(list(cmd), text=True, **kwargs)
-        procs.append(proc)
-        return proc
-
-    yield spawn
-    for proc in procs:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-    for proc in procs:
-        try:
-            proc.wait(timeout=5.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        for stream in (proc.stdout, proc.stderr):
-            if stream is not None:
-                stream.close()
-
+    group = ProcessGroup(kill_after_s=5.0)
+    yield group.spawn
+    group.close()

@@ -31,13 +31,15 @@ from bms_node.can.cycles import Cycle, CycleAssembler
 from bms_node.estimation.gaussian import P00, P01, P02, P11, P12, P22
 from bms_node.estimation.gaussian import SOC as SOC_ROW
 
+from processes import ProcessGroup
+
 pytestmark = pytest.mark.vcan
 
 BIN = Path(sys.executable).parent
 CODEC = BmsCodec()
 MEAS_ID = CODEC.frame_id(MEASUREMENT)
 SOC_ID = CODEC.frame_id(SOC)
-FOREIGN_ID, FOREIGN_IDS = 0x7E0, 12
+FOREIGN_ID, FOREIGN_IDS = 0x7E0, 16
 STALE_TIMEOUT_S, CYCLE_S = 0.3, 0.1
 ESTIMATING = (Status.CONVERGING, Status.TRACKING)
 FUZZ_FRAMES = 100_000
@@ -80,23 +82,17 @@ class Capture(can.Listener):
             return list(self.meas_times)
 
 
-class Bench:
+class Bench(ProcessGroup):
     """The listener and the background processes of one scenario."""
 
     def __init__(self, tmp: Path, measurements: bool = True) -> None:
+        super().__init__()
         self.tmp = tmp
-        self.procs: list[subprocess.Popen] = []
         self.capture = Capture()
         ids = [CODEC.frame_id(n) for n in OUTPUTS] + ([MEAS_ID] if measurements else [])
         self.bus = can.Bus(interface="socketcan", channel="vcan0",
                            can_filters=[{"can_id": i, "can_mask": 0x7FF} for i in ids])
         self.notifier = can.Notifier(self.bus, [self.capture])
-
-    def spawn(self, cmd: list[str], **kwargs) -> subprocess.Popen:
-        kwargs.setdefault("stdin", subprocess.DEVNULL)
-        proc = subprocess.Popen(cmd, text=True, **kwargs)
-        self.procs.append(proc)
-        return proc
 
     def daemon(self, *args: str) -> subprocess.Popen:
         log = open(self.tmp / f"daemon{len(self.procs)}.log", "w+")  # noqa: SIM115
@@ -110,15 +106,7 @@ class Bench:
                           stderr=subprocess.DEVNULL)
 
     def close(self) -> None:
-        for proc in self.procs:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in self.procs:
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        super().close()
         self.notifier.stop()
         self.bus.shutdown()
 
@@ -499,7 +487,7 @@ def test_soc_period_under_foreign_traffic(tmp_path, run_process):
         wait_for(lambda: first(cap.cycles(), lambda c: c.rx_accepted >= 10), 60,
                  "samples accepted", [daemon, sim])
         rx0 = int(Path("/sys/class/net/vcan0/statistics/rx_packets").read_text())
-        # 12 foreign IDs, each every 1 ms, sent by the kernel's broadcast manager (python-can
+        # 16 foreign IDs, each every 1 ms, sent by the kernel's broadcast manager (python-can
         # send_periodic = CAN_BCM TX_SETUP): as on a gateway, the frames come from elsewhere,
         # not from a process on the daemon's CPU. (cangen, one system call per frame, tops
         # out near 8 000 frames/s in the one-CPU VM, where a system call costs 60-80 us.)

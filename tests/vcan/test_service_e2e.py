@@ -26,6 +26,8 @@ from bms_node.can import e2e
 from bms_node.can.codec import DIAG, MEASUREMENT, OUTPUTS, BmsCodec, Status
 from bms_node.can.cycles import Cycle, CycleAssembler
 
+from processes import ProcessGroup
+
 pytestmark = pytest.mark.vcan
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -92,35 +94,12 @@ def stop(proc: subprocess.Popen, timeout_s: float = 20.0) -> tuple[int, str]:
     return proc.returncode, err
 
 
-class Procs:
-    """Background processes of one fixture; whatever still runs at the end is stopped."""
-
-    def __init__(self) -> None:
-        self.procs: list[subprocess.Popen] = []
-
-    def spawn(self, cmd: list[str], **kwargs) -> subprocess.Popen:
-        kwargs.setdefault("stdin", subprocess.DEVNULL)
-        proc = subprocess.Popen(cmd, text=True, **kwargs)
-        self.procs.append(proc)
-        return proc
-
-    def close(self) -> None:
-        for proc in self.procs:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in self.procs:
-            try:
-                proc.communicate(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.communicate()
-
-
-def serve(procs: Procs, feed, expected_samples: int, timeout_s: float,
+def serve(procs: ProcessGroup, feed, expected_samples: int, timeout_s: float,
           log: Path) -> tuple[list[can.Message], str]:
     """Record the bus with ``candump -L`` into ``log``, start a daemon on vcan0, wait until it
-    publishes, ``feed()`` it, wait until it has accepted ``expected_samples`` samples, stop
-    it with SIGTERM. Returns (every frame of the log, the daemon's stderr)."""
+    publishes, ``feed(accepted)`` it (``accepted()``: the samples it has accepted so far, or
+    None), wait until it has accepted ``expected_samples`` samples, stop it with SIGTERM.
+    Returns (every frame of the log, the daemon's stderr)."""
     codec = BmsCodec()
     progress = Progress(codec)
     bus = can.Bus(interface="socketcan", channel="vcan0",
@@ -135,7 +114,7 @@ def serve(procs: Procs, feed, expected_samples: int, timeout_s: float,
                              stderr=subprocess.PIPE)
         wait_for(lambda: progress.rx_accepted() is not None, 60,
                  "the daemon's first BMS_Diag frame", [daemon])
-        feed()
+        feed(progress.rx_accepted)
         deadline = time.monotonic() + timeout_s
         while progress.rx_accepted() != expected_samples and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -158,17 +137,21 @@ def serve(procs: Procs, feed, expected_samples: int, timeout_s: float,
 def udds_run(tmp_path_factory) -> Run:
     """The full UDDS at 10x: daemon, pack node, candump -L to a file, the decode pipeline."""
     log = tmp_path_factory.mktemp("udds") / "run.log"
-    procs = Procs()
+    procs = ProcessGroup()
     pipeline: list[subprocess.Popen] = []
 
-    def feed() -> None:
-        pipeline.append(procs.spawn(
-            ["sh", "-c", f"candump -L -n 400 vcan0 | {BIN}/cantools decode {ROOT}/dbc/bms.dbc"],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE))
+    def feed(accepted) -> None:
         sim = procs.spawn([str(BIN / "bms-sim"), "--profile", PROFILE, "--seed", str(SEED),
                            "--soc0", str(TRUE_SOC0),
                            "--time-scale", str(TIME_SCALE), "--duration", str(SAMPLES / 10)],
                           stderr=subprocess.PIPE)
+        # the decode pipeline samples 400 frames from the middle of the run, once samples
+        # flow (started earlier, it may see only the idle daemon's cycles while the pack
+        # node's Python is still starting)
+        wait_for(lambda: (accepted() or 0) > 0, 60, "the first accepted sample", [sim])
+        pipeline.append(procs.spawn(
+            ["sh", "-c", f"candump -L -n 400 vcan0 | {BIN}/cantools decode {ROOT}/dbc/bms.dbc"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE))
         _, err = sim.communicate(timeout=SAMPLES * 0.1 / TIME_SCALE + 120)
         assert sim.returncode == 0, err
         assert f"done after {SAMPLES} samples" in err, err
@@ -260,9 +243,9 @@ def test_canplayer_replay_into_a_fresh_daemon_reproduces_the_soc_trace(udds_run,
     replay = tmp_path / "measurements.log"
     replay.write_text("".join(f"({1e9 + k * REPLAY_PERIOD_S:.6f}) {x.split(') ', 1)[1]}\n"
                               for k, x in enumerate(lines)))
-    procs = Procs()
+    procs = ProcessGroup()
 
-    def feed() -> None:
+    def feed(_accepted) -> None:
         player = procs.spawn(["canplayer", "-I", str(replay)], stderr=subprocess.PIPE)
         _, err = player.communicate(timeout=SAMPLES * REPLAY_PERIOD_S * 2 + 60)
         assert player.returncode == 0, err

@@ -36,6 +36,7 @@ BIN = Path(sys.executable).parent
 PROFILE, SEED, TRUE_SOC0, INITIAL_SOC, ESTIMATOR = "udds", 1, 0.9, 0.5, "ekpf-dpr"
 TIME_SCALE = 10.0
 REPLAY_PERIOD_S = 0.007
+DECODED_FRAMES = 1000
 UDDS_SAMPLES = 13690  # the whole UDDS profile (1369 s at 10 Hz)
 SAMPLES = UDDS_SAMPLES
 DAEMON_ARGS = ["--initial-soc", str(INITIAL_SOC), "--seed", str(SEED),
@@ -97,8 +98,8 @@ def stop(proc: subprocess.Popen, timeout_s: float = 20.0) -> tuple[int, str]:
 def serve(procs: ProcessGroup, feed, expected_samples: int, timeout_s: float,
           log: Path) -> tuple[list[can.Message], str]:
     """Record the bus with ``candump -L`` into ``log``, start a daemon on vcan0, wait until it
-    publishes, ``feed(accepted)`` it (``accepted()``: the samples it has accepted so far, or
-    None), wait until it has accepted ``expected_samples`` samples, stop it with SIGTERM.
+    publishes, ``feed()`` it, wait until it has accepted ``expected_samples`` samples, stop
+    it with SIGTERM.
     Returns (every frame of the log, the daemon's stderr)."""
     codec = BmsCodec()
     progress = Progress(codec)
@@ -114,7 +115,7 @@ def serve(procs: ProcessGroup, feed, expected_samples: int, timeout_s: float,
                              stderr=subprocess.PIPE)
         wait_for(lambda: progress.rx_accepted() is not None, 60,
                  "the daemon's first BMS_Diag frame", [daemon])
-        feed(progress.rx_accepted)
+        feed()
         deadline = time.monotonic() + timeout_s
         while progress.rx_accepted() != expected_samples and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -140,18 +141,20 @@ def udds_run(tmp_path_factory) -> Run:
     procs = ProcessGroup()
     pipeline: list[subprocess.Popen] = []
 
-    def feed(accepted) -> None:
+    def feed() -> None:
+        # the decode pipeline starts (and its Python loads) before the pack node does; it
+        # takes the first DECODED_FRAMES of PACK_Measurement, BMS_SOC and SIM_Truth, so the
+        # idle daemon's 10 BMS_SOC frames/s until the pack node is up leave room for a
+        # slow start
+        ids = "vcan0," + ",".join(f"{i:03X}:7FF" for i in (0x120, 0x320, 0x7A0))
+        pipeline.append(procs.spawn(
+            ["sh", "-c", f"candump -L -n {DECODED_FRAMES} {ids} | "
+             f"{BIN}/cantools decode {ROOT}/dbc/bms.dbc"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE))
         sim = procs.spawn([str(BIN / "bms-sim"), "--profile", PROFILE, "--seed", str(SEED),
                            "--soc0", str(TRUE_SOC0),
                            "--time-scale", str(TIME_SCALE), "--duration", str(SAMPLES / 10)],
                           stderr=subprocess.PIPE)
-        # the decode pipeline samples 400 frames from the middle of the run, once samples
-        # flow (started earlier, it may see only the idle daemon's cycles while the pack
-        # node's Python is still starting)
-        wait_for(lambda: (accepted() or 0) > 0, 60, "the first accepted sample", [sim])
-        pipeline.append(procs.spawn(
-            ["sh", "-c", f"candump -L -n 400 vcan0 | {BIN}/cantools decode {ROOT}/dbc/bms.dbc"],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE))
         _, err = sim.communicate(timeout=SAMPLES * 0.1 / TIME_SCALE + 120)
         assert sim.returncode == 0, err
         assert f"done after {SAMPLES} samples" in err, err
@@ -245,7 +248,7 @@ def test_canplayer_replay_into_a_fresh_daemon_reproduces_the_soc_trace(udds_run,
                               for k, x in enumerate(lines)))
     procs = ProcessGroup()
 
-    def feed(_accepted) -> None:
+    def feed() -> None:
         player = procs.spawn(["canplayer", "-I", str(replay)], stderr=subprocess.PIPE)
         _, err = player.communicate(timeout=SAMPLES * REPLAY_PERIOD_S * 2 + 60)
         assert player.returncode == 0, err

@@ -112,3 +112,31 @@ def receive_nowait(bus: can.BusABC) -> can.Message | None:
         is_fd=len(raw) == constants.CANFD_MTU, bitrate_switch=bool(flags & constants.CANFD_BRS),
         error_state_indicator=bool(flags & constants.CANFD_ESI), dlc=dlc, data=data,
         check=False)
+
+
+# error classes (can_id bits) and controller states (data[1]) of linux/can/error.h
+_ERROR_CLASSES = ((0x001, "TX timeout"), (0x002, "lost arbitration"),
+                  (0x004, "controller problem"), (0x008, "protocol violation"),
+                  (0x010, "transceiver status"), (0x020, "no ACK on transmission"),
+                  (0x040, "bus-off"), (0x080, "bus error"), (0x100, "controller restarted"),
+                  (0x200, "error counters"))
+_CONTROLLER_STATES = ((0x01, "RX buffer overflow"), (0x02, "TX buffer overflow"),
+                      (0x04, "RX error warning"), (0x08, "TX error warning"),
+                      (0x10, "RX error passive"), (0x20, "TX error passive"),
+                      (0x40, "back to error active"))
+CAN_ERR_CRTL = 0x004
+CAN_ERR_BUSOFF = 0x040
+
+
+def describe_error_frame(frame: can.Message) -> str:
+    """The error classes of a SocketCAN error frame in words (linux/can/error.h), e.g.
+    ``"controller problem (RX error passive)"`` or ``"bus-off"``."""
+    classes = frame.arbitration_id
+    words = []
+    for bit, text in _ERROR_CLASSES:
+        if classes & bit:
+            if bit == CAN_ERR_CRTL and len(frame.data) > 1:
+                states = [s for b, s in _CONTROLLER_STATES if frame.data[1] & b]
+                text += f" ({', '.join(states)})" if states else ""
+            words.append(text)
+    return ", ".join(words) or f"error class 0x{classes:X}"

@@ -21,6 +21,7 @@ from typing import Protocol
 
 import can
 
+from bms_node.can.bus import describe_error_frame
 from bms_node.can.codec import (
     REJECT_REASONS,
     BmsCodec,
@@ -66,6 +67,7 @@ class Diagnostics:
     """Cumulative counters of the node (published in BMS_Diag / BMS_DiagRx)."""
 
     rx_accepted: int = 0
+    bus_errors: int = 0  # SocketCAN error frames (bus-off, error passive, ...): not input
     missed_cycles: int = 0
     step_time_s: float = 0.0
     rejected: Counter = field(default_factory=Counter)
@@ -109,7 +111,16 @@ class EstimatorNode:
 
     # --- events -----------------------------------------------------------------------
     def on_frame(self, frame: can.Message, now_s: float) -> list[can.Message]:
-        """Handle a frame from the bus; returns the frames to publish (empty if rejected)."""
+        """Handle a frame from the bus; returns the frames to publish (empty if rejected).
+
+        A SocketCAN error frame (the controller's report of bus-off, error passive, ...) is
+        not an input frame: it is counted in ``diag.bus_errors`` and logged (rate-limited).
+        """
+        if frame.is_error_frame:
+            self.diag.bus_errors += 1
+            self._reject_log.warning("bus-error",
+                                     f"CAN error frame: {describe_error_frame(frame)}", now_s)
+            return []
         try:
             sample, periods = self.validator.accept(frame)
         except FrameError as exc:
@@ -200,8 +211,8 @@ class EstimatorNode:
         d = self.diag
         rejected = ", ".join(f"{r} {d.rejected[r]}" for r in REJECT_REASONS)
         return (f"accepted {d.rx_accepted}, rejected: {rejected}; missed cycles "
-                f"{d.missed_cycles}; last SOC {100 * self.estimate.soc:.2f} % "
-                f"({self.status.name})")
+                f"{d.missed_cycles}; bus error frames {d.bus_errors}; last SOC "
+                f"{100 * self.estimate.soc:.2f} % ({self.status.name})")
 
     # --- internals --------------------------------------------------------------------
     def _step(self, sample: Measurement, dt_s: float) -> None:

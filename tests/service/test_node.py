@@ -102,6 +102,32 @@ def test_rejected_frames_are_counted_and_publish_nothing(codec):
     assert (rx["RejCrc"], rx["RejRange"], rx["RejDlc"], rx["RejCounter"]) == (1, 1, 0, 0)
 
 
+def test_error_frames_are_bus_errors_not_rejected_input(codec, caplog):
+    node, est = make(codec)
+    bus_off = can.Message(arbitration_id=0x040, is_error_frame=True, dlc=8, data=bytes(8))
+    passive = can.Message(arbitration_id=0x004, is_error_frame=True, dlc=8,
+                          data=bytes([0, 0x30, 0, 0, 0, 0, 0, 0]))
+    with caplog.at_level("WARNING"):
+        assert node.on_frame(bus_off, 0.0) == [] and node.on_frame(passive, 0.1) == []
+    assert node.diag.bus_errors == 2 and not any(node.diag.rejected.values())
+    assert not est.calls
+    assert "CAN error frame: bus-off" in caplog.text  # the second is rate-limited
+    assert "bus error frames 2" in node.summary()
+    assert node.on_frame(meas(codec, 0), 0.2)  # input still accepted
+
+
+def test_error_frame_words():
+    from bms_node.can.bus import describe_error_frame
+    passive = can.Message(arbitration_id=0x004 | 0x200, is_error_frame=True, dlc=8,
+                          data=bytes([0, 0x30, 0, 0, 0, 0, 0x80, 0x80]))
+    assert describe_error_frame(passive) == (
+        "controller problem (RX error passive, TX error passive), error counters")
+    assert describe_error_frame(can.Message(arbitration_id=0x040, is_error_frame=True)) \
+        == "bus-off"
+    assert describe_error_frame(can.Message(arbitration_id=0x800, is_error_frame=True)) \
+        == "error class 0x800"
+
+
 def test_watchdog_initializing_then_stale_then_recovery(codec):
     node, _ = make(codec)
     # no samples yet: every tick publishes

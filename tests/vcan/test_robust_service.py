@@ -446,13 +446,17 @@ def test_corrupted_state_file_is_reported_and_start_is_from_ocv(restart_run):
     assert estimating and all(c.status in ESTIMATING for c in estimating)
 
 
-# --- scenario 3: the interface goes down for 3 s and comes back -------------------------
+# --- scenario 3: controller error frames; the interface goes down for 3 s and comes back --
 def test_link_down_and_up(tmp_path, run_process):
     bench = Bench(tmp_path)
     cap = bench.capture
     try:
         daemon = bench.daemon()
         wait_for(lambda: len(cap.cycles()) >= 5, 60, "five cycles", [daemon])
+        # what a CAN controller reports (linux/can/error.h): bus-off, then error passive
+        for classes, state in ((0x040, 0), (0x004, 0x30)):
+            bench.bus.send(can.Message(arbitration_id=classes, is_error_frame=True, dlc=8,
+                                       data=bytes([0, state, 0, 0, 0, 0, 0, 0])))
         run_process(["ip", "link", "set", "vcan0", "down"])
         cpu0, wall0 = cpu_s(daemon.pid), time.monotonic()
         time.sleep(3.0)
@@ -474,6 +478,12 @@ def test_link_down_and_up(tmp_path, run_process):
     assert back.timestamp - up_at <= 1.0
     assert len(after) >= 8 and periods.max() < 2 * CYCLE_S
     assert "Traceback" not in err
+    # error frames pass the kernel filter (python-can asks for them): logged as bus errors,
+    # never counted as rejected input
+    assert "CAN error frame: bus-off" in err, err
+    assert "bus error frames 2;" in err, err
+    m = SUMMARY.search(err)
+    assert m and all(int(v) == 0 for v in m.groups()[1:]), err
 
 
 # --- scenario 4: 10 000 foreign frames/s on the same bus --------------------------------

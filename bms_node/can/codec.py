@@ -45,6 +45,7 @@ class Status(enum.IntEnum):
     INPUT_STALE = 3
     INPUT_INVALID = 4
     FAULT = 5
+    MODEL_MISMATCH = 6
 
 
 class FrameError(ValueError):

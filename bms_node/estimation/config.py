@@ -68,7 +68,12 @@ class EstimatorConfig:
     current change ΔI adds (``bias_step_ohm``·ΔI)² to the bias variance: the slow
     polarization a one-RC model cannot follow after a step (capped at (2·``bias_std_v``)²).
     The bias σ never drops below ``bias_floor_std_v`` (e.g. LFP hysteresis): the voltage
-    can never pin SOC tighter than that error allows.
+    can never pin SOC tighter than that error allows. A bias estimate beyond
+    ``mismatch_bias_sigma`` stationary σ (``bias_std_v``) is more model error than the
+    model allows for (an aged cell, a wrong cell file): the estimate reports it
+    (``model_mismatch_v``) and widens its SOC σ by the farthest SOC shift whose OCV change
+    stays within the excess (the SOC range that voltage error leaves open); 0 turns this
+    off.
     Measurement noise σ (V) per step, added in quadrature: ``voltage_std_v``
     (sensor + steady model error), ``current_ohm``·|I| (resistance error),
     ``transient_ohm``·z where z is |ΔI| summed with exponential decay ``transient_tau_s``
@@ -97,6 +102,7 @@ class EstimatorConfig:
     bias_adapt_tau_s: float
     bias_step_ohm: float
     bias_floor_std_v: float
+    mismatch_bias_sigma: float
     voltage_std_v: float
     current_ohm: float
     transient_ohm: float
@@ -113,7 +119,7 @@ SCHEMA: dict[str, tuple[str, ...]] = {
     "initial": ("soc", "soc_std", "up_v", "up_std_v", "bias_std_v", "rest_voltage_std_v"),
     "process_noise": ("soc_var_per_s", "soc_var_per_as", "up_var_v2_per_s", "bias_std_v",
                       "bias_tau_s", "bias_soc_length", "bias_adapt_tau_s", "bias_step_ohm",
-                      "bias_floor_std_v"),
+                      "bias_floor_std_v", "mismatch_bias_sigma"),
     "measurement_noise": ("voltage_std_v", "current_ohm", "transient_ohm", "transient_tau_s",
                           "gate_sigma", "split_soc_step"),
     "particles": ("count", "weighting", "likelihood_std_v", "proposal_scale",
@@ -213,6 +219,7 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         bias_adapt_tau_s=c.number(proc, "process_noise", "bias_adapt_tau_s"),
         bias_step_ohm=c.number(proc, "process_noise", "bias_step_ohm"),
         bias_floor_std_v=c.number(proc, "process_noise", "bias_floor_std_v", high=1.0),
+        mismatch_bias_sigma=c.number(proc, "process_noise", "mismatch_bias_sigma"),
         voltage_std_v=c.number(meas, "measurement_noise", "voltage_std_v", low_open=True),
         current_ohm=c.number(meas, "measurement_noise", "current_ohm"),
         transient_ohm=c.number(meas, "measurement_noise", "transient_ohm"),

@@ -37,6 +37,7 @@ MAX_SUBSTEP_S = 1.0
 MAX_DT_S = 3600.0
 LOG_2PI = math.log(2.0 * math.pi)
 TINY_STD = 1e-150  # stands in for a zero Cholesky pivot (a state with no variance)
+UNIFORM_SOC_VAR = 1.0 / 12.0  # SOC uniform on [0, 1]: knowing nothing
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,10 @@ class Estimate:
     :param rp_ohm: polarization resistance used in the step, Ω.
     :param voltage_pred_v: predicted terminal voltage before the correction, V.
     :param innovation_v: measured minus predicted voltage, V (NaN after ``predict_only``).
+    :param model_mismatch_v: how far the voltage bias estimate lies beyond what the model
+        allows for (``mismatch_bias_sigma`` × ``bias_std_v``), V; 0 while the voltage is
+        consistent with the model. When > 0, ``soc_std`` includes the farthest SOC shift
+        whose OCV change stays within it (capped at the σ of a uniform SOC, 1/√12).
     """
 
     soc: float
@@ -59,6 +64,7 @@ class Estimate:
     rp_ohm: float
     voltage_pred_v: float
     innovation_v: float
+    model_mismatch_v: float = 0.0
 
 
 class Estimator:
@@ -341,15 +347,25 @@ class Estimator:
 
     def _estimate(self, rp_ohm: float, voltage_pred_v: float,
                   innovation_v: float) -> Estimate:
-        w, s = self._w, self._state
-        soc = float(w.dot(s[SOC]))
+        w, s, cfg = self._w, self._state, self.config
+        soc = min(max(float(w.dot(s[SOC])), 0.0), 1.0)
         spread = s[SOC] - soc
-        var = float(w.dot(s[P00] + spread * spread))
+        var = max(float(w.dot(s[P00] + spread * spread)), 0.0)
+        mismatch = 0.0
+        if cfg.mismatch_bias_sigma > 0.0 and cfg.bias_std_v > 0.0:
+            mismatch = max(0.0, abs(float(w.dot(s[BIAS])))
+                           - cfg.mismatch_bias_sigma * cfg.bias_std_v)
+        if mismatch > 0.0:  # the farthest SOC whose OCV lies within the excess bias
+            t = self._tables
+            ocv = float(np.interp(soc, t.soc_axis, t.ocv))
+            low, high = np.interp((ocv - mismatch, ocv + mismatch), t.ocv, t.soc_axis)
+            shift = max(soc - float(low), float(high) - soc)
+            var = min(var + shift * shift, max(var, UNIFORM_SOC_VAR))
         return Estimate(
-            soc=min(max(soc, 0.0), 1.0), soc_std=math.sqrt(max(var, 0.0)),
-            up_v=float(w.dot(s[UP])),
+            soc=soc, soc_std=math.sqrt(var), up_v=float(w.dot(s[UP])),
             wp=0.0 if self._tracker is None else self._tracker.wp,
             rp_ohm=rp_ohm, voltage_pred_v=voltage_pred_v, innovation_v=innovation_v,
+            model_mismatch_v=mismatch,
         )
 
 

@@ -48,6 +48,7 @@ class Estimate(Protocol):
     wp: float
     rp_ohm: float
     innovation_v: float
+    model_mismatch_v: float  # V beyond the model error the model allows for; 0: consistent
 
 
 class Estimator(Protocol):
@@ -97,6 +98,7 @@ class EstimatorNode:
         self.status = Status.INITIALIZING
         self.initialized = False
         self.fault = False
+        self.mismatch = False
         self.estimate = EstimateOut(Status.INITIALIZING,
                                     cfg.initial_soc if cfg.initial_soc is not None else 0.0,
                                     1.0, 0.0, 0.0, 0.0, 0.0)
@@ -142,7 +144,7 @@ class EstimatorNode:
         previous = self._sample_index
         self._sample_index += periods
         dt_s = (self._sample_index * period - previous * period) if previous >= 0 else period
-        self._step(sample, dt_s)
+        self._step(sample, dt_s, now_s)
         self._tick_publishing = False
         return self._publish(now_s, stale=False)
 
@@ -215,7 +217,7 @@ class EstimatorNode:
                 f"{100 * self.estimate.soc:.2f} % ({self.status.name})")
 
     # --- internals --------------------------------------------------------------------
-    def _step(self, sample: Measurement, dt_s: float) -> None:
+    def _step(self, sample: Measurement, dt_s: float, now_s: float) -> None:
         est = self.estimator
         start = time.perf_counter()
         try:
@@ -236,13 +238,21 @@ class EstimatorNode:
         if self.fault:
             log.info("estimator re-initialized from voltage %.3f V", sample.voltage_v)
         self.fault = False
+        mismatch = out.model_mismatch_v > 0.0
+        if mismatch and not self.mismatch:
+            self._reject_log.warning(
+                "mismatch", f"model mismatch: the voltage is {1000 * out.model_mismatch_v:.0f} mV "
+                "further from the cell model than it allows for (aged cell, wrong cell file?); "
+                f"SOC 1σ widened to {100 * out.soc_std:.1f} %", now_s)
+        self.mismatch = mismatch
         self.initialized = True
         self.estimate = EstimateOut(Status.TRACKING, *values)
 
     def _publish(self, now_s: float, stale: bool) -> list[can.Message]:
         self.status = self.status_logic.update(
             fault=self.fault, stale=stale, rejected_while_stale=self._rejected_since_valid,
-            initialized=self.initialized, soc_std=self.estimate.soc_std)
+            initialized=self.initialized, soc_std=self.estimate.soc_std,
+            mismatch=self.mismatch)
         self._last_publish_s = now_s
         est = self.estimate
         out = EstimateOut(self.status, est.soc, est.soc_std, est.wp, est.up_v, est.rp_ohm,

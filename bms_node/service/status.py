@@ -13,13 +13,16 @@ __all__ = ["Status", "StatusLogic"]
 class StatusLogic:
     """Chooses the status from what the service knows, with hysteresis on convergence.
 
-    Priority: fault > input invalid / input stale > initializing > tracking / converging.
+    Priority: fault > input invalid / input stale > initializing > model mismatch >
+    tracking / converging.
 
     - ``FAULT``: the last estimator step failed (exception or non-finite output).
     - ``INPUT_INVALID``: no valid sample for ``stale_timeout_s`` but frames on the
       input ID arrived and were rejected in that time.
     - ``INPUT_STALE``: no valid sample for ``stale_timeout_s`` and nothing else arrived.
     - ``INITIALIZING``: no sample accepted yet.
+    - ``MODEL_MISMATCH``: the estimator reports more model error than its model allows for
+      (its ``model_mismatch_v`` > 0); tracking is earned anew afterwards.
     - ``TRACKING`` once SOC 1σ ≤ ``tracking_soc_std``; back to ``CONVERGING`` only above
       twice that.
     """
@@ -28,7 +31,7 @@ class StatusLogic:
     _tracking: bool = False
 
     def update(self, *, fault: bool, stale: bool, rejected_while_stale: bool,
-               initialized: bool, soc_std: float) -> Status:
+               initialized: bool, soc_std: float, mismatch: bool = False) -> Status:
         """Return this cycle's status."""
         if fault:
             return Status.FAULT
@@ -36,6 +39,9 @@ class StatusLogic:
             return Status.INPUT_INVALID if rejected_while_stale else Status.INPUT_STALE
         if not initialized:
             return Status.INITIALIZING
+        if mismatch:
+            self._tracking = False
+            return Status.MODEL_MISMATCH
         if self._tracking and soc_std > 2.0 * self.tracking_soc_std:
             self._tracking = False
         elif not self._tracking and soc_std <= self.tracking_soc_std:

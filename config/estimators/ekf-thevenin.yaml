@@ -21,6 +21,7 @@ process_noise:
   bias_adapt_tau_s: 10.0      # unexpected innovation power (over 10 s) feeds the bias
   bias_step_ohm: 0.001        # a current step ΔI leaves ~1 mΩ·ΔI of untracked slow polarization
   bias_floor_std_v: 0.010     # never trust the model better than ~10 mV (LFP hysteresis, relaxation)
+  mismatch_bias_sigma: 3.0    # |bias| > 3 x 20 mV: model mismatch, reported, SOC σ widened
 measurement_noise:
   voltage_std_v: 0.010        # sensor (1 mV) + quantization + unmodelled fast dynamics
   current_ohm: 0.001          # resistance error: σ grows 1 mV per A

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 from estimation_data import model_recording
 
-from bms_node.estimation import Estimate, make_estimator
+from bms_node.estimation import Estimate, load_config, make_estimator
 from bms_node.evaluation.run import run
 
 
@@ -104,3 +105,33 @@ def test_long_gap_is_integrated_in_substeps(cell):
     # the current ramps from 0 to -8 A over the gap (trapezoid, as every Heun step)
     assert e.soc == pytest.approx(0.5 - 4.0 * 900.0 / 28800.0, abs=1e-9)
     assert -0.2 < e.up_v < 0.0
+
+
+@pytest.mark.parametrize("name", ["ekf-dpr", "ekpf-dpr"])
+def test_voltage_the_model_cannot_explain_is_reported_and_widens_sigma(cell, name):
+    # at rest, 0.2 V above the OCV of a full cell: no SOC explains it, the bias takes it
+    config = load_config(name)
+    over = float(cell.ocv_v[-1]) + 0.2
+    ends = {}
+    for sigma in (0.0, config.mismatch_bias_sigma):
+        est = make_estimator(dataclasses.replace(config, mismatch_bias_sigma=sigma), cell,
+                             soc0=0.9, seed=1)
+        trace = [est.step(0.0, over, 0.1) for _ in range(3000)]
+        assert all(e.model_mismatch_v >= 0.0 for e in trace)
+        ends[sigma] = trace[-1]
+    plain, flagged = ends[0.0], ends[config.mismatch_bias_sigma]
+    assert plain.model_mismatch_v == 0.0 and flagged.model_mismatch_v > 0.05
+    assert plain.soc == flagged.soc  # the estimate itself is the same ...
+    assert plain.soc_std < 0.02 < 0.09 < flagged.soc_std  # ... its σ is not
+    # the OCV within the excess of OCV(SOC = 1) spans down to about 90 % SOC
+    ocv = np.interp(flagged.soc, cell.soc_axis, cell.ocv_v)
+    low = np.interp(ocv - flagged.model_mismatch_v, cell.ocv_v, cell.soc_axis)
+    assert flagged.soc_std == pytest.approx(math.hypot(plain.soc_std, 1.0 - low), rel=1e-6)
+
+
+@pytest.mark.parametrize("name", ["ekf-dpr", "ekpf-dpr"])
+def test_model_consistent_voltage_reports_no_mismatch(cell, name):
+    rec = model_recording(cell, duration_s=600.0, soc0=0.6)
+    est = make_estimator(name, cell, soc0=0.6, seed=1)
+    assert all(est.step(i, v, 0.1).model_mismatch_v == 0.0
+               for i, v in zip(rec.current_a, rec.voltage_v, strict=True))

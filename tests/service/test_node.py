@@ -21,6 +21,7 @@ class RecordingEstimator:
 
     def __init__(self, soc=0.5):
         self.soc, self.calls, self.fail_next = soc, [], None
+        self.mismatch_v = 0.0
 
     def init_from_voltage(self, voltage_v):
         self.calls.append(("init", voltage_v))
@@ -35,7 +36,7 @@ class RecordingEstimator:
         std = float("nan") if self.fail_next == "nan" else 0.01
         self.fail_next = None
         return SimpleNamespace(soc=self.soc, soc_std=std, up_v=0.001, wp=0.2, rp_ohm=0.003,
-                               innovation_v=0.0005)
+                               innovation_v=0.0005, model_mismatch_v=self.mismatch_v)
 
     def snapshot(self):
         return {"soc": self.soc}
@@ -114,6 +115,20 @@ def test_error_frames_are_bus_errors_not_rejected_input(codec, caplog):
     assert "CAN error frame: bus-off" in caplog.text  # the second is rate-limited
     assert "bus error frames 2" in node.summary()
     assert node.on_frame(meas(codec, 0), 0.2)  # input still accepted
+
+
+def test_model_mismatch_is_the_status_and_logged_once(codec, caplog):
+    node, est = make(codec, initial_soc=0.5)
+    node.on_frame(meas(codec, 0), 0.0)
+    est.mismatch_v = 0.08
+    with caplog.at_level("WARNING"):
+        statuses = [decoded(codec, node.on_frame(meas(codec, k), 0.1 * k))["BMS_SOC"]["Status"]
+                    for k in (1, 2)]
+    assert statuses == [Status.MODEL_MISMATCH] * 2
+    assert caplog.text.count("model mismatch: the voltage is 80 mV") == 1
+    est.mismatch_v = 0.0
+    assert decoded(codec, node.on_frame(meas(codec, 3), 0.3))["BMS_SOC"]["Status"] \
+        == Status.TRACKING
 
 
 def test_error_frame_words():

@@ -17,6 +17,17 @@ def test_priorities():
     assert update(logic, stale=True, rejected_while_stale=True) is Status.INPUT_INVALID
     assert update(logic, stale=True, fault=True) is Status.FAULT
     assert update(logic) is Status.CONVERGING
+    assert update(logic, mismatch=True) is Status.MODEL_MISMATCH
+    assert update(logic, mismatch=True, stale=True) is Status.INPUT_STALE
+    assert update(logic, mismatch=True, initialized=False) is Status.INITIALIZING
+
+
+def test_mismatch_ends_tracking_until_it_is_earned_again():
+    logic = StatusLogic(0.02)
+    got = [update(logic, soc_std=0.01, mismatch=m) for m in (False, True, False)]
+    assert got == [Status.TRACKING, Status.MODEL_MISMATCH, Status.TRACKING]
+    update(logic, soc_std=0.01, mismatch=True)
+    assert update(logic, soc_std=0.03) is Status.CONVERGING  # 0.03 > 0.02: not re-earned
 
 
 def test_tracking_with_hysteresis():
@@ -28,4 +39,4 @@ def test_tracking_with_hysteresis():
 
 
 def test_status_values_are_the_dbc_enum():
-    assert [s.value for s in Status] == list(range(6))
+    assert [s.value for s in Status] == list(range(7))

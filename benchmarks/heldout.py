@@ -105,6 +105,7 @@ class Row:
     end_soc_std_pct: float
     elapsed_s: float
     samples: int
+    mismatch_share: float = 0.0  # samples flagged as model mismatch (0..1)
 
 
 def available_variants() -> list[str]:
@@ -195,7 +196,8 @@ def run_case(variant: Variant, scenario: Scenario, configs: Sequence[str],
                                 band_pct=math.inf)
         rows.append(Row(variant.name, scenario.name, r.config.name, r.metrics, whole,
                         float(100.0 * (t.soc[-1] - recording.soc_true[-1])),
-                        float(100.0 * t.soc_std[-1]), r.elapsed_s, len(recording)))
+                        float(100.0 * t.soc_std[-1]), r.elapsed_s, len(recording),
+                        t.mismatch_share))
     return rows
 
 
@@ -224,7 +226,7 @@ def format_table(rows: Sequence[Row]) -> str:
     """One line per row, a per-config summary over the held-out rows, and definitions."""
     header = (f"{'variant':<19} {'profile':<10} {'config':<13} {'conv s':>6} {'mean %':>6} "
               f"{'max %':>6} {'|z|<=2':>6} {'RMS z':>6} {'1σ %':>5} {'all|z|<=2':>9} "
-              f"{'end e %':>7} {'end 1σ':>6} {'run s':>6}")
+              f"{'end e %':>7} {'end 1σ':>6} {'flag':>4} {'run s':>6}")
     lines = [header, "-" * len(header)]
     for r in rows:
         m, w = r.metrics, r.whole_run
@@ -233,7 +235,8 @@ def format_table(rows: Sequence[Row]) -> str:
             f"{_num(m.mean_error_pct, '.2f'):>6} {_num(m.max_error_pct, '.2f'):>6} "
             f"{_pct(m.within_2sigma):>6} {_num(m.rms_z, '.2f'):>6} "
             f"{_num(m.mean_soc_std_pct, '.2f'):>5} {_pct(w.within_2sigma):>9} "
-            f"{r.end_error_pct:>+7.2f} {r.end_soc_std_pct:>6.2f} {r.elapsed_s:>6.1f}")
+            f"{r.end_error_pct:>+7.2f} {r.end_soc_std_pct:>6.2f} {_pct(r.mismatch_share):>4} "
+            f"{r.elapsed_s:>6.1f}")
     held_out = [r for r in rows if r.variant != NOMINAL]
     if held_out:
         head = (f"{'config':<13} {'converged':>9} {'mean %':>6} {'worst max %':>11} "
@@ -259,7 +262,8 @@ def format_table(rows: Sequence[Row]) -> str:
         "as `bms-node evaluate` (bms_node.evaluation.metrics). all|z|<=2: the same share over "
         "the whole run. end e %, end 1σ:",
         "signed error and σ at the last sample. Honest σ: |z|<=2 ≈ 95 %, RMS z ≈ 1; much "
-        "lower |z|<=2 / higher RMS z = over-confident.",
+        "lower |z|<=2 / higher RMS z = over-confident. flag: share of samples the estimator",
+        "flagged as model mismatch (status MODEL_MISMATCH on the bus).",
     ]
     return "\n".join(lines)
 

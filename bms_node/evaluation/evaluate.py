@@ -70,6 +70,11 @@ def format_table(results: Sequence[Result], band_pct: float = metrics.BAND_PCT,
         "then on. z = e/σ",
         "(σ: the filter's 1σ) from then on: RMS z ≈ 1 and ~95 % of |z| <= 2 when σ is honest.",
     ]
+    flagged = [f"{r.config.name} {100 * r.trace.mismatch_share:.1f} %" for r in results
+               if r.trace.mismatch_share > 0.0]
+    if flagged:
+        lines.append("Model mismatch (the voltage disagrees with the cell model by more than it "
+                     f"allows for) flagged on: {', '.join(flagged)} of the samples.")
     return "\n".join(lines)
 
 
@@ -81,5 +86,6 @@ def to_json(results: Sequence[Result]) -> list[dict]:
         "weighting": r.config.particles.weighting if r.config.particles else None,
         "elapsed_s": r.elapsed_s,
         "final_soc": float(r.trace.soc[-1]), "final_soc_std": float(r.trace.soc_std[-1]),
+        "model_mismatch_share": r.trace.mismatch_share,
         "metrics": None if r.metrics is None else r.metrics.to_dict(),
     } for r in results]

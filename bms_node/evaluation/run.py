@@ -12,7 +12,8 @@ from bms_node.recording import Recording
 
 @dataclass(frozen=True)
 class Trace:
-    """Per-sample estimator outputs (SOC fractions, σ, Up in V, wp, innovation in V)."""
+    """Per-sample estimator outputs (SOC fractions, σ, Up in V, wp, innovation in V, model
+    mismatch in V: 0 where the voltage is consistent with the model)."""
 
     time_s: np.ndarray
     soc: np.ndarray
@@ -20,6 +21,12 @@ class Trace:
     up_v: np.ndarray
     wp: np.ndarray
     innovation_v: np.ndarray
+    model_mismatch_v: np.ndarray
+
+    @property
+    def mismatch_share(self) -> float:
+        """Share of samples the estimator flagged as model mismatch (0..1)."""
+        return float(np.mean(self.model_mismatch_v > 0.0)) if len(self.time_s) else 0.0
 
 
 def run(estimator: Estimator, recording: Recording) -> Trace:
@@ -30,11 +37,10 @@ def run(estimator: Estimator, recording: Recording) -> Trace:
     t = recording.time_s
     dt = np.diff(t, prepend=t[0] - (t[1] - t[0] if len(t) > 1 else 0.1))
     n = len(t)
-    out = np.empty((5, n))
+    out = np.empty((6, n))
     step = estimator.step
     for k, (i, v, d) in enumerate(zip(recording.current_a.tolist(),
                                       recording.voltage_v.tolist(), dt.tolist(), strict=True)):
         e = step(i, v, d)
-        out[0, k], out[1, k], out[2, k], out[3, k], out[4, k] = (
-            e.soc, e.soc_std, e.up_v, e.wp, e.innovation_v)
-    return Trace(t, out[0], out[1], out[2], out[3], out[4])
+        out[:, k] = e.soc, e.soc_std, e.up_v, e.wp, e.innovation_v, e.model_mismatch_v
+    return Trace(t, *out)

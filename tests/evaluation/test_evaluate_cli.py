@@ -56,6 +56,21 @@ def test_json_output_and_scores(files, capsys):
     assert row["config"] == "ekf-dpr" and row["particles"] == 1
     assert row["metrics"]["convergence_s"] < 300
     assert row["metrics"]["max_error_pct"] < 2.0
+    assert row["model_mismatch_share"] == 0.0  # the data come from the model itself
+
+
+def test_model_mismatch_is_reported(files, tmp_path, capsys):
+    csv, cell = files
+    rec = load_recording(str(csv))
+    # 0.25 V more than the model can explain from 3 min on: an aged or wrong cell
+    shifted = Recording(rec.time_s, rec.current_a,
+                        rec.voltage_v + np.where(rec.time_s >= 180.0, 0.25, 0.0), rec.soc_true)
+    write_csv(shifted, tmp_path / "shifted.csv")
+    assert main(["evaluate", "--csv", str(tmp_path / "shifted.csv"), "--cell", str(cell),
+                 "--soc0-est", "0.15", "--config", "ekf-dpr", "--hold", "60"]) == 0
+    out = capsys.readouterr().out
+    share = float(out.split("flagged on: ekf-dpr ")[1].split(" %")[0])
+    assert 50.0 < share <= 70.0  # soon after 180 s, never before (420 of 600 s is 70 %)
 
 
 def test_plot_is_written(files, tmp_path):

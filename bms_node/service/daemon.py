@@ -46,6 +46,7 @@ log = logging.getLogger(__name__)
 
 MAX_FRAMES_PER_WAKE = 64
 FIRST_BACKOFF_S = 0.05
+SEND_RETRY_S = 0.25  # after a failed send, watchdog cycles publish again only after this
 
 
 class Daemon:
@@ -68,6 +69,7 @@ class Daemon:
         self._backoff_s = FIRST_BACKOFF_S
         self._reopen: asyncio.TimerHandle | None = None
         self._bus_down_since: float | None = None
+        self._send_retry_at = 0.0  # monotonic s; a failed send holds tick publishing off
         self._store = (persistence.StateStore(cfg.state_file, cfg.state_save_interval_s)
                        if cfg.state_file is not None else None)
         self._saver: persistence.BackgroundSaver | None = None
@@ -173,7 +175,8 @@ class Daemon:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._stop.wait(), max(0.0, deadline - time.monotonic()))
             now = time.monotonic()
-            self._send(self.node.on_tick(now, publish=self.bus is not None))
+            publish = self.bus is not None and now >= self._send_retry_at
+            self._send(self.node.on_tick(now, publish=publish))
             feeder.tick(now)
             if (text := self._status()) != self._status_text:
                 self._status_text = text
@@ -305,7 +308,10 @@ class Daemon:
                 send(bus, frame, timeout_s=0.01)
             except can.CanError as exc:
                 self._send_log.warning("send", f"cannot send 0x{frame.arbitration_id:X}: {exc}")
-                return  # the rest of this cycle's frames would fail the same way
+                # the rest of this cycle's frames would fail the same way, and so would the
+                # next cycles' while the link is down: retry (and encode) only every 0.25 s
+                self._send_retry_at = time.monotonic() + SEND_RETRY_S
+                return
             sent = True
         if sent and self._bus_down_since is not None:
             self._bus_works()

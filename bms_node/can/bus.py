@@ -115,8 +115,9 @@ def receive_nowait(bus: can.BusABC) -> can.Message | None:
 
 
 # error classes (can_id bits) and controller states (data[1]) of linux/can/error.h
+CAN_ERR_CRTL = 0x004
 _ERROR_CLASSES = ((0x001, "TX timeout"), (0x002, "lost arbitration"),
-                  (0x004, "controller problem"), (0x008, "protocol violation"),
+                  (CAN_ERR_CRTL, "controller problem"), (0x008, "protocol violation"),
                   (0x010, "transceiver status"), (0x020, "no ACK on transmission"),
                   (0x040, "bus-off"), (0x080, "bus error"), (0x100, "controller restarted"),
                   (0x200, "error counters"))
@@ -124,8 +125,6 @@ _CONTROLLER_STATES = ((0x01, "RX buffer overflow"), (0x02, "TX buffer overflow")
                       (0x04, "RX error warning"), (0x08, "TX error warning"),
                       (0x10, "RX error passive"), (0x20, "TX error passive"),
                       (0x40, "back to error active"))
-CAN_ERR_CRTL = 0x004
-CAN_ERR_BUSOFF = 0x040
 
 
 def describe_error_frame(frame: can.Message) -> str:

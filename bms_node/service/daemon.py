@@ -257,9 +257,13 @@ class Daemon:
         with contextlib.suppress(Exception):
             self.bus.shutdown()
         self.bus = None
+        self._schedule_reopen()
+
+    def _schedule_reopen(self) -> None:
+        """Try to reopen after the current backoff; the next backoff doubles (up to
+        ``bus.reopen_max_backoff_s``) until a frame goes out again (:meth:`_bus_works`)."""
+        assert self._loop is not None
         self._reopen = self._loop.call_later(self._backoff_s, self._try_reopen)
-        # the backoff grows until the bus works again: binding to an interface that is
-        # down succeeds but reports ENETDOWN at once, so a reopen is also the link probe
         self._backoff_s = min(2 * self._backoff_s, self.cfg.bus.reopen_max_backoff_s)
 
     def _try_reopen(self) -> None:
@@ -271,8 +275,7 @@ class Daemon:
         except (can.CanError, OSError) as exc:
             self._bus_log.warning("reopen", f"cannot reopen {self.cfg.bus.interface} "
                                   f"{self.cfg.bus.channel}: {exc}")
-            self._reopen = self._loop.call_later(self._backoff_s, self._try_reopen)
-            self._backoff_s = min(2 * self._backoff_s, self.cfg.bus.reopen_max_backoff_s)
+            self._schedule_reopen()
             return
         log.debug("bus %s %s reopened", self.cfg.bus.interface, self.cfg.bus.channel)
         self._watch()

@@ -109,7 +109,7 @@ class EstimatorNode:
         self._rejected_since_valid = False
         self._stale = False
         self._tick_publishing = True  # no samples: every tick publishes
-        self._reject_log = RateLimitedLog(log)
+        self._log = RateLimitedLog(log)  # rejections, bus errors, model mismatch
 
     # --- events -----------------------------------------------------------------------
     def on_frame(self, frame: can.Message, now_s: float) -> list[can.Message]:
@@ -120,7 +120,7 @@ class EstimatorNode:
         """
         if frame.is_error_frame:
             self.diag.bus_errors += 1
-            self._reject_log.warning("bus-error",
+            self._log.warning("bus-error",
                                      f"CAN error frame: {describe_error_frame(frame)}", now_s)
             return []
         try:
@@ -128,7 +128,7 @@ class EstimatorNode:
         except FrameError as exc:
             self.diag.rejected[exc.reason] += 1
             self._rejected_since_valid = True
-            self._reject_log.warning(exc.reason, f"rejected input frame ({exc.reason}): {exc}",
+            self._log.warning(exc.reason, f"rejected input frame ({exc.reason}): {exc}",
                                      now_s)
             return []
         if self._stale:
@@ -240,7 +240,7 @@ class EstimatorNode:
         self.fault = False
         mismatch = out.model_mismatch_v > 0.0
         if mismatch and not self.mismatch:
-            self._reject_log.warning(
+            self._log.warning(
                 "mismatch", f"model mismatch: the voltage is {1000 * out.model_mismatch_v:.0f} mV "
                 "further from the cell model than it allows for (aged cell, wrong cell file?); "
                 f"SOC 1σ widened to {100 * out.soc_std:.1f} %", now_s)

@@ -1,10 +1,18 @@
-"""Background subprocesses of one test or fixture, stopped together at the end."""
+"""Background subprocesses of one test or fixture, stopped together at the end, and
+waiting on them."""
 
 from __future__ import annotations
 
 import signal
 import subprocess
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import TypeVar
+
+import pytest
+
+T = TypeVar("T")
 
 
 class ProcessGroup:
@@ -37,3 +45,31 @@ class ProcessGroup:
             for stream in (proc.stdout, proc.stderr):
                 if stream is not None:
                     stream.close()
+
+
+def stderr_of(proc: subprocess.Popen) -> str:
+    """What ``proc`` wrote to stderr so far: its log file (a ``log`` attribute set by the
+    test), else its stderr pipe once it has exited (read to the end)."""
+    log = getattr(proc, "log", None)
+    if log is not None:
+        log.flush()
+        return Path(log.name).read_text()
+    return proc.stderr.read() if proc.stderr and proc.poll() is not None else ""
+
+
+def wait_for(predicate: Callable[[], T], timeout_s: float, what: str,
+             procs: Sequence[subprocess.Popen] = ()) -> T:
+    """Poll ``predicate`` until it returns something true and return that; fail the test
+    if ``timeout_s`` passes or one of ``procs`` exits first (showing its stderr)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value:
+            return value
+        for p in procs:
+            if p.poll() is not None:
+                pytest.fail(f"{p.args[0]} exited {p.returncode} while waiting for {what}: "
+                            f"{stderr_of(p)}", pytrace=False)
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout_s} s waiting for {what}", pytrace=False)
+        time.sleep(0.02)

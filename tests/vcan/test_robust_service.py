@@ -31,7 +31,7 @@ from bms_node.can.cycles import Cycle, CycleAssembler
 from bms_node.estimation.gaussian import P00, P01, P02, P11, P12, P22
 from bms_node.estimation.gaussian import SOC as SOC_ROW
 
-from processes import ProcessGroup
+from processes import ProcessGroup, stderr_of, wait_for
 
 pytestmark = pytest.mark.vcan
 
@@ -109,26 +109,6 @@ class Bench(ProcessGroup):
         super().close()
         self.notifier.stop()
         self.bus.shutdown()
-
-
-def stderr_of(proc: subprocess.Popen) -> str:
-    proc.log.flush()  # type: ignore[attr-defined]
-    return Path(proc.log.name).read_text()  # type: ignore[attr-defined]
-
-
-def wait_for(predicate, timeout_s: float, what: str, procs=()):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = predicate()
-        if value:
-            return value
-        for p in procs:
-            if p.poll() is not None:
-                pytest.fail(f"{p.args[0]} exited {p.returncode} waiting for {what}: "
-                            f"{stderr_of(p) if hasattr(p, 'log') else ''}", pytrace=False)
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout_s} s waiting for {what}", pytrace=False)
-        time.sleep(0.02)
 
 
 def terminate(proc: subprocess.Popen) -> str:

@@ -26,7 +26,7 @@ from bms_node.can import e2e
 from bms_node.can.codec import DIAG, MEASUREMENT, OUTPUTS, BmsCodec, Status
 from bms_node.can.cycles import Cycle, CycleAssembler
 
-from processes import ProcessGroup
+from processes import ProcessGroup, wait_for
 
 pytestmark = pytest.mark.vcan
 
@@ -74,19 +74,6 @@ class Progress(can.Listener):
 def cycles_of(frames: list[can.Message]) -> list[Cycle]:
     asm = CycleAssembler(BmsCodec())
     return [c for c in map(asm.add, frames) if c is not None]
-
-
-def wait_for(predicate, timeout_s: float, what: str, procs=()) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        for p in procs:
-            if p.poll() is not None:
-                out = p.stderr.read() if p.stderr else ""
-                pytest.fail(f"{p.args[0]} exited {p.returncode} while waiting for {what}: "
-                            f"{out}", pytrace=False)
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout_s} s waiting for {what}", pytrace=False)
-        time.sleep(0.05)
 
 
 def stop(proc: subprocess.Popen, timeout_s: float = 20.0) -> tuple[int, str]:

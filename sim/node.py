@@ -22,6 +22,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -30,6 +31,7 @@ import numpy as np
 from bms_node.can.bus import open_bus, send
 from bms_node.can.codec import BmsCodec, Measurement, Truth
 from bms_node.recording import Recording, RecordingError, read_csv
+from bms_node.service.collector import IdleCollector
 from bms_node.service.logs import setup_logging
 
 log = logging.getLogger("bms_node.sim")
@@ -70,10 +72,12 @@ class PackNode:
     """Sends a recording's samples on absolute monotonic deadlines.
 
     :param time_scale: run this many times faster than real time.
+    :param on_idle: called after each sample's frames are sent, while the next deadline is
+        ahead (``bms-sim`` runs its :class:`IdleCollector` there).
     """
 
     def __init__(self, bus: can.BusABC, codec: BmsCodec, rec: Recording,
-                 time_scale: float = 1.0) -> None:
+                 time_scale: float = 1.0, on_idle: Callable[[], object] | None = None) -> None:
         self.bus = bus
         self.codec = codec
         self.rec = rec
@@ -81,6 +85,7 @@ class PackNode:
         self.stopped = threading.Event()
         self.sent = 0
         self.max_late_s = 0.0
+        self.on_idle = on_idle
 
     def frames(self, k: int) -> list[can.Message]:
         """The frames of sample ``k``: measurement, then truth if the recording has it."""
@@ -108,6 +113,8 @@ class PackNode:
             for frame in self.frames(k):
                 send(self.bus, frame, timeout_s=1.0)
             self.sent = k + 1
+            if self.on_idle is not None:
+                self.on_idle()
         return self.sent
 
     def stop(self, *_: object) -> None:
@@ -156,18 +163,21 @@ def main(argv: list[str] | None = None) -> int:
     except (can.CanError, OSError) as exc:
         log.error("bus %s %s: %s", args.interface, args.channel, exc)
         return 1
-    node = PackNode(bus, codec, rec, args.time_scale)
+    collector = IdleCollector()
+    node = PackNode(bus, codec, rec, args.time_scale, on_idle=collector.collect)
     signal.signal(signal.SIGINT, node.stop)
     signal.signal(signal.SIGTERM, node.stop)
     log.info("playing %s: %d samples (%.1f s) at %gx on %s %s", args.profile,
              len(rec) if samples is None else min(samples, len(rec)),
              len(rec) * SAMPLE_PERIOD_S, args.time_scale, args.interface, args.channel)
+    collector.start()
     try:
         sent = node.play(samples)
     except can.CanError as exc:
         log.error("send failed after %d samples: %s", node.sent, exc)
         return 1
     finally:
+        collector.close()
         bus.shutdown()
     log.info("%s after %d samples; latest send %.1f ms behind schedule",
              "stopped" if node.stopped.is_set() else "done", sent, 1e3 * node.max_late_s)

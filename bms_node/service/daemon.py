@@ -18,7 +18,9 @@ every ``watchdog_period_s`` and feeds the systemd watchdog from there (only the 
 feeds it, so a stalled loop stops feeding). Everything runs on the loop's thread, so the
 node needs no locks. With a state file, the state is restored at start, saved at most every
 ``state_save_interval_s`` of *measurement* time on a worker thread, and once more at exit.
-SIGINT/SIGTERM stop the loop.
+SIGINT/SIGTERM stop the loop. Given an :class:`IdleCollector`, Python's cyclic garbage
+collector runs only when the socket has been drained after a sample (or, without samples,
+once a second from the cycle), never while a frame waits.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from can.interfaces.socketcan.socketcan import SocketcanBus
 from bms_node import persistence, systemd
 from bms_node.can.bus import open_bus, receive_nowait, send
 from bms_node.can.codec import MEASUREMENT, BmsCodec
+from bms_node.service.collector import IdleCollector
 from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog
 from bms_node.service.node import Estimator, EstimatorNode
@@ -47,15 +50,20 @@ log = logging.getLogger(__name__)
 MAX_FRAMES_PER_WAKE = 64
 FIRST_BACKOFF_S = 0.05
 SEND_RETRY_S = 0.25  # after a failed send, watchdog cycles publish again only after this
+COLLECT_AFTER_SAMPLES_S = 0.05  # idle-time garbage collection at most this often (s) ...
+COLLECT_WITHOUT_SAMPLES_S = 1.0  # ... and from the cycle when no sample came for this long
 
 
 class Daemon:
     """Owns the bus, the node and the state file for one run.
 
     :param make_estimator: builds the estimator (called once, before the bus is opened).
+    :param collector: takes over garbage collection from start-up to exit (None: CPython's
+        automatic collection, as for daemons run inside a test process).
     """
 
-    def __init__(self, cfg: NodeConfig, make_estimator: Callable[[], Estimator]) -> None:
+    def __init__(self, cfg: NodeConfig, make_estimator: Callable[[], Estimator],
+                 collector: IdleCollector | None = None) -> None:
         self.cfg = cfg
         self.codec = BmsCodec(cfg.dbc)
         self.estimator = make_estimator()
@@ -76,6 +84,8 @@ class Daemon:
         self._status_text = ""
         self._fd = -1
         self._notifier: can.Notifier | None = None
+        self._collector = collector
+        self._collected_at = 0.0  # monotonic s of the last idle-time collection
 
     def stop(self) -> None:
         """Ask the daemon to finish; safe from any thread and from signal handlers."""
@@ -98,6 +108,8 @@ class Daemon:
         try:
             asyncio.run(self._serve())
         finally:
+            if self._collector is not None:
+                self._collector.close()
             if self.bus is not None:
                 self.bus.shutdown()
             if self._saver is not None:
@@ -152,6 +164,8 @@ class Daemon:
         self._restore(self.node)
         self._send(self.node.publish_now(time.monotonic()))
         self._watch()
+        if self._collector is not None:
+            self._collector.start()
         systemd.ready(self._status())
         try:
             await self._cycle()
@@ -177,6 +191,7 @@ class Daemon:
             now = time.monotonic()
             publish = self.bus is not None and now >= self._send_retry_at
             self._send(self.node.on_tick(now, publish=publish))
+            self._collect_if_idle(now, COLLECT_WITHOUT_SAMPLES_S)
             feeder.tick(now)
             if (text := self._status()) != self._status_text:
                 self._status_text = text
@@ -241,9 +256,16 @@ class Daemon:
             except (can.CanError, OSError) as exc:
                 self._bus_failed(exc)
                 return
-            if frame is None:
+            if frame is None:  # drained: the next sample is about one period away
+                self._collect_if_idle(time.monotonic(), COLLECT_AFTER_SAMPLES_S)
                 return
             self._on_frame(frame, time.monotonic())
+
+    def _collect_if_idle(self, now_s: float, min_gap_s: float) -> None:
+        """Run the idle collector if it has not run for ``min_gap_s`` (s)."""
+        if self._collector is not None and now_s - self._collected_at >= min_gap_s:
+            self._collector.collect()
+            self._collected_at = now_s
 
     def _bus_failed(self, exc: Exception) -> None:
         """Close the bus after a receive error and schedule a reopen (with backoff)."""

@@ -31,12 +31,14 @@ def _run(args: argparse.Namespace) -> int:
 
     from bms_node.estimation import make_estimator
     from bms_node.model.cell import CellFileError, load_cell
+    from bms_node.service.collector import IdleCollector
     from bms_node.service.daemon import Daemon
 
     try:
         cell = load_cell(cfg.cell)
         daemon = Daemon(cfg, lambda: make_estimator(cfg.estimator, cell,
-                                                    soc0=cfg.initial_soc, seed=cfg.seed))
+                                                    soc0=cfg.initial_soc, seed=cfg.seed),
+                        IdleCollector())
     except (CellFileError, ValueError, OSError) as exc:
         log.error("%s", exc)
         return EXIT_CONFIG

@@ -3,6 +3,7 @@ is what ``bms-node evaluate``'s runner computes on the same samples, to the last
 the frame carries."""
 
 import dataclasses
+import gc
 import threading
 import time
 import uuid
@@ -17,6 +18,7 @@ from bms_node.can.cycles import CycleAssembler
 from bms_node.estimation import make_estimator
 from bms_node.evaluation.run import run as run_offline
 from bms_node.model.cell import load_cell
+from bms_node.service.collector import IdleCollector
 from bms_node.service.config import load_config, with_overrides
 from bms_node.service.daemon import Daemon
 from sim.node import PackNode
@@ -73,3 +75,32 @@ def test_bus_soc_equals_offline_run(channel, estimator):
     np.testing.assert_array_equal(np.round(bus_soc * 1e4), np.round(trace.soc * 1e4))  # 0.01 %
     np.testing.assert_array_equal(np.round([c.wp * 1e3 for c in fresh]), np.round(trace.wp * 1e3))
     assert {c.status for c in fresh} <= {Status.CONVERGING, Status.TRACKING}
+
+
+class CountingCollector(IdleCollector):
+    def __init__(self) -> None:
+        super().__init__()
+        self.enabled_while_running: list[bool] = []
+
+    def collect(self) -> int:
+        self.enabled_while_running.append(gc.isenabled())
+        return super().collect()
+
+
+def test_collector_owns_gc_while_the_daemon_runs(channel):
+    """Without samples the cycle collects once a second; automatic collection is off
+    meanwhile and back on after exit."""
+    cfg = with_overrides(load_config(NODE_YAML), interface="virtual", channel=channel)
+    cfg = dataclasses.replace(cfg, log_level="warning")
+    cell = load_cell(cfg.cell)
+    collector = CountingCollector()
+    daemon = Daemon(cfg, lambda: make_estimator("ekf-dpr", cell, soc0=0.5, seed=3), collector)
+    thread = threading.Thread(target=daemon.run)
+    thread.start()
+    time.sleep(2.5)
+    daemon.stop()
+    thread.join(10.0)
+    assert not thread.is_alive()
+    assert 2 <= collector.collections <= 3
+    assert collector.enabled_while_running == [False] * collector.collections
+    assert gc.isenabled() and gc.get_freeze_count() == 0

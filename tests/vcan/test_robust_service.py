@@ -40,6 +40,7 @@ CODEC = BmsCodec()
 MEAS_ID = CODEC.frame_id(MEASUREMENT)
 SOC_ID = CODEC.frame_id(SOC)
 FOREIGN_ID, FOREIGN_IDS = 0x7E0, 16
+FOREIGN_S = 30.0  # ~290 SOC periods: enough for a 99th percentile that is not the maximum
 STALE_TIMEOUT_S, CYCLE_S = 0.3, 0.1
 ESTIMATING = (Status.CONVERGING, Status.TRACKING)
 FUZZ_FRAMES = 100_000
@@ -485,7 +486,7 @@ def test_soc_period_under_foreign_traffic(tmp_path, run_process):
             can.Message(arbitration_id=FOREIGN_ID + i, is_extended_id=False,
                         data=bytes(range(i, i + 8))), 0.001) for i in range(FOREIGN_IDS)]
         t0, since = time.monotonic(), time.time()
-        time.sleep(10.0)
+        time.sleep(FOREIGN_S)
         for task in tasks:
             task.stop()
         wall_s = time.monotonic() - t0
@@ -493,8 +494,8 @@ def test_soc_period_under_foreign_traffic(tmp_path, run_process):
         terminate(daemon)
     finally:
         bench.close()
-    soc = [t for t in cap.soc_times if since + 0.5 < t < since + 10]
-    meas = [t for t in cap.measurements() if since + 0.5 < t < since + 10]
+    soc = [t for t in cap.soc_times if since + 0.5 < t < since + FOREIGN_S]
+    meas = [t for t in cap.measurements() if since + 0.5 < t < since + FOREIGN_S]
     # the daemon's own share: each SOC frame's delay after the measurement that caused it
     delay = np.array([s - max(m for m in meas if m <= s) for s in soc if s > meas[0]])
     dev = np.abs(np.diff(soc) - CYCLE_S)

@@ -8,6 +8,13 @@ what it stresses: flat OCV and hysteresis, slow diffusion, ageing, current-senso
 gain, a shifted OCV curve), so the table shows how accuracy and the reported 1σ hold up
 under model mismatch. The nominal cell is run too, as the reference row.
 
+With ``--identify`` the estimator instead runs on a cell file identified from each variant's
+own Section 3.1 tests (``ident-pulse``/``ident-cc``/``ident-ocv``, seeds 1/2/3, through the
+variant's sensor; test currents in C-rates of the variant's actual capacity, as after a
+capacity check): what a BMS engineer does with a new cell. What is left is the mismatch the
+DPR model itself cannot express (a 4000 s diffusion branch, hysteresis, the flat plateau)
+and what the tests cannot see (a current-sensor gain error).
+
 Profiles (10 Hz, sensor noise on, seeds fixed):
 
 - ``validation``: the paper's Table 6 profile (4 cycles, 7.2 h; ``--quick``: 1 cycle),
@@ -46,7 +53,10 @@ if str(ROOT) not in sys.path[:1]:
 from bms_node.estimation import EstimatorConfigError  # noqa: E402
 from bms_node.evaluation import metrics  # noqa: E402
 from bms_node.evaluation.evaluate import DEFAULT_CONFIGS, evaluate  # noqa: E402
+from bms_node.identification.pipeline import Options, identify  # noqa: E402
+from bms_node.identification.segments import IdentificationError  # noqa: E402
 from bms_node.model import CellFileError, load_cell  # noqa: E402
+from bms_node.model.params import CellParams  # noqa: E402
 from sim import profiles  # noqa: E402
 from sim.cell import DEFAULT_PARAMS, SimCellError, SimCellParams, load_params  # noqa: E402
 from sim.profiles import Profile  # noqa: E402
@@ -58,6 +68,7 @@ DEFAULT_CELL = ROOT / "config" / "cells" / "lfp-8ah.yaml"
 NOMINAL = "nominal"
 QUICK_VARIANTS = ("flat-hysteresis",)
 PROFILES = ("validation", "udds")
+IDENTIFIED = "identified on each variant's own tests (--identify)"
 DEFAULT_SEED = 1  # not 0, the seed `bms-node evaluate` (and so tuning) uses by default
 
 
@@ -183,12 +194,30 @@ def make_scenarios(names: Sequence[str] = PROFILES, quick: bool = False,
     return out
 
 
+IDENT_TESTS = ("ident-pulse", "ident-cc", "ident-ocv")
+
+
+def identified_cell(variant: Variant) -> CellParams:
+    """The cell file ``bms-node identify`` makes of ``variant``'s own Section 3.1 tests."""
+    recs = [make_recording(name, seed=seed, cell_params=variant.cell,
+                           sensor_params=variant.sensor, capacity_ah=variant.cell.capacity_ah)
+            for seed, name in enumerate(IDENT_TESTS, start=1)]
+    try:
+        return identify([recs[0]], [recs[1]], [recs[2]],
+                        Options(name=f"identified-{variant.name}", soc0=1.0),
+                        report=False).cell
+    except IdentificationError as exc:
+        raise VariantError(f"variant {variant.name}: identification failed: {exc}") from None
+
+
 def run_case(variant: Variant, scenario: Scenario, configs: Sequence[str],
-             cell_path: Path, seed: int) -> list[Row]:
-    """Simulate ``scenario`` on ``variant`` and run every configuration over it."""
+             cell_path: Path | None, seed: int) -> list[Row]:
+    """Simulate ``scenario`` on ``variant`` and run every configuration over it, on the cell
+    file ``cell_path`` (None: the one identified on the variant, :func:`identified_cell`)."""
     recording = make_recording(scenario.profile, soc0=scenario.soc0_true, seed=seed,
                                cell_params=variant.cell, sensor_params=variant.sensor)
-    results = evaluate(configs, load_cell(cell_path), recording, scenario.soc0_est, seed=seed)
+    cell = identified_cell(variant) if cell_path is None else load_cell(cell_path)
+    results = evaluate(configs, cell, recording, scenario.soc0_est, seed=seed)
     rows = []
     for r in results:
         t = r.trace
@@ -202,10 +231,11 @@ def run_case(variant: Variant, scenario: Scenario, configs: Sequence[str],
 
 
 def run_benchmark(variants: Sequence[Variant], scenarios: Sequence[Scenario],
-                  configs: Sequence[str], cell_path: Path = DEFAULT_CELL,
+                  configs: Sequence[str], cell_path: Path | None = DEFAULT_CELL,
                   seed: int = DEFAULT_SEED, jobs: int = 1) -> list[Row]:
     """All rows, variant by variant and profile by profile (configs run in one process per
-    variant × profile; ``jobs`` > 1 runs that many of those in parallel)."""
+    variant × profile; ``jobs`` > 1 runs that many of those in parallel). ``cell_path``
+    None: each variant's own identified cell."""
     cases = [(v, s) for v in variants for s in scenarios]
     if jobs <= 1:
         return [row for v, s in cases for row in run_case(v, s, configs, cell_path, seed)]
@@ -316,8 +346,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="one variant, 1 Table 6 cycle and 1 UDDS (about a minute)")
     p.add_argument("--duration", type=float, metavar="S",
                    help="cut every profile to its first S seconds (smoke runs)")
-    p.add_argument("--cell", type=Path, default=DEFAULT_CELL,
-                   help="the estimator's cell file (default config/cells/lfp-8ah.yaml)")
+    cell = p.add_mutually_exclusive_group()
+    cell.add_argument("--cell", type=Path, default=DEFAULT_CELL,
+                      help="the estimator's cell file (default config/cells/lfp-8ah.yaml)")
+    cell.add_argument("--identify", action="store_true",
+                      help="run each variant on a cell file identified from its own "
+                           "Section 3.1 tests (adds ~5 s per variant and profile)")
     p.add_argument("--seed", type=int, default=DEFAULT_SEED,
                    help=f"sensor noise and particle filter seed (default {DEFAULT_SEED})")
     p.add_argument("--jobs", type=int, default=1,
@@ -343,13 +377,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         names = args.variants or (QUICK_VARIANTS if args.quick else available_variants())
         variants = [load_variant(n) for n in names]
         scenarios = make_scenarios(args.profiles, args.quick, args.duration)
-        rows = run_benchmark(variants, scenarios, args.configs, args.cell, args.seed,
-                             args.jobs)
+        rows = run_benchmark(variants, scenarios, args.configs,
+                             None if args.identify else args.cell, args.seed, args.jobs)
     except (VariantError, CellFileError, EstimatorConfigError, SimCellError) as exc:
         print(f"heldout: {exc}", file=sys.stderr)
         return 2
     report = {
-        "code": _code_version(), "cell": str(args.cell), "seed": args.seed,
+        "code": _code_version(),
+        "cell": IDENTIFIED if args.identify else str(args.cell), "seed": args.seed,
         "band_pct": metrics.BAND_PCT, "hold_s": metrics.HOLD_S, "jobs": args.jobs,
         "variants": [{"name": v.name, "stresses": v.stresses, "path": str(v.path)}
                      for v in variants],

@@ -1,13 +1,16 @@
 """Identification end to end: test recordings → :class:`CellParams` and fit quality.
 
-Order (each step uses the ones before): capacity and OCV from the low-rate run → Rb, Rp,t,
+Order (each step uses the ones before): capacity, current-sensor offset and OCV from the
+low-rate run (the offset is then taken off the current of every test recording before
+anything else is found or fitted: a 100 mA offset on an 8 Ah cell otherwise reads every
+rest as current and no pulse is found) → Rb, Rp,t,
 Cp from the pulse tests → Rp,c from the constant-current runs (Eq. 3) → the wp law's rise
 polynomial from the same runs → open-loop voltage errors of the result on every test.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -128,7 +131,11 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
     capacity, measured, offset = _capacity(ocv_recs, o)
     d = o.detection
     correction = offset if (o.correct_offset and offset is not None) else 0.0
-    soc = {id(r): soc_series(r, capacity, o.soc0, o.coulombic_efficiency, correction)
+    if correction:
+        pulse_recs, cc_recs, ocv_recs = ([replace(r, current_a=np.asarray(r.current_a)
+                                                  - correction) for r in recs]
+                                         for recs in (pulse_recs, cc_recs, ocv_recs))
+    soc = {id(r): soc_series(r, capacity, o.soc0, o.coulombic_efficiency)
            for r in (*pulse_recs, *cc_recs, *ocv_recs)}
     soc.update({id(r): soc_series(r, capacity, None if r.soc_true is not None else o.soc0,
                                   o.coulombic_efficiency) for r in check_recs})
@@ -161,9 +168,11 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
                                          np.asarray(rec.voltage_v), soc[id(rec)], pairs,
                                          o.pre_s, o.relax_s)
     if not all_windows:
-        raise IdentificationError("no pulses found in the pulse-test recordings (a pulse is "
-                                  f"{d.pulse_min_s:g}–{d.pulse_max_s:g} s of current between "
-                                  "rests)")
+        raise IdentificationError(
+            "no pulses found in the pulse-test recordings (a pulse is "
+            f"{d.pulse_min_s:g}–{d.pulse_max_s:g} s of current between rests of |I| < "
+            f"{d.rest_c * capacity * 1e3:.0f} mA; a larger current-sensor offset hides the "
+            "rests: give a low-rate OCV run (--ocv) so that it is measured and removed)")
     groups = pulse_mod.group_by_soc(all_windows, o.soc_group_gap)
     fits = [pulse_mod.fit_group(g, curve) for g in groups]
     singles = [pulse_mod.fit_group([w], curve) for w in all_windows]

@@ -78,6 +78,18 @@ def test_run_benchmark_gives_a_row_per_variant_profile_and_config():
     assert "Summary over the held-out rows" in table
 
 
+def test_identify_sees_the_aged_cell():
+    """--identify: the aged variant's own tests give its capacity and 40 % more resistance
+    than the committed cell (which was identified the same way on the nominal cell)."""
+    aged = heldout.identified_cell(heldout.load_variant("aged"))
+    nominal = heldout.load_cell(heldout.DEFAULT_CELL)
+    assert aged.capacity_ah == pytest.approx(7.36, rel=2e-3)
+    for name in ("rb_ohm", "rpt_ohm"):
+        ratio = np.mean(getattr(aged, name)) / np.mean(getattr(nominal, name))
+        assert ratio == pytest.approx(1.4, abs=0.05), name
+    np.testing.assert_allclose(aged.ocv_v, nominal.ocv_v, atol=0.01)  # same OCV
+
+
 def test_cli_table_json_and_load(tmp_path):
     out = _run("--duration", "20", "--variants", "shifted-ocv", "--configs", "ekf-dpr")
     assert out.returncode == 0, out.stderr

@@ -1,9 +1,12 @@
 """identify recovers the parameters of data made by the estimator's own DPR model."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from bms_node.identification.pipeline import Options, identify
+from bms_node.identification.segments import IdentificationError
 from bms_node.model import lookup
 
 
@@ -53,3 +56,21 @@ def test_wp_rise_rates_recovered(result, true_cell, rate_of):
         a, b, c = fitted
         i = current / 8.0
         assert (a * i + b) * i + c == pytest.approx(rate_of(true_cell, current), rel=0.05)
+
+
+def test_a_current_sensor_offset_is_measured_and_removed_before_fitting(model_data, result):
+    """+150 mA on every recording (rests read as 1.9 % of 1C, above the 1 % rest threshold):
+    without the correction no pulse would be found; with it the fit matches the clean one."""
+    offset_a = 0.15
+    shifted = [dataclasses.replace(r, current_a=r.current_a + offset_a)
+               for r in (model_data[n] for n in ("ident-pulse", "ident-cc", "ident-ocv"))]
+    got = identify([shifted[0]], [shifted[1]], [shifted[2]], Options(soc0=1.0), report=False)
+    assert got.current_offset_a == pytest.approx(offset_a, abs=1e-3)
+    assert got.capacity_ah == pytest.approx(result.capacity_ah, rel=1e-3)
+    assert len(got.pulse_fits) == len(result.pulse_fits)
+    for name in ("ocv_v", "rb_ohm", "rpt_ohm", "cp_f"):
+        np.testing.assert_allclose(getattr(got.cell, name), getattr(result.cell, name),
+                                   rtol=0.01, err_msg=name)
+    with pytest.raises(IdentificationError, match="current-sensor offset"):
+        identify([shifted[0]], [shifted[1]], [shifted[2]],
+                 Options(soc0=1.0, correct_offset=False), report=False)

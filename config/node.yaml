@@ -25,5 +25,8 @@ input_limits:                  # a sample outside these is rejected ("range")
   voltage_max_v: 4.0
   voltage_step_v: 0.1          # plausibility: |ΔV| per sample <= this + step_resistance_ohm·|ΔI|
   step_resistance_ohm: 0.02    # upper bound of the cell's ohmic resistance (Ω)
+current_sensor:                # calibration: the estimator gets (reading - offset_a) / gain
+  offset_a: 0.0                # the sensor's reading at zero current (A); identify reports it
+  gain: 1.0                    # reading / true current
 status:
   tracking_soc_std: 0.02       # SOC 1σ (fraction) at or below which status is tracking

@@ -27,7 +27,8 @@ def format_report(result: Identification) -> str:
     if result.capacity_measured_ah is not None:
         out.append(f"  low-rate run: capacity {result.capacity_measured_ah:.4f} Ah, current "
                    f"offset {result.current_offset_a * 1e3:+.2f} mA (charge Ah − discharge "
-                   "Ah over both branches' time)")
+                   "Ah over both branches' time); if the vehicle reads current through this "
+                   f"sensor: node.yaml current_sensor.offset_a: {result.current_offset_a:.4f}")
     out.append(f"OCV: {result.ocv.method}; {cell.ocv_v[0]:.3f} V at SOC "
                f"{cell.soc_axis[0]:g} … {cell.ocv_v[-1]:.3f} V at SOC {cell.soc_axis[-1]:g}")
     out.append("pulse fits, all pulses at a SOC point jointly (these go into the cell file):")

@@ -14,6 +14,8 @@ from typing import Any
 
 import yaml
 
+from bms_node.calibration import GAIN_MAX, GAIN_MIN, CurrentSensor
+
 
 class ConfigError(ValueError):
     """The daemon configuration is wrong; the message names file and key."""
@@ -88,6 +90,7 @@ class NodeConfig:
     log_level: str = "info"
     timing: TimingConfig = field(default_factory=TimingConfig)
     input_limits: InputLimits = field(default_factory=InputLimits)
+    current_sensor: CurrentSensor = field(default_factory=CurrentSensor)  # on the reading
     status: StatusConfig = field(default_factory=StatusConfig)
     state_file: Path | None = None
     state_save_interval_s: float = 0.5
@@ -96,7 +99,7 @@ class NodeConfig:
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
 _SECTIONS = {"bus": BusConfig, "timing": TimingConfig, "input_limits": InputLimits,
-             "status": StatusConfig}
+             "current_sensor": CurrentSensor, "status": StatusConfig}
 
 
 def _fail(source: str, key: str, message: str) -> ConfigError:
@@ -209,6 +212,13 @@ def validate(cfg: NodeConfig) -> NodeConfig:
     for key in ("voltage_step_v", "step_resistance_ohm"):
         if not getattr(lim, key) > 0:
             raise _fail(src, f"input_limits.{key}", f"must be > 0, got {getattr(lim, key)}")
+    sensor = cfg.current_sensor
+    if not abs(sensor.offset_a) < max(abs(lim.current_min_a), abs(lim.current_max_a)):
+        raise _fail(src, "current_sensor.offset_a",
+                    f"must be smaller than the input current limits, got {sensor.offset_a}")
+    if not GAIN_MIN <= sensor.gain <= GAIN_MAX:
+        raise _fail(src, "current_sensor.gain",
+                    f"must be in [{GAIN_MIN}, {GAIN_MAX}], got {sensor.gain}")
     if not 0 < cfg.status.tracking_soc_std < 1:
         raise _fail(src, "status.tracking_soc_std",
                     f"must be in (0, 1), got {cfg.status.tracking_soc_std}")

@@ -223,7 +223,8 @@ class EstimatorNode:
         try:
             if not self.initialized and self._needs_voltage_init:
                 est.init_from_voltage(sample.voltage_v)
-            out = est.step(sample.current_a, sample.voltage_v, dt_s)
+            current_a = self.cfg.current_sensor.true_current_a(sample.current_a)
+            out = est.step(current_a, sample.voltage_v, dt_s)
             values = (out.soc, out.soc_std, out.wp, out.up_v, out.rp_ohm, out.innovation_v)
             if not all(math.isfinite(v) for v in values):
                 raise FloatingPointError(f"non-finite estimate {values}")

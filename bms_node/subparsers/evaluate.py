@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
+from bms_node.calibration import GAIN_MAX, GAIN_MIN, CurrentSensor
 from bms_node.estimation import EstimatorConfigError, available_configs
 from bms_node.evaluation import metrics
 from bms_node.evaluation.evaluate import DEFAULT_CONFIGS, evaluate, format_table, to_json
@@ -43,6 +45,11 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                    help="seed of the sensor noise and of the particle filter (default 0)")
     p.add_argument("--no-noise", action="store_true",
                    help="simulate without sensor noise, offset and quantization")
+    p.add_argument("--current-offset-a", type=float, default=0.0, metavar="A",
+                   help="current-sensor calibration: the reading at zero current, A "
+                        "(as current_sensor.offset_a in node.yaml; default 0)")
+    p.add_argument("--current-gain", type=float, default=1.0, metavar="G",
+                   help="current-sensor calibration: reading / true current (default 1)")
     p.add_argument("--band", type=float, default=metrics.BAND_PCT,
                    help="convergence band in SOC %% (default %(default)s)")
     p.add_argument("--hold", type=float, default=metrics.HOLD_S,
@@ -59,12 +66,18 @@ def main(args: argparse.Namespace) -> int:
         print("bms-node evaluate: --soc0-est and --soc0-true must be in [0, 1]",
               file=sys.stderr)
         return 2
+    if not GAIN_MIN <= args.current_gain <= GAIN_MAX or not math.isfinite(args.current_offset_a):
+        print(f"bms-node evaluate: --current-gain must be in [{GAIN_MIN}, {GAIN_MAX}] and "
+              "--current-offset-a finite", file=sys.stderr)
+        return 2
+    sensor = CurrentSensor(args.current_offset_a, args.current_gain)
     source = args.csv if args.csv is not None else PROFILE_PREFIX + args.profile
     try:
         cell = load_cell(args.cell)
         recording = load_recording(source, soc0_true=args.soc0_true, seed=args.seed,
                                    noise=not args.no_noise)
-        results = evaluate(args.config or DEFAULT_CONFIGS, cell, recording, args.soc0_est,
+        results = evaluate(args.config or DEFAULT_CONFIGS, cell, sensor.apply(recording),
+                           args.soc0_est,
                            seed=args.seed, band_pct=args.band, hold_s=args.hold)
     except (CellFileError, EstimatorConfigError, RecordingError) as exc:
         print(f"bms-node evaluate: {exc}", file=sys.stderr)
@@ -82,11 +95,14 @@ def main(args: argparse.Namespace) -> int:
         print(json.dumps({"source": str(source), "cell": str(args.cell),
                           "soc0_est": args.soc0_est,
                           "soc0_true": None if args.csv else args.soc0_true,
-                          "seed": args.seed, "band_pct": args.band, "hold_s": args.hold,
+                          "seed": args.seed, "current_offset_a": sensor.offset_a,
+                          "current_gain": sensor.gain, "band_pct": args.band, "hold_s": args.hold,
                           "results": to_json(results)}, indent=2))
     else:
         print(f"input: {source}   cell: {args.cell}   estimator start SOC: "
-              f"{100 * args.soc0_est:.0f} %   seed: {args.seed}")
+              f"{100 * args.soc0_est:.0f} %   seed: {args.seed}"
+              + ("" if sensor.identity else f"   current sensor: offset {sensor.offset_a:+g} A,"
+                 f" gain {sensor.gain:g}"))
         if recording.soc_true is None:
             print("(no soc_true column: accuracy cannot be scored)")
         print(format_table(results, args.band, args.hold))

@@ -73,6 +73,28 @@ def test_model_mismatch_is_reported(files, tmp_path, capsys):
     assert 50.0 < share <= 70.0  # soon after 180 s, never before (420 of 600 s is 70 %)
 
 
+def test_current_sensor_calibration_undoes_offset_and_gain(files, tmp_path, capsys):
+    """A recording read through a sensor with +0.5 A offset and +2 % gain scores exactly as
+    the clean one once --current-offset-a/--current-gain describe that sensor."""
+    csv, cell = files
+    rec = load_recording(str(csv))
+    write_csv(Recording(rec.time_s, 1.02 * rec.current_a + 0.5, rec.voltage_v, rec.soc_true),
+              tmp_path / "sensor.csv")
+
+    def soc_error(path, *extra):
+        assert main(["evaluate", "--csv", str(path), "--cell", str(cell), "--soc0-est",
+                     "0.15", "--config", "ekf-dpr", "--hold", "60", "--json", *extra]) == 0
+        return json.loads(capsys.readouterr().out)["results"][0]["metrics"]["mean_error_pct"]
+
+    clean = soc_error(csv)
+    assert soc_error(tmp_path / "sensor.csv") > clean + 0.1  # uncalibrated: off
+    assert soc_error(tmp_path / "sensor.csv", "--current-offset-a", "0.5",
+                     "--current-gain", "1.02") == pytest.approx(clean, abs=1e-6)
+    assert main(["evaluate", "--csv", str(csv), "--cell", str(cell),
+                 "--current-gain", "0"]) == 2
+    assert "--current-gain must be in [0.5, 2.0]" in capsys.readouterr().err
+
+
 def test_plot_is_written(files, tmp_path):
     csv, cell = files
     png = tmp_path / "fig.png"

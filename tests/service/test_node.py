@@ -9,6 +9,7 @@ import can
 import numpy as np
 import pytest
 
+from bms_node.calibration import CurrentSensor
 from bms_node.can.codec import BmsCodec, Measurement, Status
 from bms_node.service.config import load_config
 from bms_node.service.node import EstimatorNode
@@ -219,3 +220,17 @@ def test_stale_ticks_hold_the_estimate_and_publish_every_tick(codec):
         assert (out["SOC"], out["SOC_Std"]) == (held["SOC"], held["SOC_Std"])
     assert len(est.calls) == calls  # no estimator call while stale: hold
     assert node.on_tick(1.0, publish=False) == []
+
+
+def test_the_estimator_gets_the_calibrated_current(codec):
+    """current_sensor: (reading − offset) / gain goes to the estimator; the range check and
+    nothing else sees the raw reading."""
+    cfg = load_config(NODE_YAML)
+    cfg = dataclasses.replace(cfg, initial_soc=0.5,
+                              current_sensor=CurrentSensor(offset_a=0.25, gain=1.02))
+    est = RecordingEstimator()
+    node = EstimatorNode(est, codec, cfg, start_s=0.0)
+    for k, reading in enumerate((10.25, -20.15, 0.25)):
+        node.on_frame(meas(codec, k, current_a=reading), 0.05 + 0.1 * k)
+    steps = [c[1] for c in est.calls if c[0] == "step"]
+    assert steps == pytest.approx([10.0 / 1.02, -20.4 / 1.02, 0.0], abs=1e-9)

@@ -24,6 +24,7 @@ def test_shipped_config_loads_and_resolves_paths_against_its_folder(monkeypatch,
     assert cfg.timing.sample_period_s == 0.1 and cfg.timing.stale_timeout_s == 0.3
     assert cfg.estimator == "ekpf-dpr" and cfg.initial_soc is None
     assert cfg.state_file is None and cfg.state_save_interval_s == 0.5
+    assert cfg.current_sensor.identity
 
 
 def test_state_file_resolves_against_the_file_then_the_command_line(monkeypatch, tmp_path):
@@ -55,6 +56,10 @@ def test_state_file_resolves_against_the_file_then_the_command_line(monkeypatch,
     (lambda d: d["bus"].update(receive_buffer_bytes=-1), "bus.receive_buffer_bytes", ">= 0"),
     (lambda d: d["bus"].update(reopen_max_backoff_s=0), "bus.reopen_max_backoff_s",
      "(0, 10]"),
+    (lambda d: d["current_sensor"].update(gain=0.0), "current_sensor.gain", "[0.5, 2.0]"),
+    (lambda d: d["current_sensor"].update(offset_a=float("nan")), "current_sensor.offset_a",
+     "smaller than the input current limits"),
+    (lambda d: d["current_sensor"].update(zero_a=0.1), "current_sensor.zero_a", "unknown key"),
 ])
 def test_bad_values_name_file_and_key(edit, key, words):
     data = base()

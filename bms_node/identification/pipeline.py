@@ -1,11 +1,12 @@
 """Identification end to end: test recordings → :class:`CellParams` and fit quality.
 
 Order (each step uses the ones before): capacity, current-sensor offset and OCV from the
-low-rate run (the offset is then taken off the current of every test recording before
-anything else is found or fitted: a 100 mA offset on an 8 Ah cell otherwise reads every
-rest as current and no pulse is found) → Rb, Rp,t,
-Cp from the pulse tests → Rp,c from the constant-current runs (Eq. 3) → the wp law's rise
-polynomial from the same runs → open-loop voltage errors of the result on every test.
+low-rate run (without one, the offset is the level of the pulse tests' rests) → the offset
+is taken off the current of every test recording before anything else is found or fitted
+(a 100 mA offset on an 8 Ah cell otherwise reads every rest as current and no pulse is
+found) → Rb, Rp,t, Cp from the pulse tests → Rp,c from the constant-current runs (Eq. 3)
+→ the wp law's rise polynomial from the same runs → open-loop voltage errors of the result
+on every test.
 """
 
 from __future__ import annotations
@@ -112,6 +113,28 @@ def _capacity(ocv_recs: list[Recording], options: Options) -> tuple[float, float
     return measured, measured, offset
 
 
+REST_SEARCH_C = 0.05  # without a low-rate run, rests are looked for below this |I|
+
+
+def _rest_offset(pulse_recs: list[Recording], capacity_ah: float, d: Detection
+                 ) -> float | None:
+    """Current-sensor offset (A) as the duration-weighted median current of the pulse tests'
+    rests (runs of |I| < ``REST_SEARCH_C``·C lasting at least ``pulse_rest_before_s``);
+    None if there are none. A rest is a rest: whatever the sensor reads there is offset."""
+    levels, weights = [], []
+    for rec in pulse_recs:
+        for run in find_runs(rec, d):
+            if (abs(run.current_a) < REST_SEARCH_C * capacity_ah
+                    and run.duration_s >= d.pulse_rest_before_s):
+                levels.append(run.current_a)
+                weights.append(run.duration_s)
+    if not levels:
+        return None
+    order = np.argsort(levels)
+    cumulative = np.cumsum(np.asarray(weights)[order])
+    return float(np.asarray(levels)[order][np.searchsorted(cumulative, 0.5 * cumulative[-1])])
+
+
 def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
              ocv_recs: list[Recording], options: Options | None = None,
              check_recs: list[Recording] = (), report: bool = True) -> Identification:
@@ -130,6 +153,8 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
         raise IdentificationError("identification needs at least one constant-current run")
     capacity, measured, offset = _capacity(ocv_recs, o)
     d = o.detection
+    if offset is None and o.correct_offset:  # no low-rate run: the level of the rests
+        offset = _rest_offset(pulse_recs, capacity, d)
     correction = offset if (o.correct_offset and offset is not None) else 0.0
     if correction:
         pulse_recs, cc_recs, ocv_recs = ([replace(r, current_a=np.asarray(r.current_a)
@@ -157,8 +182,10 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
                 if run.is_rest(d.rest_c * capacity) and run.duration_s >= 1200:
                     points_soc.append(soc[id(rec)][run.stop - 1])
                     points_v.append(rec.voltage_v[run.stop - 1])
-        curve = ocv_mod.ocv_from_rests(np.array(points_soc), np.array(points_v),
-                                       "pulse tests")
+        curve = ocv_mod.ocv_from_rests(
+            np.array(points_soc), np.array(points_v),
+            f"pulse tests (no low-rate run; rests of |I| < {d.rest_c * capacity * 1e3:.0f} mA "
+            "and >= 1200 s; a larger current-sensor offset hides the rests)")
 
     # Pulses → Rb, Rp,t, Cp
     all_windows: list[pulse_mod.PulseWindow] = []

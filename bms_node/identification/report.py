@@ -29,6 +29,11 @@ def format_report(result: Identification) -> str:
                    f"offset {result.current_offset_a * 1e3:+.2f} mA (charge Ah − discharge "
                    "Ah over both branches' time); if the vehicle reads current through this "
                    f"sensor: node.yaml current_sensor.offset_a: {result.current_offset_a:.4f}")
+    elif result.current_offset_a is not None:
+        out.append(f"  current offset {result.current_offset_a * 1e3:+.2f} mA (the level of the "
+                   "pulse tests' rests; no low-rate run); if the vehicle reads current through "
+                   f"this sensor: node.yaml current_sensor.offset_a: "
+                   f"{result.current_offset_a:.4f}")
     out.append(f"OCV: {result.ocv.method}; {cell.ocv_v[0]:.3f} V at SOC "
                f"{cell.soc_axis[0]:g} … {cell.ocv_v[-1]:.3f} V at SOC {cell.soc_axis[-1]:g}")
     out.append("pulse fits, all pulses at a SOC point jointly (these go into the cell file):")

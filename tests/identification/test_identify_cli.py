@@ -77,3 +77,26 @@ def test_cc_runs_in_one_direction_only_is_an_error(csvs, tmp_path, capsys):
                  "-o", str(tmp_path / "x.yaml")])
     assert code == 1
     assert "both directions" in capsys.readouterr().err
+
+
+def test_offset_without_a_low_rate_run_comes_from_the_rests(csvs, tmp_path, capsys,
+                                                            true_cell):
+    """+0.15 A on every reading and no low-rate run: the rests' level is the offset; without
+    taking it off, no rest would be found (threshold 0.01C = 80 mA)."""
+    for name in ("pulse", "cc"):
+        table = np.loadtxt(csvs / f"{name}.csv", delimiter=",", skiprows=1)
+        table[:, 1] += 0.15
+        np.savetxt(tmp_path / f"{name}.csv", table, delimiter=",", header="Time,I_A,U_V",
+                   comments="", fmt=["%.1f", "%.4f", "%.6f"])
+    args = ["--pulse", str(tmp_path / "pulse.csv"), "--cc", str(tmp_path / "cc.csv"),
+            "--capacity-ah", "8", "--soc0", "0.9", "--column", "time_s=Time",
+            "--column", "current_a=I_A", "--column", "voltage_v=U_V", "--no-report"]
+    assert main([*args, "-o", str(tmp_path / "cell.yaml")]) == 0
+    printed = capsys.readouterr().out
+    assert "current offset +150.00 mA (the level of the pulse tests' rests" in printed
+    cell = load_cell(tmp_path / "cell.yaml")
+    for soc in (0.3, 0.5, 0.7):
+        assert float(lookup.rb(cell, soc)) == pytest.approx(float(lookup.rb(true_cell, soc)),
+                                                            rel=0.02)
+    assert main([*args, "--no-offset-correction", "-o", str(tmp_path / "x.yaml")]) == 1
+    assert "current-sensor offset hides the rests" in capsys.readouterr().err

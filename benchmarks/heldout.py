@@ -13,7 +13,8 @@ own Section 3.1 tests (``ident-pulse``/``ident-cc``/``ident-ocv``, seeds 1/2/3, 
 variant's sensor; test currents in C-rates of the variant's actual capacity, as after a
 capacity check): what a BMS engineer does with a new cell. What is left is the mismatch the
 DPR model itself cannot express (a 4000 s diffusion branch, hysteresis, the flat plateau)
-and what the tests cannot see (a current-sensor gain error).
+and the current sensor: identify removes the offset from its own fits, but the estimator
+here is not told about it (``current_sensor`` / ``--current-offset-a`` would).
 
 Profiles (10 Hz, sensor noise on, seeds fixed):
 

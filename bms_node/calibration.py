@@ -34,13 +34,13 @@ class CurrentSensor:
         """True if the calibration changes nothing."""
         return self.offset_a == 0.0 and self.gain == 1.0
 
-    def true_current_a(self, measured_a: float) -> float:
-        """The calibrated current (A) of one reading."""
+    def true_current_a(self, measured_a: float | np.ndarray) -> float | np.ndarray:
+        """The calibrated current (A) of one reading or an array of them."""
         return (measured_a - self.offset_a) / self.gain
 
     def apply(self, recording: Recording) -> Recording:
         """``recording`` with calibrated currents (unchanged if :attr:`identity`)."""
         if self.identity:
             return recording
-        current = (np.asarray(recording.current_a, float) - self.offset_a) / self.gain
-        return replace(recording, current_a=current)
+        return replace(recording,
+                       current_a=self.true_current_a(np.asarray(recording.current_a, float)))

@@ -24,16 +24,16 @@ def format_report(result: Identification) -> str:
     """The fit quality and identified values, for a terminal."""
     cell = result.cell
     out = [f"cell {cell.name!r}: capacity {result.capacity_ah:.4f} Ah"]
-    if result.capacity_measured_ah is not None:
-        out.append(f"  low-rate run: capacity {result.capacity_measured_ah:.4f} Ah, current "
-                   f"offset {result.current_offset_a * 1e3:+.2f} mA (charge Ah − discharge "
-                   "Ah over both branches' time); if the vehicle reads current through this "
-                   f"sensor: node.yaml current_sensor.offset_a: {result.current_offset_a:.4f}")
-    elif result.current_offset_a is not None:
-        out.append(f"  current offset {result.current_offset_a * 1e3:+.2f} mA (the level of the "
-                   "pulse tests' rests; no low-rate run); if the vehicle reads current through "
-                   f"this sensor: node.yaml current_sensor.offset_a: "
-                   f"{result.current_offset_a:.4f}")
+    offset = result.current_offset_a
+    if offset is not None:
+        how = ("charge Ah − discharge Ah over both branches' time"
+               if result.capacity_measured_ah is not None
+               else "the level of the pulse tests' rests; no low-rate run")
+        prefix = ("" if result.capacity_measured_ah is None else
+                  f"low-rate run: capacity {result.capacity_measured_ah:.4f} Ah, ")
+        out.append(f"  {prefix}current offset {offset * 1e3:+.2f} mA ({how}); if the vehicle "
+                   f"reads current through this sensor: node.yaml current_sensor.offset_a: "
+                   f"{offset:.4f}")
     out.append(f"OCV: {result.ocv.method}; {cell.ocv_v[0]:.3f} V at SOC "
                f"{cell.soc_axis[0]:g} … {cell.ocv_v[-1]:.3f} V at SOC {cell.soc_axis[-1]:g}")
     out.append("pulse fits, all pulses at a SOC point jointly (these go into the cell file):")

@@ -120,16 +120,15 @@ class EstimatorNode:
         """
         if frame.is_error_frame:
             self.diag.bus_errors += 1
-            self._log.warning("bus-error",
-                                     f"CAN error frame: {describe_error_frame(frame)}", now_s)
+            self._log.warning("bus-error", f"CAN error frame: {describe_error_frame(frame)}",
+                              now_s)
             return []
         try:
             sample, periods = self.validator.accept(frame)
         except FrameError as exc:
             self.diag.rejected[exc.reason] += 1
             self._rejected_since_valid = True
-            self._log.warning(exc.reason, f"rejected input frame ({exc.reason}): {exc}",
-                                     now_s)
+            self._log.warning(exc.reason, f"rejected input frame ({exc.reason}): {exc}", now_s)
             return []
         if self._stale:
             log.info("input back after %.1f s", now_s - self._last_valid_s)

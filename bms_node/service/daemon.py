@@ -9,9 +9,12 @@ socketcan the socket is non-blocking; frames go in and out with one system call 
 (:func:`bms_node.can.bus.receive_nowait`, :func:`bms_node.can.bus.send`). This replaces
 python-can's :class:`can.Notifier`, whose loop mode lets a receive error escape into
 asyncio's exception handler (``on_error`` is only called in thread mode) and has no
-reconnect. Here a receive error (interface down, device gone) closes the bus and reopens it
-after 0.05 s, doubling up to ``bus.reopen_max_backoff_s``; sends that fail while the link
-is down are logged rate-limited, and the estimator keeps its state meanwhile.
+reconnect. Here the interface going down (``ENETDOWN``) keeps the socket: a raw CAN socket
+stays bound to its interface and works again once it is up, so the daemon just waits, and
+the first frame that goes out again ends the outage. Any other receive error (device gone,
+``ENODEV``) closes the bus and reopens it after 0.05 s, doubling up to
+``bus.reopen_max_backoff_s``. Sends that fail meanwhile are logged rate-limited, and the
+estimator keeps its state.
 
 A cycle coroutine on absolute monotonic deadlines calls :meth:`EstimatorNode.on_tick`
 every ``watchdog_period_s`` and feeds the systemd watchdog from there (only the cycle
@@ -27,6 +30,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import logging
 import signal
 import socket
@@ -202,8 +206,9 @@ class Daemon:
 
     def _status(self) -> str:
         assert self.node is not None
-        return (f"{self.node.status.name.lower().replace('_', ' ')}"
-                + (" (bus reopening)" if self.bus is None else ""))
+        bus = ("" if self._bus_down_since is None
+               else " (bus reopening)" if self.bus is None else " (link down)")
+        return f"{self.node.status.name.lower().replace('_', ' ')}{bus}"
 
     # --- receive, bus errors, reopen ----------------------------------------------------
     def _watch(self) -> None:
@@ -268,13 +273,18 @@ class Daemon:
             self._collected_at = now_s
 
     def _bus_failed(self, exc: Exception) -> None:
-        """Close the bus after a receive error and schedule a reopen (with backoff)."""
+        """After a receive error: wait on the same socket if the link went down (it works
+        again once the interface is up); otherwise close the bus and schedule a reopen."""
         if self.bus is None or self._loop is None:
             return
-        self._bus_log.warning("bus", f"bus {self.cfg.bus.interface} {self.cfg.bus.channel}: "
-                              f"{exc}; reopening")
         if self._bus_down_since is None:
             self._bus_down_since = time.monotonic()
+        where = f"bus {self.cfg.bus.interface} {self.cfg.bus.channel}"
+        if getattr(exc, "error_code", None) == errno.ENETDOWN:
+            self._bus_log.warning("bus", f"{where}: link down ({exc}); waiting for it, "
+                                  f"sends retried every {SEND_RETRY_S} s")
+            return
+        self._bus_log.warning("bus", f"{where}: {exc}; reopening")
         self._unwatch()
         with contextlib.suppress(Exception):
             self.bus.shutdown()

@@ -23,6 +23,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+import yaml
 
 from bms_node import persistence
 from bms_node.can import e2e
@@ -36,6 +37,7 @@ from processes import ProcessGroup, stderr_of, wait_for
 pytestmark = pytest.mark.vcan
 
 BIN = Path(sys.executable).parent
+NODE_YAML = Path(__file__).resolve().parents[2] / "config" / "node.yaml"
 CODEC = BmsCodec()
 MEAS_ID = CODEC.frame_id(MEASUREMENT)
 SOC_ID = CODEC.frame_id(SOC)
@@ -428,11 +430,31 @@ def test_corrupted_state_file_is_reported_and_start_is_from_ocv(restart_run):
 
 
 # --- scenario 3: controller error frames; the interface goes down for 3 s and comes back --
+# Under UML, CPU time is charged in whole 10 ms scheduler ticks to whichever task runs when a
+# tick comes (its sched_clock counts jiffies), and a daemon waking every 100 ms = 10 ticks
+# keeps one phase against them: a probe doing 2 ms of work per wake was charged 0 % or 10 %
+# of the wall time, run by run. A cycle of 103.7 ms walks the phase across the tick (the same
+# probe: 1.7-2.3 %), so the measured CPU time is the real one; natively it changes nothing.
+PHASE_WALKING_PERIOD_S = 0.1037
+
+
+def node_config(tmp: Path, **timing: float) -> Path:
+    """config/node.yaml with ``timing`` keys overridden, written to ``tmp``."""
+    cfg = yaml.safe_load(NODE_YAML.read_text())
+    for key in ("dbc", "cell"):
+        cfg[key] = str((NODE_YAML.parent / cfg[key]).resolve())
+    cfg["timing"].update(timing)
+    path = tmp / "node.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
 def test_link_down_and_up(tmp_path, run_process):
     bench = Bench(tmp_path)
     cap = bench.capture
     try:
-        daemon = bench.daemon()
+        config = node_config(tmp_path, watchdog_period_s=PHASE_WALKING_PERIOD_S)
+        daemon = bench.daemon("--config", str(config))
         wait_for(lambda: len(cap.cycles()) >= 5, 60, "five cycles", [daemon])
         # what a CAN controller reports (linux/can/error.h): bus-off, then error passive
         for classes, state in ((0x040, 0), (0x004, 0x30)):
@@ -459,6 +481,8 @@ def test_link_down_and_up(tmp_path, run_process):
     assert back.timestamp - up_at <= 1.0
     assert len(after) >= 8 and periods.max() < 2 * CYCLE_S
     assert "Traceback" not in err
+    # the socket stays bound while the interface is down: no reopening, back on the first send
+    assert "link down" in err and "reopening" not in err and "back after" in err, err
     # error frames pass the kernel filter (python-can asks for them): logged as bus errors,
     # never counted as rejected input
     assert "CAN error frame: bus-off" in err, err

@@ -13,6 +13,8 @@ from typing import Any
 
 import yaml
 
+from bms_node.estimation.ohmic import OhmicSettings
+
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config" / "estimators"
 FORMAT_VERSION = 1
 FILTERS = ("ekf", "ekpf")
@@ -81,6 +83,9 @@ class EstimatorConfig:
     no innovation exceeds that many σ (robust update); 0 turns gating off. An update that
     would move SOC by more than ``split_soc_step`` is redone in ``SPLIT_PASSES``
     relinearized passes (progressive correction, for a start from a far-off SOC).
+    ``ohmic`` (section ``ohmic_tracking``, optional) scales Rb online by the measured
+    voltage steps at current steps (:mod:`bms_node.estimation.ohmic`); None: the cell
+    file's Rb as it is (the paper).
     """
 
     name: str
@@ -111,6 +116,7 @@ class EstimatorConfig:
     split_soc_step: float
     seed: int
     particles: ParticleConfig | None = None
+    ohmic: OhmicSettings | None = None
 
 
 SCHEMA: dict[str, tuple[str, ...]] = {
@@ -124,6 +130,8 @@ SCHEMA: dict[str, tuple[str, ...]] = {
                           "gate_sigma", "split_soc_step"),
     "particles": ("count", "weighting", "likelihood_std_v", "proposal_scale",
                   "resample_threshold", "initial_spread", "likelihood_tau_s"),
+    "ohmic_tracking": ("min_step_v", "window_steps", "prior_steps", "scale_min", "scale_max",
+                       "deadband", "max_gap_s"),
 }
 
 
@@ -176,7 +184,7 @@ class _Checker:
 def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
     """Validate a parsed configuration; ``source`` names the file in errors."""
     c = _Checker(source)
-    top = c.mapping(data, "", optional=("particles", "description"))
+    top = c.mapping(data, "", optional=("particles", "description", "ohmic_tracking"))
     if top["format_version"] != FORMAT_VERSION or isinstance(top["format_version"], bool):
         raise c.fail("format_version", f"expected {FORMAT_VERSION}, got {top['format_version']!r}")
     if not isinstance(top["name"], str):
@@ -202,6 +210,19 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         )
     elif "particles" in top:
         raise c.fail("particles", "only allowed with filter: ekpf")
+    ohmic = None
+    if top.get("ohmic_tracking") is not None:
+        sec = c.mapping(top["ohmic_tracking"], "ohmic_tracking")
+        key = "ohmic_tracking"
+        ohmic = OhmicSettings(
+            min_step_v=c.number(sec, key, "min_step_v", low_open=True, high=1.0),
+            window_steps=c.number(sec, key, "window_steps", low=1.0, low_open=True),
+            prior_steps=c.number(sec, key, "prior_steps", low_open=True),
+            scale_min=c.number(sec, key, "scale_min", low_open=True, high=1.0),
+            scale_max=c.number(sec, key, "scale_max", low=1.0, high=10.0),
+            deadband=c.number(sec, key, "deadband", high=0.5),
+            max_gap_s=c.number(sec, key, "max_gap_s", low_open=True),
+        )
     return EstimatorConfig(
         name=top["name"], source=source, filter=kind, model=model,
         soc0=c.number(init, "initial", "soc", high=1.0),
@@ -229,6 +250,7 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
                                 high=1.0),
         seed=c.integer(top, "seed", "seed", 0),
         particles=particles,
+        ohmic=ohmic,
     )
 
 

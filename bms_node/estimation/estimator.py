@@ -29,6 +29,7 @@ from bms_node.estimation.gaussian import (
     UP,
     ModelTables,
 )
+from bms_node.estimation.ohmic import OhmicTracker
 from bms_node.model.params import CellParams
 from bms_node.model.wp import WpTracker
 
@@ -55,6 +56,7 @@ class Estimate:
         allows for (``mismatch_bias_sigma`` × ``bias_std_v``), V; 0 while the voltage is
         consistent with the model. When > 0, ``soc_std`` includes the farthest SOC shift
         whose OCV change stays within it (capped at the σ of a uniform SOC, 1/√12).
+    :param rb_scale: factor on the cell file's Rb from online ohmic tracking (1 without).
     """
 
     soc: float
@@ -65,6 +67,7 @@ class Estimate:
     voltage_pred_v: float
     innovation_v: float
     model_mismatch_v: float = 0.0
+    rb_scale: float = 1.0
 
 
 class Estimator:
@@ -83,6 +86,8 @@ class Estimator:
         self._w = np.full(self._count, 1.0 / self._count)
         self._tracker = (WpTracker(cell.wp_law, cell.capacity_ah)
                          if config.model == "dpr" else None)
+        self._ohmic = (OhmicTracker(config.ohmic, cell.rb_step_ratio)
+                       if config.ohmic is not None else None)
         self._previous_current_a: float | None = None
         self._transient_a = 0.0
         self._excess = [0.0, 0.0]  # smoothed innovation² and innovation variance S (V²)
@@ -137,6 +142,8 @@ class Estimator:
         self._w = np.full(self._count, 1.0 / self._count)
         self._transient_a = 0.0
         self._excess = [0.0, 0.0]
+        if self._ohmic is not None:
+            self._ohmic.gap()
         rp_ohm = float(np.interp(soc, t.soc_axis, t.rpt))
         self.last = self._estimate(rp_ohm, voltage_v, np.nan)
         return self.last
@@ -155,6 +162,7 @@ class Estimator:
             "excess_v2": list(self._excess),
             "resamples": self._resamples,
             "wp_tracker": None if self._tracker is None else self._tracker.state(),
+            "ohmic_tracker": None if self._ohmic is None else self._ohmic.state(),
             "rng": self._rng.bit_generator.state,
         }
 
@@ -183,6 +191,7 @@ class Estimator:
             rng = np.random.default_rng()
             rng.bit_generator.state = snapshot["rng"]
             tracker_state = snapshot["wp_tracker"]
+            ohmic_state = snapshot.get("ohmic_tracker")  # absent in older state files
         except (KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, ValueError) and str(exc).startswith("estimator snapshot"):
                 raise
@@ -202,11 +211,20 @@ class Estimator:
                 raise bad("missing wp_tracker state for the DPR model")
             tracker = WpTracker(self.cell.wp_law, self.cell.capacity_ah)
             tracker.set_state(tracker_state)
+        ohmic = self._ohmic
+        if ohmic is not None and ohmic_state is not None:
+            ohmic = OhmicTracker(ohmic.settings, ohmic.reference)
+            try:
+                ohmic.set_state(ohmic_state)
+            except ValueError as exc:
+                raise bad(str(exc)) from None
         self._state, self._log_w, self._rng = state, log_w, rng
         self._w = resampling.normalize_log_weights(log_w)
         self._previous_current_a, self._transient_a = prev, transient
         self._excess = excess
         self._resamples, self._tracker = resamples, tracker
+        self._ohmic = ohmic
+        self._tables.rb_scale = 1.0 if ohmic is None else ohmic.scale
 
     # -- internals ------------------------------------------------------------------------
 
@@ -289,8 +307,33 @@ class Estimator:
         self._excess = excess
         if self._tracker is not None:
             self._tracker.update(current_a, dt_s)
-        self.last = self._estimate(float(prior_w.dot(rp)), float(prior_w.dot(predicted)), e_mean)
+        if self._ohmic is not None:
+            self._track_ohmic(current_a, voltage_v, dt_s)
+        rp_ohm = float(prior_w.dot(rp))
+        # a cell whose ohmic resistance moved (tracked) is not the cell file's cell: its
+        # polarization may be off by as much, a voltage error the SOC must allow for
+        moved = abs(self._tables.rb_scale - 1.0) * rp_ohm * abs(current_a)
+        self.last = self._estimate(rp_ohm, float(prior_w.dot(predicted)), e_mean, moved)
         return self.last
+
+    def _track_ohmic(self, current_a: float, voltage_v: float | None, dt_s: float) -> None:
+        """Feed the ohmic tracker this sample; the next steps use its Rb scale."""
+        assert self._ohmic is not None
+        if voltage_v is None:
+            self._ohmic.gap()
+            return
+        t = self._tables
+        soc = float(self._w.dot(self._state[SOC]))
+        self._ohmic.update(current_a, voltage_v, float(np.interp(soc, t.soc_axis, t.rb)), dt_s)
+        t.rb_scale = self._ohmic.scale
+        if self._ohmic.rescaled():
+            # the model changed: what the old one concluded about SOC and the bias no
+            # longer holds; keep the means, reopen SOC to the initial σ, restart the bias
+            st, cfg = self._state, self.config
+            np.maximum(st[P00], cfg.soc0_std**2, out=st[P00])
+            st[BIAS] = 0.0
+            st[P22] = cfg.bias0_std_v**2
+            st[P01] = st[P02] = st[P12] = 0.0
 
     def _reweight(self, prior: np.ndarray, post: np.ndarray, log_w: np.ndarray,
                   current_a: float, voltage_v: float, innovation: np.ndarray,
@@ -345,15 +388,15 @@ class Estimator:
         residual = voltage_v - value - state[UP] - state[BIAS]
         return -0.5 * residual * residual / q_p - 0.5 * np.log(q_p)
 
-    def _estimate(self, rp_ohm: float, voltage_pred_v: float,
-                  innovation_v: float) -> Estimate:
+    def _estimate(self, rp_ohm: float, voltage_pred_v: float, innovation_v: float,
+                  model_error_v: float = 0.0) -> Estimate:
         w, s, cfg = self._w, self._state, self.config
         soc = min(max(float(w.dot(s[SOC])), 0.0), 1.0)
         spread = s[SOC] - soc
         var = max(float(w.dot(s[P00] + spread * spread)), 0.0)
-        mismatch = 0.0
+        mismatch = model_error_v
         if cfg.mismatch_bias_sigma > 0.0 and cfg.bias_std_v > 0.0:
-            mismatch = max(0.0, abs(float(w.dot(s[BIAS])))
+            mismatch = max(mismatch, abs(float(w.dot(s[BIAS])))
                            - cfg.mismatch_bias_sigma * cfg.bias_std_v)
         if mismatch > 0.0:  # the farthest SOC whose OCV lies within the excess bias
             t = self._tables
@@ -365,7 +408,7 @@ class Estimator:
             soc=soc, soc_std=math.sqrt(var), up_v=float(w.dot(s[UP])),
             wp=0.0 if self._tracker is None else self._tracker.wp,
             rp_ohm=rp_ohm, voltage_pred_v=voltage_pred_v, innovation_v=innovation_v,
-            model_mismatch_v=mismatch,
+            model_mismatch_v=mismatch, rb_scale=self._tables.rb_scale,
         )
 
 

@@ -65,6 +65,7 @@ class ModelTables:
         self.rb = np.asarray(cell.rb_ohm)
         self.rpt = np.asarray(cell.rpt_ohm)
         self.cp = np.asarray(cell.cp_f)
+        self.rb_scale = 1.0  # Rb multiplier, set by the estimator's online ohmic tracker
         self._soc_max = float(axis[-1])
         self._full_axis = float(axis[0]) <= 0.0 and self._soc_max >= 1.0
         # output tables, rows: intercept, slope of the (clamped) value, slope for C
@@ -136,8 +137,9 @@ class ModelTables:
 
     def output(self, soc: np.ndarray, current_a: float) -> tuple[np.ndarray, np.ndarray]:
         """(Uocv + I·Rb in V, dUocv/dSOC + I·dRb/dSOC in V per unit SOC) at each SOC, for
-        one current in A. Beyond an axis that does not span [0, 1] the slope is 0."""
-        lines = self._rb_lines * current_a
+        one current in A; Rb is the cell file's times :attr:`rb_scale`. Beyond an axis
+        that does not span [0, 1] the slope is 0."""
+        lines = self._rb_lines * (current_a * self.rb_scale)
         lines += self._ocv_lines
         intercept, value_slope, slope = lines.take(self.soc_axis.searchsorted(soc, "right"),
                                                    axis=1)

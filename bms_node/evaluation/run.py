@@ -13,7 +13,8 @@ from bms_node.recording import Recording
 @dataclass(frozen=True)
 class Trace:
     """Per-sample estimator outputs (SOC fractions, σ, Up in V, wp, innovation in V, model
-    mismatch in V: 0 where the voltage is consistent with the model)."""
+    mismatch in V: 0 where the voltage is consistent with the model; the Rb scale of online
+    ohmic tracking, 1 without)."""
 
     time_s: np.ndarray
     soc: np.ndarray
@@ -22,6 +23,7 @@ class Trace:
     wp: np.ndarray
     innovation_v: np.ndarray
     model_mismatch_v: np.ndarray
+    rb_scale: np.ndarray
 
     @property
     def mismatch_share(self) -> float:
@@ -37,10 +39,11 @@ def run(estimator: Estimator, recording: Recording) -> Trace:
     t = recording.time_s
     dt = np.diff(t, prepend=t[0] - (t[1] - t[0] if len(t) > 1 else 0.1))
     n = len(t)
-    out = np.empty((6, n))
+    out = np.empty((7, n))
     step = estimator.step
     for k, (i, v, d) in enumerate(zip(recording.current_a.tolist(),
                                       recording.voltage_v.tolist(), dt.tolist(), strict=True)):
         e = step(i, v, d)
-        out[:, k] = e.soc, e.soc_std, e.up_v, e.wp, e.innovation_v, e.model_mismatch_v
+        out[:, k] = (e.soc, e.soc_std, e.up_v, e.wp, e.innovation_v, e.model_mismatch_v,
+                     e.rb_scale)
     return Trace(t, *out)

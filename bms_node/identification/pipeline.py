@@ -15,6 +15,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from bms_node.estimation import ohmic
 from bms_node.identification import ocv as ocv_mod
 from bms_node.identification import pulse as pulse_mod
 from bms_node.identification import rpc as rpc_mod
@@ -219,6 +220,10 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
     def cp_of(s: np.ndarray) -> np.ndarray:
         return np.interp(s, axis, cp_tab)
 
+    # the pulse tests' own one-sample step ratio: what online ohmic tracking compares to
+    step, _ = ohmic.step_ratio(((r.current_a, r.voltage_v, rb_of(soc[id(r)]))
+                                for r in pulse_recs), ohmic.OhmicSettings().min_step_v)
+
     # CC runs → Rp,c (Eq. 3)
     rows, cc_list = [], []
     for rec in cc_recs:
@@ -257,7 +262,7 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
     poly = wp_fit.fit_poly(rates, capacity)
     cell = CellParams(o.name, o.source, capacity, o.coulombic_efficiency, limits, axis,
                       cell.ocv_v, rb_tab, rpt_tab, cp_tab, currents, cell.rpc_ohm,
-                      WpLaw(rise_poly=poly))
+                      WpLaw(rise_poly=poly), round(step, 4))
 
     errors = [open_loop_error(cell, rec, soc[id(rec)], kind)
               for kind, recs in ((("pulse", pulse_recs), ("cc", cc_recs)) if report else ())

@@ -22,6 +22,7 @@ FORMAT_VERSION = 1
 TOP_KEYS = ("format_version", "name", "source", "capacity_ah", "coulombic_efficiency",
             "limits", "soc_axis", "ocv_v", "rb_ohm", "rpt_ohm", "cp_f", "rpc", "wp_law")
 LIMIT_KEYS = ("voltage_min_v", "voltage_max_v", "current_min_a", "current_max_a")
+OPTIONAL_KEYS = ("rb_step_ratio",)
 RPC_KEYS = ("current_axis_a", "rpc_ohm")
 WP_KEYS = ("window_s", "e30_threshold_c", "didt_hold_c_per_s", "didt_fall_c_per_s",
            "rise_poly", "fall_step_per_s", "fall_fluct_per_s")
@@ -38,7 +39,8 @@ class _Checker:
     def fail(self, key: str, message: str) -> CellFileError:
         return CellFileError(f"{self.source}: key {key!r}: {message}")
 
-    def mapping(self, data: Any, key: str, keys: tuple[str, ...]) -> Mapping[str, Any]:
+    def mapping(self, data: Any, key: str, keys: tuple[str, ...],
+                optional: tuple[str, ...] = ()) -> Mapping[str, Any]:
         where = key or "<top level>"
         if not isinstance(data, Mapping):
             raise self.fail(where, f"expected a mapping, got {type(data).__name__}")
@@ -47,8 +49,9 @@ class _Checker:
             if name not in data:
                 raise self.fail(prefix + name, "missing")
         for name in data:
-            if name not in keys:
-                raise self.fail(prefix + str(name), f"unknown key (allowed: {', '.join(keys)})")
+            if name not in keys and name not in optional:
+                allowed = ", ".join((*keys, *optional))
+                raise self.fail(prefix + str(name), f"unknown key (allowed: {allowed})")
         return data
 
     def number(self, value: Any, key: str) -> float:
@@ -89,13 +92,16 @@ class _Checker:
 def from_dict(data: Any, source: str = "<memory>") -> CellParams:
     """Validate a parsed cell file and build :class:`CellParams`; ``source`` names the file."""
     c = _Checker(source)
-    top = c.mapping(data, "", TOP_KEYS)
+    top = c.mapping(data, "", TOP_KEYS, OPTIONAL_KEYS)
     version = top["format_version"]
     if isinstance(version, bool) or version != FORMAT_VERSION:
         raise c.fail("format_version", f"expected {FORMAT_VERSION}, got {version!r}")
     capacity = c.number(top["capacity_ah"], "capacity_ah")
     if capacity <= 0:
         raise c.fail("capacity_ah", f"must be > 0, got {capacity!r}")
+    step_ratio = c.number(top.get("rb_step_ratio", 1.0), "rb_step_ratio")
+    if not 0.2 <= step_ratio <= 5.0:
+        raise c.fail("rb_step_ratio", f"must be in [0.2, 5], got {step_ratio!r}")
     eta = c.number(top["coulombic_efficiency"], "coulombic_efficiency")
     if not 0 < eta <= 1:
         raise c.fail("coulombic_efficiency", f"must be in (0, 1], got {eta!r}")
@@ -170,6 +176,7 @@ def from_dict(data: Any, source: str = "<memory>") -> CellParams:
         capacity_ah=capacity, coulombic_efficiency=eta, limits=limits,
         soc_axis=soc_axis, ocv_v=ocv_v, rb_ohm=tables["rb_ohm"], rpt_ohm=tables["rpt_ohm"],
         cp_f=tables["cp_f"], rpc_current_axis_a=current_axis, rpc_ohm=rpc_ohm, wp_law=law,
+        rb_step_ratio=step_ratio,
     )
 
 
@@ -209,6 +216,7 @@ def to_dict(cell: CellParams) -> dict[str, Any]:
                 "rpc_ohm": floats(cell.rpc_ohm)},
         "wp_law": {k: (list(map(float, law.rise_poly)) if k == "rise_poly"
                        else float(getattr(law, k))) for k in WP_KEYS},
+        "rb_step_ratio": float(cell.rb_step_ratio),
     }
 
 

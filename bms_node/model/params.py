@@ -40,6 +40,8 @@ class CellParams:
 
     Every table is indexed by ``soc_axis`` (fractions, strictly increasing); ``rpc_ohm`` has
     one row per entry of ``rpc_current_axis_a`` (A, strictly increasing, no zero, both signs).
+    ``rb_step_ratio``: on the cell the file was identified on, the voltage step over one
+    sample at a current step divided by Rb·ΔI (:mod:`bms_node.estimation.ohmic`).
     """
 
     name: str
@@ -55,6 +57,7 @@ class CellParams:
     rpc_current_axis_a: np.ndarray
     rpc_ohm: np.ndarray
     wp_law: WpLaw = WpLaw()
+    rb_step_ratio: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("soc_axis", "ocv_v", "rb_ohm", "rpt_ohm", "cp_f",

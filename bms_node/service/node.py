@@ -243,7 +243,9 @@ class EstimatorNode:
             self._log.warning(
                 "mismatch", f"model mismatch: the voltage is {1000 * out.model_mismatch_v:.0f} mV "
                 "further from the cell model than it allows for (aged cell, wrong cell file?); "
-                f"SOC 1σ widened to {100 * out.soc_std:.1f} %", now_s)
+                + (f"ohmic resistance {out.rb_scale:.2f}x the cell file's; "
+                   if out.rb_scale != 1.0 else "")
+                + f"SOC 1σ widened to {100 * out.soc_std:.1f} %", now_s)
         self.mismatch = mismatch
         self.initialized = True
         self.estimate = EstimateOut(Status.TRACKING, *values)

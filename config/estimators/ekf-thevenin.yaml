@@ -30,3 +30,11 @@ measurement_noise:
   gate_sigma: 3.0
   split_soc_step: 0.02        # an update moving SOC > 2 %: redo it in 8 relinearized passes
 seed: 0
+ohmic_tracking:               # Rb scaled online by measured/predicted voltage steps (not in the paper)
+  min_step_v: 0.005           # predicted step |Rb·ΔI| >= 5 mV counts (sensor noise ~1.4 mV on ΔU)
+  window_steps: 2000          # forgetting: ~2000 counted steps (UDDS: ~1 per s)
+  prior_steps: 50             # starts at the cell file's ratio, as if from 50 steps of 5 mV
+  scale_min: 0.5              # applied scale bounds
+  scale_max: 3.0
+  deadband: 0.08              # |k/ref - 1| <= 8 %: Rb as in the file; full k/ref from 16 % on
+  max_gap_s: 1.0              # samples further apart are no step

@@ -25,7 +25,7 @@ def linear_config():
     return dataclasses.replace(cfg, soc_var_per_as=0.0, current_ohm=0.0, transient_ohm=0.0,
                                gate_sigma=0.0, bias_std_v=0.004, bias_tau_s=200.0,
                                bias_adapt_tau_s=0.0, bias_step_ohm=0.0, bias_floor_std_v=0.0,
-                               bias_soc_length=0.02)
+                               bias_soc_length=0.02, ohmic=None)
 
 
 def kalman_reference(cell, cfg, soc0, current, voltage, dt):

@@ -32,6 +32,8 @@ def test_committed_default_cell_matches_regeneration(regenerated):
                                    rtol=1e-6, err_msg=name)
     np.testing.assert_allclose(committed.wp_law.rise_poly, regenerated.wp_law.rise_poly,
                                rtol=1e-4, atol=1e-9)
+    assert committed.rb_step_ratio == pytest.approx(regenerated.rb_step_ratio, abs=1e-4)
+    assert 0.8 < committed.rb_step_ratio < 1.0  # the pulse fit's Rb exceeds a 0.1 s step's
 
 
 def test_dpr_beats_thevenin_open_loop_on_table6(regenerated):

@@ -37,7 +37,8 @@ class RecordingEstimator:
         std = float("nan") if self.fail_next == "nan" else 0.01
         self.fail_next = None
         return SimpleNamespace(soc=self.soc, soc_std=std, up_v=0.001, wp=0.2, rp_ohm=0.003,
-                               innovation_v=0.0005, model_mismatch_v=self.mismatch_v)
+                               innovation_v=0.0005, model_mismatch_v=self.mismatch_v,
+                               rb_scale=1.0)
 
     def snapshot(self):
         return {"soc": self.soc}

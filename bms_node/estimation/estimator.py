@@ -54,8 +54,10 @@ class Estimate:
     :param innovation_v: measured minus predicted voltage, V (NaN after ``predict_only``).
     :param model_mismatch_v: how far the voltage bias estimate lies beyond what the model
         allows for (``mismatch_bias_sigma`` × ``bias_std_v``), V; 0 while the voltage is
-        consistent with the model. When > 0, ``soc_std`` includes the farthest SOC shift
-        whose OCV change stays within it (capped at the σ of a uniform SOC, 1/√12).
+        consistent with the model; with online ohmic tracking at least
+        |``rb_scale`` − 1|·Rp·|I| (the polarization error a cell with a moved resistance
+        may have). When > 0, ``soc_std`` includes the farthest SOC shift whose OCV change
+        stays within it (capped at the σ of a uniform SOC, 1/√12).
     :param rb_scale: factor on the cell file's Rb from online ohmic tracking (1 without).
     """
 

@@ -37,6 +37,8 @@ class OhmicSettings:
     :param window_steps: the fit forgets with factor 1 − 1/window_steps per counted step.
     :param prior_steps: the fit starts at k = reference as if from this many steps of
         ``min_step_v`` (it moves only once the data outweigh that).
+    :param scale_min: lowest applied scale (k / reference is clipped to it).
+    :param scale_max: highest applied scale.
     :param deadband: deviations |k / reference − 1| up to this are left to the filter's
         noise model (its ``current_ohm`` allows ~10 % Rb error); the applied scale ramps
         from 1 at ``deadband`` to the full k / reference at twice it. The filter is

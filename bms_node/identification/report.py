@@ -47,6 +47,9 @@ def format_report(result: Identification) -> str:
     out += _per_current_table(result, "rpt_ohm", 1e3)
     out.append("each pulse alone, Rb in mΩ by pulse current:")
     out += _per_current_table(result, "rb_ohm", 1e3)
+    out.append(f"one-sample voltage step / (Rb·ΔI) over the pulse tests: "
+               f"{cell.rb_step_ratio:.4f} (rb_step_ratio: online ohmic tracking compares "
+               f"the vehicle's steps to this)")
     out.append("Rp,c (Eq. 3) rows:")
     for row in result.rpc_rows:
         out.append(f"  {row.current_a:+8.3f} A: {np.count_nonzero(row.covered)}/"

@@ -89,6 +89,7 @@ class Identification:
     run_rates: list[wp_fit.RunRate]
     errors: list[VoltageFit]
     pulse_windows: list[pulse_mod.PulseWindow] = field(repr=False)
+    step_count: int = 0  # current steps behind cell.rb_step_ratio (0: none, ratio 1)
 
 
 def _longest(runs, sign):
@@ -221,8 +222,11 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
         return np.interp(s, axis, cp_tab)
 
     # the pulse tests' own one-sample step ratio: what online ohmic tracking compares to
-    step, _ = ohmic.step_ratio(((r.current_a, r.voltage_v, rb_of(soc[id(r)]))
-                                for r in pulse_recs), ohmic.OhmicSettings().min_step_v)
+    try:
+        step, step_count = ohmic.step_ratio(((r.current_a, r.voltage_v, rb_of(soc[id(r)]))
+                                             for r in pulse_recs), ohmic.OhmicSettings().min_step_v)
+    except ValueError:  # no sharp step (a slew-limited tester): nothing to compare against
+        step, step_count = 1.0, 0
 
     # CC runs → Rp,c (Eq. 3)
     rows, cc_list = [], []
@@ -269,7 +273,7 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
               + (("check", check_recs),)
               for rec in recs]
     return Identification(cell, capacity, measured, offset, curve, fits, singles, rows, rates,
-                          errors, all_windows)
+                          errors, all_windows, step_count)
 
 
 def open_loop_error(cell: CellParams, rec: Recording, soc: np.ndarray, kind: str

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from bms_node.estimation import ohmic
 from bms_node.identification.pipeline import Identification
 from bms_node.identification.wp_fit import at_bound
 
@@ -47,9 +48,14 @@ def format_report(result: Identification) -> str:
     out += _per_current_table(result, "rpt_ohm", 1e3)
     out.append("each pulse alone, Rb in mΩ by pulse current:")
     out += _per_current_table(result, "rb_ohm", 1e3)
-    out.append(f"one-sample voltage step / (Rb·ΔI) over the pulse tests: "
-               f"{cell.rb_step_ratio:.4f} (rb_step_ratio: online ohmic tracking compares "
-               f"the vehicle's steps to this)")
+    if result.step_count:
+        out.append(f"one-sample voltage step / (Rb·ΔI) over {result.step_count} current steps "
+                   f"of the pulse tests: {cell.rb_step_ratio:.4f} (rb_step_ratio: online "
+                   "ohmic tracking compares the vehicle's steps to this)")
+    else:
+        out.append("no one-sample current step in the pulse tests moves the voltage by "
+                   f">= {ohmic.OhmicSettings().min_step_v * 1e3:g} mV: rb_step_ratio 1 "
+                   "(online ohmic tracking compares against the file's Rb as it is)")
     out.append("Rp,c (Eq. 3) rows:")
     for row in result.rpc_rows:
         out.append(f"  {row.current_a:+8.3f} A: {np.count_nonzero(row.covered)}/"

@@ -6,10 +6,11 @@ import dataclasses
 
 import numpy as np
 import pytest
+import yaml
 from estimation_data import make_cell, model_recording
 
 from bms_node.estimation import EstimatorConfigError, load_config, make_estimator
-from bms_node.estimation.config import config_from_dict
+from bms_node.estimation.config import config_from_dict, resolve_config_path
 from bms_node.estimation.ohmic import OhmicSettings, OhmicTracker, step_ratio
 from bms_node.evaluation.run import run
 
@@ -143,10 +144,6 @@ def test_estimator_snapshot_carries_the_tracker_and_old_snapshots_still_load():
 
 
 def test_config_errors_name_the_ohmic_key():
-    import yaml
-
-    from bms_node.estimation.config import resolve_config_path
-
     data = yaml.safe_load(resolve_config_path("ekf-dpr").read_text())
     data["ohmic_tracking"]["deadband"] = 0.9
     with pytest.raises(EstimatorConfigError, match=r"ohmic_tracking.deadband.*outside"):

@@ -5,7 +5,9 @@ import dataclasses
 import numpy as np
 import pytest
 
+from bms_node.estimation import ohmic
 from bms_node.identification.pipeline import Options, identify
+from bms_node.identification.report import format_report
 from bms_node.identification.segments import IdentificationError
 from bms_node.model import lookup
 
@@ -74,3 +76,21 @@ def test_a_current_sensor_offset_is_measured_and_removed_before_fitting(model_da
     with pytest.raises(IdentificationError, match="current-sensor offset"):
         identify([shifted[0]], [shifted[1]], [shifted[2]],
                  Options(soc0=1.0, correct_offset=False), report=False)
+
+
+
+def test_pulse_tests_without_a_sharp_step_leave_the_step_ratio_at_one(model_data, result,
+                                                                      monkeypatch):
+    """A slew-limited tester ramps each current change over many samples: no 0.1 s step
+    reaches the threshold (step_ratio raises, as test_ohmic checks), so there is no ratio
+    to store (1) and the report says so, instead of identify failing."""
+    assert result.step_count > 100 and 0.9 < result.cell.rb_step_ratio < 1.1
+
+    def no_step(recordings, min_step_v):
+        raise ValueError("no current step")
+
+    monkeypatch.setattr(ohmic, "step_ratio", no_step)
+    ramped = identify([model_data["ident-pulse"]], [model_data["ident-cc"]],
+                      [model_data["ident-ocv"]], Options(soc0=1.0), report=False)
+    assert ramped.step_count == 0 and ramped.cell.rb_step_ratio == 1.0
+    assert "rb_step_ratio 1 (online ohmic tracking" in format_report(ramped)

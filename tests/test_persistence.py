@@ -196,8 +196,11 @@ def test_wrong_payload_type(store: StateStore) -> None:
 
 
 def test_non_finite_number_in_file(store: StateStore) -> None:
-    store.save({"soc": 0.5})
-    store.path.write_text(store.path.read_text().replace("0.5", "NaN"))
+    # a value no timestamp or checksum contains (a plain "0.5" also matched the save time)
+    store.save({"soc": 0.123456789})
+    text = store.path.read_text()
+    assert text.count("0.123456789") == 1
+    store.path.write_text(text.replace("0.123456789", "NaN"))
     with pytest.raises(StateFileTruncated, match="non-finite number NaN"):
         store.load()
 

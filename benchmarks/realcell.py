@@ -89,16 +89,12 @@ class Cell:
 
 @dataclass(frozen=True)
 class Case:
-    """One recording the estimators run over, from ``soc0_est`` (fraction).
-
-    ``cut``: the recording starts at its first sample with true SOC ≤ cut (None: as is).
-    """
+    """One recording (already cut) the estimators run over, from ``soc0_est`` (fraction)."""
 
     cell: str
     name: str
     recording: Recording
     soc0_est: float
-    cut: float | None
 
     @property
     def soc0_true(self) -> float:
@@ -260,7 +256,7 @@ def dst_cases(recording: Recording) -> list[Case]:
     for cut in DST_CUTS:
         rec = recording if cut is None else cut_at_soc(recording, cut)
         name = "dst-full" if cut is None else f"dst-{100 * cut:.0f}"
-        out += [Case(CALCE, name, rec, est, cut) for est in DST_EST_STARTS]
+        out += [Case(CALCE, name, rec, est) for est in DST_EST_STARTS]
     return out
 
 
@@ -501,7 +497,7 @@ def build_report(args: argparse.Namespace, scratch: Path) -> dict:
     cases = dst_cases(read_recording(_existing([data / CALCE_DIR / DST])[0], scratch))
     if DFN in cells:
         udds = read_recording(_existing([data / DFN_DIR / UDDS])[0], scratch)
-        cases.append(Case(DFN, "udds-95", udds, DFN_EST_START, None))
+        cases.append(Case(DFN, "udds-95", udds, DFN_EST_START))
     rows = run_benchmark(cases, args.config, cells, args.jobs)
     return {
         "code": _code_version(), "data": str(data), "jobs": args.jobs,

@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bms_node.estimation import EstimatorConfig, load_config, make_estimator
-from bms_node.estimation.config import SPLIT_PASSES, ParticleConfig
+from bms_node.estimation import EstimatorConfig, gaussian, load_config, make_estimator
+from bms_node.estimation.config import ParticleConfig
+from bms_node.estimation.estimator import measurement_variance
 from bms_node.evaluation.run import run
 from bms_node.model import load_cell, lookup
 from bms_node.model.params import CellParams
@@ -58,32 +59,39 @@ class LoopEKPF:
         self.previous: float | None = None
         self.transient = 0.0
         self.excess = [0.0, 0.0]
+        self.tables = gaussian.ModelTables(cell, config.model)
 
     def _correct(self, x: np.ndarray, p: np.ndarray, current_a: float, voltage_v: float,
-                 r: float, passes: int) -> tuple:
-        """EKF correction of one particle in ``passes`` relinearized passes with passes·R;
-        returns (x, P, first innovation, S with R, C·P·Cᵀ of the first pass)."""
+                 r: float) -> tuple:
+        """EKF correction of one particle; returns (x, P, innovation, S, C·P·Cᵀ)."""
         cell, gate = self.cell, self.cfg.gate_sigma
-        c_row = np.array([0.0, 1.0, 1.0])
-        for n in range(passes):
-            c_row[0] = float(lookup.docv_dsoc(cell, x[0])
-                             + current_a * lookup.drb_dsoc(cell, x[0]))
-            predicted = float(lookup.ocv(cell, x[0]) + current_a * lookup.rb(cell, x[0])) \
-                + x[1] + x[2]
-            cpc = float(c_row @ p @ c_row)
-            s = cpc + r * passes
-            innovation = voltage_v - predicted
-            if gate > 0:
-                s = max(s, innovation**2 / gate**2)
-            r_used = s - cpc
-            if n == 0:
-                first = (innovation, cpc + r_used / passes, cpc)
-            k = p @ c_row / s
-            x = x + k * innovation
-            x[0] = min(max(x[0], 0.0), 1.0)
-            m = np.eye(3) - np.outer(k, c_row)
-            p = m @ p @ m.T + r_used * np.outer(k, k)
-        return (x, p, *first)
+        c_row = np.array([float(lookup.docv_dsoc(cell, x[0])
+                                + current_a * lookup.drb_dsoc(cell, x[0])), 1.0, 1.0])
+        predicted = float(lookup.ocv(cell, x[0]) + current_a * lookup.rb(cell, x[0])) \
+            + x[1] + x[2]
+        cpc = float(c_row @ p @ c_row)
+        innovation = voltage_v - predicted
+        s = cpc + r
+        if gate > 0:
+            s = max(s, innovation**2 / gate**2)
+        k = p @ c_row / s
+        x = x + k * innovation
+        x[0] = min(max(x[0], 0.0), 1.0)
+        m = np.eye(3) - np.outer(k, c_row)
+        p = m @ p @ m.T + (s - cpc) * np.outer(k, k)
+        return x, p, innovation, s, cpc
+
+    def _quadrature(self, x: np.ndarray, p: np.ndarray, current_a: float, voltage_v: float,
+                    r: float) -> tuple:
+        """The filter's exact-moment update on this one particle (a one-column batch)."""
+        state = np.array([[x[0]], [x[1]], [x[2]], [p[0, 0]], [p[0, 1]], [p[0, 2]],
+                          [p[1, 1]], [p[1, 2]], [p[2, 2]]])
+        _, innovation, s, r_used = gaussian.quadrature_update(
+            state, self.tables, current_a, voltage_v, r, self.cfg.gate_sigma)
+        st = state[:, 0]
+        p = np.array([[st[3], st[4], st[5]], [st[4], st[6], st[7]], [st[5], st[7], st[8]]])
+        return (st[:3].copy(), p, float(innovation[0]), float(s[0]),
+                float(s[0] - r_used[0]))
 
     def step(self, current_a: float, voltage_v: float, dt_s: float) -> tuple[float, float]:
         """One sample; returns (SOC, SOC σ)."""
@@ -102,8 +110,7 @@ class LoopEKPF:
         self.bias_cap = 4.0 * cfg.bias_std_v**2
         self.transient = self.transient * math.exp(-dt_s / cfg.transient_tau_s) \
             + abs(current_a - prev)
-        r = (cfg.voltage_std_v**2 + (cfg.current_ohm * current_a) ** 2
-             + (cfg.transient_ohm * self.transient) ** 2)
+        r = measurement_variance(cfg, current_a, self.transient, dt_s)
         w_prior = np.exp(np.array(self.log_w) - max(self.log_w))
         w_prior /= w_prior.sum()
         e_mean = s_mean = 0.0
@@ -128,13 +135,14 @@ class LoopEKPF:
                     p[j, 2] = p[2, j] = min(max(p[j, 2], -bound), bound)
             predicted_p.append(p)
             predicted_x.append(np.array([soc, up, bias * beta]))
-        single = [self._correct(x, p, current_a, voltage_v, r, 1)
-                  for x, p in zip(predicted_x, predicted_p, strict=True)]
-        split = max(abs(out[0][0] - x[0])
-                    for out, x in zip(single, predicted_x, strict=True)) > cfg.split_soc_step
-        results = ([self._correct(x, p, current_a, voltage_v, r, SPLIT_PASSES)
-                    for x, p in zip(predicted_x, predicted_p, strict=True)] if split
-                   else single)
+        assert cfg.quadrature_soc_std is not None  # the reference has no relinearized passes
+        wide = max(p[0, 0] for p in predicted_p) > cfg.quadrature_soc_std**2
+        results = [] if wide else [self._correct(x, p, current_a, voltage_v, r)
+                                   for x, p in zip(predicted_x, predicted_p, strict=True)]
+        if wide or max(abs(out[0][0] - x[0])
+                       for out, x in zip(results, predicted_x, strict=True)) > cfg.split_soc_step:
+            results = [self._quadrature(x, p, current_a, voltage_v, r)
+                       for x, p in zip(predicted_x, predicted_p, strict=True)]
         for i, (x, p, innovation, s, cpc) in enumerate(results):
             p[2, 2] = max(p[2, 2], cfg.bias_floor_std_v**2)
             self.p[i], self.x[i] = p, x

@@ -79,10 +79,14 @@ class EstimatorConfig:
     Measurement noise σ (V) per step, added in quadrature: ``voltage_std_v``
     (sensor + steady model error), ``current_ohm``·|I| (resistance error),
     ``transient_ohm``·z where z is |ΔI| summed with exponential decay ``transient_tau_s``
-    (unmodelled fast dynamics after current steps). ``gate_sigma`` > 0 inflates R so that
-    no innovation exceeds that many σ (robust update); 0 turns gating off. An update that
-    would move SOC by more than ``split_soc_step`` is redone in ``SPLIT_PASSES``
-    relinearized passes (progressive correction, for a start from a far-off SOC).
+    (unmodelled fast dynamics after current steps), per ``correlation_time_s`` of data
+    (samples closer together count as a fraction of one; 0: every sample independent, the
+    paper). ``gate_sigma`` > 0 inflates R so that no innovation exceeds that many σ
+    (robust update); 0 turns gating off. An update that would move SOC by more than
+    ``split_soc_step`` is redone: with ``quadrature_soc_std`` set, as the exact posterior
+    moments over SOC (:func:`bms_node.estimation.gaussian.quadrature_update`), which is
+    also used while some SOC σ exceeds ``quadrature_soc_std``; without it (None), in
+    ``SPLIT_PASSES`` relinearized passes (progressive correction).
     ``ohmic`` (section ``ohmic_tracking``, optional) scales Rb online by the measured
     voltage steps at current steps (:mod:`bms_node.estimation.ohmic`); None: the cell
     file's Rb as it is (the paper).
@@ -115,6 +119,8 @@ class EstimatorConfig:
     gate_sigma: float
     split_soc_step: float
     seed: int
+    quadrature_soc_std: float | None = None
+    correlation_time_s: float = 0.0
     particles: ParticleConfig | None = None
     ohmic: OhmicSettings | None = None
 
@@ -193,7 +199,8 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
     model = c.choice(top, "model", MODELS, "model")
     init = c.mapping(top["initial"], "initial")
     proc = c.mapping(top["process_noise"], "process_noise")
-    meas = c.mapping(top["measurement_noise"], "measurement_noise")
+    meas = c.mapping(top["measurement_noise"], "measurement_noise",
+                     optional=("quadrature_soc_std", "correlation_time_s"))
     particles = None
     if kind == "ekpf":
         if "particles" not in top:
@@ -249,6 +256,12 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         split_soc_step=c.number(meas, "measurement_noise", "split_soc_step", low_open=True,
                                 high=1.0),
         seed=c.integer(top, "seed", "seed", 0),
+        quadrature_soc_std=(c.number(meas, "measurement_noise", "quadrature_soc_std",
+                                     low_open=True, high=1.0)
+                            if "quadrature_soc_std" in meas else None),
+        correlation_time_s=(c.number(meas, "measurement_noise", "correlation_time_s",
+                                     high=3600.0)
+                            if "correlation_time_s" in meas else 0.0),
         particles=particles,
         ohmic=ohmic,
     )

@@ -284,13 +284,13 @@ class Estimator:
             predicted = value + state[UP] + state[BIAS]
             e_mean = math.nan
         else:
-            r_v2 = (cfg.voltage_std_v**2 + (cfg.current_ohm * current_a) ** 2
-                    + (cfg.transient_ohm * transient) ** 2)
+            r_v2 = measurement_variance(cfg, current_a, transient, dt_s)
             sampling = self._particles is not None and self._particles.proposal_scale > 0.0
             prior = state.copy() if sampling else state  # the prior is only read when sampling
             predicted, innovation, s_var, r_used = gaussian.measurement_update(
                 state, self._tables, current_a, voltage_v, r_v2, cfg.gate_sigma,
-                cfg.split_soc_step, SPLIT_PASSES, cfg.bias_floor_std_v**2)
+                cfg.split_soc_step, SPLIT_PASSES, cfg.bias_floor_std_v**2,
+                cfg.quadrature_soc_std)
             e_mean = float(prior_w.dot(innovation))
             if cfg.bias_adapt_tau_s > 0.0:
                 lam = min(1.0, dt_s / cfg.bias_adapt_tau_s)
@@ -412,6 +412,21 @@ class Estimator:
             rp_ohm=rp_ohm, voltage_pred_v=voltage_pred_v, innovation_v=innovation_v,
             model_mismatch_v=mismatch, rb_scale=self._tables.rb_scale,
         )
+
+
+def measurement_variance(cfg: EstimatorConfig, current_a: float, transient_a: float,
+                         dt_s: float) -> float:
+    """Voltage measurement variance (V²) of one sample ``dt_s`` after the previous one.
+
+    σ² = voltage_std_v² + (current_ohm·I)² + (transient_ohm·transient)², per
+    ``correlation_time_s`` of data: model error is correlated over that time, so samples
+    closer together are not independent evidence and each counts as dt/τ of one (the
+    variance is multiplied by τ/dt when dt < τ). The voltage then tells the filter as much
+    per second at 10 Hz as at 1 Hz.
+    """
+    r_v2 = (cfg.voltage_std_v**2 + (cfg.current_ohm * current_a) ** 2
+            + (cfg.transient_ohm * transient_a) ** 2)
+    return r_v2 * max(1.0, cfg.correlation_time_s / dt_s)
 
 
 def _cholesky(state: np.ndarray) -> tuple[np.ndarray, ...]:

@@ -186,21 +186,30 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
 def measurement_update(state: np.ndarray, tables: ModelTables, current_a: float,
                        voltage_v: float, r_v2: float, gate_sigma: float = 0.0,
                        split_soc_step: float = np.inf, passes: int = 8,
-                       bias_var_min_v2: float = 0.0
+                       bias_var_min_v2: float = 0.0, quadrature_soc_std: float | None = None
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Correct the batch in place with one voltage measurement (V).
 
     Returns (predicted voltage ŷ⁻ per row, innovation y − ŷ⁻ per row, innovation variance
     S per row, measurement variance used per row). With ``gate_sigma`` > 0 the measurement
     variance is raised so that |y − ŷ| ≤ gate_sigma·√S (a robust update, not a rejection).
-    If the update would move any row's SOC by more than ``split_soc_step``, it is redone
-    as ``passes`` updates with ``passes``·R, relinearizing the output between them
-    (progressive correction: identical for a linear output, but a far-off SOC no longer
-    jumps along one tangent of the curved OCV). Afterwards the bias variance is raised to
-    at least ``bias_var_min_v2`` (raising a variance keeps P positive definite).
+    If the tangent (EKF) update would move any row's SOC by more than ``split_soc_step``,
+    it is redone: with ``quadrature_soc_std`` set, as :func:`quadrature_update` (exact
+    posterior moments over SOC), which every row also takes while some row's SOC σ exceeds
+    ``quadrature_soc_std``; without it, as ``passes`` updates with ``passes``·R,
+    relinearizing the output between them (progressive correction: identical for a linear
+    output, but a far-off SOC no longer jumps along one tangent of the curved OCV).
+    Afterwards the bias variance is raised to at least ``bias_var_min_v2`` (raising a
+    variance keeps P positive definite).
     """
-    first = _correct(state, tables, current_a, voltage_v, r_v2, gate_sigma, split_soc_step)
-    if first is None:  # one tangent step would move SOC too far: progressive passes
+    quadrature = quadrature_soc_std is not None
+    first = None
+    if not quadrature or np.maximum.reduce(state[P00]) <= quadrature_soc_std**2:
+        first = _correct(state, tables, current_a, voltage_v, r_v2, gate_sigma,
+                         split_soc_step)
+    if first is None and quadrature:
+        first = quadrature_update(state, tables, current_a, voltage_v, r_v2, gate_sigma)
+    elif first is None:  # one tangent step would move SOC too far: progressive passes
         first = _correct(state, tables, current_a, voltage_v, r_v2 * passes, gate_sigma)
         for _ in range(passes - 1):
             _correct(state, tables, current_a, voltage_v, r_v2 * passes, gate_sigma)
@@ -286,3 +295,83 @@ def _guard(cov: np.ndarray) -> None:
         np.negative(bound, out=bound)
         np.maximum(off, bound, out=off)
         cov[_OFF] = off
+
+
+def quadrature_update(state: np.ndarray, tables: ModelTables, current_a: float,
+                      voltage_v: float, r_v2: float, gate_sigma: float = 0.0,
+                      points: int = 128
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Correct the batch in place with the exact posterior moments of one voltage (V).
+
+    The output is nonlinear in SOC alone and linear in Up and b, so given SOC the update
+    is a linear Kalman update of (Up, b), and the posterior over SOC is one-dimensional:
+    prior N(SOC; m, P00) times the likelihood N(y; g(SOC) + E[Up + b | SOC], S_z) with
+    g = Uocv + I·Rb, evaluated on ``points`` midpoints of [m ± 6σ] ∩ [0, 1] (the SOC range
+    is a hard bound, not a clip). The Gaussian that replaces each row has the posterior's
+    mean and covariance (law of total covariance). Where the OCV is linear over the prior
+    this is the EKF update; where it is not (a wide σ on a curved or flat OCV) it neither
+    jumps along one tangent nor claims the precision of a steep slope it is not on.
+    With ``gate_sigma`` > 0 the measurement variance is raised so that the best-fitting
+    SOC lies within gate_sigma·√S_z. Returns the same tuple as :func:`measurement_update`
+    (predicted voltage, innovation, innovation variance: moments of the prior predictive).
+    """
+    m, p00 = state[SOC], state[P00]
+    sd = np.sqrt(p00)
+    lo = np.maximum(m - 6.0 * sd, 0.0)
+    hi = np.minimum(m + 6.0 * sd, 1.0)
+    u = (np.arange(points) + 0.5) / points
+    grid = lo[:, None] + (hi - lo)[:, None] * u  # (N, G)
+    g, _ = tables.output(grid, current_a)
+    b_up, b_b = state[P01] / p00, state[P02] / p00  # regression of Up, b on SOC
+    pu = state[P11] - state[P01] * b_up  # Up, b covariance given SOC
+    pb = state[P22] - state[P02] * b_b
+    pub = state[P12] - state[P01] * b_b
+    var_u = np.maximum(pu + pb + 2.0 * pub, 0.0)
+    b_u = b_up + b_b
+    mean_u = state[UP] + state[BIAS]
+    offset = grid - m[:, None]
+    mu = g + mean_u[:, None] + b_u[:, None] * offset  # E[y − v | SOC] on the grid
+    nu = voltage_v - mu
+    r_used = np.full_like(m, r_v2)
+    if gate_sigma > 0.0:
+        best = np.min(nu * nu, axis=1)
+        np.maximum(r_used, best / (gate_sigma * gate_sigma) - var_u, out=r_used)
+    s_z = var_u + r_used
+    log_prior = -0.5 * offset * offset / p00[:, None]
+    prior_w = np.exp(log_prior - log_prior.max(axis=1, keepdims=True))
+    prior_w /= prior_w.sum(axis=1, keepdims=True)
+    log_w = log_prior - 0.5 * nu * nu / s_z[:, None]
+    w = np.exp(log_w - log_w.max(axis=1, keepdims=True))
+    w /= w.sum(axis=1, keepdims=True)
+    # predictive moments (prior over the grid) for the innovation and the particle weights
+    predicted = (prior_w * mu).sum(axis=1)
+    s_var = (prior_w * (mu - predicted[:, None]) ** 2).sum(axis=1) + s_z
+    innovation = voltage_v - predicted
+    # posterior moments of SOC and g(SOC)
+    mean_s = (w * grid).sum(axis=1)
+    mean_g = (w * g).sum(axis=1)
+    ds, dg = grid - mean_s[:, None], g - mean_g[:, None]
+    spacing = (hi - lo) / points
+    var_s = np.maximum((w * ds * ds).sum(axis=1), spacing * spacing / 12.0)
+    var_g = (w * dg * dg).sum(axis=1)
+    cov_sg = (w * ds * dg).sum(axis=1)
+    # E[(Up, b) | SOC, y] = const + c1·SOC + c2·g(SOC), with Kalman gains k given SOC
+    k_up, k_b = (pu + pub) / s_z, (pb + pub) / s_z
+    c1_up, c1_b = b_up - k_up * b_u, b_b - k_b * b_u
+    c2_up, c2_b = -k_up, -k_b
+    shift_s = mean_s - m
+    resid = voltage_v - mean_g - mean_u - b_u * shift_s
+    state[UP] += b_up * shift_s + k_up * resid
+    state[BIAS] += b_b * shift_s + k_b * resid
+    state[SOC] = mean_s
+    state[P00] = var_s
+    state[P01] = c1_up * var_s + c2_up * cov_sg
+    state[P02] = c1_b * var_s + c2_b * cov_sg
+    state[P11] = (pu - k_up * k_up * s_z + c1_up * c1_up * var_s
+                  + 2.0 * c1_up * c2_up * cov_sg + c2_up * c2_up * var_g)
+    state[P22] = (pb - k_b * k_b * s_z + c1_b * c1_b * var_s
+                  + 2.0 * c1_b * c2_b * cov_sg + c2_b * c2_b * var_g)
+    state[P12] = (pub - k_up * k_b * s_z + c1_up * c1_b * var_s
+                  + (c1_up * c2_b + c2_up * c1_b) * cov_sg + c2_up * c2_b * var_g)
+    _guard(state[P00:])
+    return predicted, innovation, s_var, r_used

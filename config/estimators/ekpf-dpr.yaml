@@ -8,19 +8,19 @@ initial:
   soc: 0.5                    # default start; evaluate/daemon usually pass soc0
   soc_std: 0.3
   up_v: 0.0
-  up_std_v: 0.02
-  bias_std_v: 0.0             # the model is taken as right at the start; the bias σ grows
+  up_std_v: 0.05              # a start under load: polarization unknown (Rp·I up to ~0.1 V)
+  bias_std_v: 0.03            # a start at an unknown moment: hysteresis and relaxation unknown
   rest_voltage_std_v: 0.01    # hysteresis + incomplete relaxation after rest
 process_noise:
   soc_var_per_s: 4.0e-8       # current offset up to ~100 mA (1.25 %/h) as a random walk
   soc_var_per_as: 2.0e-10     # grows with |I|: gain and capacity error
   up_var_v2_per_s: 1.0e-6
-  bias_std_v: 0.020           # slow model error (diffusion, hysteresis, OCV table) ...
+  bias_std_v: 0.040           # slow model error (diffusion, hysteresis, OCV table; real LFP: ~25-35 mV) ...
   bias_tau_s: 1800.0          # ... correlated over half an hour at rest
   bias_soc_length: 0.20       # ... and over 20 % of SOC throughput (OCV-table error, hysteresis)
-  bias_adapt_tau_s: 10.0      # unexpected innovation power (over 10 s) feeds the bias
+  bias_adapt_tau_s: 0.0       # off: fed by innovation power, the bias could explain any SOC error
   bias_step_ohm: 0.001        # a current step ΔI leaves ~1 mΩ·ΔI of untracked slow polarization
-  bias_floor_std_v: 0.010     # never trust the model better than ~10 mV (LFP hysteresis, relaxation)
+  bias_floor_std_v: 0.0       # off: re-raising the bias σ each step lets the voltage pin SOC anew
   mismatch_bias_sigma: 3.0    # |bias| > 3 x 20 mV: model mismatch, reported, SOC σ widened
 measurement_noise:
   voltage_std_v: 0.010        # sensor (1 mV) + quantization + unmodelled fast dynamics
@@ -28,7 +28,9 @@ measurement_noise:
   transient_ohm: 0.001        # unmodelled fast dynamics after current steps
   transient_tau_s: 5.0
   gate_sigma: 3.0
-  split_soc_step: 0.02        # an update moving SOC > 2 %: redo it in 8 relinearized passes
+  split_soc_step: 0.02        # a tangent update moving SOC > 2 %: exact moments over SOC instead
+  quadrature_soc_std: 0.05    # ... and wherever a particle's SOC σ exceeds 5 %
+  correlation_time_s: 30.0    # model error is correlated over ~30 s: closer samples count as dt/30 s
 seed: 0
 particles:
   count: 200
@@ -36,8 +38,8 @@ particles:
   likelihood_std_v: 0.0       # √Qp added in quadrature to the step's measurement σ
   proposal_scale: 0.0         # draw from N(x̂⁺, scale²·P⁺); 0 = keep the EKF mean
   resample_threshold: 0.5     # resample when N_eff < 0.5·M
-  initial_spread: 0.02        # 2 % of the initial variance as cloud spread, 98 % in each P
-  likelihood_tau_s: 300.0     # model error stays correlated for minutes: weights tempered by dt/300 s
+  initial_spread: 0.99        # the SOC uncertainty is carried by the cloud: each particle an EKF of Up, b given its SOC
+  likelihood_tau_s: 0.0       # untempered: correlated error is in the measurement variance (correlation_time_s)
 ohmic_tracking:               # Rb scaled online by measured/predicted voltage steps (not in the paper)
   min_step_v: 0.005           # predicted step |Rb·ΔI| >= 5 mV counts (sensor noise ~1.4 mV on ΔU)
   window_steps: 2000          # forgetting: ~2000 counted steps (UDDS: ~1 per s)

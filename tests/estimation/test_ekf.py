@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 from estimation_data import make_cell
 
-from bms_node.estimation import load_config, make_estimator
+from bms_node.estimation import gaussian, load_config, make_estimator
 from bms_node.estimation.gaussian import ROWS
 
 
@@ -109,12 +109,44 @@ def test_filter_time_update_is_the_models_improved_euler_step():
     np.testing.assert_allclose(state[1], up_ref, rtol=0, atol=1e-15)
 
 
-def test_far_off_start_is_corrected_in_relinearized_passes():
+def test_quadrature_update_is_the_kalman_update_for_a_linear_output():
+    cell = linear_cell()  # output linear in SOC (slope 0.6 V)
+    tables = gaussian.ModelTables(cell, "thevenin")
+    rng = np.random.default_rng(4)
+    state = np.zeros((ROWS, 20))  # priors well inside [0, 1]: no truncation
+    state[0], state[1], state[2] = rng.uniform(0.4, 0.6, 20), rng.normal(0, 0.02, 20), 0.01
+    state[3], state[4], state[5] = 0.03**2, 2e-5, -1e-5
+    state[6], state[7], state[8] = 0.02**2, 1e-5, 0.01**2
+    kalman, quadrature = state.copy(), state.copy()
+    out_k = gaussian.measurement_update(kalman, tables, 2.0, 3.33, 1e-4)
+    out_q = gaussian.quadrature_update(quadrature, tables, 2.0, 3.33, 1e-4, points=256)
+    np.testing.assert_allclose(quadrature[:3], kalman[:3], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(quadrature[3:], kalman[3:], rtol=1e-4, atol=1e-12)
+    for a, b in zip(out_q, out_k, strict=True):  # predicted, innovation, S, R used
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
+
+
+def test_quadrature_update_stays_wide_on_a_flat_ocv_and_inside_zero_one():
+    cell = make_cell()  # OCV steep below 10 %, flat above
+    tables = gaussian.ModelTables(cell, "dpr")
+    state = np.zeros((ROWS, 1))
+    state[0], state[3], state[6], state[8] = 0.9, 0.3**2, 0.02**2, 0.03**2
+    plateau = float(np.interp(0.5, cell.soc_axis, cell.ocv_v))
+    gaussian.quadrature_update(state, tables, 0.0, plateau, 0.01**2)
+    assert 0.0 <= state[0, 0] <= 1.0
+    assert np.sqrt(state[3, 0]) > 0.1  # the plateau voltage does not pin SOC
+    state[0], state[3] = 0.9, 0.3**2
+    steep = float(np.interp(0.05, cell.soc_axis, cell.ocv_v))
+    gaussian.quadrature_update(state, tables, 0.0, steep, 0.01**2)
+    assert abs(state[0, 0] - 0.05) < 0.02 and np.sqrt(state[3, 0]) < 0.03
+
+
+def test_far_off_start_is_corrected_by_the_quadrature_update():
     cell = make_cell()  # OCV steep below 10 %, flat above
     cfg = load_config("ekf-dpr")
     voltage = float(np.interp(0.05, cell.soc_axis, cell.ocv_v))  # at rest, SOC 5 %
     one_tangent = make_estimator(dataclasses.replace(cfg, split_soc_step=1.0), cell, 0.5)
-    split = make_estimator(cfg, cell, 0.5)
+    split = make_estimator(dataclasses.replace(cfg, quadrature_soc_std=0.05), cell, 0.5)
     e1, e2 = one_tangent.step(0.0, voltage, 0.1), split.step(0.0, voltage, 0.1)
     assert abs(e2.soc - 0.05) < 0.01
     assert abs(e2.soc - 0.05) < abs(e1.soc - 0.05) / 3

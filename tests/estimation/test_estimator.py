@@ -122,7 +122,7 @@ def test_voltage_the_model_cannot_explain_is_reported_and_widens_sigma(cell, nam
     plain, flagged = ends[0.0], ends[config.mismatch_bias_sigma]
     assert plain.model_mismatch_v == 0.0 and flagged.model_mismatch_v > 0.05
     assert plain.soc == flagged.soc  # the estimate itself is the same ...
-    assert plain.soc_std < 0.02 < 0.09 < flagged.soc_std  # ... its σ is not
+    assert plain.soc_std < 0.02 < 0.04 < flagged.soc_std  # ... its σ is not
     # the OCV within the excess of OCV(SOC = 1) spans down to about 90 % SOC
     ocv = np.interp(flagged.soc, cell.soc_axis, cell.ocv_v)
     low = np.interp(ocv - flagged.model_mismatch_v, cell.ocv_v, cell.soc_axis)

@@ -39,6 +39,9 @@ MAX_DT_S = 3600.0
 LOG_2PI = math.log(2.0 * math.pi)
 TINY_STD = 1e-150  # stands in for a zero Cholesky pivot (a state with no variance)
 UNIFORM_SOC_VAR = 1.0 / 12.0  # SOC uniform on [0, 1]: knowing nothing
+# the ohmic tracker compares voltage steps with the file's Rb at the cell's SOC: a step counts
+# only while that Rb is known to 1 % (SOC spread and σ), well inside its 8 % dead band
+OHMIC_REFERENCE_REL_STD = 0.01
 
 
 @dataclass(frozen=True)
@@ -126,20 +129,28 @@ class Estimator:
         return self._advance(current_a, dt_s, None)
 
     def init_from_voltage(self, voltage_v: float) -> Estimate:
-        """Restart from the OCV table after rest: SOC = Uocv⁻¹(voltage), Up = 0.
+        """Restart knowing only that the next :meth:`step` brings this voltage (V).
 
-        The SOC σ is ``rest_voltage_std_v`` divided by the OCV slope there (large on the
+        With the exact-moment update (``quadrature_soc_std`` set) the filter restarts from
+        its configured wide prior (SOC ``initial.soc`` ± ``initial.soc_std``, Up and bias
+        unknown as at the start) and leaves the SOC to the sample's own update, which
+        takes the current and an unknown polarization into account (a start under load
+        is not a rest). Otherwise (tangent update) SOC = Uocv⁻¹(voltage), Up = 0, as after
+        rest, with σ ``rest_voltage_std_v`` divided by the OCV slope there (large on the
         flat plateau), capped at the configured initial σ.
         """
         voltage_v = float(voltage_v)
         if not math.isfinite(voltage_v):
             raise ValueError(f"voltage_v must be finite, got {voltage_v!r}")
-        t = self._tables
-        soc = float(np.interp(voltage_v, t.ocv, t.soc_axis))
-        _, slope = t.output(np.array([soc]), 0.0)
-        std = self.config.rest_voltage_std_v / max(float(slope[0]), 1e-9)
-        std = min(max(std, 1e-3), self.config.soc0_std)
-        self._draw(soc, std, 0.0)
+        t, cfg = self._tables, self.config
+        if cfg.quadrature_soc_std is not None:
+            soc, std, up_v = cfg.soc0, cfg.soc0_std, cfg.up0_v
+        else:
+            soc = float(np.interp(voltage_v, t.ocv, t.soc_axis))
+            _, slope = t.output(np.array([soc]), 0.0)
+            std = cfg.rest_voltage_std_v / max(float(slope[0]), 1e-9)
+            std, up_v = min(max(std, 1e-3), cfg.soc0_std), 0.0
+        self._draw(soc, std, up_v)
         self._log_w = np.full(self._count, -math.log(self._count))
         self._w = np.full(self._count, 1.0 / self._count)
         self._transient_a = 0.0
@@ -324,9 +335,15 @@ class Estimator:
         if voltage_v is None:
             self._ohmic.gap()
             return
-        t = self._tables
-        soc = float(self._w.dot(self._state[SOC]))
-        self._ohmic.update(current_a, voltage_v, float(np.interp(soc, t.soc_axis, t.rb)), dt_s)
+        t, st, w = self._tables, self._state, self._w
+        sd = np.sqrt(st[P00])
+        low, mid, high = (np.interp(st[SOC] + k * sd, t.soc_axis, t.rb) for k in (-1, 0, 1))
+        rb_ohm = float(w.dot(mid))
+        spread = float(w.dot((mid - rb_ohm) ** 2 + (0.5 * (high - low)) ** 2))
+        if spread > (OHMIC_REFERENCE_REL_STD * rb_ohm) ** 2:
+            self._ohmic.gap()  # the file's Rb where the cell is is not known well enough
+        else:
+            self._ohmic.update(current_a, voltage_v, rb_ohm, dt_s)
         t.rb_scale = self._ohmic.scale
         if self._ohmic.rescaled():
             # the model changed: what the old one concluded about SOC and the bias no

@@ -135,3 +135,26 @@ def test_model_consistent_voltage_reports_no_mismatch(cell, name):
     est = make_estimator(name, cell, soc0=0.6, seed=1)
     assert all(est.step(i, v, 0.1).model_mismatch_v == 0.0
                for i, v in zip(rec.current_a, rec.voltage_v, strict=True))
+
+
+def test_start_from_voltage_under_load_is_honest(cell):
+    """ekpf-dpr restarted from the first voltage mid-drive (under -16 A, polarized, on the
+    plateau): the first estimate does not read the loaded voltage as an OCV at rest, and
+    |e| <= 2σ from the first sample on (the tangent-update configurations still invert the
+    OCV, as after rest)."""
+    rec = model_recording(cell, duration_s=900.0, soc0=0.8)
+    start = 50  # 5 s into a -16 A pulse: Up is well away from 0
+    assert rec.current_a[start] < -15.0 and rec.up_true_v[start] < -0.01
+    est = make_estimator("ekpf-dpr", cell, seed=2)
+    est.init_from_voltage(rec.voltage_v[start])
+    errors, sigmas = [], []
+    for k in range(start, len(rec)):
+        e = est.step(rec.current_a[k], rec.voltage_v[k], 0.1)
+        errors.append(e.soc - rec.soc_true[k])
+        sigmas.append(e.soc_std)
+    errors, sigmas = np.abs(errors), np.array(sigmas)
+    assert np.all(errors <= 2.0 * sigmas)
+    assert errors[-1] < errors[0]
+    ekf = make_estimator("ekf-dpr", cell)
+    loaded = ekf.init_from_voltage(rec.voltage_v[start])  # read as a rested OCV: far too low
+    assert loaded.soc < rec.soc_true[start] - 0.2

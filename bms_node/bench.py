@@ -60,15 +60,16 @@ class LoopEKPF:
         self.transient = 0.0
         self.excess = [0.0, 0.0]
         self.tables = gaussian.ModelTables(cell, config.model)
+        self.impedance_soc: float | None = None
 
     def _correct(self, x: np.ndarray, p: np.ndarray, current_a: float, voltage_v: float,
                  r: float) -> tuple:
         """EKF correction of one particle; returns (x, P, innovation, S, C·P·Cᵀ)."""
-        cell, gate = self.cell, self.cfg.gate_sigma
-        c_row = np.array([float(lookup.docv_dsoc(cell, x[0])
-                                + current_a * lookup.drb_dsoc(cell, x[0])), 1.0, 1.0])
-        predicted = float(lookup.ocv(cell, x[0]) + current_a * lookup.rb(cell, x[0])) \
-            + x[1] + x[2]
+        cell, gate, at = self.cell, self.cfg.gate_sigma, self.impedance_soc
+        drb = 0.0 if at is not None else float(lookup.drb_dsoc(cell, x[0]))
+        c_row = np.array([float(lookup.docv_dsoc(cell, x[0])) + current_a * drb, 1.0, 1.0])
+        predicted = float(lookup.ocv(cell, x[0]) + current_a
+                          * lookup.rb(cell, x[0] if at is None else at)) + x[1] + x[2]
         cpc = float(c_row @ p @ c_row)
         innovation = voltage_v - predicted
         s = cpc + r
@@ -86,6 +87,7 @@ class LoopEKPF:
         """The filter's exact-moment update on this one particle (a one-column batch)."""
         state = np.array([[x[0]], [x[1]], [x[2]], [p[0, 0]], [p[0, 1]], [p[0, 2]],
                           [p[1, 1]], [p[1, 2]], [p[2, 2]]])
+        self.tables.impedance_soc = self.impedance_soc
         _, innovation, s, r_used = gaussian.quadrature_update(
             state, self.tables, current_a, voltage_v, r, self.cfg.gate_sigma)
         st = state[:, 0]
@@ -117,11 +119,16 @@ class LoopEKPF:
         tau = self.part.likelihood_tau_s
         temper = 1.0 if tau <= 0 else min(1.0, dt_s / tau)
         predicted_x, predicted_p = [], []
+        # shared impedance: Rb, Rp, Cp of every particle at the cloud's mean SOC
+        self.impedance_soc = (float(sum(wi * xi[0] for wi, xi in zip(w_prior, self.x,
+                                                                     strict=True)))
+                              if self.part.shared_impedance and len(self.x) > 1 else None)
         for i in range(len(self.x)):  # time update of every particle
             soc, up, bias = self.x[i]
-            rp = float(wp * lookup.rpc(cell, soc, prev) + (1 - wp) * lookup.rpt(cell, soc)
-                       if cfg.model == "dpr" else lookup.rpt(cell, soc))
-            cp = float(lookup.cp(cell, soc))
+            at = soc if self.impedance_soc is None else self.impedance_soc
+            rp = float(wp * lookup.rpc(cell, at, prev) + (1 - wp) * lookup.rpt(cell, at)
+                       if cfg.model == "dpr" else lookup.rpt(cell, at))
+            cp = float(lookup.cp(cell, at))
             a = dt_s / (cp * rp)
             soc += cell.coulombic_efficiency * dt_s * (prev + current_a) / (2 * cell.capacity_c)
             up = (1 - a + a * a / 2) * up + dt_s / cp * 0.5 * (prev + current_a) \

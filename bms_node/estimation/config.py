@@ -43,6 +43,11 @@ class ParticleConfig:
         independent evidence); 0 = unscaled, as in the paper.
     :param initial_spread: share of the initial variance (SOC and Up) held by the spread of
         the cloud; the rest is each particle's own covariance (mixture variance = initial).
+    :param shared_impedance: Rb, Rp and Cp of every particle at the cloud's mean SOC (as a
+        single EKF has them at its estimate), so particles differ only in OCV(SOC): a cell
+        file's SOC-dependent impedance (fitted to 30 s pulses) then cannot pick particles
+        on a flat OCV by how well it happens to fit a drive's dynamics (with one particle
+        nothing changes: the EKF).
     """
 
     count: int
@@ -52,6 +57,7 @@ class ParticleConfig:
     resample_threshold: float
     initial_spread: float
     likelihood_tau_s: float = 0.0
+    shared_impedance: bool = False
 
 
 @dataclass(frozen=True)
@@ -205,7 +211,10 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
     if kind == "ekpf":
         if "particles" not in top:
             raise c.fail("particles", "missing (required for filter: ekpf)")
-        part = c.mapping(top["particles"], "particles")
+        part = c.mapping(top["particles"], "particles", optional=("shared_impedance",))
+        shared = part.get("shared_impedance", False)
+        if not isinstance(shared, bool):
+            raise c.fail("particles.shared_impedance", f"expected true or false, got {shared!r}")
         particles = ParticleConfig(
             count=c.integer(part, "count", "particles.count", 1),
             weighting=c.choice(part, "weighting", WEIGHTINGS, "particles.weighting"),
@@ -214,6 +223,7 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
             resample_threshold=c.number(part, "particles", "resample_threshold", high=1.0),
             initial_spread=c.number(part, "particles", "initial_spread", high=0.99),
             likelihood_tau_s=c.number(part, "particles", "likelihood_tau_s"),
+            shared_impedance=shared,
         )
     elif "particles" in top:
         raise c.fail("particles", "only allowed with filter: ekpf")

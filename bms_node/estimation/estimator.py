@@ -39,9 +39,6 @@ MAX_DT_S = 3600.0
 LOG_2PI = math.log(2.0 * math.pi)
 TINY_STD = 1e-150  # stands in for a zero Cholesky pivot (a state with no variance)
 UNIFORM_SOC_VAR = 1.0 / 12.0  # SOC uniform on [0, 1]: knowing nothing
-# the ohmic tracker compares voltage steps with the file's Rb at the cell's SOC: a step counts
-# only while that Rb is known to 1 % (SOC spread and σ), well inside its 8 % dead band
-OHMIC_REFERENCE_REL_STD = 0.01
 
 
 @dataclass(frozen=True)
@@ -271,6 +268,8 @@ class Estimator:
         wp = 0.0 if self._tracker is None else self._tracker.wp
         state = self._state.copy()  # commit only at the end: a failure leaves state intact
         prior_w = self._w
+        if self._count > 1 and self._particles is not None and self._particles.shared_impedance:
+            self._tables.impedance_soc = float(prior_w.dot(state[SOC]))
         substeps = max(1, math.ceil(dt_s / MAX_SUBSTEP_S - 1e-9))
         h = dt_s / substeps
         q_soc = (cfg.soc_var_per_s + cfg.soc_var_per_as * abs(current_a)) * h
@@ -335,15 +334,9 @@ class Estimator:
         if voltage_v is None:
             self._ohmic.gap()
             return
-        t, st, w = self._tables, self._state, self._w
-        sd = np.sqrt(st[P00])
-        low, mid, high = (np.interp(st[SOC] + k * sd, t.soc_axis, t.rb) for k in (-1, 0, 1))
-        rb_ohm = float(w.dot(mid))
-        spread = float(w.dot((mid - rb_ohm) ** 2 + (0.5 * (high - low)) ** 2))
-        if spread > (OHMIC_REFERENCE_REL_STD * rb_ohm) ** 2:
-            self._ohmic.gap()  # the file's Rb where the cell is is not known well enough
-        else:
-            self._ohmic.update(current_a, voltage_v, rb_ohm, dt_s)
+        t = self._tables
+        soc = float(self._w.dot(self._state[SOC]))
+        self._ohmic.update(current_a, voltage_v, float(np.interp(soc, t.soc_axis, t.rb)), dt_s)
         t.rb_scale = self._ohmic.scale
         if self._ohmic.rescaled():
             # the model changed: what the old one concluded about SOC and the bias no

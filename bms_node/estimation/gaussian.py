@@ -66,6 +66,9 @@ class ModelTables:
         self.rpt = np.asarray(cell.rpt_ohm)
         self.cp = np.asarray(cell.cp_f)
         self.rb_scale = 1.0  # Rb multiplier, set by the estimator's online ohmic tracker
+        # None: Rb, Rp, Cp at each row's SOC; a number: at that one SOC for every row (the
+        # filter's estimate, as in a single EKF), so rows differ only in OCV(SOC)
+        self.impedance_soc: float | None = None
         self._soc_max = float(axis[-1])
         self._full_axis = float(axis[0]) <= 0.0 and self._soc_max >= 1.0
         # output tables, rows: intercept, slope of the (clamped) value, slope for C
@@ -124,7 +127,10 @@ class ModelTables:
         return self._rp_weights(current_a, wp) @ self._rp_rows
 
     def dynamics(self, soc: np.ndarray, current_a: float, wp: float) -> np.ndarray:
-        """(2, N) array: Rp (Ω, Eq. 4 at this current in A and wp) and Cp (F) at each SOC."""
+        """(2, N) array: Rp (Ω, Eq. 4 at this current in A and wp) and Cp (F) at each SOC
+        (at :attr:`impedance_soc` for every row when that is set)."""
+        if self.impedance_soc is not None:
+            soc = np.full(np.shape(soc), self.impedance_soc)
         table = self._dynamics_rpt
         if self.dpr and wp != 0.0:
             table = self._dynamics
@@ -138,13 +144,22 @@ class ModelTables:
     def output(self, soc: np.ndarray, current_a: float) -> tuple[np.ndarray, np.ndarray]:
         """(Uocv + I·Rb in V, dUocv/dSOC + I·dRb/dSOC in V per unit SOC) at each SOC, for
         one current in A; Rb is the cell file's times :attr:`rb_scale`. Beyond an axis
-        that does not span [0, 1] the slope is 0."""
-        lines = self._rb_lines * (current_a * self.rb_scale)
-        lines += self._ocv_lines
+        that does not span [0, 1] the slope is 0. With :attr:`impedance_soc` set, Rb is
+        taken there for every row (and contributes no slope)."""
+        if self.impedance_soc is not None:
+            rb_v = current_a * self.rb_scale * float(np.interp(self.impedance_soc,
+                                                               self.soc_axis, self.rb))
+            lines = self._ocv_lines
+        else:
+            rb_v = 0.0
+            lines = self._rb_lines * (current_a * self.rb_scale)
+            lines += self._ocv_lines
         intercept, value_slope, slope = lines.take(self.soc_axis.searchsorted(soc, "right"),
                                                    axis=1)
         value = value_slope * soc
         value += intercept
+        if rb_v:
+            value += rb_v
         if not self._full_axis:  # a SOC on the last knot takes the last segment's slope
             slope[soc == self._soc_max] = lines[2, -2]
         return value, slope

@@ -40,11 +40,6 @@ particles:
   resample_threshold: 0.5     # resample when N_eff < 0.5·M
   initial_spread: 0.99        # the SOC uncertainty is carried by the cloud: each particle an EKF of Up, b given its SOC
   likelihood_tau_s: 0.0       # untempered: correlated error is in the measurement variance (correlation_time_s)
-ohmic_tracking:               # Rb scaled online by measured/predicted voltage steps (not in the paper)
-  min_step_v: 0.005           # predicted step |Rb·ΔI| >= 5 mV counts (sensor noise ~1.4 mV on ΔU)
-  window_steps: 2000          # forgetting: ~2000 counted steps (UDDS: ~1 per s)
-  prior_steps: 50             # starts at the cell file's ratio, as if from 50 steps of 5 mV
-  scale_min: 0.5              # applied scale bounds
-  scale_max: 3.0
-  deadband: 0.08              # |k/ref - 1| <= 8 %: Rb as in the file; full k/ref from 16 % on
-  max_gap_s: 1.0              # samples further apart are no step
+  shared_impedance: true      # Rb, Rp, Cp at the cloud's mean SOC: particles differ in OCV(SOC) only
+# no ohmic_tracking: with a wide cloud the file's Rb at the cell's SOC is not known (DFN cell:
+# the tracker's scale went to 1.44 and the UDDS end error -5.0 -> -22.1 %; see the README)

@@ -97,9 +97,8 @@ def test_tracker_state_round_trip_and_malformed_state():
     assert copy.ratio == tracker.ratio  # unchanged
 
 
-# ekf-dpr only: since issue 10 ekpf-dpr's cloud spans this cell's steep low-SOC Rb for most
-# of the run, so the tracker rarely has a reference known to 1 % (it counted 1 step; with a
-# 3 % criterion its scale reached 1.50 and the error grew 4.2 -> 18 %); see the issue-10 note
+# ekf-dpr only: since issue 10 ekpf-dpr runs without ohmic tracking (its cloud spans the
+# cell file's SOC-dependent Rb, so the tracker has no reference; see the README)
 @pytest.mark.parametrize("name", ["ekf-dpr"])
 def test_estimator_with_tracking_follows_an_aged_cell(name):
     """Data from a cell with 1.4× Rb: the tracker's scale reaches ~1.4, the SOC error is

@@ -83,10 +83,10 @@ def stop(proc: subprocess.Popen, timeout_s: float = 20.0) -> tuple[int, str]:
 
 
 def serve(procs: ProcessGroup, feed, expected_samples: int, timeout_s: float,
-          log: Path) -> tuple[list[can.Message], str]:
-    """Record the bus with ``candump -L`` into ``log``, start a daemon on vcan0, wait until it
-    publishes, ``feed()`` it, wait until it has accepted ``expected_samples`` samples, stop
-    it with SIGTERM.
+          log: Path, daemon_args: list[str] = DAEMON_ARGS) -> tuple[list[can.Message], str]:
+    """Record the bus with ``candump -L`` into ``log``, start a daemon on vcan0 (with
+    ``daemon_args``), wait until it publishes, ``feed()`` it, wait until it has accepted
+    ``expected_samples`` samples, stop it with SIGTERM.
     Returns (every frame of the log, the daemon's stderr)."""
     codec = BmsCodec()
     progress = Progress(codec)
@@ -98,7 +98,7 @@ def serve(procs: ProcessGroup, feed, expected_samples: int, timeout_s: float,
             candump = procs.spawn(["candump", "-L", "-r", str(1 << 24), "vcan0"], stdout=fh,
                                   stderr=subprocess.PIPE)
         time.sleep(0.2)
-        daemon = procs.spawn([str(BIN / "bms-node"), "run", *DAEMON_ARGS],
+        daemon = procs.spawn([str(BIN / "bms-node"), "run", *daemon_args],
                              stderr=subprocess.PIPE)
         wait_for(lambda: progress.rx_accepted() is not None, 60,
                  "the daemon's first BMS_Diag frame", [daemon])
@@ -306,3 +306,46 @@ def test_evaluate_on_the_candump_log_prints_the_same_numbers(udds_run, profile_e
         for key, value in profile_evaluation["metrics"].items():
             expected = None if value is None else pytest.approx(value, abs=2e-3)
             assert from_log["metrics"][key] == expected, key
+
+
+def test_daemon_started_first_without_a_soc_is_honest_from_the_first_sample(tmp_path):
+    """The design card's scenario (issue 10): ``bms-node run`` is up before the pack node, no
+    initial SOC, no state file, so it starts from the first voltage, taken under load in a
+    UDDS from 90 %. On the sandbox's vcan0 the published SOC stays within 2σ of the
+    simulator's SIM_Truth on every sample (it used to start at 39.5 % ± 6.6), and its σ
+    shrinks as the voltage tells more."""
+    samples = 6000  # 600 s of profile time at 10x
+    procs = ProcessGroup()
+
+    def feed() -> None:
+        sim = procs.spawn([str(BIN / "bms-sim"), "--profile", "udds", "--seed", str(SEED),
+                           "--soc0", str(TRUE_SOC0), "--time-scale", str(TIME_SCALE),
+                           "--duration", str(samples / 10)], stderr=subprocess.PIPE)
+        _, err = sim.communicate(timeout=samples * 0.1 / TIME_SCALE + 120)
+        assert sim.returncode == 0, err
+
+    try:
+        frames, err = serve(procs, feed, samples, 30, tmp_path / "first.log",
+                            ["--seed", str(SEED), "--estimator", ESTIMATOR])
+    finally:
+        procs.close()
+    asm = CycleAssembler(BmsCodec())
+    soc, std, truth = [], [], []
+    seen = set()
+    for f in frames:
+        cycle = asm.add(f)
+        if cycle is None or cycle.rx_accepted == 0 or cycle.rx_accepted in seen:
+            continue
+        seen.add(cycle.rx_accepted)
+        assert asm.truth is not None
+        soc.append(cycle.soc)
+        std.append(cycle.soc_std)
+        truth.append(asm.truth[0])
+    soc, std, truth = np.array(soc), np.array(std), np.array(truth)
+    assert len(soc) == samples
+    error = np.abs(soc - truth)
+    print(f"daemon first, UDDS from 90 %: |e| first {100 * error[0]:.1f} ± {100 * std[0]:.1f}, "
+          f"last {100 * error[-1]:.1f} ± {100 * std[-1]:.1f} %, max |e|/σ "
+          f"{np.max(error / std):.2f}")
+    assert np.all(error <= 2.0 * std)
+    assert std[-1] < std[0]

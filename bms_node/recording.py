@@ -11,6 +11,7 @@ is a free-text label (e.g. ``udds``, ``cc_charge``, ``rest``).
 from __future__ import annotations
 
 import csv
+import gzip
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -67,7 +68,7 @@ class Recording:
 
 
 def read_csv(path: str | Path, columns: Mapping[str, str] | None = None) -> Recording:
-    """Read a recording CSV.
+    """Read a recording CSV (gzip-compressed if the name ends in ``.gz``).
 
     :param columns: maps our column name (``time_s``, ``current_a``, ...) to the file's
         header name, for files that name their columns differently.
@@ -76,7 +77,8 @@ def read_csv(path: str | Path, columns: Mapping[str, str] | None = None) -> Reco
     names = {key: key for key in (*REQUIRED, *OPTIONAL_FLOAT, "segment")}
     names.update(columns or {})
     try:
-        with path.open(newline="") as fh:
+        with (gzip.open(path, "rt", newline="") if path.suffix == ".gz"
+              else path.open(newline="")) as fh:
             reader = csv.reader(fh)
             header = [h.strip() for h in next(reader)]
             rows = list(reader)
@@ -84,6 +86,8 @@ def read_csv(path: str | Path, columns: Mapping[str, str] | None = None) -> Reco
         raise RecordingError(f"{path}: no such file") from None
     except StopIteration:
         raise RecordingError(f"{path}: empty file (no header row)") from None
+    except (OSError, EOFError, UnicodeDecodeError, csv.Error) as exc:
+        raise RecordingError(f"{path}: cannot read: {exc}") from None
     index = {h: i for i, h in enumerate(header)}
     for key in REQUIRED:
         if names[key] not in index:
@@ -93,6 +97,12 @@ def read_csv(path: str | Path, columns: Mapping[str, str] | None = None) -> Reco
         if names[key] not in index:
             return None
         i = index[names[key]]
+        try:  # fast path; on failure the row loop below names the bad row
+            out = np.array([row[i] for row in rows], dtype=float)
+            if np.all(np.isfinite(out)):
+                return out
+        except (ValueError, IndexError):
+            pass
         out = np.empty(len(rows))
         for r, row in enumerate(rows):
             try:

@@ -45,7 +45,9 @@ class OhmicSettings:
         sensitive to small Rb changes on a far-off start (the estimated SOC's Rb is then
         not the cell's), so only a clear resistance change (ageing, a wrong cell file) is
         acted on.
-    :param max_gap_s: a sample further than this (s) from the previous one is no step.
+    :param max_gap_s: a sample further than this (s) from the previous one is no step;
+        logger jitter is tolerated (:data:`GAP_JITTER`: a 1 s logger whose samples come
+        1.001–1.01 s apart still counts against ``max_gap_s: 1.0``).
     """
 
     min_step_v: float = 0.005
@@ -79,6 +81,10 @@ def step_ratio(recordings: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
         raise ValueError(f"no current step moves the voltage by >= {min_step_v} V "
                          f"(Rb·ΔI): cannot compare the resistance")
     return sxy / sxx, used
+
+
+#: Relative tolerance of the ``max_gap_s`` test (sample timing jitter).
+GAP_JITTER = 0.05
 
 
 class OhmicTracker:
@@ -116,7 +122,7 @@ class OhmicTracker:
     def update(self, current_a: float, voltage_v: float, rb_ohm: float, dt_s: float) -> None:
         """One sample (A, V), the file's Rb (Ω) at the estimated SOC, Δt (s) since the last."""
         last, self._last = self._last, (current_a, voltage_v)
-        if last is None or dt_s > self.settings.max_gap_s:
+        if last is None or dt_s > self.settings.max_gap_s * (1.0 + GAP_JITTER):
             return
         x = rb_ohm * (current_a - last[0])
         if abs(x) < self.settings.min_step_v:

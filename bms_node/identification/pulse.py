@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bms_node.identification.recursion import heun_rc, linear_recursion
+from bms_node.identification.recursion import heun_rc
 from bms_node.identification.search import minimize_log
 from bms_node.identification.segments import IdentificationError, Run
 
@@ -74,9 +74,7 @@ def windows(time_s: np.ndarray, current_a: np.ndarray, voltage_v: np.ndarray,
 
 def _design(w: PulseWindow, tau_s: float, ocv: Callable) -> tuple[np.ndarray, ...]:
     x = heun_rc(w.time_s, w.current_a, 1.0, tau_s)  # Rp = 1 Ω, Cp = τ
-    dt = np.diff(w.time_s, prepend=w.time_s[0])
-    alpha = 1.0 - dt / tau_s + 0.5 * (dt / tau_s) ** 2
-    decay = linear_recursion(np.log(alpha), np.zeros(len(dt)), 1.0)
+    decay = heun_rc(w.time_s, np.zeros(len(w.time_s)), 1.0, tau_s, up0_v=1.0)
     y = w.voltage_v - (ocv(w.soc) - ocv(w.soc[0]))
     return y, w.current_a, x, decay
 

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from bms_node.model.simulate import heun_coefficients, substeps
+
 _BLOCK_DECAY = 350.0  # cumulative log-decay per block; exp(±700) stays finite
 
 
@@ -40,23 +42,18 @@ def heun_rc(time_s: np.ndarray, current_a: np.ndarray, rp_ohm: np.ndarray | floa
             cp_f: np.ndarray | float, up0_v: float = 0.0) -> np.ndarray:
     """Up of one RC pair under the model's improved-Euler step (Eqs. 8–10), per sample.
 
-    ``Up[k+1] = (1 − a + a²/2)·Up[k] + (b/2)·(I[k] + I[k+1]) − (a·b/2)·I[k]`` with
-    ``a = Δt/(Cp·Rp)``, ``b = Δt/Cp`` from step k — the same recursion as
+    ``Up ← (1 − a + a²/2)·Up + (b/2)·(I₀ + I₁) − (a·b/2)·I₀`` with ``a = h/(Cp·Rp)``,
+    ``b = h/Cp`` from sample k, over the sub-steps of
+    :func:`bms_node.model.simulate.substeps` — the same recursion as
     :func:`bms_node.model.simulate_voltage_given_soc`, evaluated without a Python loop.
     """
     time_s = np.asarray(time_s, float)
     current_a = np.asarray(current_a, float)
     n = len(time_s)
-    rp = np.broadcast_to(np.asarray(rp_ohm, float), (n,))
-    cp = np.broadcast_to(np.asarray(cp_f, float), (n,))
-    dt = np.diff(time_s)
-    a = dt / (cp[:-1] * rp[:-1])
-    b = dt / cp[:-1]
-    alpha = 1.0 - a + 0.5 * a * a
-    if np.any(alpha <= 0):
-        raise ValueError("improved-Euler step unstable: Δt/(Cp·Rp) too large")
-    beta = 0.5 * b * (current_a[:-1] + current_a[1:]) - 0.5 * a * b * current_a[:-1]
+    steps = substeps(time_s, current_a)
+    alpha, beta = heun_coefficients(steps, np.broadcast_to(np.asarray(rp_ohm, float), (n,)),
+                                    np.broadcast_to(np.asarray(cp_f, float), (n,)))
     up = np.empty(n)
     up[0] = up0_v
-    up[1:] = linear_recursion(np.log(alpha), beta, up0_v)
+    up[1:] = linear_recursion(np.log(alpha), beta, up0_v)[steps.ends]
     return up

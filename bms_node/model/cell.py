@@ -22,7 +22,7 @@ FORMAT_VERSION = 1
 TOP_KEYS = ("format_version", "name", "source", "capacity_ah", "coulombic_efficiency",
             "limits", "soc_axis", "ocv_v", "rb_ohm", "rpt_ohm", "cp_f", "rpc", "wp_law")
 LIMIT_KEYS = ("voltage_min_v", "voltage_max_v", "current_min_a", "current_max_a")
-OPTIONAL_KEYS = ("rb_step_ratio",)
+OPTIONAL_KEYS = ("rb_step_ratio", "ocv_hysteresis_v")
 RPC_KEYS = ("current_axis_a", "rpc_ohm")
 WP_KEYS = ("window_s", "e30_threshold_c", "didt_hold_c_per_s", "didt_fall_c_per_s",
            "rise_poly", "fall_step_per_s", "fall_fluct_per_s")
@@ -144,7 +144,15 @@ def from_dict(data: Any, source: str = "<memory>") -> CellParams:
                                     f"rpc.current_axis_a entry), got {got}")
     rpc_ohm = np.array([c.vector(r, f"rpc.rpc_ohm[{i}]", n) for i, r in enumerate(rows)])
     for i, row in enumerate(rpc_ohm):
-        c.positive(row, f"rpc.rpc_ohm[{i}]", allow_zero=True)
+        c.positive(row, f"rpc.rpc_ohm[{i}]")
+    hysteresis = top.get("ocv_hysteresis_v", 0.0)
+    if isinstance(hysteresis, list | tuple):
+        hysteresis = c.vector(hysteresis, "ocv_hysteresis_v", n)
+        c.positive(hysteresis, "ocv_hysteresis_v", allow_zero=True)
+    else:
+        hysteresis = c.number(hysteresis, "ocv_hysteresis_v")
+        if hysteresis < 0:
+            raise c.fail("ocv_hysteresis_v", f"must be >= 0, got {hysteresis!r}")
 
     wp = c.mapping(top["wp_law"], "wp_law", WP_KEYS)
     poly = c.vector(wp["rise_poly"], "wp_law.rise_poly")
@@ -176,7 +184,7 @@ def from_dict(data: Any, source: str = "<memory>") -> CellParams:
         capacity_ah=capacity, coulombic_efficiency=eta, limits=limits,
         soc_axis=soc_axis, ocv_v=ocv_v, rb_ohm=tables["rb_ohm"], rpt_ohm=tables["rpt_ohm"],
         cp_f=tables["cp_f"], rpc_current_axis_a=current_axis, rpc_ohm=rpc_ohm, wp_law=law,
-        rb_step_ratio=step_ratio,
+        rb_step_ratio=step_ratio, ocv_hysteresis_v=hysteresis,
     )
 
 
@@ -217,11 +225,17 @@ def to_dict(cell: CellParams) -> dict[str, Any]:
         "wp_law": {k: (list(map(float, law.rise_poly)) if k == "rise_poly"
                        else float(getattr(law, k))) for k in WP_KEYS},
         "rb_step_ratio": float(cell.rb_step_ratio),
+        "ocv_hysteresis_v": (float(cell.ocv_hysteresis_v) if np.ndim(cell.ocv_hysteresis_v) == 0
+                             else floats(cell.ocv_hysteresis_v)),
     }
 
 
 def dump_cell(cell: CellParams, path: str | Path, header: str = "") -> None:
-    """Write ``cell`` as a YAML file in the schema; ``header`` becomes leading comment lines."""
+    """Write ``cell`` as a YAML file in the schema; ``header`` becomes leading comment lines.
+
+    The data are validated as :func:`load_cell` would first (raises :class:`CellFileError`
+    naming ``path`` and the key), so no file that cannot be loaded is ever written."""
+    from_dict(to_dict(cell), str(path))
     comment = "".join(f"# {line}\n" for line in header.splitlines())
     body = yaml.safe_dump(to_dict(cell), sort_keys=False, default_flow_style=None, width=100)
     Path(path).write_text(comment + body)

@@ -42,6 +42,10 @@ class CellParams:
     one row per entry of ``rpc_current_axis_a`` (A, strictly increasing, no zero, both signs).
     ``rb_step_ratio``: on the cell the file was identified on, the voltage step over one
     sample at a current step divided by Rb·ΔI (:mod:`bms_node.estimation.ohmic`).
+    ``ocv_hysteresis_v``: half the gap between the charge and the discharge OCV branch (V,
+    >= 0; a number or one value per ``soc_axis`` point); ``ocv_v`` is the midline. The
+    estimators do not model hysteresis: it says how far the cell's rested voltage can sit
+    from ``ocv_v``.
     """
 
     name: str
@@ -58,8 +62,13 @@ class CellParams:
     rpc_ohm: np.ndarray
     wp_law: WpLaw = WpLaw()
     rb_step_ratio: float = 1.0
+    ocv_hysteresis_v: float | np.ndarray = 0.0
 
     def __post_init__(self) -> None:
+        if np.ndim(self.ocv_hysteresis_v):
+            hysteresis = np.array(self.ocv_hysteresis_v, dtype=float)
+            hysteresis.flags.writeable = False
+            object.__setattr__(self, "ocv_hysteresis_v", hysteresis)
         for name in ("soc_axis", "ocv_v", "rb_ohm", "rpt_ohm", "cp_f",
                      "rpc_current_axis_a", "rpc_ohm"):
             array = np.array(getattr(self, name), dtype=float)

@@ -12,6 +12,53 @@ from bms_node.model.wp import WpTracker
 
 MODELS = ("dpr", "thevenin")
 
+#: Longest integration step (s): a longer sample interval is split into equal sub-steps,
+#: the current linear between the samples. The same as the estimator's
+#: ``bms_node.estimation.estimator.MAX_SUBSTEP_S``, so open loop and filter step alike.
+MAX_SUBSTEP_S = 1.0
+
+
+class Substeps(NamedTuple):
+    """Sub-steps of a sample series: length ``h_s`` (s), current at their start and end
+    (A), the sample interval each belongs to, and the index of the last sub-step of each
+    interval (the one that ends on sample k + 1)."""
+
+    h_s: np.ndarray
+    i0_a: np.ndarray
+    i1_a: np.ndarray
+    interval: np.ndarray
+    ends: np.ndarray
+
+
+def substeps(time_s: np.ndarray, current_a: np.ndarray,
+             max_step_s: float = MAX_SUBSTEP_S) -> Substeps:
+    """Split every interval ``t_k → t_{k+1}`` into ``ceil(Δt/max_step_s)`` equal sub-steps
+    with the current interpolated linearly from ``I_k`` to ``I_{k+1}`` (one sub-step, the
+    samples themselves, where Δt <= ``max_step_s``)."""
+    time_s, current_a = np.asarray(time_s, float), np.asarray(current_a, float)
+    dt = np.diff(time_s)
+    count = np.maximum(1, np.ceil(dt / max_step_s - 1e-9).astype(int))
+    interval = np.repeat(np.arange(len(dt)), count)
+    ends = np.cumsum(count) - 1
+    position = np.arange(len(interval)) - np.repeat(ends + 1 - count, count)
+    n = count[interval]
+    start, stop = current_a[:-1][interval], current_a[1:][interval]
+    i0 = start + (stop - start) * position / n
+    i1 = np.where(position + 1 == n, stop, start + (stop - start) * (position + 1) / n)
+    return Substeps((dt / count)[interval], i0, i1, interval, ends)
+
+
+def heun_coefficients(steps: Substeps, rp_ohm: np.ndarray, cp_f: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """(alpha, beta) of the improved-Euler step ``Up ← alpha·Up + beta`` per sub-step
+    (Eqs. 8–10), Rp and Cp (per sample) held at their value at the interval's start."""
+    rp, cp = np.asarray(rp_ohm, float)[steps.interval], np.asarray(cp_f, float)[steps.interval]
+    a = steps.h_s / (cp * rp)
+    b = steps.h_s / cp
+    alpha = 1.0 - a + 0.5 * a * a
+    beta = 0.5 * b * (steps.i0_a + steps.i1_a) - 0.5 * a * b * steps.i0_a
+    return alpha, beta
+
 
 class Simulation(NamedTuple):
     """Per-sample model outputs: terminal voltage (V), Up (V), wp, SOC (fraction)."""
@@ -47,7 +94,9 @@ def simulate_voltage_given_soc(cell: CellParams, time_s: np.ndarray, current_a: 
                                up0_v: float = 0.0) -> Simulation:
     """Terminal voltage driven open-loop with a given SOC series (e.g. the true SOC).
 
-    Up follows the improved-Euler step with Rp(SOC_k, I_k, wp_k), Cp(SOC_k); the voltage at
+    Up follows the improved-Euler step with Rp(SOC_k, I_k, wp_k), Cp(SOC_k), in sub-steps of
+    at most :data:`MAX_SUBSTEP_S` (:func:`substeps`: irregular or sparse sampling such as a
+    long rest logged as two samples integrates as the estimator does); the voltage at
     sample k is ``Uocv(SOC_k) + I_k·Rb(SOC_k) + Up_k``. ``model="thevenin"`` sets wp ≡ 0.
     """
     if model not in MODELS:
@@ -58,18 +107,15 @@ def simulate_voltage_given_soc(cell: CellParams, time_s: np.ndarray, current_a: 
           else np.zeros(len(time_s)))
     rp_ohm = dpr.polarization_resistance(cell, soc, current_a, wp)
     cp_f = lookup.cp(cell, soc)
-    dt = np.diff(time_s)
-    # Heun for Up is linear in Up: Up_{k+1} = alpha_k·Up_k + beta_k (Eqs. 8–10).
-    a = dt / (cp_f[:-1] * rp_ohm[:-1])
-    b = dt / cp_f[:-1]
-    alpha = 1.0 - a + 0.5 * a * a
-    beta = 0.5 * b * (current_a[:-1] + current_a[1:]) - 0.5 * a * b * current_a[:-1]
-    up = np.empty(len(time_s))
+    steps = substeps(time_s, current_a)
+    # Heun for Up is linear in Up: Up ← alpha·Up + beta per sub-step (Eqs. 8–10).
+    alpha, beta = heun_coefficients(steps, rp_ohm, cp_f)
+    path = np.empty(len(alpha))
     value = float(up0_v)
-    up[0] = value
-    for k, (al, be) in enumerate(zip(alpha.tolist(), beta.tolist(), strict=True), start=1):
+    for k, (al, be) in enumerate(zip(alpha.tolist(), beta.tolist(), strict=True)):
         value = al * value + be
-        up[k] = value
+        path[k] = value
+    up = np.concatenate(([float(up0_v)], path[steps.ends]))
     voltage = dpr.output_voltage(cell, soc, up, current_a)
     return Simulation(voltage, up, wp, soc)
 

@@ -77,6 +77,22 @@ def test_tracker_bounds_small_steps_and_gaps():
     assert gapped.steps == 0
 
 
+def test_tracker_gap_test_tolerates_logger_jitter():
+    """A 1 s logger (max_gap_s 1.0) whose samples come 1.001–1.01 s apart: every step
+    counts; a 5 % longer interval is still jitter, a 1.2 s one is a gap."""
+    settings = OhmicSettings(prior_steps=1, max_gap_s=1.0)
+    jitter = np.random.default_rng(3).uniform(1.001, 1.01, 400)
+    tracker = OhmicTracker(settings)
+    for n, dt in enumerate(jitter):
+        tracker.update(10.0 * (n % 2), 3.3 + 0.1 * (n % 2), 0.01, float(dt))
+    assert tracker.steps == len(jitter) - 1
+    for dt, counted in ((1.05, 1), (1.2, 0)):
+        edge = OhmicTracker(settings)
+        edge.update(0.0, 3.3, 0.01, 1.0)
+        edge.update(10.0, 3.4, 0.01, dt)
+        assert edge.steps == counted, dt
+
+
 def test_tracker_says_rescaled_once_per_move_past_the_dead_band():
     tracker = OhmicTracker(OhmicSettings(prior_steps=1, deadband=0.08))
     assert not tracker.rescaled()

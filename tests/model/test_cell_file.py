@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -70,6 +71,17 @@ CASES = [
     (lambda d: d["wp_law"].update(fall_step_per_s=0.1), "'wp_law.fall_step_per_s'"),
     (lambda d: d.update(format_version=2), "'format_version'"),
     (lambda d: d["limits"].update(current_min_a=5.0), "'limits.current_min_a'"),
+    (lambda d: d["rpc"]["rpc_ohm"][2].__setitem__(0, 0.0), "'rpc.rpc_ohm[2][0]': zero"),
+    (lambda d: d["rb_ohm"].__setitem__(3, float("nan")), "'rb_ohm[3]': not finite"),
+    (lambda d: d["cp_f"].__setitem__(4, float("inf")), "'cp_f[4]': not finite"),
+    (lambda d: d["rpc"]["rpc_ohm"][0].__setitem__(1, float("-inf")),
+     "'rpc.rpc_ohm[0][1]': not finite"),
+    (lambda d: d.update(capacity_ah=float("nan")), "'capacity_ah': not finite"),
+    (lambda d: d.update(ocv_hysteresis_v=-0.01), "'ocv_hysteresis_v': must be >= 0"),
+    (lambda d: d.update(ocv_hysteresis_v=float("nan")), "'ocv_hysteresis_v': not finite"),
+    (lambda d: d.update(ocv_hysteresis_v=[0.01, 0.02]), "'ocv_hysteresis_v': expected 5"),
+    (lambda d: d.update(ocv_hysteresis_v=[0.01, 0.02, -0.01, 0.0, 0.0]),
+     "'ocv_hysteresis_v[2]': negative"),
 ]
 
 
@@ -81,6 +93,25 @@ def test_validation_error_names_file_and_key(tmp_path, edit, message):
     text = str(info.value)
     assert text.startswith(f"{path}: key "), text
     assert message in text, text
+
+
+def test_hysteresis_number_or_list_round_trips(tmp_path):
+    for value in (0.025, [0.0, 0.01, 0.02, 0.03, 0.04]):
+        path = write(tmp_path, edited(lambda d, v=value: d.update(ocv_hysteresis_v=v)))
+        cell = load_cell(path)
+        np.testing.assert_array_equal(cell.ocv_hysteresis_v, value)
+        assert to_dict(cell)["ocv_hysteresis_v"] == value
+    assert load_cell(write(tmp_path, edited(lambda d: d.pop("ocv_hysteresis_v")))
+                     ).ocv_hysteresis_v == 0.0
+
+
+def test_dump_refuses_a_cell_that_would_not_load(tmp_path):
+    cell = make_cell()
+    bad = dataclasses.replace(cell, rpt_ohm=np.where(np.arange(len(cell.soc_axis)) == 1,
+                                                     np.nan, cell.rpt_ohm))
+    with pytest.raises(CellFileError, match=r"out\.yaml: key 'rpt_ohm\[1\]': not finite"):
+        dump_cell(bad, tmp_path / "out.yaml")
+    assert not (tmp_path / "out.yaml").exists()
 
 
 def test_unreadable_and_non_yaml_files_name_the_file(tmp_path):

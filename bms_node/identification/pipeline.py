@@ -1,12 +1,17 @@
 """Identification end to end: test recordings → :class:`CellParams` and fit quality.
 
-Order (each step uses the ones before): capacity, current-sensor offset and OCV from the
-low-rate run (without one, the offset is the level of the pulse tests' rests) → the offset
-is taken off the current of every test recording before anything else is found or fitted
-(a 100 mA offset on an 8 Ah cell otherwise reads every rest as current and no pulse is
-found) → Rb, Rp,t, Cp from the pulse tests → Rp,c from the constant-current runs (Eq. 3)
-→ the wp law's rise polynomial from the same runs → open-loop voltage errors of the result
-on every test.
+Order (each step uses the ones before): capacity, current-sensor offset and OCV branches
+from the low-rate runs (one file or several; both branches or one; without two, the offset
+is the level of the tests' rests) → the offset is taken off the current of every test
+recording before anything else is found or fitted (a 100 mA offset on an 8 Ah cell
+otherwise reads every rest as current and no pulse is found) → Rb, Rp,t, Cp from the pulse
+tests → with drive recordings, Rb, Rp,t, Cp refitted to them (:mod:`.drive`; with one OCV
+branch also the hysteresis half-gap, else that comes from the two branches or the pulse
+tests' rests) → the OCV midline → Rp,c from the constant-current runs (Eq. 3) → the wp
+law's rise polynomial from the same runs → Rp,c scaled to the drives where their wp makes
+it matter → open-loop voltage errors of the result on every test. Whatever the data cannot
+give is said in :attr:`Identification.notes` and falls back (Rp,c = Rp,t, the paper's wp
+law), never to zero.
 """
 
 from __future__ import annotations
@@ -16,20 +21,20 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from bms_node.estimation import ohmic
+from bms_node.identification import drive as drive_mod
+from bms_node.identification import hysteresis, wp_fit
 from bms_node.identification import ocv as ocv_mod
 from bms_node.identification import pulse as pulse_mod
 from bms_node.identification import rpc as rpc_mod
-from bms_node.identification import wp_fit
 from bms_node.identification.segments import (
     Detection,
     IdentificationError,
     constant_current_runs,
     find_runs,
-    low_rate_runs,
     pulses,
     soc_series,
 )
-from bms_node.model import simulate_voltage_given_soc
+from bms_node.model import simulate_voltage_given_soc, wp_series
 from bms_node.model.params import CellParams, Limits, WpLaw
 from bms_node.recording import Recording
 
@@ -72,6 +77,7 @@ class VoltageFit:
     max_dpr_v: float
     rmse_thevenin_v: float
     max_thevenin_v: float
+    rmse_dpr_midline_v: float  # DPR on the OCV midline alone (no hysteresis side)
 
 
 @dataclass(frozen=True)
@@ -90,41 +96,23 @@ class Identification:
     errors: list[VoltageFit]
     pulse_windows: list[pulse_mod.PulseWindow] = field(repr=False)
     step_count: int = 0  # current steps behind cell.rb_step_ratio (0: none, ratio 1)
-
-
-def _longest(runs, sign):
-    chosen = [r for r in runs if np.sign(r.current_a) == sign]
-    return max(chosen, key=lambda r: r.duration_s) if chosen else None
-
-
-def _capacity(ocv_recs: list[Recording], options: Options) -> tuple[float, float | None,
-                                                                   float | None]:
-    measured = offset = None
-    for rec in ocv_recs:
-        runs = find_runs(rec, options.detection)
-        picked = [r for r in (_longest(runs, -1), _longest(runs, 1)) if r is not None]
-        if picked:
-            measured, offset = ocv_mod.capacity_from_low_rate(
-                np.asarray(rec.time_s), np.asarray(rec.current_a), picked, rec.source)
-            break
-    if options.capacity_ah is not None:
-        return options.capacity_ah, measured, offset
-    if measured is None:
-        raise IdentificationError("no capacity: give --capacity-ah or a low-rate OCV run "
-                                  "(a full discharge and charge)")
-    return measured, measured, offset
+    half_gap_how: str = ""  # how cell.ocv_hysteresis_v was found
+    drive_fit: drive_mod.DriveFit | None = None
+    drive_wp_max: float = 0.0  # the largest wp the fitted law gives on the drives
+    notes: tuple[str, ...] = ()  # fallbacks taken, runs skipped
+    offset_how: str = ""  # where current_offset_a was measured
 
 
 REST_SEARCH_C = 0.05  # without a low-rate run, rests are looked for below this |I|
+WP_IDENTIFIABLE = 0.1  # Rp,c is fitted to a drive only where its wp reaches this
 
 
-def _rest_offset(pulse_recs: list[Recording], capacity_ah: float, d: Detection
-                 ) -> float | None:
-    """Current-sensor offset (A) as the duration-weighted median current of the pulse tests'
-    rests (runs of |I| < ``REST_SEARCH_C``·C lasting at least ``pulse_rest_before_s``);
+def _rest_offset(recs: list[Recording], capacity_ah: float, d: Detection) -> float | None:
+    """Current-sensor offset (A) as the duration-weighted median current of the rests in
+    ``recs`` (runs of |I| < ``REST_SEARCH_C``·C lasting at least ``pulse_rest_before_s``);
     None if there are none. A rest is a rest: whatever the sensor reads there is offset."""
     levels, weights = [], []
-    for rec in pulse_recs:
+    for rec in recs:
         for run in find_runs(rec, d):
             if (abs(run.current_a) < REST_SEARCH_C * capacity_ah
                     and run.duration_s >= d.pulse_rest_before_s):
@@ -137,57 +125,101 @@ def _rest_offset(pulse_recs: list[Recording], capacity_ah: float, d: Detection
     return float(np.asarray(levels)[order][np.searchsorted(cumulative, 0.5 * cumulative[-1])])
 
 
+def _names(recs: list[Recording]) -> str:
+    return ", ".join(r.source for r in recs)
+
+
+def _rested_points(recs: list[Recording], runs: dict, soc: dict, rest_a: float,
+                   capacity_ah: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(SOC, V, hysteresis side) at the end of every rest of >= 1200 s in ``recs``."""
+    points = []
+    for rec in recs:
+        sides = hysteresis.side(rec.time_s, rec.current_a, capacity_ah)
+        for run in runs[id(rec)]:
+            if run.is_rest(rest_a) and run.duration_s >= 1200:
+                k = run.stop - 1
+                points.append((soc[id(rec)][k], rec.voltage_v[k], sides[k]))
+    return tuple(np.array(column, dtype=float) for column in zip(*points, strict=True)) \
+        if points else (np.empty(0), np.empty(0), np.empty(0))
+
+
+def _start_tables(drive: list[drive_mod.DriveData], axis: np.ndarray, capacity_ah: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Start values for the drive fit without pulse tests: Rb from the drive's current
+    steps, Rp,t = Rb/2, τ = 60 s (the fit moves them)."""
+    rb = drive_mod.rb_from_steps(drive, capacity_ah)
+    return (np.full(len(axis), rb), np.full(len(axis), 0.5 * rb),
+            np.full(len(axis), 60.0 / (0.5 * rb)))
+
+
 def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
              ocv_recs: list[Recording], options: Options | None = None,
-             check_recs: list[Recording] = (), report: bool = True) -> Identification:
-    """Identify a cell from pulse tests, constant-current runs and a low-rate OCV run.
+             check_recs: list[Recording] = (), report: bool = True,
+             drive_recs: list[Recording] = ()) -> Identification:
+    """Identify a cell from pulse tests and/or drive recordings, constant-current runs and
+    low-rate OCV branches (see the module docstring).
 
-    ``check_recs`` are extra recordings (e.g. a drive profile) on which only the open-loop
-    voltage errors are reported, driven with their ``soc_true`` column where they have one
-    (else SOC counted from ``options.soc0``). ``report=False`` skips the open-loop errors on the
-    pulse and constant-current tests (the slow part); the low-rate run is never simulated
-    (its fit quality is the spread of its two branches, not a dynamic test).
+    ``check_recs`` are extra recordings on which only the open-loop voltage errors are
+    reported; they and ``drive_recs`` are driven with their ``soc_true`` column where they
+    have one (else SOC counted from ``options.soc0``). ``report=False`` skips the open-loop
+    errors on the pulse and constant-current tests (the slow part); the low-rate run is
+    never simulated (its fit quality is the spread of its two branches, not a dynamic test).
     """
     o = options or Options()
-    if not pulse_recs:
-        raise IdentificationError("identification needs at least one pulse-test recording")
-    if not cc_recs:
+    pulse_recs, cc_recs, ocv_recs = list(pulse_recs), list(cc_recs), list(ocv_recs)
+    drive_recs, check_recs = list(drive_recs), list(check_recs)
+    if not pulse_recs and not drive_recs:
+        raise IdentificationError("identification needs pulse tests (--pulse) or a drive "
+                                  "recording (--drive)")
+    if not cc_recs and not drive_recs:
         raise IdentificationError("identification needs at least one constant-current run")
-    capacity, measured, offset = _capacity(ocv_recs, o)
     d = o.detection
-    if offset is None and o.correct_offset:  # no low-rate run: the level of the rests
-        offset = _rest_offset(pulse_recs, capacity, d)
+    notes: list[str] = []
+
+    # capacity and current offset from the low-rate branches (before any correction)
+    found = ocv_mod.branch_runs(ocv_recs, o.capacity_ah, d)
+    ocv_mod.require_branches(ocv_recs, found)
+    measured = offset = None
+    if found:
+        measured, offset = ocv_mod.capacity_from_branches(
+            {sign: ocv_mod.make_branch(rec, run) for sign, (rec, run) in found.items()})
+    capacity = o.capacity_ah if o.capacity_ah is not None else measured
+    if capacity is None:
+        raise IdentificationError("no capacity: give --capacity-ah or a low-rate OCV branch "
+                                  "(--ocv)")
+    offset_how = "charge Ah − discharge Ah over both branches' time"
+    if offset is None and o.correct_offset:  # no two branches: the level of the rests
+        offset = _rest_offset([*pulse_recs, *drive_recs, *cc_recs], capacity, d)
+        offset_how = ("the level of the tests' rests; "
+                      + ("one low-rate branch" if found else "no low-rate run"))
     correction = offset if (o.correct_offset and offset is not None) else 0.0
     if correction:
-        pulse_recs, cc_recs, ocv_recs = ([replace(r, current_a=np.asarray(r.current_a)
-                                                  - correction) for r in recs]
-                                         for recs in (pulse_recs, cc_recs, ocv_recs))
+        pulse_recs, cc_recs, ocv_recs, drive_recs = (
+            [replace(r, current_a=np.asarray(r.current_a) - correction) for r in recs]
+            for recs in (pulse_recs, cc_recs, ocv_recs, drive_recs))
     soc = {id(r): soc_series(r, capacity, o.soc0, o.coulombic_efficiency)
            for r in (*pulse_recs, *cc_recs, *ocv_recs)}
     soc.update({id(r): soc_series(r, capacity, None if r.soc_true is not None else o.soc0,
-                                  o.coulombic_efficiency) for r in check_recs})
+                                  o.coulombic_efficiency) for r in (*drive_recs, *check_recs)})
     runs = {id(r): find_runs(r, d) for r in (*pulse_recs, *cc_recs, *ocv_recs)}
+    axis = np.asarray(o.soc_axis, float)
 
-    # OCV
-    curve = None
-    for rec in ocv_recs:
-        low = low_rate_runs(runs[id(rec)], capacity, d)
-        if low:
-            curve = ocv_mod.ocv_from_low_rate(np.asarray(rec.time_s),
-                                              np.asarray(rec.current_a),
-                                              np.asarray(rec.voltage_v), low, rec.source)
-            break
-    if curve is None:
-        points_soc, points_v = [], []
-        for rec in pulse_recs:
-            for run in runs[id(rec)]:
-                if run.is_rest(d.rest_c * capacity) and run.duration_s >= 1200:
-                    points_soc.append(soc[id(rec)][run.stop - 1])
-                    points_v.append(rec.voltage_v[run.stop - 1])
-        curve = ocv_mod.ocv_from_rests(
-            np.array(points_soc), np.array(points_v),
-            f"pulse tests (no low-rate run; rests of |I| < {d.rest_c * capacity * 1e3:.0f} mA "
-            "and >= 1200 s; a larger current-sensor offset hides the rests)")
+    # OCV: the branches (or the pulse tests' long rests)
+    branches = {sign: ocv_mod.make_branch(rec, run)
+                for sign, (rec, run) in ocv_mod.branch_runs(ocv_recs, capacity, d).items()}
+    rest_a = d.rest_c * capacity
+    if branches:
+        model = ocv_mod.OcvModel(branches)
+    elif pulse_recs:
+        points_soc, points_v, _ = _rested_points(pulse_recs, runs, soc, rest_a, capacity)
+        model = ocv_mod.OcvModel({}, ocv_mod.ocv_from_rests(
+            points_soc, points_v,
+            f"{_names(pulse_recs)} (no low-rate run; rests of |I| < {rest_a * 1e3:.0f} mA and "
+            ">= 1200 s; a larger current-sensor offset hides the rests)"))
+    else:
+        raise IdentificationError(f"{_names(drive_recs)}: no OCV: give a low-rate OCV branch "
+                                  "(--ocv) or pulse tests with long rests (--pulse)")
+    curve = model.curve(0.0, 0.0)  # provisional (one branch: not yet the midline)
 
     # Pulses → Rb, Rp,t, Cp
     all_windows: list[pulse_mod.PulseWindow] = []
@@ -196,24 +228,74 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
         all_windows += pulse_mod.windows(np.asarray(rec.time_s), np.asarray(rec.current_a),
                                          np.asarray(rec.voltage_v), soc[id(rec)], pairs,
                                          o.pre_s, o.relax_s)
-    if not all_windows:
+    if pulse_recs and not all_windows:
         raise IdentificationError(
-            "no pulses found in the pulse-test recordings (a pulse is "
+            f"{_names(pulse_recs)}: no pulses found (a pulse is "
             f"{d.pulse_min_s:g}–{d.pulse_max_s:g} s of current between rests of |I| < "
-            f"{d.rest_c * capacity * 1e3:.0f} mA; a larger current-sensor offset hides the "
+            f"{rest_a * 1e3:.0f} mA; a larger current-sensor offset hides the "
             "rests: give a low-rate OCV run (--ocv) so that it is measured and removed)")
     groups = pulse_mod.group_by_soc(all_windows, o.soc_group_gap)
     fits = [pulse_mod.fit_group(g, curve) for g in groups]
     singles = [pulse_mod.fit_group([w], curve) for w in all_windows]
     fit_soc = np.array([f.soc for f in fits])
-    axis = np.asarray(o.soc_axis, float)
 
     def table(values: list[float]) -> np.ndarray:
         return np.interp(axis, fit_soc, values)
 
-    rb_tab = table([f.rb_ohm for f in fits])
-    rpt_tab = table([f.rpt_ohm for f in fits])
-    cp_tab = table([f.cp_f for f in fits])
+    drive = [drive_mod.DriveData(np.asarray(r.time_s), np.asarray(r.current_a),
+                                 np.asarray(r.voltage_v), soc[id(r)],
+                                 hysteresis.side(r.time_s, r.current_a, capacity),
+                                 np.zeros(len(r)),  # Rp,c = Rp,t below: wp does not matter yet
+                                 r.source) for r in drive_recs]
+    if fits:
+        rb_tab, rpt_tab, cp_tab = (table([getattr(f, k) for f in fits])
+                                   for k in ("rb_ohm", "rpt_ohm", "cp_f"))
+    else:
+        rb_tab, rpt_tab, cp_tab = _start_tables(drive, axis, capacity)
+
+    def low_rate_r(rb: np.ndarray, rpt: np.ndarray) -> np.ndarray:
+        """The branches' resistance Rb + Rp,t on FINE_SOC (Ω)."""
+        return np.interp(ocv_mod.FINE_SOC, axis, rb + rpt)
+
+    half_gap = (model.half_gap_from_branches(low_rate_r(rb_tab, rpt_tab))
+                if len(branches) == 2 else 0.0)
+    limits = Limits(o.voltage_min_v, o.voltage_max_v, o.current_min_c * capacity,
+                    o.current_max_c * capacity)
+    placeholder_rows = np.array([rpt_tab, rpt_tab])  # Rp,c = Rp,t until the CC runs say
+    base = CellParams(o.name, o.source, capacity, o.coulombic_efficiency, limits, axis,
+                      curve(axis), rb_tab, rpt_tab, cp_tab, np.array([-capacity, capacity]),
+                      placeholder_rows, WpLaw(), ocv_hysteresis_v=half_gap)
+
+    # Drive → Rb, Rp,t, Cp (and the half-gap with one branch)
+    drive_fit = None
+    half_gap_how = ("half the branch difference less the branches' I·(Rb + Rp,t) drop"
+                    if len(branches) == 2 else "not measured (no low-rate branch): 0")
+    if drive:
+        sign = model.one_branch
+        fit_gap = bool(sign) and any(np.any(dd.side == -sign) for dd in drive)
+        drive_fit = drive_mod.fit_drive(base, model, drive, fit_gap)
+        rb_tab, rpt_tab, cp_tab = (np.interp(axis, drive_fit.knots, v) for v in
+                                   (drive_fit.rb_ohm, drive_fit.rpt_ohm, drive_fit.cp_f))
+        if fit_gap:
+            half_gap = drive_fit.half_gap_v
+            half_gap_how = ("fitted to the drive recordings (their samples on the side "
+                            "opposite the branch)")
+        elif len(branches) == 2:
+            half_gap = model.half_gap_from_branches(low_rate_r(rb_tab, rpt_tab))
+        elif sign:
+            half_gap_how = "not identifiable: no drive sample on the other side; 0"
+    elif model.one_branch:
+        sign = model.one_branch
+        points_soc, points_v, sides = _rested_points(pulse_recs, runs, soc, rest_a, capacity)
+        branch_v = np.interp(points_soc, ocv_mod.FINE_SOC,
+                             branches[sign].voltage_v - model.drop_v(
+                                 sign, low_rate_r(rb_tab, rpt_tab)))
+        estimate = hysteresis.half_gap_from_points(branch_v, sign, points_v, sides)
+        half_gap = estimate or 0.0
+        half_gap_how = ("from the pulse tests' long rests on the other side (median)"
+                        if estimate is not None else
+                        "not identifiable: no long rest on the other side of the branch; 0")
+    curve = model.curve(low_rate_r(rb_tab, rpt_tab), half_gap)
 
     def rb_of(s: np.ndarray) -> np.ndarray:
         return np.interp(s, axis, rb_tab)
@@ -221,10 +303,11 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
     def cp_of(s: np.ndarray) -> np.ndarray:
         return np.interp(s, axis, cp_tab)
 
-    # the pulse tests' own one-sample step ratio: what online ohmic tracking compares to
+    # the tests' own one-sample step ratio: what online ohmic tracking compares to
+    step_recs = pulse_recs or drive_recs
     try:
         step, step_count = ohmic.step_ratio(((r.current_a, r.voltage_v, rb_of(soc[id(r)]))
-                                             for r in pulse_recs), ohmic.OhmicSettings().min_step_v)
+                                             for r in step_recs), ohmic.OhmicSettings().min_step_v)
     except ValueError:  # no sharp step (a slew-limited tester): nothing to compare against
         step, step_count = 1.0, 0
 
@@ -239,21 +322,31 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
                                            cp_of, settle)
             if len(s) == 0:
                 continue
-            rows.append(rpc_mod.table_row(s, values, axis, run.current_a,
-                                          o.rpc_soc_halfwidth, rec.source, rpt_tab))
+            try:
+                rows.append(rpc_mod.table_row(s, values, axis, run.current_a,
+                                              o.rpc_soc_halfwidth, rec.source, rpt_tab))
+            except IdentificationError as exc:
+                notes.append(f"skipped: {exc}")
+                continue
             cc_list.append((rec, run))
-    if not rows:
+    if not rows and not drive:
         raise IdentificationError(
-            f"no constant-current runs (>= {d.cc_min_c:g}C for >= {d.cc_min_s:g} s, longer "
-            f"than --settle-s {o.settle_s:g} s) in the constant-current recordings")
-    rows = rpc_mod.merge_rows(rows, capacity)
+            f"{_names(cc_recs)}: no constant-current runs (>= {d.cc_min_c:g}C for >= "
+            f"{d.cc_min_s:g} s, longer than --settle-s {o.settle_s:g} s)")
+    rows = rpc_mod.merge_rows(rows, capacity) if rows else []
+    for sign in (-1, 1):
+        if not any(np.sign(r.current_a) == sign for r in rows):
+            if not drive:
+                raise IdentificationError(
+                    f"{_names(cc_recs)}: Rp,c needs constant-current runs in both directions "
+                    f"(found currents {np.round([r.current_a for r in rows], 2).tolist()} A)")
+            rows.append(rpc_mod.RpcRow(sign * capacity, rpt_tab.copy(),
+                                       np.zeros(len(axis), bool)))
+            notes.append(f"no {'charge' if sign > 0 else 'discharge'} constant-current run: "
+                         f"Rp,c at {sign:+d}C = Rp,t (not identified)")
+    rows.sort(key=lambda r: r.current_a)
     currents = np.array([r.current_a for r in rows])
-    if not (np.any(currents < 0) and np.any(currents > 0)):
-        raise IdentificationError("Rp,c needs constant-current runs in both directions "
-                                  f"(found currents {np.round(currents, 2).tolist()} A)")
 
-    limits = Limits(o.voltage_min_v, o.voltage_max_v, o.current_min_c * capacity,
-                    o.current_max_c * capacity)
     cell = CellParams(o.name, o.source, capacity, o.coulombic_efficiency, limits, axis,
                       curve(axis), rb_tab, rpt_tab, cp_tab, currents,
                       np.array([r.rpc_ohm for r in rows]), WpLaw())
@@ -263,25 +356,61 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
                             soc[id(rec)], np.asarray(rec.voltage_v), run, o.wp_pre_s,
                             o.wp_score_s)
              for rec, run in cc_list]
-    poly = wp_fit.fit_poly(rates, capacity)
+    try:
+        law = WpLaw(rise_poly=wp_fit.fit_poly(rates, capacity))
+    except IdentificationError as exc:
+        if not drive:
+            raise
+        law = WpLaw()
+        notes.append(f"wp rise law: the paper's ({exc})")
     cell = CellParams(o.name, o.source, capacity, o.coulombic_efficiency, limits, axis,
                       cell.ocv_v, rb_tab, rpt_tab, cp_tab, currents, cell.rpc_ohm,
-                      WpLaw(rise_poly=poly), round(step, 4))
+                      law, round(step, 4), round(half_gap, 6))
 
-    errors = [open_loop_error(cell, rec, soc[id(rec)], kind)
+    # Rp,c against the drive, where the drive's wp makes it matter
+    drive_wp_max = 0.0
+    if drive:
+        drive = [replace(dd, wp=wp_series(cell, dd.time_s, dd.current_a)) for dd in drive]
+        drive_wp_max = max(float(np.max(dd.wp)) for dd in drive)
+        if drive_wp_max >= WP_IDENTIFIABLE and cc_list:
+            scaled = drive_mod.fit_drive(cell, model, drive, False, fit_rpc_scale=True)
+            if "rpc_scale" in scaled.frozen:
+                notes.append(f"drive: Rp,c not identifiable from the drive (wp reaches "
+                             f"{drive_wp_max:.2f}, but a 20 % change of Rp,c moves the "
+                             "error by < 0.1 mV): from the constant-current runs")
+            else:
+                cell = replace(cell, rpc_ohm=cell.rpc_ohm * scaled.rpc_scale)
+                notes.append(f"drive: Rp,c scaled by {scaled.rpc_scale:.3f} to fit the "
+                             f"drive (wp reaches {drive_wp_max:.2f})")
+        else:
+            notes.append(f"drive: Rp,c not identifiable from the drive (wp <= "
+                         f"{drive_wp_max:.3f} under the law); "
+                         + ("from the constant-current runs" if cc_list else "= Rp,t"))
+
+    errors = [open_loop_error(cell, rec, soc[id(rec)], kind, capacity)
               for kind, recs in ((("pulse", pulse_recs), ("cc", cc_recs)) if report else ())
-              + (("check", check_recs),)
+              + (("drive", drive_recs), ("check", check_recs))
               for rec in recs]
     return Identification(cell, capacity, measured, offset, curve, fits, singles, rows, rates,
-                          errors, all_windows, step_count)
+                          errors, all_windows, step_count, half_gap_how, drive_fit,
+                          drive_wp_max, tuple(notes), offset_how)
 
 
-def open_loop_error(cell: CellParams, rec: Recording, soc: np.ndarray, kind: str
-                    ) -> VoltageFit:
-    """Open-loop DPR and Thevenin voltage errors over a whole recording with a given SOC."""
-    out = []
+def open_loop_error(cell: CellParams, rec: Recording, soc: np.ndarray, kind: str,
+                    capacity_ah: float | None = None) -> VoltageFit:
+    """Open-loop DPR and Thevenin voltage errors over a whole recording with a given SOC.
+
+    With ``capacity_ah`` the OCV is taken on the recording's hysteresis side (midline ±
+    the cell's ``ocv_hysteresis_v``, :func:`.hysteresis.side`) as in the drive fit, and
+    the DPR error on the midline alone (what the estimators use) is given too."""
+    h = float(np.mean(cell.ocv_hysteresis_v))
+    sides = (hysteresis.side(rec.time_s, rec.current_a, capacity_ah) if capacity_ah
+             else np.zeros(len(rec)))
+    out, midline = [], None
     for model in ("dpr", "thevenin"):
         sim = simulate_voltage_given_soc(cell, rec.time_s, rec.current_a, soc, model)
-        err = sim.voltage_v - rec.voltage_v
+        err = sim.voltage_v + sides * h - rec.voltage_v
         out += [float(np.sqrt(np.mean(err**2))), float(np.max(np.abs(err)))]
-    return VoltageFit(rec.source, kind, len(rec), *out)
+        if midline is None:
+            midline = float(np.sqrt(np.mean((sim.voltage_v - rec.voltage_v) ** 2)))
+    return VoltageFit(rec.source, kind, len(rec), *out, midline)

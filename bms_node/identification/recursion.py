@@ -21,6 +21,9 @@ def linear_recursion(log_a: np.ndarray, b: np.ndarray, x0: float) -> np.ndarray:
     """
     log_a = np.maximum(np.asarray(log_a, dtype=float), -_BLOCK_DECAY)
     b = np.asarray(b, dtype=float)
+    if not (np.all(np.isfinite(log_a)) and np.all(np.isfinite(b))):
+        raise ValueError("linear recursion: non-finite coefficients (a resistance or "
+                         "capacitance that is zero, negative or not finite)")
     n = len(log_a)
     out = np.empty(n)
     if n == 0:

@@ -27,16 +27,21 @@ def format_report(result: Identification) -> str:
     out = [f"cell {cell.name!r}: capacity {result.capacity_ah:.4f} Ah"]
     offset = result.current_offset_a
     if offset is not None:
-        how = ("charge Ah − discharge Ah over both branches' time"
-               if result.capacity_measured_ah is not None
-               else "the level of the pulse tests' rests; no low-rate run")
         prefix = ("" if result.capacity_measured_ah is None else
                   f"low-rate run: capacity {result.capacity_measured_ah:.4f} Ah, ")
-        out.append(f"  {prefix}current offset {offset * 1e3:+.2f} mA ({how}); if the vehicle "
+        out.append(f"  {prefix}current offset {offset * 1e3:+.2f} mA ({result.offset_how}); "
+                   "if the vehicle "
                    f"reads current through this sensor: node.yaml current_sensor.offset_a: "
                    f"{offset:.4f}")
     out.append(f"OCV: {result.ocv.method}; {cell.ocv_v[0]:.3f} V at SOC "
                f"{cell.soc_axis[0]:g} … {cell.ocv_v[-1]:.3f} V at SOC {cell.soc_axis[-1]:g}")
+    out.append(f"hysteresis half-gap (ocv_hysteresis_v): "
+               f"{float(np.mean(cell.ocv_hysteresis_v)) * 1e3:.1f} mV; {result.half_gap_how}")
+    if result.drive_fit is not None:
+        out += _drive_lines(result)
+    if not result.pulse_fits:
+        out.append("no pulse tests: Rb, Rp,t, Cp from the drive fit")
+        return _tail(result, out)
     out.append("pulse fits, all pulses at a SOC point jointly (these go into the cell file):")
     out.append("    SOC   Rb mΩ  Rp,t mΩ     Cp F     τ s  pulses  RMSE mV  max mV")
     for f in result.pulse_fits:
@@ -56,6 +61,30 @@ def format_report(result: Identification) -> str:
         out.append("no one-sample current step in the pulse tests moves the voltage by "
                    f">= {ohmic.OhmicSettings().min_step_v * 1e3:g} mV: rb_step_ratio 1 "
                    "(online ohmic tracking compares against the file's Rb as it is)")
+    return _tail(result, out)
+
+
+def _drive_lines(result: Identification) -> list[str]:
+    fit = result.drive_fit
+    out = [f"drive fit (Levenberg–Marquardt on the open-loop voltage, {fit.samples} samples "
+           f"inside SOC 0.05–0.95, {fit.iterations} iterations): weighted RMS "
+           f"{fit.rmse_v * 1e3:.2f} mV; knots at SOC "
+           f"{', '.join(f'{k:.2f}' for k in fit.knots)}",
+           "    SOC   Rb mΩ  Rp,t mΩ     Cp F     τ s"]
+    for k, rb, rpt, cp in zip(fit.knots, fit.rb_ohm, fit.rpt_ohm, fit.cp_f, strict=True):
+        out.append(f"  {k:5.3f} {rb * 1e3:7.2f} {rpt * 1e3:8.2f} {cp:8.0f} {rpt * cp:7.1f}")
+    out.append(f"  initial Up per file: {', '.join(f'{u * 1e3:+.1f} mV' for u in fit.up0_v)}")
+    if fit.frozen:
+        out.append(f"  not identifiable from the drive (kept at the start value): "
+                   f"{', '.join(fit.frozen)}")
+    return out
+
+
+def _tail(result: Identification, out: list[str]) -> str:
+    cell = result.cell
+    if result.step_count and not result.pulse_fits:
+        out.append(f"one-sample voltage step / (Rb·ΔI) over {result.step_count} current steps "
+                   f"of the drives: {cell.rb_step_ratio:.4f} (rb_step_ratio)")
     out.append("Rp,c (Eq. 3) rows:")
     for row in result.rpc_rows:
         out.append(f"  {row.current_a:+8.3f} A: {np.count_nonzero(row.covered)}/"
@@ -70,13 +99,18 @@ def format_report(result: Identification) -> str:
                    f"{r.rmse_thevenin_v * 1e3:17.2f}{note}")
     a, b, c = cell.wp_law.rise_poly
     out.append(f"wp rise law: dwp/dt = {a:.3e}·I² + {b:+.3e}·I + {c:+.3e} /s (I in C); "
-               "thresholds and fall rates: the paper's")
+               "thresholds and fall rates: the paper's (not identifiable from these tests)")
+    out += [f"note: {n}" for n in result.notes]
     if result.errors:
-        out.append("open-loop voltage error, whole recording (SOC given; DPR with the fitted "
-                   "law vs Thevenin Rp = Rp,t):")
-        out.append("  kind   samples   DPR RMSE mV  max mV   Thevenin RMSE mV  max mV  file")
+        out.append("open-loop voltage error, whole recording (SOC given; OCV on the "
+                   "recording's hysteresis side, midline ± half-gap; DPR with the fitted law "
+                   "vs Thevenin Rp = Rp,t; 'midline': DPR on the cell file's OCV alone, as "
+                   "the estimators run it):")
+        out.append("  kind   samples   DPR RMSE mV  max mV   Thevenin RMSE mV  max mV  "
+                   "midline RMSE mV  file")
         for e in result.errors:
             out.append(f"  {e.kind:5s} {e.samples:9d} {e.rmse_dpr_v * 1e3:12.2f} "
                        f"{e.max_dpr_v * 1e3:7.2f} {e.rmse_thevenin_v * 1e3:18.2f} "
-                       f"{e.max_thevenin_v * 1e3:7.2f}  {e.source}")
+                       f"{e.max_thevenin_v * 1e3:7.2f} {e.rmse_dpr_midline_v * 1e3:16.2f}  "
+                       f"{e.source}")
     return "\n".join(out)

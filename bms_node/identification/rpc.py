@@ -6,9 +6,13 @@ lag is removed with the model's own RC equation, ``Rp = Up/(I − Cp·dUp/dt)`` 
 ``Up = Ut − Uocv − Rb·I`` (``dUp/dt`` a 60 s least-squares slope), which is Eq. 3 exactly
 when Up is steady. Each SOC point takes a straight-line fit of the run's values within
 ``soc_halfwidth`` of it, evaluated at the point (unbiased where the run ends inside the
-bin). Points the settled part of a run never reaches take the value of the nearest point
-it does reach, scaled by the pulse-derived SOC shape ``Rp,t(SOC)/Rp,t(nearest)``
-(reported as not covered). One table row per distinct run current.
+bin); a point whose fit is not positive and finite (e.g. where the voltage collapses at
+an end of the SOC range) counts as not reached. Points the settled part of a run never
+reaches take the value of the nearest point it does reach, scaled by the SOC shape of
+Rp,t, ``Rp,t(SOC)/Rp,t(nearest)`` limited to [1/2, 2] (reported as not covered; pulse
+Rp,t at the SOC ends can change forty-fold, more than says anything about a run that
+never got there): a run that covers only part of the SOC range holds its nearest measured
+value, it is never clamped to zero. One table row per distinct run current.
 """
 
 from __future__ import annotations
@@ -19,6 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from bms_node.identification.segments import IdentificationError, Run
+
+#: Bounds of the Rp,t shape ratio carried to points a run does not reach.
+SHAPE_RATIO = (0.5, 2.0)
 
 
 @dataclass(frozen=True)
@@ -32,17 +39,18 @@ class RpcRow:
 
 def eq3_values(time_s: np.ndarray, soc: np.ndarray, voltage: np.ndarray,
                current: np.ndarray, run: Run, ocv: Callable, rb: Callable, cp: Callable,
-               settle_samples: int, slope_samples: int = 601
+               settle_samples: int, slope_s: float = 60.0
                ) -> tuple[np.ndarray, np.ndarray]:
     """(SOC, Rp,c) at every settled sample of one run (see module docstring); ``dUp/dt``
-    is the least-squares slope over ``slope_samples`` centred on each sample."""
+    is the least-squares slope over ``slope_s`` (at least 3 samples) centred on each
+    sample."""
     sl = slice(run.start, run.stop)
     t, s, v, i = time_s[sl], soc[sl], voltage[sl], current[sl]
     up = v - ocv(s) - rb(s) * i
-    half = slope_samples // 2
+    dt = float(np.median(np.diff(t)))
+    half = max(1, round(0.5 * slope_s / dt))
     if len(up) <= 2 * half + 2:
         return s[:0], up[:0]
-    dt = float(np.median(np.diff(t)))
     offsets = (np.arange(2 * half + 1) - half) * dt
     kernel = offsets / np.sum(offsets**2)
     dup = np.convolve(up, kernel[::-1], mode="valid")  # the slope at each centre sample
@@ -63,17 +71,17 @@ def table_row(run_soc: np.ndarray, run_rpc: np.ndarray, soc_axis: np.ndarray,
         if np.count_nonzero(near) >= 10:
             _, intercept = np.polyfit(run_soc[near] - point, run_rpc[near], 1)
             values[j] = intercept
-    covered = ~np.isnan(values)
+    covered = np.isfinite(values) & (values > 0)
     if not covered.any():
         raise IdentificationError(
             f"{source}: the constant-current run at {current_a:.2f} A has no settled samples "
-            "near any SOC point (run too short for --settle-s?)")
+            "with a positive Rp,c near any SOC point (run too short for --settle-s?)")
     idx = np.flatnonzero(covered)
     nearest = idx[np.argmin(np.abs(soc_axis[:, None] - soc_axis[idx][None, :]), axis=1)]
     filled = values[nearest]
     if shape is not None:
-        filled = filled * shape / shape[nearest]
-    return RpcRow(current_a, np.maximum(filled, 0.0), covered)
+        filled = filled * np.clip(shape / shape[nearest], *SHAPE_RATIO)
+    return RpcRow(current_a, filled, covered)
 
 
 def merge_rows(rows: list[RpcRow], capacity_ah: float, tolerance_c: float = 0.05

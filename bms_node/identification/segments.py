@@ -1,8 +1,10 @@
 """Find the parts of a test recording: rests, pulses, constant-current and low-rate runs.
 
 Works from the current alone (no labels), so it reads data this project did not make. A
-*run* is a stretch of samples whose current stays within a tolerance of its neighbours;
-its current is the median. Sign: current positive = charge.
+*run* is a stretch of samples whose current stays within a tolerance of its neighbours and
+within ``drift_tolerance`` of the level it started at (so the constant-voltage taper after
+a constant-current charge, where the current falls smoothly, is not part of the
+constant-current run); its current is the median. Sign: current positive = charge.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ class Detection:
     """Thresholds for :func:`find_runs` and the run classifiers (A, s, C-rates)."""
 
     step_tolerance: float = 0.02       # relative current change that starts a new run
+    drift_tolerance: float = 0.05      # ... or relative drift from the run's opening level
     noise_factor: float = 8.0          # ... or above this many σ of the sample-to-sample noise
     rest_c: float = 0.01               # |I| below this is a rest
     pulse_min_s: float = 5.0
@@ -63,13 +66,39 @@ def find_runs(recording: Recording, detection: Detection) -> list[Run]:
                            max(detection.noise_factor * noise, 1e-3))
     breaks = np.flatnonzero(step > tolerance) + 1
     edges = np.concatenate(([0], breaks, [len(current)]))
+    floor = max(detection.noise_factor * noise, 1e-3)
     time = np.asarray(recording.time_s, float)
     dt = np.median(np.diff(time))
     runs = []
     for start, stop in itertools.pairwise(edges):
-        runs.append(Run(int(start), int(stop), float(np.median(current[start:stop])),
-                        float(time[stop - 1] - time[start] + dt)))
+        for a, b in _drift_split(current, int(start), int(stop), detection.drift_tolerance,
+                                 floor):
+            runs.append(Run(a, b, float(np.median(current[a:b])),
+                            float(time[b - 1] - time[a] + dt)))
     return runs
+
+
+_OPENING = 5  # samples whose median is a run's opening level (and the drift smoothing)
+
+
+def _drift_split(current: np.ndarray, start: int, stop: int, relative: float,
+                 floor_a: float) -> list[tuple[int, int]]:
+    """Split ``start:stop`` where the current (a running mean of ``_OPENING`` samples, so
+    single noisy samples do not split) leaves the opening level by more than ``relative``
+    of it or ``floor_a``."""
+    out = []
+    while stop - start > _OPENING:
+        segment = current[start:stop]
+        level = float(np.median(segment[:_OPENING]))
+        smooth = np.convolve(segment, np.full(_OPENING, 1.0 / _OPENING), mode="valid")
+        away = np.flatnonzero(np.abs(smooth - level) > max(relative * abs(level), floor_a))
+        if not away.size:
+            break
+        cut = start + max(int(away[0]), 1)
+        out.append((start, cut))
+        start = cut
+    out.append((start, stop))
+    return out
 
 
 def pulses(runs: list[Run], capacity_ah: float, d: Detection) -> list[tuple[Run, Run]]:

@@ -11,7 +11,7 @@ import numpy as np
 from bms_node.identification.pipeline import Options, identify
 from bms_node.identification.report import format_report
 from bms_node.identification.segments import IdentificationError
-from bms_node.model import dump_cell
+from bms_node.model import CellFileError, dump_cell
 from bms_node.recording import RecordingError, read_csv
 
 COLUMN_KEYS = ("time_s", "current_a", "voltage_v", "soc_true", "segment")
@@ -33,18 +33,26 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     """Register ``identify``."""
     p = subparsers.add_parser(
         "identify", help="identify DPR cell parameters from test CSVs",
-        description="Fit Rb, Rp,t, Cp (pulses), Rp,c (constant-current runs, Eq. 3), OCV "
-        "(low-rate run) and the wp rise law (Eq. 6) from test recordings; write a cell "
-        "YAML and print the fit quality. CSV columns: time_s, current_a (charge > 0), "
+        description="Fit Rb, Rp,t, Cp (pulses and/or drive recordings), Rp,c "
+        "(constant-current runs, Eq. 3), OCV and hysteresis half-gap (low-rate branches) and "
+        "the wp rise law (Eq. 6) from test recordings; write a cell YAML and print the fit "
+        "quality. CSV (or .csv.gz) columns: time_s, current_a (charge > 0), "
         "voltage_v[, soc_true]; other names via --column.")
-    p.add_argument("--pulse", nargs="+", required=True, metavar="CSV",
-                   help="pulse-test recordings (30 s pulses between rests)")
-    p.add_argument("--cc", nargs="+", required=True, metavar="CSV",
-                   help="constant-current runs, both directions")
-    p.add_argument("--ocv", nargs="*", default=[], metavar="CSV",
-                   help="low-rate run: a full discharge and a full charge (else the OCV "
-                        "comes from long rests in the pulse tests and --capacity-ah is "
-                        "needed)")
+    p.add_argument("--pulse", nargs="+", default=[], metavar="CSV",
+                   help="pulse-test recordings (30 s pulses between rests); optional with "
+                        "--drive")
+    p.add_argument("--drive", nargs="+", default=[], metavar="CSV",
+                   help="dynamic recordings (e.g. DST, UDDS): Rb, Rp,t, Cp (and with one OCV "
+                        "branch the hysteresis half-gap) fitted by least squares on the "
+                        "open-loop voltage")
+    p.add_argument("--cc", nargs="+", default=[], metavar="CSV",
+                   help="constant-current runs, both directions (a CC-CV charge's taper is "
+                        "left out); optional with --drive")
+    p.add_argument("--ocv", nargs="+", default=[], metavar="CSV",
+                   help="low-rate OCV branches, one file or several: a full discharge and/or "
+                        "a full charge (one branch only: the other side from the drive or "
+                        "the pulse rests; no branch: the OCV comes from long rests in the "
+                        "pulse tests and --capacity-ah is needed)")
     p.add_argument("--check", nargs="*", default=[], metavar="CSV",
                    help="extra recordings (e.g. a drive profile) to report the open-loop "
                         "DPR and Thevenin voltage error on")
@@ -80,17 +88,14 @@ def run(args: argparse.Namespace) -> int:
     try:
         columns = _columns(args.column)
     except argparse.ArgumentTypeError as exc:
-        print(f"bms-node identify: {exc}", file=sys.stderr)
-        return 2
+        return _fail(str(exc), 2)
     if not 0 < args.soc_step <= 0.5:
-        print(f"bms-node identify: --soc-step {args.soc_step} must be in (0, 0.5]",
-              file=sys.stderr)
-        return 2
+        return _fail(f"--soc-step {args.soc_step} must be in (0, 0.5]", 2)
     n = round(1.0 / args.soc_step)
     if abs(n * args.soc_step - 1.0) > 1e-9:
-        print(f"bms-node identify: --soc-step {args.soc_step} must divide 1",
-              file=sys.stderr)
-        return 2
+        return _fail(f"--soc-step {args.soc_step} must divide 1", 2)
+    if not args.pulse and not args.drive:
+        return _fail("give pulse tests (--pulse) or drive recordings (--drive), or both", 2)
     argv = list(sys.argv[2:] if args.argv is None else args.argv)
     if "--note" in argv:  # the note is comment text, not part of how the file was made
         k = argv.index("--note")
@@ -100,17 +105,22 @@ def run(args: argparse.Namespace) -> int:
         name=args.name, source=command, capacity_ah=args.capacity_ah, soc0=args.soc0,
         soc_axis=np.round(np.linspace(0.0, 1.0, n + 1), 9), relax_s=args.relax_s,
         settle_s=args.settle_s, correct_offset=not args.no_offset_correction)
-    try:
-        load = [[read_csv(f, columns) for f in files]
-                for files in (args.pulse, args.cc, args.ocv, args.check)]
-        result = identify(*load[:3], options, check_recs=load[3], report=not args.no_report)
-    except (RecordingError, IdentificationError) as exc:
-        print(f"bms-node identify: {exc}", file=sys.stderr)
-        return 1
     header = args.note + ("\n" if args.note else "") + (
         "Written by `bms-node identify` (bms_node/identification); the command is in "
         "'source'.")
-    dump_cell(result.cell, args.output, header)
+    try:
+        load = [[read_csv(f, columns) for f in files]
+                for files in (args.pulse, args.cc, args.ocv, args.check, args.drive)]
+        result = identify(*load[:3], options, check_recs=load[3], report=not args.no_report,
+                          drive_recs=load[4])
+        dump_cell(result.cell, args.output, header)
+    except (RecordingError, IdentificationError, CellFileError) as exc:
+        return _fail(str(exc), 1)
+    except OSError as exc:
+        return _fail(f"{args.output}: cannot write: {exc.strerror}", 1)
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:  # numerics gave up
+        files = " ".join((*args.pulse, *args.drive, *args.cc, *args.ocv))
+        return _fail(f"{files}: identification failed: {exc}", 1)
     print(format_report(result))
     print(f"wrote {args.output}")
     if args.plot:
@@ -119,6 +129,12 @@ def run(args: argparse.Namespace) -> int:
         plot_identification(result, args.plot)
         print(f"wrote {args.plot}")
     return 0
+
+
+def _fail(message: str, code: int) -> int:
+    """Print one line ``error: <file>: <what>`` to stderr; return ``code``."""
+    print(f"bms-node identify: error: {' '.join(message.split())}", file=sys.stderr)
+    return code
 
 
 def main(argv: list[str]) -> int:

@@ -93,7 +93,7 @@ def test_offset_without_a_low_rate_run_comes_from_the_rests(csvs, tmp_path, caps
             "--column", "current_a=I_A", "--column", "voltage_v=U_V", "--no-report"]
     assert main([*args, "-o", str(tmp_path / "cell.yaml")]) == 0
     printed = capsys.readouterr().out
-    assert "current offset +150.00 mA (the level of the pulse tests' rests" in printed
+    assert "current offset +150.00 mA (the level of the tests' rests" in printed
     cell = load_cell(tmp_path / "cell.yaml")
     for soc in (0.3, 0.5, 0.7):
         assert float(lookup.rb(cell, soc)) == pytest.approx(float(lookup.rb(true_cell, soc)),

@@ -172,7 +172,8 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
         raise IdentificationError("identification needs pulse tests (--pulse) or a drive "
                                   "recording (--drive)")
     if not cc_recs and not drive_recs:
-        raise IdentificationError("identification needs at least one constant-current run")
+        raise IdentificationError(f"{_names(pulse_recs)}: identification needs at least one "
+                                  "constant-current run (--cc) or a drive recording (--drive)")
     d = o.detection
     notes: list[str] = []
 
@@ -185,8 +186,8 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
             {sign: ocv_mod.make_branch(rec, run) for sign, (rec, run) in found.items()})
     capacity = o.capacity_ah if o.capacity_ah is not None else measured
     if capacity is None:
-        raise IdentificationError("no capacity: give --capacity-ah or a low-rate OCV branch "
-                                  "(--ocv)")
+        raise IdentificationError(f"{_names([*pulse_recs, *drive_recs])}: no capacity: give "
+                                  "--capacity-ah or a low-rate OCV branch (--ocv)")
     offset_how = "charge Ah − discharge Ah over both branches' time"
     if offset is None and o.correct_offset:  # no two branches: the level of the rests
         offset = _rest_offset([*pulse_recs, *drive_recs, *cc_recs], capacity, d)
@@ -235,8 +236,11 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
             f"{rest_a * 1e3:.0f} mA; a larger current-sensor offset hides the "
             "rests: give a low-rate OCV run (--ocv) so that it is measured and removed)")
     groups = pulse_mod.group_by_soc(all_windows, o.soc_group_gap)
-    fits = [pulse_mod.fit_group(g, curve) for g in groups]
-    singles = [pulse_mod.fit_group([w], curve) for w in all_windows]
+    try:
+        fits = [pulse_mod.fit_group(g, curve) for g in groups]
+        singles = [pulse_mod.fit_group([w], curve) for w in all_windows]
+    except IdentificationError as exc:
+        raise IdentificationError(f"{_names(pulse_recs)}: {exc}") from None
     fit_soc = np.array([f.soc for f in fits])
 
     def table(values: list[float]) -> np.ndarray:
@@ -352,15 +356,17 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
                       np.array([r.rpc_ohm for r in rows]), WpLaw())
 
     # wp law rise polynomial
-    rates = [wp_fit.fit_run(cell, np.asarray(rec.time_s), np.asarray(rec.current_a),
-                            soc[id(rec)], np.asarray(rec.voltage_v), run, o.wp_pre_s,
-                            o.wp_score_s)
-             for rec, run in cc_list]
+    rates: list[wp_fit.RunRate] = []
     try:
+        for rec, run in cc_list:
+            rates.append(wp_fit.fit_run(cell, np.asarray(rec.time_s),
+                                        np.asarray(rec.current_a), soc[id(rec)],
+                                        np.asarray(rec.voltage_v), run, o.wp_pre_s,
+                                        o.wp_score_s))
         law = WpLaw(rise_poly=wp_fit.fit_poly(rates, capacity))
     except IdentificationError as exc:
         if not drive:
-            raise
+            raise IdentificationError(f"{_names(cc_recs)}: {exc}") from None
         law = WpLaw()
         notes.append(f"wp rise law: the paper's ({exc})")
     cell = CellParams(o.name, o.source, capacity, o.coulombic_efficiency, limits, axis,

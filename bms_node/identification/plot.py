@@ -13,18 +13,9 @@ from bms_node.identification.pipeline import Identification
 from bms_node.identification.wp_fit import at_bound
 
 
-def plot_identification(result: Identification, path: str | Path) -> None:
-    """Save a 2×3 panel PNG of ``result`` to ``path``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    cell = result.cell
-    fig, axes = plt.subplots(2, 3, figsize=(16, 9))
-    # pulse fits at the SOC point nearest 0.5
+def _pulse_panel(ax, result: Identification) -> None:
+    """The pulse fits at the SOC point nearest 0.5, pulses side by side."""
     group = min(result.pulse_fits, key=lambda f: abs(f.soc - 0.5))
-    ax = axes[0, 0]
     offset = 0.0
     for w, fitted in sorted(zip(group.windows, group.fitted_v, strict=True),
                             key=lambda p: p[0].pulse_current_a):
@@ -37,10 +28,30 @@ def plot_identification(result: Identification, path: str | Path) -> None:
     ax.set_xlabel("s (pulses concatenated)")
     ax.set_ylabel("V")
 
-    soc = np.array([f.soc for f in result.pulse_fits])
+
+def plot_identification(result: Identification, path: str | Path) -> None:
+    """Save a 2×3 panel PNG of ``result`` to ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cell = result.cell
+    fig, axes = plt.subplots(2, 3, figsize=(16, 9))
+    if result.pulse_fits:
+        _pulse_panel(axes[0, 0], result)
+        soc = np.array([f.soc for f in result.pulse_fits])
+        rb, rpt = (np.array([getattr(f, k) for f in result.pulse_fits])
+                   for k in ("rb_ohm", "rpt_ohm"))
+        cp, tau = (np.array([getattr(f, k) for f in result.pulse_fits]) for k in ("cp_f", "tau_s"))
+    else:  # fitted to drives: the tables themselves
+        axes[0, 0].text(0.5, 0.5, "no pulse tests\n(Rb, Rp,t, Cp fitted to the drives)",
+                        ha="center", va="center", transform=axes[0, 0].transAxes)
+        soc, rb, rpt, cp = cell.soc_axis, cell.rb_ohm, cell.rpt_ohm, cell.cp_f
+        tau = rpt * cp
     ax = axes[0, 1]
-    ax.plot(soc, [f.rb_ohm * 1e3 for f in result.pulse_fits], "o-", label="Rb")
-    ax.plot(soc, [f.rpt_ohm * 1e3 for f in result.pulse_fits], "s-", label="Rp,t")
+    ax.plot(soc, rb * 1e3, "o-", label="Rb")
+    ax.plot(soc, rpt * 1e3, "s-", label="Rp,t")
     for row in result.rpc_rows:
         ax.plot(cell.soc_axis, row.rpc_ohm * 1e3, lw=0.8,
                 label=f"Rp,c {row.current_a / result.capacity_ah:+.1f}C")
@@ -51,9 +62,9 @@ def plot_identification(result: Identification, path: str | Path) -> None:
     ax.set_title("resistances", fontsize=9)
 
     ax = axes[0, 2]
-    ax.plot(soc, [f.cp_f for f in result.pulse_fits], "o-")
+    ax.plot(soc, cp, "o-")
     ax2 = ax.twinx()
-    ax2.plot(soc, [f.tau_s for f in result.pulse_fits], "s--", color="tab:orange")
+    ax2.plot(soc, tau, "s--", color="tab:orange")
     ax.set_xlabel("SOC")
     ax.set_ylabel("Cp (F)")
     ax2.set_ylabel("τ = Rp,t·Cp (s)", color="tab:orange")

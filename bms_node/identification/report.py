@@ -42,7 +42,9 @@ def format_report(result: Identification) -> str:
     if not result.pulse_fits:
         out.append("no pulse tests: Rb, Rp,t, Cp from the drive fit")
         return _tail(result, out)
-    out.append("pulse fits, all pulses at a SOC point jointly (these go into the cell file):")
+    out.append("pulse fits, all pulses at a SOC point jointly ("
+               + ("the drive fit above started from these and replaced them):"
+                  if result.drive_fit is not None else "these go into the cell file):"))
     out.append("    SOC   Rb mΩ  Rp,t mΩ     Cp F     τ s  pulses  RMSE mV  max mV")
     for f in result.pulse_fits:
         out.append(f"  {f.soc:5.3f} {f.rb_ohm * 1e3:7.3f} {f.rpt_ohm * 1e3:8.3f} "

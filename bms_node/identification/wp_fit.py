@@ -87,13 +87,17 @@ def at_bound(rate: RunRate) -> bool:
 def fit_poly(rates: list[RunRate], capacity_ah: float) -> tuple[float, float, float]:
     """(a, b, c) of ``r = a·I² + b·I + c`` (I in C-rate) by least squares over the runs
     whose rate is not at a search bound; with fewer than three such runs, fewer terms
-    (c only, then b·I + c)."""
+    (c only, then b·I + c). A polynomial that is not positive everywhere between the runs'
+    currents and 0 (a rise law that falls) drops a term, down to the mean rate."""
     usable = [r for r in rates if not at_bound(r)]
     if not usable:
         raise IdentificationError("no constant-current run constrains the wp rise rate "
                                   "(every best rate is at the search range's end)")
     current_c = np.array([r.current_a for r in usable]) / capacity_ah
     rate = np.array([r.rate_per_s for r in usable])
-    degree = min(2, len(usable) - 1)
-    coef = np.polyfit(current_c, rate, degree)
+    span = np.linspace(min(current_c.min(), 0.0), max(current_c.max(), 0.0), 101)
+    for degree in range(min(2, len(usable) - 1), -1, -1):
+        coef = np.polyfit(current_c, rate, degree)
+        if degree == 0 or np.all(np.polyval(coef, span) > 0):
+            break
     return tuple(float(x) for x in np.concatenate((np.zeros(2 - degree), coef)))  # type: ignore[return-value]

@@ -164,10 +164,11 @@ class OcvModel:
         """Half the charge-branch minus discharge-branch voltage on ``FINE_SOC`` (V)."""
         return 0.5 * (self.branches[1].voltage_v - self.branches[-1].voltage_v)
 
-    def half_gap_from_branches(self, resistance_ohm: np.ndarray) -> float:
+    def half_gap_from_branches(self, resistance_ohm: dict[int, np.ndarray]) -> float:
         """Hysteresis half-gap (V, >= 0) of two branches: half their difference less the
-        mean resistive drop, median over :data:`HALF_GAP_SOC`."""
-        drops = 0.5 * (self.drop_v(1, resistance_ohm) - self.drop_v(-1, resistance_ohm))
+        mean resistive drop (``resistance_ohm``: each branch's low-rate resistance on
+        ``FINE_SOC``), median over :data:`HALF_GAP_SOC`."""
+        drops = 0.5 * (self.drop_v(1, resistance_ohm[1]) - self.drop_v(-1, resistance_ohm[-1]))
         inner = (HALF_GAP_SOC[0] <= FINE_SOC) & (HALF_GAP_SOC[1] >= FINE_SOC)
         return max(0.0, float(np.median((self.raw_half_gap_v() - drops)[inner])))
 
@@ -195,7 +196,7 @@ class OcvModel:
             sign = self.one_branch
             name = "charge" if sign > 0 else "discharge"
             method = (f"low-rate {name} branch only ({self.branches[sign].source}) less its "
-                      f"I·(Rb + Rp,t) drop and {'+' if sign > 0 else '-'}half-gap "
+                      f"I·(Rb + Rp) drop and {'+' if sign > 0 else '-'}half-gap "
                       f"{half_gap_v * 1e3:.1f} mV")
         return OcvCurve(monotone(self.midline(resistance_ohm, half_gap_v)), method)
 

@@ -34,7 +34,7 @@ from bms_node.identification.segments import (
     pulses,
     soc_series,
 )
-from bms_node.model import simulate_voltage_given_soc, wp_series
+from bms_node.model import lookup, simulate_voltage_given_soc, wp_series
 from bms_node.model.params import CellParams, Limits, WpLaw
 from bms_node.recording import Recording
 
@@ -78,6 +78,8 @@ class VoltageFit:
     rmse_thevenin_v: float
     max_thevenin_v: float
     rmse_dpr_midline_v: float  # DPR on the OCV midline alone (no hysteresis side)
+    rmse_dpr_inner_v: float  # DPR, samples at SOC 0.05-0.95 only (NaN: none)
+    rmse_thevenin_inner_v: float
 
 
 @dataclass(frozen=True)
@@ -105,6 +107,7 @@ class Identification:
 
 REST_SEARCH_C = 0.05  # without a low-rate run, rests are looked for below this |I|
 WP_IDENTIFIABLE = 0.1  # Rp,c is fitted to a drive only where its wp reaches this
+INNER_SOC = (0.05, 0.95)  # the SOC range the drive fit scores (the OCV ends are steep)
 
 
 def _rest_offset(recs: list[Recording], capacity_ah: float, d: Detection) -> float | None:
@@ -150,6 +153,30 @@ def _start_tables(drive: list[drive_mod.DriveData], axis: np.ndarray, capacity_a
     rb = drive_mod.rb_from_steps(drive, capacity_ah)
     return (np.full(len(axis), rb), np.full(len(axis), 0.5 * rb),
             np.full(len(axis), 60.0 / (0.5 * rb)))
+
+
+def _final_half_gap(cell: CellParams, model: ocv_mod.OcvModel, half_gap: float,
+                    provisional_r: np.ndarray) -> tuple[float, ocv_mod.OcvCurve]:
+    """The half-gap (V) and OCV curve with each branch's resistance as the model has it at
+    the branch current once Rp,c is known: Rb + Rp,c(I) (on a run of hours wp is 1).
+
+    Two branches: half their difference less that drop. One branch: the half-gap found
+    with ``provisional_r`` (Rb + Rp,t) is moved so that the OCV on the other side (what was
+    measured there) stays: h' = h − |I|·ΔR/2 (median over ``HALF_GAP_SOC``, >= 0); that
+    moves the one-branch midline by |I|·ΔR/2 after Eq. 3 has used it (0.05 A·10 mΩ/2 =
+    0.25 mV on the real cell: not iterated)."""
+    fine = ocv_mod.FINE_SOC
+    resistance = {s: lookup.rb(cell, fine) + lookup.rpc(cell, fine, b.current_a)
+                  for s, b in model.branches.items()}
+    if len(model.branches) == 2:
+        return (model.half_gap_from_branches(resistance),
+                model.curve(resistance[1], 0.0))
+    sign = model.one_branch
+    inner = (fine >= ocv_mod.HALF_GAP_SOC[0]) & (fine <= ocv_mod.HALF_GAP_SOC[1])
+    shift = abs(model.branches[sign].current_a) * float(
+        np.median((resistance[sign] - provisional_r)[inner])) / 2.0
+    half_gap = max(0.0, half_gap - shift)
+    return half_gap, model.curve(resistance[sign], half_gap)
 
 
 def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
@@ -258,10 +285,10 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
         rb_tab, rpt_tab, cp_tab = _start_tables(drive, axis, capacity)
 
     def low_rate_r(rb: np.ndarray, rpt: np.ndarray) -> np.ndarray:
-        """The branches' resistance Rb + Rp,t on FINE_SOC (Ω)."""
+        """The branches' resistance before Rp,c is known, Rb + Rp,t on FINE_SOC (Ω)."""
         return np.interp(ocv_mod.FINE_SOC, axis, rb + rpt)
 
-    half_gap = (model.half_gap_from_branches(low_rate_r(rb_tab, rpt_tab))
+    half_gap = (model.half_gap_from_branches({s: low_rate_r(rb_tab, rpt_tab) for s in branches})
                 if len(branches) == 2 else 0.0)
     limits = Limits(o.voltage_min_v, o.voltage_max_v, o.current_min_c * capacity,
                     o.current_max_c * capacity)
@@ -272,7 +299,7 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
 
     # Drive → Rb, Rp,t, Cp (and the half-gap with one branch)
     drive_fit = None
-    half_gap_how = ("half the branch difference less the branches' I·(Rb + Rp,t) drop"
+    half_gap_how = ("half the branch difference less the branches' I·(Rb + Rp,c) drop"
                     if len(branches) == 2 else "not measured (no low-rate branch): 0")
     if drive:
         sign = model.one_branch
@@ -284,8 +311,6 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
             half_gap = drive_fit.half_gap_v
             half_gap_how = ("fitted to the drive recordings (their samples on the side "
                             "opposite the branch)")
-        elif len(branches) == 2:
-            half_gap = model.half_gap_from_branches(low_rate_r(rb_tab, rpt_tab))
         elif sign:
             half_gap_how = "not identifiable: no drive sample on the other side; 0"
     elif model.one_branch:
@@ -354,6 +379,9 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
     cell = CellParams(o.name, o.source, capacity, o.coulombic_efficiency, limits, axis,
                       curve(axis), rb_tab, rpt_tab, cp_tab, currents,
                       np.array([r.rpc_ohm for r in rows]), WpLaw())
+    if branches:  # the half-gap with the branches' model resistance Rb + Rp,c(I_branch)
+        half_gap, curve = _final_half_gap(cell, model, half_gap, low_rate_r(rb_tab, rpt_tab))
+        cell = replace(cell, ocv_v=curve(axis))
 
     # wp law rise polynomial
     rates: list[wp_fit.RunRate] = []
@@ -412,11 +440,13 @@ def open_loop_error(cell: CellParams, rec: Recording, soc: np.ndarray, kind: str
     h = float(np.mean(cell.ocv_hysteresis_v))
     sides = (hysteresis.side(rec.time_s, rec.current_a, capacity_ah) if capacity_ah
              else np.zeros(len(rec)))
-    out, midline = [], None
+    inner = (soc >= INNER_SOC[0]) & (soc <= INNER_SOC[1])
+    out, midline, inside = [], None, []
     for model in ("dpr", "thevenin"):
         sim = simulate_voltage_given_soc(cell, rec.time_s, rec.current_a, soc, model)
         err = sim.voltage_v + sides * h - rec.voltage_v
         out += [float(np.sqrt(np.mean(err**2))), float(np.max(np.abs(err)))]
+        inside.append(float(np.sqrt(np.mean(err[inner] ** 2))) if inner.any() else np.nan)
         if midline is None:
             midline = float(np.sqrt(np.mean((sim.voltage_v - rec.voltage_v) ** 2)))
-    return VoltageFit(rec.source, kind, len(rec), *out, midline)
+    return VoltageFit(rec.source, kind, len(rec), *out, midline, *inside)

@@ -109,10 +109,11 @@ def _tail(result: Identification, out: list[str]) -> str:
                    "vs Thevenin Rp = Rp,t; 'midline': DPR on the cell file's OCV alone, as "
                    "the estimators run it):")
         out.append("  kind   samples   DPR RMSE mV  max mV   Thevenin RMSE mV  max mV  "
-                   "midline RMSE mV  file")
+                   "midline RMSE mV  SOC 5-95 %: DPR / Thevenin RMSE mV  file")
         for e in result.errors:
             out.append(f"  {e.kind:5s} {e.samples:9d} {e.rmse_dpr_v * 1e3:12.2f} "
                        f"{e.max_dpr_v * 1e3:7.2f} {e.rmse_thevenin_v * 1e3:18.2f} "
-                       f"{e.max_thevenin_v * 1e3:7.2f} {e.rmse_dpr_midline_v * 1e3:16.2f}  "
-                       f"{e.source}")
+                       f"{e.max_thevenin_v * 1e3:7.2f} {e.rmse_dpr_midline_v * 1e3:16.2f} "
+                       f"{e.rmse_dpr_inner_v * 1e3:18.2f} / {e.rmse_thevenin_inner_v * 1e3:6.2f}"
+                       f"  {e.source}")
     return "\n".join(out)

@@ -33,6 +33,9 @@ def test_committed_default_cell_matches_regeneration(regenerated):
     np.testing.assert_allclose(committed.wp_law.rise_poly, regenerated.wp_law.rise_poly,
                                rtol=1e-4, atol=1e-9)
     assert committed.rb_step_ratio == pytest.approx(regenerated.rb_step_ratio, abs=1e-4)
+    assert committed.ocv_hysteresis_v == pytest.approx(regenerated.ocv_hysteresis_v, abs=2e-6)
+    # the simulated cell's hysteresis_v is 5 mV (sim/cells/lfp-8ah-sim.yaml)
+    assert committed.ocv_hysteresis_v == pytest.approx(0.005, abs=1e-3)
     assert 0.8 < committed.rb_step_ratio < 1.0  # the pulse fit's Rb exceeds a 0.1 s step's
 
 

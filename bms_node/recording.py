@@ -15,6 +15,7 @@ import gzip
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
@@ -67,6 +68,19 @@ class Recording:
         )
 
 
+def is_csv(path: str | Path) -> bool:
+    """True for a ``.csv`` or ``.csv.gz`` name (any case)."""
+    return str(path).lower().endswith((".csv", ".csv.gz"))
+
+
+def open_text(path: str | Path) -> TextIO:
+    """Open a CSV for reading as text, gunzipping it if the name ends in ``.gz``."""
+    path = Path(path)
+    if path.suffix.lower() == ".gz":
+        return gzip.open(path, "rt", newline="")
+    return path.open(newline="")
+
+
 def read_csv(path: str | Path, columns: Mapping[str, str] | None = None) -> Recording:
     """Read a recording CSV (gzip-compressed if the name ends in ``.gz``).
 
@@ -77,8 +91,7 @@ def read_csv(path: str | Path, columns: Mapping[str, str] | None = None) -> Reco
     names = {key: key for key in (*REQUIRED, *OPTIONAL_FLOAT, "segment")}
     names.update(columns or {})
     try:
-        with (gzip.open(path, "rt", newline="") if path.suffix == ".gz"
-              else path.open(newline="")) as fh:
+        with open_text(path) as fh:
             reader = csv.reader(fh)
             header = [h.strip() for h in next(reader)]
             rows = list(reader)

@@ -30,7 +30,7 @@ import numpy as np
 
 from bms_node.can.bus import open_bus, send
 from bms_node.can.codec import BmsCodec, Measurement, Truth
-from bms_node.recording import Recording, RecordingError, read_csv
+from bms_node.recording import Recording, RecordingError, is_csv, open_text, read_csv
 from bms_node.service.collector import IdleCollector
 from bms_node.service.logs import setup_logging
 
@@ -43,15 +43,17 @@ def load_samples(profile: str, soc0: float | None, seed: int, noise: bool) -> Re
     from sim import profiles, scenario
 
     path = Path(profile)
-    if path.suffix.lower() != ".csv":
+    if not is_csv(path):
         return scenario.make_recording(profile, soc0=soc0, seed=seed, noise=noise)
     try:
-        with path.open(newline="") as fh:
+        with open_text(path) as fh:
             header = [h.strip() for h in next(csv.reader(fh))]
     except FileNotFoundError:
         raise RecordingError(f"{path}: no such file") from None
     except StopIteration:
         raise RecordingError(f"{path}: empty file (no header row)") from None
+    except (OSError, EOFError, UnicodeDecodeError, csv.Error) as exc:
+        raise RecordingError(f"{path}: cannot read: {exc}") from None
     if "voltage_v" in header:
         rec = read_csv(path)
     else:

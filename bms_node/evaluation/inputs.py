@@ -10,11 +10,12 @@ from collections.abc import Callable
 from pathlib import Path
 
 from bms_node.io.candump import read_candump
-from bms_node.recording import Recording, RecordingError, read_csv
+from bms_node.recording import Recording, RecordingError, is_csv, read_csv
 
 PROFILE_PREFIX = "profile:"
 #: ``.log``: a candump ``-L`` log of the bus (measurement frames, plus truth frames if any).
-READERS: dict[str, Callable[[Path], Recording]] = {".csv": read_csv, ".log": read_candump}
+READERS: dict[str, Callable[[Path], Recording]] = {".csv": read_csv, ".csv.gz": read_csv,
+                                                   ".log": read_candump}
 
 
 def load_recording(source: str | Path, *, soc0_true: float | None = None, seed: int = 0,
@@ -32,7 +33,8 @@ def load_recording(source: str | Path, *, soc0_true: float | None = None, seed: 
         except (KeyError, ValueError) as exc:
             raise RecordingError(f"profile {name!r}: {exc}") from None
     path = Path(source)
-    reader = READERS.get(path.suffix.lower())
+    suffix = "".join(path.suffixes[-2:]).lower() if is_csv(path) else path.suffix.lower()
+    reader = READERS.get(suffix)
     if reader is None:
         raise RecordingError(f"{path}: unsupported input format {path.suffix!r} "
                              f"(supported: {', '.join(sorted(READERS))})")

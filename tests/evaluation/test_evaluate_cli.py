@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gzip
 import json
 import subprocess
 import sys
@@ -136,3 +137,13 @@ def test_load_recording_rejects_unknown_format(tmp_path):
     path.write_text("x")
     with pytest.raises(RecordingError, match=r"run\.mf4: unsupported input format"):
         load_recording(path)
+
+
+def test_csv_gz_input_loads_like_csv(files, tmp_path):
+    csv, _ = files
+    packed = tmp_path / "run.csv.gz"
+    packed.write_bytes(gzip.compress(csv.read_bytes()))
+    plain, got = load_recording(str(csv)), load_recording(str(packed))
+    np.testing.assert_array_equal(got.voltage_v, plain.voltage_v)
+    with pytest.raises(RecordingError, match=r"unsupported input format '\.gz'"):
+        load_recording(str(tmp_path / "run.txt.gz"))

@@ -12,7 +12,10 @@ are tables on SOC knots 0.1 apart over the SOC the drive covers (held at the end
 outside), fitted in log form (always positive); h and U0 in volts. With one OCV branch the
 midline itself moves with h and the resistances (:meth:`.ocv.OcvModel.midline`).
 Levenberg–Marquardt with forward-difference Jacobians, residuals weighted by √Δt (time,
-not sample count, counts). A parameter whose 20 % change (5 mV for h, U0) moves the RMS
+not sample count, counts), a smoothness term on each table's log-steps between knots
+(:data:`SMOOTH_V`: a one-RC model on a cell with several time constants otherwise buys
+tiny gains with tables that jump from knot to knot), every parameter inside
+:data:`BOUNDS`. A parameter whose 20 % change (5 mV for h, U0) moves the RMS
 error by less than :data:`MIN_EFFECT_V` is not identifiable from the data and is kept at its
 start value (reported). Samples outside ``soc_range`` are not scored (the steep OCV ends).
 Sign: current positive = charge.
@@ -25,7 +28,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from bms_node.identification.ocv import FINE_SOC, OcvModel, monotone
+from bms_node.identification.ocv import FINE_SOC, OcvCurve, OcvModel
 from bms_node.identification.openloop import dpr_voltage
 from bms_node.identification.segments import IdentificationError
 from bms_node.model.params import CellParams
@@ -33,6 +36,13 @@ from bms_node.model.params import CellParams
 #: A parameter must move the weighted RMS voltage error by at least this (V) to be fitted.
 MIN_EFFECT_V = 1e-4
 KNOT_SPACING = 0.1
+SMOOTH_V = 2e-3  # a 10 % step between neighbouring knots costs as much as 0.2 mV RMS
+MAX_STEP = 1.0  # largest change of one parameter per iteration (log: a factor e; V)
+#: Box of each parameter block, in its own units (Ω, s, V, factor): a parameter the data
+#: barely hold cannot run off to where the model step is unstable (τ >= 0.5 s at 1 s
+#: sub-steps) or the numbers overflow.
+BOUNDS = {"rb": (1e-6, 10.0), "rpt": (1e-6, 10.0), "tau": (0.5, 1e5),
+          "half_gap": (0.0, 0.5), "up0": (-1.0, 1.0), "rpc_scale": (0.1, 10.0)}
 TAU_STARTS_S = (10.0, 60.0, 300.0)
 
 
@@ -59,7 +69,6 @@ class DriveFit:
     rpt_ohm: np.ndarray
     cp_f: np.ndarray
     half_gap_v: float
-    rpc_scale: float
     up0_v: tuple[float, ...]
     fitted: tuple[str, ...]
     frozen: tuple[str, ...]
@@ -87,6 +96,15 @@ class _Layout:
     def names(self) -> list[str]:
         return [name if size == 1 else f"{name}[{k}]"
                 for name, size, _ in self.blocks for k in range(size)]
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper) of every parameter in the vector's units (log where log)."""
+        lo, hi = [], []
+        for name, size, log in self.blocks:
+            low, high = (np.log(b) if log else b for b in BOUNDS[name])
+            lo.append(np.full(size, low))
+            hi.append(np.full(size, high))
+        return np.concatenate(lo), np.concatenate(hi)
 
     def deltas(self) -> np.ndarray:
         return np.concatenate([np.full(size, 0.2 if log else 5e-3)
@@ -145,12 +163,20 @@ class _Problem:
         h = float(self.value(theta, "half_gap")[0]) if self.has("half_gap") else (
             float(np.mean(self.base.ocv_hysteresis_v)))
         resistance = np.interp(FINE_SOC, axis, rb + rpt)
-        ocv = np.interp(axis, FINE_SOC, monotone(self.ocv.midline(resistance, h)))
+        ocv = self.ocv.curve(resistance, h)(axis)
         scale = float(self.value(theta, "rpc_scale")[0]) if self.has("rpc_scale") else 1.0
         return replace(self.base, ocv_v=ocv, rb_ohm=rb, rpt_ohm=rpt, cp_f=cp,
                        rpc_ohm=self.base.rpc_ohm * scale), h
 
+    def objective(self, theta: np.ndarray) -> np.ndarray:
+        """The residual the fit minimizes: :meth:`residual` and the smoothness rows,
+        ``SMOOTH_V·√N`` times each table's log-step from knot to knot."""
+        weight = SMOOTH_V * np.sqrt(self.samples)
+        steps = [weight * np.diff(theta[self.where[n]]) for n in ("rb", "rpt", "tau")]
+        return np.concatenate([self.residual(theta), *steps])
+
     def residual(self, theta: np.ndarray) -> np.ndarray:
+        """√Δt-weighted model − measured voltage (V) on the scored samples."""
         cell, h = self.cell(theta)
         up0 = self.value(theta, "up0")
         out = []
@@ -172,8 +198,10 @@ def _jacobian(f: Callable, theta: np.ndarray, r: np.ndarray, free: np.ndarray) -
 
 
 def _levenberg_marquardt(f: Callable, theta: np.ndarray, free: np.ndarray,
+                         bounds: tuple[np.ndarray, np.ndarray],
                          iterations: int = 40) -> tuple[np.ndarray, int]:
-    """Minimize ``|f(theta)|²`` over the ``free`` entries of ``theta``."""
+    """Minimize ``|f(theta)|²`` over the ``free`` entries of ``theta`` inside ``bounds``
+    (a step is cut to :data:`MAX_STEP` and clipped into the box)."""
     r = f(theta)
     cost, damping = float(r @ r), 1e-3
     for n in range(1, iterations + 1):
@@ -182,9 +210,12 @@ def _levenberg_marquardt(f: Callable, theta: np.ndarray, free: np.ndarray,
         diag = np.maximum(np.diag(normal), 1e-30)
         while True:
             step = np.linalg.solve(normal + damping * np.diag(diag), -gradient)
+            step *= min(1.0, MAX_STEP / max(float(np.max(np.abs(step))), 1e-300))
             trial = theta.copy()
             trial[free] += step
-            r_trial = f(trial)
+            trial = np.clip(trial, *bounds)
+            with np.errstate(all="ignore"):  # a wild trial is rejected below, not warned
+                r_trial = f(trial)
             cost_trial = float(r_trial @ r_trial)
             if np.isfinite(cost_trial) and cost_trial < cost:
                 break
@@ -205,7 +236,7 @@ def _start(problem: _Problem, rb: np.ndarray, rpt: np.ndarray, tau: np.ndarray, 
                          ("half_gap", h), ("up0", up0), ("rpc_scale", 0.0)):
         if problem.has(name):
             theta[problem.where[name]] = values
-    return theta
+    return np.clip(theta, *problem.layout.bounds())
 
 
 def _identifiable(problem: _Problem, theta: np.ndarray) -> np.ndarray:
@@ -216,12 +247,10 @@ def _identifiable(problem: _Problem, theta: np.ndarray) -> np.ndarray:
 
 
 def fit_drive(base: CellParams, ocv: OcvModel, data: list[DriveData], fit_half_gap: bool,
-              fit_rpc_scale: bool = False, start: CellParams | None = None,
               soc_range: tuple[float, float] = (0.05, 0.95)) -> DriveFit:
-    """Fit the drive recordings (see module docstring). ``base`` gives the wp law, Rp,c
-    rows and capacity; ``start`` (default ``base``) the start tables; without usable
-    start tables (``start`` None and ``base`` with placeholder tables) give one."""
-    first = start or base
+    """Fit the drive recordings (see module docstring). ``base`` gives the start tables,
+    the start half-gap, the wp law, the Rp,c rows and the capacity. First one value per
+    table from a few time constants, then the tables on the knots from the best of those."""
     covered = np.concatenate([d.soc[(d.soc >= soc_range[0]) & (d.soc <= soc_range[1])]
                               for d in data])
     if not covered.size:
@@ -237,22 +266,21 @@ def fit_drive(base: CellParams, ocv: OcvModel, data: list[DriveData], fit_half_g
         if fit_half_gap:
             blocks.append(("half_gap", 1, False))
         blocks.append(("up0", len(data), False))
-        if fit_rpc_scale:
-            blocks.append(("rpc_scale", 1, True))
         return _Layout(tuple(blocks))
 
     # stage 1: one value per table (SOC-independent), from a few time constants
     mid = 0.5 * (lo + hi)
     coarse = _Problem(base, ocv, data, np.array([mid]), layout(1), soc_range)
-    rb1 = float(np.interp(mid, first.soc_axis, first.rb_ohm))
-    rpt1 = float(np.interp(mid, first.soc_axis, first.rpt_ohm))
-    tau1 = rpt1 * float(np.interp(mid, first.soc_axis, first.cp_f))
+    rb1 = float(np.interp(mid, base.soc_axis, base.rb_ohm))
+    rpt1 = float(np.interp(mid, base.soc_axis, base.rpt_ohm))
+    tau1 = rpt1 * float(np.interp(mid, base.soc_axis, base.cp_f))
     best = None
     for tau in sorted({tau1, *TAU_STARTS_S}):
         theta = _start(coarse, np.array([rb1]), np.array([rpt1]), np.array([tau]), h0, 0.0)
-        theta, _ = _levenberg_marquardt(coarse.residual, theta,
-                                        _identifiable(coarse, theta), 15)
-        cost = float(np.sum(coarse.residual(theta) ** 2))
+        theta, _ = _levenberg_marquardt(coarse.objective, theta,
+                                        _identifiable(coarse, theta), coarse.layout.bounds(),
+                                        15)
+        cost = float(np.sum(coarse.objective(theta) ** 2))
         if best is None or cost < best[0]:
             best = (cost, theta)
     theta1 = best[1]
@@ -266,15 +294,35 @@ def fit_drive(base: CellParams, ocv: OcvModel, data: list[DriveData], fit_half_g
                    float(theta1[s1["half_gap"]][0]) if fit_half_gap else h0, 0.0)
     theta[problem.where["up0"]] = theta1[s1["up0"]]
     free = _identifiable(problem, theta)
-    theta, iterations = _levenberg_marquardt(problem.residual, theta, free)
+    theta, iterations = _levenberg_marquardt(problem.objective, theta, free,
+                                             problem.layout.bounds())
     r = problem.residual(theta)
     names = problem.layout.names()
-    h = problem.cell(theta)[1]
     return DriveFit(
         knots, problem.value(theta, "rb"), problem.value(theta, "rpt"),
-        problem.value(theta, "tau") / problem.value(theta, "rpt"), max(0.0, h),
-        float(problem.value(theta, "rpc_scale")[0]) if fit_rpc_scale else 1.0,
-        tuple(float(u) for u in problem.value(theta, "up0")),
+        problem.value(theta, "tau") / problem.value(theta, "rpt"),
+        max(0.0, problem.cell(theta)[1]), tuple(float(u) for u in problem.value(theta, "up0")),
         tuple(n for n, f in zip(names, free, strict=True) if f),
         tuple(n for n, f in zip(names, free, strict=True) if not f),
         float(np.sqrt(np.mean(r**2))), problem.samples, iterations)
+
+
+def fit_rpc_scale(cell: CellParams, data: list[DriveData],
+                  soc_range: tuple[float, float] = (0.05, 0.95)) -> float | None:
+    """The factor (> 0) on all of ``cell``'s Rp,c rows that fits the drives best, every
+    other table (and the OCV, half-gap) held, the initial Up per file free; None if it is
+    not identifiable (a 20 % change moves the error by less than :data:`MIN_EFFECT_V`)."""
+    n = len(cell.soc_axis)
+    layout = _Layout((("rb", n, True), ("rpt", n, True), ("tau", n, True),
+                      ("up0", len(data), False), ("rpc_scale", 1, True)))
+    held = OcvModel({}, OcvCurve(np.interp(FINE_SOC, cell.soc_axis, cell.ocv_v), "cell"))
+    problem = _Problem(cell, held, data, cell.soc_axis, layout, soc_range)
+    theta = _start(problem, cell.rb_ohm, cell.rpt_ohm, cell.rpt_ohm * cell.cp_f,
+                   float(np.mean(cell.ocv_hysteresis_v)), 0.0)
+    free = _identifiable(problem, theta)
+    for name in ("rb", "rpt", "tau"):
+        free[problem.where[name]] = False
+    if not free[problem.where["rpc_scale"]][0]:
+        return None
+    theta, _ = _levenberg_marquardt(problem.objective, theta, free, problem.layout.bounds())
+    return float(problem.value(theta, "rpc_scale")[0])

@@ -382,6 +382,13 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
     if branches:  # the half-gap with the branches' model resistance Rb + Rp,c(I_branch)
         half_gap, curve = _final_half_gap(cell, model, half_gap, low_rate_r(rb_tab, rpt_tab))
         cell = replace(cell, ocv_v=curve(axis))
+        if len(branches) == 2:
+            inner = ((ocv_mod.HALF_GAP_SOC[0] <= ocv_mod.FINE_SOC)
+                     & (ocv_mod.HALF_GAP_SOC[1] >= ocv_mod.FINE_SOC))
+            raw = float(np.median(model.raw_half_gap_v()[inner]))
+            half_gap_how += (f"; half the difference alone {raw * 1e3:.1f} mV (medians "
+                             f"over SOC {ocv_mod.HALF_GAP_SOC[0]:g}–"
+                             f"{ocv_mod.HALF_GAP_SOC[1]:g}; not below 0)")
 
     # wp law rise polynomial
     rates: list[wp_fit.RunRate] = []
@@ -406,20 +413,19 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
     if drive:
         drive = [replace(dd, wp=wp_series(cell, dd.time_s, dd.current_a)) for dd in drive]
         drive_wp_max = max(float(np.max(dd.wp)) for dd in drive)
-        if drive_wp_max >= WP_IDENTIFIABLE and cc_list:
-            scaled = drive_mod.fit_drive(cell, model, drive, False, fit_rpc_scale=True)
-            if "rpc_scale" in scaled.frozen:
-                notes.append(f"drive: Rp,c not identifiable from the drive (wp reaches "
-                             f"{drive_wp_max:.2f}, but a 20 % change of Rp,c moves the "
-                             "error by < 0.1 mV): from the constant-current runs")
-            else:
-                cell = replace(cell, rpc_ohm=cell.rpc_ohm * scaled.rpc_scale)
-                notes.append(f"drive: Rp,c scaled by {scaled.rpc_scale:.3f} to fit the "
-                             f"drive (wp reaches {drive_wp_max:.2f})")
-        else:
-            notes.append(f"drive: Rp,c not identifiable from the drive (wp <= "
-                         f"{drive_wp_max:.3f} under the law); "
+        scale = (drive_mod.fit_rpc_scale(cell, drive)
+                 if drive_wp_max >= WP_IDENTIFIABLE and cc_list else None)
+        if scale is None:
+            why = (f"a 20 % change of Rp,c moves the error by < "
+                   f"{drive_mod.MIN_EFFECT_V * 1e3:g} mV" if drive_wp_max >= WP_IDENTIFIABLE
+                   else f"wp < {WP_IDENTIFIABLE:g}")
+            notes.append(f"drive: Rp,c not identifiable from the drive (wp reaches "
+                         f"{drive_wp_max:.2f} under the law; {why}); "
                          + ("from the constant-current runs" if cc_list else "= Rp,t"))
+        else:
+            cell = replace(cell, rpc_ohm=cell.rpc_ohm * scale)
+            notes.append(f"drive: Rp,c rows scaled by {scale:.3f} to fit the drive (wp "
+                         f"reaches {drive_wp_max:.2f}; the other tables held)")
 
     errors = [open_loop_error(cell, rec, soc[id(rec)], kind, capacity)
               for kind, recs in ((("pulse", pulse_recs), ("cc", cc_recs)) if report else ())

@@ -5,9 +5,9 @@ from the low-rate runs (one file or several; both branches or one; without two, 
 is the level of the tests' rests) → the offset is taken off the current of every test
 recording before anything else is found or fitted (a 100 mA offset on an 8 Ah cell
 otherwise reads every rest as current and no pulse is found) → Rb, Rp,t, Cp from the pulse
-tests → with drive recordings, Rb, Rp,t, Cp refitted to them (:mod:`.drive`; with one OCV
-branch also the hysteresis half-gap, else that comes from the two branches or the pulse
-tests' rests) → the OCV midline → Rp,c from the constant-current runs (Eq. 3) → the wp
+tests → with drive recordings, Rb, Rp,t, Cp refitted to them where they reach in SOC
+(:mod:`.drive`; with one OCV branch also the hysteresis half-gap, else that comes from the
+two branches or the pulse tests' rests) → the OCV midline → Rp,c from the constant-current runs (Eq. 3) → the wp
 law's rise polynomial from the same runs → Rp,c scaled to the drives where their wp makes
 it matter → open-loop voltage errors of the result on every test. Whatever the data cannot
 give is said in :attr:`Identification.notes` and falls back (Rp,c = Rp,t, the paper's wp
@@ -305,8 +305,12 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
         sign = model.one_branch
         fit_gap = bool(sign) and any(np.any(dd.side == -sign) for dd in drive)
         drive_fit = drive_mod.fit_drive(base, model, drive, fit_gap)
-        rb_tab, rpt_tab, cp_tab = (np.interp(axis, drive_fit.knots, v) for v in
-                                   (drive_fit.rb_ohm, drive_fit.rpt_ohm, drive_fit.cp_f))
+        # the drive's tables where it reaches; beyond, the pulse tests' (if any)
+        reach = ((axis >= drive_fit.knots[0]) & (axis <= drive_fit.knots[-1])) | (not fits)
+        rb_tab, rpt_tab, cp_tab = (np.where(reach, np.interp(axis, drive_fit.knots, v), old)
+                                   for v, old in ((drive_fit.rb_ohm, rb_tab),
+                                                  (drive_fit.rpt_ohm, rpt_tab),
+                                                  (drive_fit.cp_f, cp_tab)))
         if fit_gap:
             half_gap = drive_fit.half_gap_v
             half_gap_how = ("fitted to the drive recordings (their samples on the side "

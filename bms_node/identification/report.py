@@ -43,7 +43,8 @@ def format_report(result: Identification) -> str:
         out.append("no pulse tests: Rb, Rp,t, Cp from the drive fit")
         return _tail(result, out)
     out.append("pulse fits, all pulses at a SOC point jointly ("
-               + ("the drive fit above started from these and replaced them):"
+               + ("the drive fit above started from these and replaced them where the drive "
+                  "reaches in SOC):"
                   if result.drive_fit is not None else "these go into the cell file):"))
     out.append("    SOC   Rb mΩ  Rp,t mΩ     Cp F     τ s  pulses  RMSE mV  max mV")
     for f in result.pulse_fits:

@@ -7,11 +7,11 @@ recording before anything else is found or fitted (a 100 mA offset on an 8 Ah ce
 otherwise reads every rest as current and no pulse is found) → Rb, Rp,t, Cp from the pulse
 tests → with drive recordings, Rb, Rp,t, Cp refitted to them where they reach in SOC
 (:mod:`.drive`; with one OCV branch also the hysteresis half-gap, else that comes from the
-two branches or the pulse tests' rests) → the OCV midline → Rp,c from the constant-current runs (Eq. 3) → the wp
-law's rise polynomial from the same runs → Rp,c scaled to the drives where their wp makes
-it matter → open-loop voltage errors of the result on every test. Whatever the data cannot
-give is said in :attr:`Identification.notes` and falls back (Rp,c = Rp,t, the paper's wp
-law), never to zero.
+two branches or the pulse tests' rests) → the OCV midline → Rp,c from the constant-current
+runs (Eq. 3) → the wp law's rise polynomial from the same runs → Rp,c scaled to the drives
+where their wp makes it matter → open-loop voltage errors of the result on every test.
+Whatever the data cannot give is said in :attr:`Identification.notes` and falls back
+(Rp,c = Rp,t, the paper's wp law), never to zero.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from bms_node.identification import rpc as rpc_mod
 from bms_node.identification.segments import (
     Detection,
     IdentificationError,
+    Run,
     constant_current_runs,
     find_runs,
     pulses,
@@ -142,8 +143,8 @@ def _rested_points(recs: list[Recording], runs: dict, soc: dict, rest_a: float,
             if run.is_rest(rest_a) and run.duration_s >= 1200:
                 k = run.stop - 1
                 points.append((soc[id(rec)][k], rec.voltage_v[k], sides[k]))
-    return tuple(np.array(column, dtype=float) for column in zip(*points, strict=True)) \
-        if points else (np.empty(0), np.empty(0), np.empty(0))
+    table = np.array(points, dtype=float).reshape(-1, 3)
+    return table[:, 0], table[:, 1], table[:, 2]
 
 
 def _start_tables(drive: list[drive_mod.DriveData], axis: np.ndarray, capacity_ah: float
@@ -177,6 +178,57 @@ def _final_half_gap(cell: CellParams, model: ocv_mod.OcvModel, half_gap: float,
         np.median((resistance[sign] - provisional_r)[inner])) / 2.0
     half_gap = max(0.0, half_gap - shift)
     return half_gap, model.curve(resistance[sign], half_gap)
+
+
+def _rpc_rows(cc_recs: list[Recording], runs: dict, soc: dict, curve: ocv_mod.OcvCurve,
+              rb_tab: np.ndarray, cp_tab: np.ndarray, rpt_tab: np.ndarray,
+              capacity_ah: float, o: Options, fallback: bool, notes: list[str]
+              ) -> tuple[list[rpc_mod.RpcRow], list[tuple[Recording, Run]]]:
+    """Rp,c rows (Eq. 3) from the constant-current runs, and the runs used. A run whose
+    values give no positive Rp,c is skipped (noted); with ``fallback`` (a drive was given)
+    a direction without any run gets Rp,c = Rp,t at 1C (noted), else that is an error."""
+    d = o.detection
+    axis = np.asarray(o.soc_axis, float)
+
+    def rb_of(s: np.ndarray) -> np.ndarray:
+        return np.interp(s, axis, rb_tab)
+
+    def cp_of(s: np.ndarray) -> np.ndarray:
+        return np.interp(s, axis, cp_tab)
+
+    rows, used = [], []
+    for rec in cc_recs:
+        time = np.asarray(rec.time_s)
+        settle = round(o.settle_s / float(np.median(np.diff(time))))
+        for run in constant_current_runs(runs[id(rec)], capacity_ah, d):
+            s, values = rpc_mod.eq3_values(time, soc[id(rec)], np.asarray(rec.voltage_v),
+                                           np.asarray(rec.current_a), run, curve, rb_of,
+                                           cp_of, settle)
+            if len(s) == 0:
+                continue
+            try:
+                rows.append(rpc_mod.table_row(s, values, axis, run.current_a,
+                                              o.rpc_soc_halfwidth, rec.source, rpt_tab))
+            except IdentificationError as exc:
+                notes.append(f"skipped: {exc}")
+                continue
+            used.append((rec, run))
+    if not rows and not fallback:
+        raise IdentificationError(
+            f"{_names(cc_recs)}: no constant-current runs (>= {d.cc_min_c:g}C for >= "
+            f"{d.cc_min_s:g} s, longer than --settle-s {o.settle_s:g} s)")
+    rows = rpc_mod.merge_rows(rows, capacity_ah) if rows else []
+    for sign in (-1, 1):
+        if not any(np.sign(r.current_a) == sign for r in rows):
+            if not fallback:
+                raise IdentificationError(
+                    f"{_names(cc_recs)}: Rp,c needs constant-current runs in both directions "
+                    f"(found currents {np.round([r.current_a for r in rows], 2).tolist()} A)")
+            rows.append(rpc_mod.RpcRow(sign * capacity_ah, rpt_tab.copy(),
+                                       np.zeros(len(axis), bool)))
+            notes.append(f"no {'charge' if sign > 0 else 'discharge'} constant-current run: "
+                         f"Rp,c at {sign:+d}C = Rp,t (not identified)")
+    return sorted(rows, key=lambda r: r.current_a), used
 
 
 def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
@@ -330,54 +382,18 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
                         "not identifiable: no long rest on the other side of the branch; 0")
     curve = model.curve(low_rate_r(rb_tab, rpt_tab), half_gap)
 
-    def rb_of(s: np.ndarray) -> np.ndarray:
-        return np.interp(s, axis, rb_tab)
-
-    def cp_of(s: np.ndarray) -> np.ndarray:
-        return np.interp(s, axis, cp_tab)
-
     # the tests' own one-sample step ratio: what online ohmic tracking compares to
     step_recs = pulse_recs or drive_recs
     try:
-        step, step_count = ohmic.step_ratio(((r.current_a, r.voltage_v, rb_of(soc[id(r)]))
+        step, step_count = ohmic.step_ratio(((r.current_a, r.voltage_v,
+                                              np.interp(soc[id(r)], axis, rb_tab))
                                              for r in step_recs), ohmic.OhmicSettings().min_step_v)
     except ValueError:  # no sharp step (a slew-limited tester): nothing to compare against
         step, step_count = 1.0, 0
 
     # CC runs → Rp,c (Eq. 3)
-    rows, cc_list = [], []
-    for rec in cc_recs:
-        time = np.asarray(rec.time_s)
-        settle = round(o.settle_s / float(np.median(np.diff(time))))
-        for run in constant_current_runs(runs[id(rec)], capacity, d):
-            s, values = rpc_mod.eq3_values(time, soc[id(rec)], np.asarray(rec.voltage_v),
-                                           np.asarray(rec.current_a), run, curve, rb_of,
-                                           cp_of, settle)
-            if len(s) == 0:
-                continue
-            try:
-                rows.append(rpc_mod.table_row(s, values, axis, run.current_a,
-                                              o.rpc_soc_halfwidth, rec.source, rpt_tab))
-            except IdentificationError as exc:
-                notes.append(f"skipped: {exc}")
-                continue
-            cc_list.append((rec, run))
-    if not rows and not drive:
-        raise IdentificationError(
-            f"{_names(cc_recs)}: no constant-current runs (>= {d.cc_min_c:g}C for >= "
-            f"{d.cc_min_s:g} s, longer than --settle-s {o.settle_s:g} s)")
-    rows = rpc_mod.merge_rows(rows, capacity) if rows else []
-    for sign in (-1, 1):
-        if not any(np.sign(r.current_a) == sign for r in rows):
-            if not drive:
-                raise IdentificationError(
-                    f"{_names(cc_recs)}: Rp,c needs constant-current runs in both directions "
-                    f"(found currents {np.round([r.current_a for r in rows], 2).tolist()} A)")
-            rows.append(rpc_mod.RpcRow(sign * capacity, rpt_tab.copy(),
-                                       np.zeros(len(axis), bool)))
-            notes.append(f"no {'charge' if sign > 0 else 'discharge'} constant-current run: "
-                         f"Rp,c at {sign:+d}C = Rp,t (not identified)")
-    rows.sort(key=lambda r: r.current_a)
+    rows, cc_list = _rpc_rows(cc_recs, runs, soc, curve, rb_tab, cp_tab, rpt_tab, capacity,
+                              o, bool(drive), notes)
     currents = np.array([r.current_a for r in rows])
 
     cell = CellParams(o.name, o.source, capacity, o.coulombic_efficiency, limits, axis,

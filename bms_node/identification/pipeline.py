@@ -418,7 +418,8 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
                                         np.asarray(rec.current_a), soc[id(rec)],
                                         np.asarray(rec.voltage_v), run, o.wp_pre_s,
                                         o.wp_score_s))
-        law = WpLaw(rise_poly=wp_fit.fit_poly(rates, capacity))
+        law = WpLaw(rise_poly=wp_fit.fit_poly(rates, capacity,
+                                              (o.current_min_c, o.current_max_c)))
     except IdentificationError as exc:
         if not drive:
             raise IdentificationError(f"{_names(cc_recs)}: {exc}") from None

@@ -5,6 +5,7 @@ Needs matplotlib (the ``plot`` extra); imported only when a figure is asked for.
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -104,7 +105,7 @@ def plot_identification(result: Identification, path: str | Path) -> None:
     ax.set_ylim(max(cell.ocv_v.min(), 3.0), min(cell.ocv_v.max(), 3.5))
     ax.set_xlabel("SOC")
     ax.set_ylabel("OCV (V)")
-    ax.set_title(f"OCV ({result.ocv.method})", fontsize=9)
+    ax.set_title(textwrap.fill(f"OCV ({result.ocv.method})", 70), fontsize=7)
     for ax in axes.flat:
         ax.grid(alpha=0.3)
     fig.suptitle(f"identification of {cell.name}")

@@ -84,18 +84,20 @@ def at_bound(rate: RunRate) -> bool:
     return not lo * 1.01 < rate.rate_per_s < hi / 1.01
 
 
-def fit_poly(rates: list[RunRate], capacity_ah: float) -> tuple[float, float, float]:
+def fit_poly(rates: list[RunRate], capacity_ah: float,
+             span_c: tuple[float, float] = (-4.0, 2.0)) -> tuple[float, float, float]:
     """(a, b, c) of ``r = a·I² + b·I + c`` (I in C-rate) by least squares over the runs
     whose rate is not at a search bound; with fewer than three such runs, fewer terms
-    (c only, then b·I + c). A polynomial that is not positive everywhere between the runs'
-    currents and 0 (a rise law that falls) drops a term, down to the mean rate."""
+    (c only, then b·I + c). A polynomial that is not positive everywhere over ``span_c``
+    (the cell's current limits, C) and the runs' currents (a rise law that falls where the
+    cell is driven) drops a term, down to the mean rate."""
     usable = [r for r in rates if not at_bound(r)]
     if not usable:
         raise IdentificationError("no constant-current run constrains the wp rise rate "
                                   "(every best rate is at the search range's end)")
     current_c = np.array([r.current_a for r in usable]) / capacity_ah
     rate = np.array([r.rate_per_s for r in usable])
-    span = np.linspace(min(current_c.min(), 0.0), max(current_c.max(), 0.0), 101)
+    span = np.linspace(min(current_c.min(), span_c[0]), max(current_c.max(), span_c[1]), 121)
     for degree in range(min(2, len(usable) - 1), -1, -1):
         coef = np.polyfit(current_c, rate, degree)
         if degree == 0 or np.all(np.polyval(coef, span) > 0):

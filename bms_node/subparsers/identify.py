@@ -118,9 +118,10 @@ def run(args: argparse.Namespace) -> int:
         return _fail(str(exc), 1)
     except OSError as exc:
         return _fail(f"{args.output}: cannot write: {exc.strerror}", 1)
-    except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:  # numerics gave up
+    except Exception as exc:  # numerics that gave up, or a bug: still one line, no trace
         files = " ".join((*args.pulse, *args.drive, *args.cc, *args.ocv))
-        return _fail(f"{files}: identification failed: {exc}", 1)
+        what = "" if isinstance(exc, ValueError | ArithmeticError) else f"{type(exc).__name__}: "
+        return _fail(f"{files}: identification failed: {what}{exc}", 1)
     print(format_report(result))
     print(f"wrote {args.output}")
     if args.plot:

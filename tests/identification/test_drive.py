@@ -154,3 +154,19 @@ def test_cli_errors_are_one_line_naming_the_file(one_branch_cell, tmp_path, caps
     assert err.startswith("bms-node identify: error: ")
     assert message.format(d=tmp_path) in err, err
     assert not (tmp_path / "x.yaml").exists()
+
+
+def test_cli_numerical_failure_is_one_line_too(one_branch_cell, tmp_path, capsys,
+                                                monkeypatch):
+    write_csv(model_drive(one_branch_cell), tmp_path / "drive.csv")
+    write_csv(charge_branch(one_branch_cell, 0.0), tmp_path / "ocv.csv")
+
+    def singular(*args, **kwargs):
+        raise np.linalg.LinAlgError("Singular matrix")
+
+    monkeypatch.setattr(drive_mod, "fit_drive", singular)
+    assert main(["--drive", str(tmp_path / "drive.csv"), "--ocv", str(tmp_path / "ocv.csv"),
+                 "-o", str(tmp_path / "x.yaml")]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert f"{tmp_path / 'drive.csv'}" in err and "identification failed: Singular matrix" in err

@@ -55,18 +55,18 @@ class Detection:
 def find_runs(recording: Recording, detection: Detection) -> list[Run]:
     """Split a recording into runs of near-constant current: a new run starts where the
     current changes by more than ``step_tolerance`` of its size or ``noise_factor`` times
-    the robust σ of the sample-to-sample change (at least 1 mA)."""
+    the robust σ of the sample-to-sample change (at least 1 mA), or drifts more than
+    ``drift_tolerance`` (or that floor) from where the run started."""
     current = np.asarray(recording.current_a, float)
     if len(current) < 2:
         raise IdentificationError(f"{recording.source}: fewer than 2 samples")
     step = np.abs(np.diff(current))
     noise = 1.4826 * np.median(np.abs(step - np.median(step)))
+    floor = max(detection.noise_factor * noise, 1e-3)
     level = np.maximum(np.abs(current[1:]), np.abs(current[:-1]))
-    tolerance = np.maximum(detection.step_tolerance * level,
-                           max(detection.noise_factor * noise, 1e-3))
+    tolerance = np.maximum(detection.step_tolerance * level, floor)
     breaks = np.flatnonzero(step > tolerance) + 1
     edges = np.concatenate(([0], breaks, [len(current)]))
-    floor = max(detection.noise_factor * noise, 1e-3)
     time = np.asarray(recording.time_s, float)
     dt = np.median(np.diff(time))
     runs = []

@@ -78,3 +78,14 @@ def test_one_branch_midline_is_the_branch_less_drop_and_half_gap(low_rate, true_
                            true_cell.rb_ohm + true_cell.rpc_ohm[3])
     assert both.half_gap_from_branches(resistance) < 1e-3
     assert float(np.median(both.raw_half_gap_v()[inner])) > 5e-3  # the drop is there
+
+
+def test_discharge_branch_alone_lies_below_the_midline(low_rate):
+    """The discharge branch alone: midline = branch + |I|·R + h."""
+    discharge = branches([split(low_rate)[0]])
+    model = ocv_mod.OcvModel(discharge)
+    assert model.one_branch == -1 and discharge[-1].current_a < 0
+    mid = model.midline(0.02, 0.015)
+    np.testing.assert_allclose(mid, discharge[-1].voltage_v
+                               + abs(discharge[-1].current_a) * 0.02 + 0.015)
+    assert "discharge branch only" in model.curve(0.02, 0.015).method

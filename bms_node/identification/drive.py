@@ -31,6 +31,7 @@ import numpy as np
 from bms_node.identification.ocv import FINE_SOC, OcvCurve, OcvModel
 from bms_node.identification.openloop import dpr_voltage
 from bms_node.identification.segments import IdentificationError
+from bms_node.model import wp_series
 from bms_node.model.params import CellParams
 
 #: A parameter must move the weighted RMS voltage error by at least this (V) to be fitted.
@@ -42,7 +43,8 @@ MAX_STEP = 1.0  # largest change of one parameter per iteration (log: a factor e
 #: barely hold cannot run off to where the model step is unstable (τ >= 0.5 s at 1 s
 #: sub-steps) or the numbers overflow.
 BOUNDS = {"rb": (1e-6, 10.0), "rpt": (1e-6, 10.0), "tau": (0.5, 1e5),
-          "half_gap": (0.0, 0.5), "up0": (-1.0, 1.0), "rpc_scale": (0.1, 10.0)}
+          "half_gap": (0.0, 0.5), "up0": (-1.0, 1.0), "rpc_scale": (0.1, 10.0),
+          "rise_scale": (0.1, 10.0)}
 TAU_STARTS_S = (10.0, 60.0, 300.0)
 
 
@@ -141,6 +143,7 @@ class _Problem:
             dt = np.diff(d.time_s, prepend=d.time_s[0] - np.median(np.diff(d.time_s)))
             self.weights.append(np.sqrt(dt / np.median(dt))[mask])
         self.samples = int(sum(m.sum() for m in self.masks))
+        self._wp_cache: tuple[tuple[float, ...], list[np.ndarray]] | None = None
         if self.samples < 10 * layout.size():
             raise IdentificationError(
                 f"{', '.join(d.source for d in data)}: {self.samples} drive samples inside "
@@ -165,8 +168,22 @@ class _Problem:
         resistance = np.interp(FINE_SOC, axis, rb + rpt)
         ocv = self.ocv.curve(resistance, h)(axis)
         scale = float(self.value(theta, "rpc_scale")[0]) if self.has("rpc_scale") else 1.0
+        law = self.base.wp_law
+        if self.has("rise_scale"):
+            rise = float(self.value(theta, "rise_scale")[0])
+            law = replace(law, rise_poly=tuple(rise * c for c in law.rise_poly))
         return replace(self.base, ocv_v=ocv, rb_ohm=rb, rpt_ohm=rpt, cp_f=cp,
-                       rpc_ohm=self.base.rpc_ohm * scale), h
+                       rpc_ohm=self.base.rpc_ohm * scale, wp_law=law), h
+
+    def wp(self, cell: CellParams) -> list[np.ndarray]:
+        """wp per file: as given, or (rise rate fitted) from ``cell``'s law, the last one
+        kept (a Jacobian column that does not move the law need not rerun it)."""
+        if not self.has("rise_scale"):
+            return [d.wp for d in self.data]
+        key = cell.wp_law.rise_poly
+        if self._wp_cache is None or self._wp_cache[0] != key:
+            self._wp_cache = (key, [wp_series(cell, d.time_s, d.current_a) for d in self.data])
+        return self._wp_cache[1]
 
     def objective(self, theta: np.ndarray) -> np.ndarray:
         """The residual the fit minimizes: :meth:`residual` and the smoothness rows,
@@ -180,9 +197,9 @@ class _Problem:
         cell, h = self.cell(theta)
         up0 = self.value(theta, "up0")
         out = []
-        for k, (d, mask, w) in enumerate(zip(self.data, self.masks, self.weights,
-                                              strict=True)):
-            v, _ = dpr_voltage(cell, d.time_s, d.current_a, d.soc, d.wp, float(up0[k]))
+        for k, (d, mask, w, wp) in enumerate(zip(self.data, self.masks, self.weights,
+                                                  self.wp(cell), strict=True)):
+            v, _ = dpr_voltage(cell, d.time_s, d.current_a, d.soc, wp, float(up0[k]))
             out.append(w * (v + d.side * h - d.voltage_v)[mask])
         return np.concatenate(out)
 
@@ -233,7 +250,8 @@ def _start(problem: _Problem, rb: np.ndarray, rpt: np.ndarray, tau: np.ndarray, 
            up0: float) -> np.ndarray:
     theta = np.zeros(problem.layout.size())
     for name, values in (("rb", np.log(rb)), ("rpt", np.log(rpt)), ("tau", np.log(tau)),
-                         ("half_gap", h), ("up0", up0), ("rpc_scale", 0.0)):
+                         ("half_gap", h), ("up0", up0), ("rpc_scale", 0.0),
+                         ("rise_scale", 0.0)):
         if problem.has(name):
             theta[problem.where[name]] = values
     return np.clip(theta, *problem.layout.bounds())
@@ -307,14 +325,17 @@ def fit_drive(base: CellParams, ocv: OcvModel, data: list[DriveData], fit_half_g
         float(np.sqrt(np.mean(r**2))), problem.samples, iterations)
 
 
-def fit_rpc_scale(cell: CellParams, data: list[DriveData],
-                  soc_range: tuple[float, float] = (0.05, 0.95)) -> float | None:
-    """The factor (> 0) on all of ``cell``'s Rp,c rows that fits the drives best, every
-    other table (and the OCV, half-gap) held, the initial Up per file free; None if it is
-    not identifiable (a 20 % change moves the error by less than :data:`MIN_EFFECT_V`)."""
+def fit_law_scales(cell: CellParams, data: list[DriveData],
+                   soc_range: tuple[float, float] = (0.05, 0.95)
+                   ) -> tuple[float | None, float | None]:
+    """Factors (> 0) on all of ``cell``'s Rp,c rows and on its wp rise rate that fit the
+    drives best, every other table (and the OCV, half-gap, the law's thresholds) held, the
+    initial Up per file free; None for a factor that is not identifiable (a 20 % change
+    moves the error by less than :data:`MIN_EFFECT_V`)."""
     n = len(cell.soc_axis)
     layout = _Layout((("rb", n, True), ("rpt", n, True), ("tau", n, True),
-                      ("up0", len(data), False), ("rpc_scale", 1, True)))
+                      ("up0", len(data), False), ("rpc_scale", 1, True),
+                      ("rise_scale", 1, True)))
     held = OcvModel({}, OcvCurve(np.interp(FINE_SOC, cell.soc_axis, cell.ocv_v), "cell"))
     problem = _Problem(cell, held, data, cell.soc_axis, layout, soc_range)
     theta = _start(problem, cell.rb_ohm, cell.rpt_ohm, cell.rpt_ohm * cell.cp_f,
@@ -322,7 +343,10 @@ def fit_rpc_scale(cell: CellParams, data: list[DriveData],
     free = _identifiable(problem, theta)
     for name in ("rb", "rpt", "tau"):
         free[problem.where[name]] = False
-    if not free[problem.where["rpc_scale"]][0]:
-        return None
+    scales = ("rpc_scale", "rise_scale")
+    if not any(free[problem.where[name]][0] for name in scales):
+        return None, None
     theta, _ = _levenberg_marquardt(problem.objective, theta, free, problem.layout.bounds())
-    return float(problem.value(theta, "rpc_scale")[0])
+    rpc, rise = (float(problem.value(theta, name)[0]) if free[problem.where[name]][0]
+                 else None for name in scales)
+    return rpc, rise

@@ -429,24 +429,31 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
                       cell.ocv_v, rb_tab, rpt_tab, cp_tab, currents, cell.rpc_ohm,
                       law, round(step, 4), round(half_gap, 6))
 
-    # Rp,c against the drive, where the drive's wp makes it matter
+    # Rp,c and the wp rise rate against the drive, where the drive's wp makes them matter
     drive_wp_max = 0.0
     if drive:
         drive = [replace(dd, wp=wp_series(cell, dd.time_s, dd.current_a)) for dd in drive]
         drive_wp_max = max(float(np.max(dd.wp)) for dd in drive)
-        scale = (drive_mod.fit_rpc_scale(cell, drive)
-                 if drive_wp_max >= WP_IDENTIFIABLE and cc_list else None)
-        if scale is None:
-            why = (f"a 20 % change of Rp,c moves the error by < "
-                   f"{drive_mod.MIN_EFFECT_V * 1e3:g} mV" if drive_wp_max >= WP_IDENTIFIABLE
-                   else f"wp < {WP_IDENTIFIABLE:g}")
-            notes.append(f"drive: Rp,c not identifiable from the drive (wp reaches "
-                         f"{drive_wp_max:.2f} under the law; {why}); "
+        rpc_scale, rise_scale = (drive_mod.fit_law_scales(cell, drive)
+                                 if drive_wp_max >= WP_IDENTIFIABLE else (None, None))
+        why = (f"a 20 % change moves the error by < {drive_mod.MIN_EFFECT_V * 1e3:g} mV"
+               if drive_wp_max >= WP_IDENTIFIABLE else f"wp < {WP_IDENTIFIABLE:g}")
+        where = f"wp reaches {drive_wp_max:.2f} on the drives under the law"
+        if rpc_scale is None:
+            notes.append(f"drive: Rp,c not identifiable from the drive ({where}; {why}); "
                          + ("from the constant-current runs" if cc_list else "= Rp,t"))
         else:
-            cell = replace(cell, rpc_ohm=cell.rpc_ohm * scale)
-            notes.append(f"drive: Rp,c rows scaled by {scale:.3f} to fit the drive (wp "
-                         f"reaches {drive_wp_max:.2f}; the other tables held)")
+            cell = replace(cell, rpc_ohm=cell.rpc_ohm * rpc_scale)
+            notes.append(f"drive: Rp,c rows scaled by {rpc_scale:.3f} to fit the drive "
+                         f"({where}; Rb, Rp,t, Cp, OCV held)")
+        if rise_scale is None:
+            notes.append(f"drive: the wp rise rate is not identifiable from the drive "
+                         f"({where}; {why})")
+        else:
+            law = replace(cell.wp_law, rise_poly=tuple(rise_scale * c
+                                                       for c in cell.wp_law.rise_poly))
+            cell = replace(cell, wp_law=law)
+            notes.append(f"drive: wp rise rate scaled by {rise_scale:.3f} to fit the drive")
 
     errors = [open_loop_error(cell, rec, soc[id(rec)], kind, capacity)
               for kind, recs in ((("pulse", pulse_recs), ("cc", cc_recs)) if report else ())

@@ -26,10 +26,11 @@ from sim import profiles
 HALF_GAP_V = 0.02
 
 
-def drive_profile(capacity_ah: float, soc0: float = 0.9, soc1: float = 0.2, seed: int = 5
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def drive_profile(capacity_ah: float, soc0: float = 0.9, soc1: float = 0.2, seed: int = 5,
+                  cruise_s: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """DST-like steps (4-30 s, -2C … +1C, mostly discharge) sampled every 1 s ± 1 %,
-    from ``soc0`` down to ``soc1``, with a 300 s rest in the middle logged as two samples."""
+    from ``soc0`` down to ``soc1``, with a 300 s rest in the middle logged as two samples
+    (and after it ``cruise_s`` at -0.5C, if any)."""
     rng = np.random.default_rng(seed)
     levels = np.array([-2.0, -1.0, -0.5, 0.0, 0.25, 0.5, 1.0]) * capacity_ah
     chance = np.array([0.15, 0.3, 0.25, 0.1, 0.1, 0.05, 0.05])
@@ -38,6 +39,10 @@ def drive_profile(capacity_ah: float, soc0: float = 0.9, soc1: float = 0.2, seed
         current, seconds = rng.choice(levels, p=chance), int(rng.integers(4, 31))
         steps.append(np.full(seconds, current))
         moved -= current * seconds
+        if cruise_s and moved > 0.5 * (soc0 - soc1) * capacity_ah * 3600:
+            steps.append(np.full(cruise_s, -0.5 * capacity_ah))
+            moved += 0.5 * capacity_ah * cruise_s
+            cruise_s = 0
     current = np.concatenate(steps)
     half = len(current) // 2
     time = np.cumsum(rng.uniform(0.99, 1.01, len(current)))
@@ -46,9 +51,9 @@ def drive_profile(capacity_ah: float, soc0: float = 0.9, soc1: float = 0.2, seed
     return time - time[0], current
 
 
-def model_drive(cell, soc0: float = 0.9, seed: int = 5, half_gap_v: float = 0.0
-                ) -> Recording:
-    time, current = drive_profile(cell.capacity_ah, soc0, seed=seed)
+def model_drive(cell, soc0: float = 0.9, seed: int = 5, half_gap_v: float = 0.0,
+                cruise_s: int = 0) -> Recording:
+    time, current = drive_profile(cell.capacity_ah, soc0, seed=seed, cruise_s=cruise_s)
     soc = coulomb_count(cell, time, current, soc0)
     v = simulate_voltage_given_soc(cell, time, current, soc, "dpr").voltage_v
     side = hysteresis.side(time, current, cell.capacity_ah)
@@ -170,3 +175,21 @@ def test_cli_numerical_failure_is_one_line_too(one_branch_cell, tmp_path, capsys
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "Traceback" not in err
     assert f"{tmp_path / 'drive.csv'}" in err and "identification failed: Singular matrix" in err
+
+
+def test_law_scales_recover_rpc_and_the_rise_rate_where_wp_moves(true_cell):
+    """The truth's drive with a 20 min -0.5C cruise (wp rises there), a cell file with
+    Rp,c 1/1.3 and the wp rise rate 1/2 of the truth's (all else right): the drive gives
+    the factors back; with no current, neither is identifiable."""
+    rec = model_drive(true_cell, cruise_s=1200)
+    law = dataclasses.replace(true_cell.wp_law,
+                              rise_poly=tuple(0.5 * c for c in true_cell.wp_law.rise_poly))
+    start = dataclasses.replace(true_cell, rpc_ohm=true_cell.rpc_ohm / 1.3, wp_law=law)
+    data = [drive_mod.DriveData(rec.time_s, rec.current_a, rec.voltage_v, rec.soc_true,
+                                np.zeros(len(rec)), wp_series(start, rec.time_s,
+                                                              rec.current_a), rec.source)]
+    rpc, rise = drive_mod.fit_law_scales(start, data)
+    assert rpc == pytest.approx(1.3, rel=0.05) and rise == pytest.approx(2.0, rel=0.1)
+    flat = dataclasses.replace(data[0], current_a=np.zeros(len(rec)),
+                               voltage_v=lookup.ocv(true_cell, rec.soc_true))
+    assert drive_mod.fit_law_scales(start, [flat]) == (None, None)

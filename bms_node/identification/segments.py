@@ -1,4 +1,5 @@
-"""Find the parts of a test recording: rests, pulses, constant-current and low-rate runs.
+"""Find the parts of a test recording: rests, pulses and constant-current runs (the low-rate
+OCV branches among them: :func:`bms_node.identification.ocv.branch_runs`).
 
 Works from the current alone (no labels), so it reads data this project did not make. A
 *run* is a stretch of samples whose current stays within a tolerance of its neighbours and
@@ -118,12 +119,6 @@ def constant_current_runs(runs: list[Run], capacity_ah: float, d: Detection) -> 
     """Runs at or above ``cc_min_c`` lasting at least ``cc_min_s``."""
     return [r for r in runs if abs(r.current_a) >= d.cc_min_c * capacity_ah
             and r.duration_s >= d.cc_min_s]
-
-
-def low_rate_runs(runs: list[Run], capacity_ah: float, d: Detection) -> list[Run]:
-    """Non-rest runs at or below ``low_rate_max_c`` lasting at least ``low_rate_min_s``."""
-    return [r for r in runs if d.rest_c * capacity_ah <= abs(r.current_a)
-            <= d.low_rate_max_c * capacity_ah and r.duration_s >= d.low_rate_min_s]
 
 
 def soc_series(recording: Recording, capacity_ah: float, soc0: float | None,

@@ -1,4 +1,5 @@
-"""Rb, Rp,t, Cp (and the hysteresis half-gap) fitted to dynamic (drive) recordings.
+"""Rb, Rp,t, Cp, the hysteresis half-gap, Rp,c and the wp rise rate fitted to drive
+recordings (dynamic, e.g. DST or UDDS), each where the data can tell it.
 
 Least squares on the open-loop voltage error of the estimator's own model
 (:func:`bms_node.identification.openloop.dpr_voltage`, the same step as
@@ -18,7 +19,8 @@ tiny gains with tables that jump from knot to knot), every parameter inside
 :data:`BOUNDS`. A parameter whose 20 % change (5 mV for h, U0) moves the RMS
 error by less than :data:`MIN_EFFECT_V` is not identifiable from the data and is kept at its
 start value (reported). Samples outside ``soc_range`` are not scored (the steep OCV ends).
-Sign: current positive = charge.
+:func:`fit_law_scales` then fits one factor on the Rp,c rows and one on the wp rise rate,
+every table held, where the drive's wp makes them matter. Sign: current positive = charge.
 """
 
 from __future__ import annotations

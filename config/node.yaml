@@ -8,7 +8,7 @@ bus:
 dbc: ../dbc/bms.dbc
 cell: cells/lfp-8ah.yaml
 estimator: ekpf-dpr            # ekf-thevenin | ekf-dpr | ekpf-dpr, or a YAML path
-initial_soc: null              # fraction 0..1; null: from the first voltage sample (OCV)
+initial_soc: null              # fraction 0..1; null: from the first voltage sample (ekpf-dpr: from knowing nothing, under load too)
 seed: 0                        # estimator random seed (particle filter)
 log_level: info                # debug | info | warning | error
 state_file: null               # estimator state file (JSON, atomic writes); null: none

@@ -325,7 +325,7 @@ def test_daemon_started_first_without_a_soc_is_honest_from_the_first_sample(tmp_
         assert sim.returncode == 0, err
 
     try:
-        frames, err = serve(procs, feed, samples, 30, tmp_path / "first.log",
+        frames, _ = serve(procs, feed, samples, 30, tmp_path / "first.log",
                             ["--seed", str(SEED), "--estimator", ESTIMATOR])
     finally:
         procs.close()

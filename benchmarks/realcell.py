@@ -27,11 +27,8 @@ whatever they say (non-zero only on errors). Run from the repository root::
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import gzip
 import json
 import math
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -216,19 +213,9 @@ def get_cells(given: dict[str, Path | None], data: Path, out_dir: Path,
         return dict(zip(given, pool.map(one, given), strict=True))
 
 
-def read_recording(path: Path, scratch: Path) -> Recording:
-    """A recording CSV with a ``soc_true`` column, gzip (``.gz``) or plain; a gzip file is
-    decompressed into ``scratch`` first (the recording reader takes plain CSV)."""
-    if path.suffix == ".gz":
-        plain = scratch / path.stem
-        try:
-            with gzip.open(path, "rb") as src, plain.open("wb") as dst:
-                shutil.copyfileobj(src, dst)
-        except OSError as exc:
-            raise RecordingError(f"{path}: cannot decompress: {exc}") from None
-        recording = dataclasses.replace(read_csv(plain), source=str(path))
-    else:
-        recording = read_csv(path)
+def read_recording(path: Path) -> Recording:
+    """A recording CSV (plain or ``.csv.gz``) that must have a ``soc_true`` column."""
+    recording = read_csv(path)
     if recording.soc_true is None:
         raise RecordingError(f"{path}: no soc_true column (the benchmark scores against it)")
     return recording
@@ -494,9 +481,9 @@ def build_report(args: argparse.Namespace, scratch: Path) -> dict:
     cells_dir = scratch if args.cells_dir is None else args.cells_dir
     cells_dir.mkdir(parents=True, exist_ok=True)
     cells = get_cells(given, data, cells_dir, args.jobs)
-    cases = dst_cases(read_recording(_existing([data / CALCE_DIR / DST])[0], scratch))
+    cases = dst_cases(read_recording(_existing([data / CALCE_DIR / DST])[0]))
     if DFN in cells:
-        udds = read_recording(_existing([data / DFN_DIR / UDDS])[0], scratch)
+        udds = read_recording(_existing([data / DFN_DIR / UDDS])[0])
         cases.append(Case(DFN, "udds-95", udds, DFN_EST_START))
     rows = run_benchmark(cases, args.config, cells, args.jobs)
     return {

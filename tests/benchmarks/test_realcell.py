@@ -86,13 +86,13 @@ def test_read_recording_gzip_equals_plain_and_needs_soc_true(drive, tmp_path):
     packed = tmp_path / "packed" / "run.csv.gz"
     packed.parent.mkdir()
     packed.write_bytes(gzip.compress(plain.read_bytes()))
-    a = realcell.read_recording(plain, tmp_path / "packed")
-    b = realcell.read_recording(packed, tmp_path / "packed")
+    a = realcell.read_recording(plain)
+    b = realcell.read_recording(packed)
     np.testing.assert_array_equal(a.voltage_v, b.voltage_v)
     assert b.source == str(packed)
     write_csv(dataclasses.replace(drive, soc_true=None), plain)
     with pytest.raises(RecordingError, match="no soc_true column"):
-        realcell.read_recording(plain, tmp_path)
+        realcell.read_recording(plain)
 
 
 def test_rows_metrics_and_targets(drive, tmp_path):

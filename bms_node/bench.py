@@ -20,7 +20,7 @@ import numpy as np
 
 from bms_node.estimation import EstimatorConfig, gaussian, load_config, make_estimator
 from bms_node.estimation.config import ParticleConfig
-from bms_node.estimation.estimator import measurement_variance
+from bms_node.estimation.estimator import measurement_variance, uniform_count
 from bms_node.evaluation.run import run
 from bms_node.model import load_cell, lookup
 from bms_node.model.params import CellParams
@@ -52,6 +52,9 @@ class LoopEKPF:
                                 1.0),
                             config.up0_v + math.sqrt(spread) * config.up0_std_v * z[1, i], 0.0])
                   for i in range(m)]
+        even = uniform_count(part) if spread > 0 else 0
+        for i in range(even):  # evenly over [0, 1], as the filter's start
+            self.x[i][0] = (i + 0.5) / even
         p0 = np.diag([(1 - spread) * config.soc0_std**2, (1 - spread) * config.up0_std_v**2,
                       config.bias0_std_v**2])
         self.p = [p0.copy() for _ in range(m)]

@@ -48,6 +48,9 @@ class ParticleConfig:
         file's SOC-dependent impedance (fitted to 30 s pulses) then cannot pick particles
         on a flat OCV by how well it happens to fit a drive's dynamics (with one particle
         nothing changes: the EKF).
+    :param initial_uniform: share of the particles placed evenly over SOC [0, 1] at a
+        start instead of around the start SOC: a configured or resumed start can be wrong
+        by anything, and a cloud that does not reach the true SOC cannot find it.
     """
 
     count: int
@@ -58,6 +61,7 @@ class ParticleConfig:
     initial_spread: float
     likelihood_tau_s: float = 0.0
     shared_impedance: bool = False
+    initial_uniform: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -211,7 +215,8 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
     if kind == "ekpf":
         if "particles" not in top:
             raise c.fail("particles", "missing (required for filter: ekpf)")
-        part = c.mapping(top["particles"], "particles", optional=("shared_impedance",))
+        part = c.mapping(top["particles"], "particles",
+                         optional=("shared_impedance", "initial_uniform"))
         shared = part.get("shared_impedance", False)
         if not isinstance(shared, bool):
             raise c.fail("particles.shared_impedance", f"expected true or false, got {shared!r}")
@@ -224,6 +229,8 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
             initial_spread=c.number(part, "particles", "initial_spread", high=0.99),
             likelihood_tau_s=c.number(part, "particles", "likelihood_tau_s"),
             shared_impedance=shared,
+            initial_uniform=(c.number(part, "particles", "initial_uniform", high=1.0)
+                             if "initial_uniform" in part else 0.0),
         )
     elif "particles" in top:
         raise c.fail("particles", "only allowed with filter: ekpf")

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from bms_node.estimation import gaussian, resampling
-from bms_node.estimation.config import SPLIT_PASSES, EstimatorConfig
+from bms_node.estimation.config import SPLIT_PASSES, EstimatorConfig, ParticleConfig
 from bms_node.estimation.gaussian import (
     BIAS,
     P00,
@@ -248,8 +248,9 @@ class Estimator:
 
     def _draw(self, soc: float, soc_std: float, up_v: float) -> None:
         """Place the particles: ``initial_spread`` of the SOC and Up variance in the cloud,
-        the rest in each particle's covariance; the bias starts at 0 with σ
-        ``initial.bias_std_v`` and grows toward its stationary σ by its process noise."""
+        the rest in each particle's covariance; a share ``initial_uniform`` of them evenly
+        over [0, 1] instead (the start may be wrong by anything); the bias starts at 0 with
+        σ ``initial.bias_std_v`` and grows toward its stationary σ by its process noise."""
         cfg, s = self.config, self._state
         spread = self._particles.initial_spread if self._particles and self._count > 1 else 0.0
         s[:] = 0.0
@@ -258,6 +259,8 @@ class Estimator:
             z = self._rng.standard_normal((2, self._count))
             s[SOC] = np.clip(soc + math.sqrt(spread) * soc_std * z[0], 0.0, 1.0)
             s[UP] = up_v + math.sqrt(spread) * cfg.up0_std_v * z[1]
+            even = uniform_count(self._particles)
+            s[SOC, :even] = (np.arange(even) + 0.5) / max(even, 1)
         s[P00] = (1.0 - spread) * soc_std**2
         s[P11] = (1.0 - spread) * cfg.up0_std_v**2
         s[P22] = cfg.bias0_std_v**2
@@ -422,6 +425,11 @@ class Estimator:
             rp_ohm=rp_ohm, voltage_pred_v=voltage_pred_v, innovation_v=innovation_v,
             model_mismatch_v=mismatch, rb_scale=self._tables.rb_scale,
         )
+
+
+def uniform_count(particles: ParticleConfig) -> int:
+    """How many particles :meth:`Estimator._draw` places evenly over SOC [0, 1]."""
+    return round(particles.initial_uniform * particles.count)
 
 
 def measurement_variance(cfg: EstimatorConfig, current_a: float, transient_a: float,

@@ -41,5 +41,6 @@ particles:
   initial_spread: 0.99        # the SOC uncertainty is carried by the cloud: each particle an EKF of Up, b given its SOC
   likelihood_tau_s: 0.0       # untempered: correlated error is in the measurement variance (correlation_time_s)
   shared_impedance: true      # Rb, Rp, Cp at the cloud's mean SOC: particles differ in OCV(SOC) only
+  initial_uniform: 0.2        # 20 % of the particles start evenly over [0, 1]: a start SOC can be wrong by anything
 # no ohmic_tracking: with a wide cloud the file's Rb at the cell's SOC is not known (DFN cell:
 # the tracker's scale went to 1.44 and the UDDS end error -5.0 -> -22.1 %; see the README)

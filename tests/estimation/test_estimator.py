@@ -158,3 +158,21 @@ def test_start_from_voltage_under_load_is_honest(cell):
     ekf = make_estimator("ekf-dpr", cell)
     loaded = ekf.init_from_voltage(rec.voltage_v[start])  # read as a rested OCV: far too low
     assert loaded.soc < rec.soc_true[start] - 0.2
+
+
+def test_a_start_wrong_by_anything_is_still_covered(cell):
+    """ekpf-dpr started at 0 % with the cell at 80 %: the share of particles placed evenly
+    over [0, 1] reaches the truth, so the estimate finds it and its σ covers the error; a
+    cloud only around the wrong start cannot (measured: |e| <= 2σ on 100 % vs 49 %)."""
+    rec = model_recording(cell, duration_s=1200.0, soc0=0.8)
+    config = load_config("ekpf-dpr")
+    assert config.particles.initial_uniform > 0.0
+    covered = {}
+    for share in (config.particles.initial_uniform, 0.0):
+        cfg = dataclasses.replace(config, particles=dataclasses.replace(
+            config.particles, initial_uniform=share))
+        trace = run(make_estimator(cfg, cell, soc0=0.0, seed=3), rec)
+        error = np.abs(trace.soc - rec.soc_true)
+        covered[share] = float(np.mean(error <= 2.0 * trace.soc_std))
+    assert covered[config.particles.initial_uniform] >= 0.9
+    assert covered[0.0] < 0.5

@@ -30,8 +30,10 @@ import contextlib
 import errno
 import hashlib
 import json
+import logging
 import math
 import os
+import stat
 import tempfile
 import threading
 import time
@@ -40,10 +42,42 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+log = logging.getLogger(__name__)
+
 FORMAT = "bms-node-state"
 VERSION = 1
 MAX_FILE_BYTES = 16 * 1024 * 1024
 _TEMP_SUFFIX = ".tmp"
+SAVE_ERROR_INTERVAL_S = 30.0  # BackgroundSaver reports a failing save at most this often
+_KINDS = ((stat.S_ISLNK, "a symbolic link"), (stat.S_ISFIFO, "a FIFO"),
+          (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+          (stat.S_ISSOCK, "a socket"), (stat.S_ISDIR, "a directory"))
+
+
+def _kind(mode: int) -> str:
+    for test, name in _KINDS:
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def check_path(path: str | os.PathLike[str]) -> str | None:
+    """Why ``path`` cannot be a state file, or None if it can (missing, or a regular file
+    owned by this user). Symbolic links are not followed: a link is refused, whatever it
+    points to, and so is a FIFO, a device, a socket or a directory. Nothing is opened, so
+    a FIFO cannot block this check."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        return f"cannot be examined: {exc.strerror}"
+    if not stat.S_ISREG(st.st_mode):
+        return f"is {_kind(st.st_mode)}, not a regular file (refused: never followed or replaced)"
+    if st.st_uid != os.geteuid():
+        return (f"is owned by uid {st.st_uid}, not by this process (uid {os.geteuid()}): "
+                "refused, it is not ours to replace")
+    return None
 
 
 class StateFileError(Exception):
@@ -55,6 +89,7 @@ class StateFileError(Exception):
     def __init__(self, path: Path, message: str) -> None:
         super().__init__(f"state file {path}: {message}")
         self.path = path
+        self.detail = message
 
 
 class StateFileMissing(StateFileError):
@@ -167,20 +202,44 @@ class StateStore:
             raise StateFileMissing(
                 self.path, f"does not exist (directory {self.path.parent} does not exist)"
             )
+        # O_NOFOLLOW: a symlink fails (ELOOP) instead of being read through; O_NONBLOCK: a
+        # FIFO opens at once instead of waiting for a writer (and is then refused by fstat)
+        flags = os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0)
         try:
-            with self.path.open("rb") as fh:
-                size = os.fstat(fh.fileno()).st_size
-                if size > MAX_FILE_BYTES:
-                    raise StateFileUnreadable(
-                        self.path, f"is {size} bytes, larger than the {MAX_FILE_BYTES} allowed"
-                    )
-                return fh.read()
+            fd = os.open(self.path, flags)
         except FileNotFoundError:
             raise StateFileMissing(self.path, "does not exist") from None
-        except IsADirectoryError:
-            raise StateFileUnreadable(self.path, "is a directory, not a file") from None
+        except OSError as exc:
+            if exc.errno == errno.ELOOP:
+                raise StateFileUnreadable(
+                    self.path, "is a symbolic link (refused: never followed)") from None
+            if exc.errno == errno.EISDIR:
+                raise StateFileUnreadable(self.path, "is a directory, not a file") from None
+            raise StateFileUnreadable(self.path, f"cannot be read: {exc.strerror}") from None
+        try:
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode):
+                raise StateFileUnreadable(
+                    self.path, f"is {_kind(st.st_mode)}, not a regular file (refused)")
+            if st.st_size > MAX_FILE_BYTES:
+                raise StateFileUnreadable(
+                    self.path, f"is {st.st_size} bytes, larger than the {MAX_FILE_BYTES} allowed"
+                )
+            chunks, total = [], 0
+            while total <= MAX_FILE_BYTES:  # bounded even if the size changes under us
+                chunk = os.read(fd, min(1 << 20, MAX_FILE_BYTES + 1 - total))
+                if not chunk:
+                    break
+                chunks.append(chunk)
+                total += len(chunk)
+            if total > MAX_FILE_BYTES:
+                raise StateFileUnreadable(
+                    self.path, f"grew past the {MAX_FILE_BYTES} bytes allowed while read")
+            return b"".join(chunks)
         except OSError as exc:
             raise StateFileUnreadable(self.path, f"cannot be read: {exc.strerror}") from None
+        finally:
+            os.close(fd)
 
     def _check(self, document: Any) -> SavedState:
         if not isinstance(document, dict) or document.get("format") != FORMAT:
@@ -253,6 +312,9 @@ class StateStore:
             raise StateWriteError(
                 self.path, f"cannot be written: directory {directory} does not exist"
             )
+        problem = check_path(self.path)
+        if problem is not None:
+            raise StateWriteError(self.path, f"not written: {problem}")
         if not self._cleaned:
             self.remove_stale_temp_files()
             self._cleaned = True
@@ -265,6 +327,9 @@ class StateStore:
                 fh.write(data)
                 fh.flush()
                 os.fsync(fh.fileno())
+            problem = check_path(self.path)  # again: it may have been swapped meanwhile
+            if problem is not None:
+                raise StateWriteError(self.path, f"not written: {problem}")
             os.replace(tmp_name, self.path)
             tmp_name = None
             dir_fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
@@ -333,17 +398,33 @@ class BackgroundSaver:
     reach tens of ms on a busy or slow disk; here it does not delay the caller. Only the
     newest snapshot matters: one submitted while an older one still waits replaces it.
 
+    Failed saves are reported, not repeated: ``on_error`` gets the first failure at once,
+    then at most one per ``error_interval_s`` (a :class:`StateFileError` then says how many
+    more failed meanwhile); :meth:`close` logs the exact totals if any save failed, so an
+    unwritable directory gives a handful of lines, not one ERROR per save.
+
     :param store: where to write.
-    :param on_error: called on the worker thread with each exception a save raises
+    :param on_error: called on the worker thread with each reported exception a save raises
         (normally a :class:`StateFileError`); it must not raise.
+    :param error_interval_s: smallest time between two reported failures (s).
+    :param clock: monotonic seconds (injectable for tests).
     """
 
-    def __init__(self, store: StateStore, on_error: Callable[[Exception], None]) -> None:
+    def __init__(self, store: StateStore, on_error: Callable[[Exception], None],
+                 error_interval_s: float = SAVE_ERROR_INTERVAL_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.store = store
         self._on_error = on_error
         self._wake = threading.Condition()
         self._pending: tuple[Mapping[str, Any], float | None] | None = None
         self._closing = False
+        self.error_interval_s = error_interval_s
+        self._clock = clock
+        self.saves = 0  # attempted
+        self.failures = 0
+        self._reported_at: float | None = None
+        self._unreported = 0
+        self._last_error: Exception | None = None
         self._thread = threading.Thread(
             target=self._run, name=f"state-saver:{store.path.name}", daemon=True
         )
@@ -372,7 +453,11 @@ class BackgroundSaver:
             self._closing = True
             self._wake.notify()
         self._thread.join(timeout_s)
-        return not self._thread.is_alive()
+        done = not self._thread.is_alive()
+        if self.failures:
+            log.error("state file %s: %d of %d saves failed (last: %s)", self.store.path,
+                      self.failures, self.saves, self._last_error)
+        return done
 
     def _run(self) -> None:
         while True:
@@ -382,7 +467,22 @@ class BackgroundSaver:
                 job, self._pending = self._pending, None
             if job is None:
                 return
+            self.saves += 1
             try:
                 self.store.save(*job)
             except Exception as exc:  # the worker must outlive any one failed save
-                self._on_error(exc)
+                self.failures += 1
+                self._last_error = exc
+                self._report(exc)
+
+    def _report(self, exc: Exception) -> None:
+        now = self._clock()
+        last = self._reported_at
+        if last is not None and 0 <= now - last < self.error_interval_s:
+            self._unreported += 1
+            return
+        if self._unreported and isinstance(exc, StateFileError):
+            exc = type(exc)(exc.path, f"{exc.detail} ({self._unreported} more failed "
+                            f"saves in the last {now - last:.0f} s)")
+        self._reported_at, self._unreported = now, 0
+        self._on_error(exc)

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import textwrap
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -426,3 +427,105 @@ def test_background_saver_throttles_like_the_store(store: StateStore) -> None:
     assert saver.save_if_due({"soc": 0.3}, now_s=1.0)
     assert saver.close()
     assert store.load() == {"soc": 0.3}
+
+
+# --- hostile paths (issue 11 item 6): never followed, never replaced, never blocking --------
+
+def _symlink_to_target(tmp_path: Path) -> tuple[Path, Path, bytes]:
+    target = tmp_path / "precious.txt"
+    target.write_bytes(b"not a state file, and it must stay so\n")
+    link = tmp_path / "state.json"
+    link.symlink_to(target)
+    return link, target, target.read_bytes()
+
+
+def _special(tmp_path: Path, kind: str) -> Path:
+    if kind == "fifo":
+        os.mkfifo(tmp_path / "state.fifo")
+        return tmp_path / "state.fifo"
+    return Path(kind)
+
+
+@pytest.mark.parametrize("kind", ["symlink", "/dev/null", "/dev/zero", "fifo"])
+def test_hostile_state_paths_are_refused_and_left_untouched(tmp_path: Path, kind: str,
+                                                           monkeypatch) -> None:
+    real_replace = os.replace
+
+    def guarded_replace(src, dst):  # a regression must fail the test, not clobber /dev/null
+        if not Path(dst).parent.samefile(tmp_path) or Path(dst).is_symlink():
+            raise AssertionError(f"save would have replaced {dst}")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", guarded_replace)
+    if kind == "symlink":
+        path, target, before = _symlink_to_target(tmp_path)
+    else:
+        path = target = _special(tmp_path, kind)
+        before = None
+    mode = os.lstat(path).st_mode
+    assert persistence.check_path(path) is not None
+    store = StateStore(path)
+    # a FIFO without a writer would block a plain open() forever: run it with a deadline
+    result: list[BaseException | None] = []
+    worker = threading.Thread(target=lambda: result.append(_raises(store.load)), daemon=True)
+    worker.start()
+    worker.join(5.0)
+    assert not worker.is_alive(), "load() blocked"
+    assert isinstance(result[0], StateFileUnreadable)
+    assert "not a regular file" in str(result[0]) or "symbolic link" in str(result[0])
+    with pytest.raises(StateWriteError, match="not a regular file"):
+        store.save(snapshot())
+    assert os.lstat(path).st_mode == mode  # not replaced by a regular file
+    if before is not None:
+        assert target.read_bytes() == before and path.is_symlink()
+    assert not list(path.parent.glob(f".{path.name}.*.tmp"))  # no temp file left behind
+
+
+def _raises(fn) -> BaseException | None:
+    try:
+        fn()
+    except BaseException as exc:
+        return exc
+    return None
+
+
+def test_a_symlinked_directory_is_fine_only_the_file_itself_must_not_be_a_link(
+        tmp_path: Path) -> None:
+    """systemd's DynamicUser makes /var/lib/NAME a symlink to private/NAME: that works."""
+    (tmp_path / "private").mkdir()
+    (tmp_path / "state").symlink_to(tmp_path / "private")
+    store = StateStore(tmp_path / "state" / "state.json")
+    store.save({"soc": 0.25})
+    assert store.load() == {"soc": 0.25}
+    assert (tmp_path / "private" / "state.json").is_file()
+
+
+def test_read_is_bounded_even_if_the_size_lies(tmp_path: Path, monkeypatch) -> None:
+    path = tmp_path / "state.json"
+    path.write_bytes(b"x" * 4096)
+    monkeypatch.setattr(persistence, "MAX_FILE_BYTES", 1000)
+    with pytest.raises(StateFileUnreadable, match="larger than the 1000 allowed"):
+        StateStore(path).load()
+
+
+def test_save_errors_are_rate_limited_with_exact_totals_at_close(tmp_path: Path, caplog) -> None:
+    """An unwritable location: every save fails; the first is reported at once, then one
+    per interval saying how many more failed; close() logs the exact count."""
+    store = StateStore(tmp_path / "gone" / "state.json")
+    now = [0.0]
+    reported: list[Exception] = []
+    saver = BackgroundSaver(store, on_error=reported.append, error_interval_s=30.0,
+                            clock=lambda: now[0])
+    for k in range(120):  # 60 s of saves every 0.5 s, each waited for
+        now[0] = 0.5 * k
+        saver.submit({"soc": 0.5})
+        deadline = time.monotonic() + 5.0
+        while saver.saves <= k and time.monotonic() < deadline:
+            time.sleep(0.0005)
+    assert saver.failures == 120 and saver.saves == 120
+    assert len(reported) == 2
+    assert "does not exist" in str(reported[0])
+    assert "(59 more failed saves in the last 30 s)" in str(reported[1])
+    with caplog.at_level("ERROR", logger="bms_node.persistence"):
+        assert saver.close()
+    assert "120 of 120 saves failed" in caplog.text

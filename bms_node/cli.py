@@ -4,10 +4,28 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
+from pathlib import Path
 
 from bms_node import __version__, subparsers
+
+
+def output_problem(path: str | os.PathLike[str]) -> str | None:
+    """Why ``path`` cannot be written as an output file, or None. Checked before a long run,
+    so the result is not lost at the end for a missing directory."""
+    p = Path(path)
+    parent = p.parent if str(p.parent) else Path(".")
+    if p.is_dir():
+        return f"{p}: is a directory"
+    if not parent.is_dir():
+        return f"{p}: directory {parent} does not exist"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"{p}: directory {parent} is not writable"
+    if p.exists() and not os.access(p, os.W_OK):
+        return f"{p}: not writable"
+    return None
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -21,6 +21,12 @@ import numpy as np
 
 REQUIRED = ("time_s", "current_a", "voltage_v")
 OPTIONAL_FLOAT = ("soc_true", "up_true_v")
+#: What :func:`read_csv` accepts: values outside are refused naming file, row and column (a
+#: 1e308 current or a 1e300 s time step would otherwise overflow or never end downstream).
+MAX_LINE_CHARS = 1 << 20
+LIMITS = {"time_s": (-1e9, 1e10), "current_a": (-1e5, 1e5), "voltage_v": (0.0, 1e3),
+          "soc_true": (-0.01, 1.01), "up_true_v": (-1e3, 1e3)}
+MAX_TIME_STEP_S = 86400.0  # one day; the model sub-steps at 1 s, so a step costs its length
 
 
 class RecordingError(ValueError):
@@ -76,31 +82,65 @@ def is_csv(path: str | Path) -> bool:
 def open_text(path: str | Path) -> TextIO:
     """Open a CSV for reading as text, gunzipping it if the name ends in ``.gz``."""
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(21, "is a directory, not a file", str(path))
+    # utf-8-sig: a byte-order mark (spreadsheet exports) is not part of the first column name
     if path.suffix.lower() == ".gz":
-        return gzip.open(path, "rt", newline="")
-    return path.open(newline="")
+        return gzip.open(path, "rt", newline="", encoding="utf-8-sig")
+    return path.open(newline="", encoding="utf-8-sig")
 
 
-def read_csv(path: str | Path, columns: Mapping[str, str] | None = None) -> Recording:
+def _lines(fh: TextIO, path: Path):
+    """The file's lines, each at most :data:`MAX_LINE_CHARS` (a huge line is refused
+    without first reading all of it)."""
+    number = 0
+    while True:
+        line = fh.readline(MAX_LINE_CHARS + 1)
+        if not line:
+            return
+        number += 1
+        if len(line) > MAX_LINE_CHARS and not line.endswith("\n"):
+            raise RecordingError(f"{path}: line {number} is longer than {MAX_LINE_CHARS} "
+                                 "characters: not a recording")
+        yield line
+
+
+def read_csv(path: str | Path, columns: Mapping[str, str] | None = None,
+             limits: Mapping[str, tuple[float, float]] | None = None) -> Recording:
     """Read a recording CSV (gzip-compressed if the name ends in ``.gz``).
 
     :param columns: maps our column name (``time_s``, ``current_a``, ...) to the file's
         header name, for files that name their columns differently.
+    :param limits: accepted (low, high) per column, default :data:`LIMITS`.
     """
+    limits = LIMITS if limits is None else {**LIMITS, **limits}
     path = Path(path)
     names = {key: key for key in (*REQUIRED, *OPTIONAL_FLOAT, "segment")}
     names.update(columns or {})
     try:
         with open_text(path) as fh:
-            reader = csv.reader(fh)
+            reader = csv.reader(_lines(fh, path))
             header = [h.strip() for h in next(reader)]
             rows = list(reader)
     except FileNotFoundError:
         raise RecordingError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise RecordingError(f"{path}: is a directory, not a recording file") from None
     except StopIteration:
         raise RecordingError(f"{path}: empty file (no header row)") from None
-    except (OSError, EOFError, UnicodeDecodeError, csv.Error) as exc:
-        raise RecordingError(f"{path}: cannot read: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise RecordingError(f"{path}: not UTF-8 text (byte {exc.start})") from None
+    except (OSError, EOFError, csv.Error) as exc:
+        raise RecordingError(f"{path}: cannot read: {' '.join(str(exc).split())}") from None
+    while rows and not any(cell.strip() for cell in rows[-1]):
+        rows.pop()  # trailing blank lines
+    if not rows:
+        raise RecordingError(f"{path}: header only, no data rows")
+    seen: set[str] = set()
+    for h in header:
+        if h in seen and h:
+            raise RecordingError(f"{path}: column {h!r} appears twice in the header")
+        seen.add(h)
     index = {h: i for i, h in enumerate(header)}
     for key in REQUIRED:
         if names[key] not in index:
@@ -129,13 +169,36 @@ def read_csv(path: str | Path, columns: Mapping[str, str] | None = None) -> Reco
                 raise RecordingError(f"{path}: row {r + 2}, column {names[key]!r}: {out[r]}")
         return out
 
+    def bounded(key: str) -> np.ndarray | None:
+        out = column(key)
+        if out is None:
+            return None
+        lo, hi = limits[key]
+        bad = np.flatnonzero(~((out >= lo) & (out <= hi)))
+        if bad.size:
+            r = int(bad[0])
+            raise RecordingError(f"{path}: row {r + 2}, column {names[key]!r}: {out[r]:g} "
+                                 f"outside [{lo:g}, {hi:g}]"
+                                 + (" (soc_true is a fraction)" if key == "soc_true" else ""))
+        return out
+
+    time_s = bounded("time_s")
+    assert time_s is not None
+    if time_s.size > 1:
+        steps = np.diff(time_s)
+        big = np.flatnonzero(steps > MAX_TIME_STEP_S)
+        if big.size:
+            r = int(big[0])
+            raise RecordingError(f"{path}: row {r + 3}, column {names['time_s']!r}: time step "
+                                 f"{steps[r]:g} s, more than {MAX_TIME_STEP_S:g} s")
+
     segment = None
     if names["segment"] in index:
         i = index[names["segment"]]
         segment = np.array([row[i] if i < len(row) else "" for row in rows], dtype=object)
     return Recording(
-        column("time_s"), column("current_a"), column("voltage_v"),  # type: ignore[arg-type]
-        column("soc_true"), column("up_true_v"), segment, str(path),
+        time_s, bounded("current_a"), bounded("voltage_v"),  # type: ignore[arg-type]
+        bounded("soc_true"), bounded("up_true_v"), segment, str(path),
     )
 
 

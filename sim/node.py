@@ -30,7 +30,7 @@ import numpy as np
 
 from bms_node.can.bus import open_bus, send
 from bms_node.can.codec import BmsCodec, Measurement, Truth
-from bms_node.recording import Recording, RecordingError, is_csv, open_text, read_csv
+from bms_node.recording import LIMITS, Recording, RecordingError, is_csv, open_text, read_csv
 from bms_node.service.collector import IdleCollector
 from bms_node.service.logs import setup_logging
 
@@ -57,7 +57,8 @@ def load_samples(profile: str, soc0: float | None, seed: int, noise: bool) -> Re
     if "voltage_v" in header:
         rec = read_csv(path)
     else:
-        rec = read_csv(path, columns={"voltage_v": "current_a"})  # voltage unused
+        rec = read_csv(path, columns={"voltage_v": "current_a"},  # voltage unused
+                       limits={"voltage_v": LIMITS["current_a"]})
         prof = profiles.Profile(rec.time_s - rec.time_s[0], rec.current_a,
                                 np.full(len(rec), path.stem, dtype=object))
         rec = scenario.make_recording(prof, soc0=soc0, seed=seed, noise=noise)

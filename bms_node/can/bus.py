@@ -15,6 +15,8 @@ through python-can's ``send``/``recv``.
 
 from __future__ import annotations
 
+import errno
+import logging
 import socket
 from collections.abc import Iterable
 from pathlib import Path
@@ -30,6 +32,17 @@ from can.interfaces.socketcan.socketcan import (
 
 STANDARD_ID_MASK = 0x7FF
 IFF_UP = 0x1
+#: errno values of opening a bus that a restart will not fix: no such interface, no CAN in
+#: this kernel, an interface that is not CAN (a configuration problem, exit 78). Everything
+#: else (ENETDOWN, ENOBUFS, a busy adapter, ...) may pass: exit 1 and let systemd restart.
+CONFIG_ERRNOS = frozenset({errno.ENODEV, errno.ENXIO, errno.EAFNOSUPPORT,
+                           errno.EPROTONOSUPPORT})
+
+
+class BusConfigError(can.CanError):
+    """The bus cannot be opened as configured and retrying will not help: an unknown or
+    unavailable python-can interface (driver library missing), a channel it refuses, a
+    SocketCAN interface that does not exist."""
 
 
 def socketcan_problem(channel: str) -> str | None:
@@ -63,10 +76,51 @@ def open_bus(interface: str, channel: str, receive_ids: Iterable[int] | None = N
 
     :param receive_ids: the only IDs to receive; ``None`` receives everything (monitors).
     :param kwargs: passed to :class:`can.Bus` (e.g. ``receive_own_messages``).
-    :raises can.CanError: the interface or channel cannot be opened.
+    :raises BusConfigError: the configuration cannot work (see :data:`CONFIG_ERRNOS`).
+    :raises can.CanError, OSError: the interface or channel cannot be opened now.
     """
     filters = input_filters(receive_ids) if receive_ids is not None else None
-    return can.Bus(interface=interface, channel=channel, can_filters=filters, **kwargs)
+    # python-can logs why a driver is unavailable ("Kvaser canlib is unavailable.") while it
+    # imports it: keep those records, and put them into the one error line if it fails
+    said = _Collect()
+    can_log = logging.getLogger("can")
+    can_log.addHandler(said)
+    propagate, can_log.propagate = can_log.propagate, False
+    try:
+        bus = can.Bus(interface=interface, channel=channel, can_filters=filters, **kwargs)
+    except can.CanInterfaceNotImplementedError as exc:
+        raise BusConfigError(f"interface {interface!r} unavailable: "
+                             f"{' '.join(str(exc).split())}{said.text()}") from None
+    except can.CanError:
+        raise
+    except OSError as exc:
+        if exc.errno in CONFIG_ERRNOS:
+            raise BusConfigError(f"{interface} channel {channel!r}: "
+                                 f"{exc.strerror or exc}") from None
+        raise
+    except Exception as exc:  # a driver refusing the channel, or crashing without its library
+        what = "" if isinstance(exc, ValueError | TypeError) else f"{type(exc).__name__}: "
+        raise BusConfigError(f"interface {interface!r} channel {channel!r}: {what}"
+                             f"{' '.join(str(exc).split())}{said.text()}") from None
+    finally:
+        can_log.removeHandler(said)
+        can_log.propagate = propagate
+    for record in said.records:  # it opened: pass python-can's messages on as usual
+        can_log.handle(record)
+    return bus
+
+
+class _Collect(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.records: list[logging.LogRecord] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record)
+
+    def text(self) -> str:
+        said = "; ".join(" ".join(r.getMessage().split()) for r in self.records)
+        return f" (python-can: {said})" if said else ""
 
 
 def send(bus: can.BusABC, frame: can.Message, timeout_s: float = 0.0) -> None:

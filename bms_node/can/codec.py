@@ -29,6 +29,17 @@ OUTPUTS = (SOC, MODEL, DIAG, DIAG_RX)
 #: Reasons an input frame is rejected; the order is the DBC's BMS_DiagRx signal order.
 REJECT_REASONS = ("dlc", "crc", "counter", "range")
 _REJECT_SIGNALS = {"dlc": "RejDlc", "crc": "RejCrc", "counter": "RejCounter", "range": "RejRange"}
+#: The signals this code reads or writes, per message (besides the E2E ``CRC``/``Counter``).
+REQUIRED_SIGNALS = {
+    MEASUREMENT: ("Current", "Voltage"), TRUTH: ("SOC_True", "Up_True"),
+    SOC: ("Status", "SOC", "SOC_Std", "Wp"), MODEL: ("Up", "Rp", "Innovation"),
+    DIAG: ("RxAccepted", "StepTime", "MissedCycles"), DIAG_RX: tuple(_REJECT_SIGNALS.values()),
+}
+
+
+class DbcError(ValueError):
+    """The DBC cannot be used: unreadable, unparsable, or not this contract (a message,
+    signal or ``E2EDataID`` attribute missing). The message names the file and the item."""
 
 
 def default_dbc_path() -> Path:
@@ -105,9 +116,9 @@ class BmsCodec:
 
     def __init__(self, dbc_path: str | Path | None = None) -> None:
         path = Path(dbc_path) if dbc_path is not None else default_dbc_path()
-        self.db = cantools.database.load_file(str(path), strict=True)
         self.path = path
-        self._messages = {name: self.db.get_message_by_name(name)
+        self.db = _load_dbc(path)
+        self._messages = {name: _checked_message(self.db, path, name)
                           for name in (MEASUREMENT, TRUTH, *OUTPUTS)}
         self._by_id = {m.frame_id: m for m in self.db.messages}
         self._counters = {name: e2e.CounterSequence() for name in self._messages}
@@ -202,6 +213,54 @@ class BmsCodec:
                         timestamp=timestamp),
             self.encode(DIAG_RX, rejected, timestamp=timestamp),
         ]
+
+
+def _load_dbc(path: Path) -> cantools.database.can.Database:
+    if not path.is_file():
+        raise DbcError(f"{path}: no such DBC file" if not path.exists()
+                       else f"{path}: not a regular file")
+    try:
+        db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
+    except OSError as exc:
+        raise DbcError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise DbcError(f"{path}: not a text DBC file (byte {exc.start})") from None
+    except Exception as exc:  # cantools' parse errors have no common base class
+        raise DbcError(f"{path}: not a valid DBC: {' '.join(str(exc).split())[:300]}") from None
+    if not isinstance(db, cantools.database.can.Database):
+        raise DbcError(f"{path}: not a CAN database")
+    return db
+
+
+def _checked_message(db: cantools.database.can.Database, path: Path, name: str) -> DbcMessage:
+    """The message ``name`` with every signal this code uses and the E2E layout it assumes
+    (CRC in byte 0, counter in the low nibble of byte 1, a DataID attribute)."""
+    try:
+        msg = db.get_message_by_name(name)
+    except KeyError:
+        raise DbcError(f"{path}: message {name} is missing") from None
+    signals = {sig.name: sig for sig in msg.signals}
+    for sig_name in ("CRC", "Counter", *REQUIRED_SIGNALS[name]):
+        if sig_name not in signals:
+            raise DbcError(f"{path}: message {name}: signal {sig_name} is missing "
+                           f"(has {', '.join(signals) or 'none'})")
+    for sig_name, start, length in (("CRC", 0, 8), ("Counter", 8, 4)):
+        sig = signals[sig_name]
+        if (sig.start, sig.length, sig.byte_order) != (start, length, "little_endian"):
+            raise DbcError(f"{path}: message {name}: signal {sig_name} must be "
+                           f"{start}|{length}@1 (E2E Profile 1 layout), got "
+                           f"{sig.start}|{sig.length}")
+    attributes = msg.dbc.attributes if msg.dbc is not None else {}
+    if "E2EDataID" not in attributes:
+        raise DbcError(f"{path}: message {name}: attribute E2EDataID is missing")
+    try:
+        data_id = int(attributes["E2EDataID"].value)
+    except (TypeError, ValueError):
+        data_id = -1
+    if not 0 <= data_id <= 0xFFFF:
+        raise DbcError(f"{path}: message {name}: attribute E2EDataID must be 0..65535, got "
+                       f"{attributes['E2EDataID'].value!r}")
+    return msg
 
 
 def _saturate(sig: cantools.database.can.Signal, value: float) -> float:

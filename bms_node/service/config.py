@@ -7,6 +7,8 @@ file's own directory, so the daemon can be started from anywhere.
 from __future__ import annotations
 
 import dataclasses
+import math
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,6 +16,7 @@ from typing import Any
 
 import yaml
 
+from bms_node import persistence
 from bms_node.calibration import GAIN_MAX, GAIN_MIN, CurrentSensor
 
 
@@ -98,8 +101,18 @@ class NodeConfig:
 
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
+#: Accepted ranges of the timing keys (s). Below 1 ms a period would busy the CPU (1e-9 s:
+#: 94 % CPU measured); above the upper bounds the daemon would never report stale input.
+TIMING_BOUNDS_S = {"sample_period_s": (0.001, 60.0), "stale_timeout_s": (0.002, 600.0),
+                   "watchdog_period_s": (0.01, 10.0)}
+MAX_RECEIVE_BUFFER_BYTES = 1 << 27  # 128 MiB; the kernel caps it at net.core.rmem_max
 _SECTIONS = {"bus": BusConfig, "timing": TimingConfig, "input_limits": InputLimits,
              "current_sensor": CurrentSensor, "status": StatusConfig}
+
+
+def _absolute(p: Path) -> Path:
+    """``p`` made absolute (lexically: ``..`` collapsed) without resolving symlinks."""
+    return Path(os.path.abspath(p))
 
 
 def _fail(source: str, key: str, message: str) -> ConfigError:
@@ -146,8 +159,10 @@ def from_dict(data: Any, source: str = "<memory>", base: Path | None = None) -> 
             raise _fail(source, key, "missing")
     base = base or Path.cwd()
 
-    def path(key: str) -> Path:
+    def path(key: str, follow: bool = True) -> Path:
         p = Path(_typed(source, key, data[key], str)).expanduser()
+        if not follow:  # the state file: made absolute, but a symlink is not resolved away
+            return _absolute(base / p)
         return p if p.is_absolute() else (base / p).resolve()
 
     kwargs: dict[str, Any] = {"cell": path("cell"), "dbc": path("dbc"), "source": source}
@@ -165,7 +180,7 @@ def from_dict(data: Any, source: str = "<memory>", base: Path | None = None) -> 
     if "log_level" in data:
         kwargs["log_level"] = _typed(source, "log_level", data["log_level"], str)
     if data.get("state_file") is not None:
-        kwargs["state_file"] = path("state_file")
+        kwargs["state_file"] = path("state_file", follow=False)
     if "state_save_interval_s" in data:
         kwargs["state_save_interval_s"] = _typed(source, "state_save_interval_s",
                                                  data["state_save_interval_s"], float)
@@ -187,24 +202,37 @@ def validate(cfg: NodeConfig) -> NodeConfig:
         raise _fail(src, "log_level", f"must be one of {', '.join(LOG_LEVELS)}, "
                     f"got {cfg.log_level!r}")
     t = cfg.timing
-    for key in ("sample_period_s", "stale_timeout_s", "watchdog_period_s"):
-        if not getattr(t, key) > 0:
-            raise _fail(src, f"timing.{key}", f"must be > 0, got {getattr(t, key)}")
+    for key, (lo, hi) in TIMING_BOUNDS_S.items():
+        value = getattr(t, key)
+        if not lo <= value <= hi:  # also refuses NaN and infinities
+            raise _fail(src, f"timing.{key}", f"must be in [{lo:g}, {hi:g}] s, got {value}")
+    if not t.stale_timeout_s >= 2 * t.sample_period_s:
+        raise _fail(src, "timing.stale_timeout_s", f"must be >= 2 × timing.sample_period_s "
+                    f"({2 * t.sample_period_s:g} s), got {t.stale_timeout_s}")
     if not 1 <= t.max_counter_jump <= 14:
         raise _fail(src, "timing.max_counter_jump",
                     f"must be 1..14 (4-bit E2E counter), got {t.max_counter_jump}")
     if not 0 < cfg.state_save_interval_s <= 1.0:
         raise _fail(src, "state_save_interval_s",
                     f"must be in (0, 1] s of measurement time, got {cfg.state_save_interval_s}")
-    if cfg.state_file is not None and cfg.state_file.is_dir():
-        raise _fail(src, "state_file", f"is a directory: {cfg.state_file}")
-    if cfg.bus.receive_buffer_bytes < 0:
+    if cfg.state_file is not None:
+        problem = persistence.check_path(cfg.state_file)
+        if problem is not None:
+            raise _fail(src, "state_file", f"{cfg.state_file} {problem}")
+    if not 0 <= cfg.bus.receive_buffer_bytes <= MAX_RECEIVE_BUFFER_BYTES:
         raise _fail(src, "bus.receive_buffer_bytes",
-                    f"must be >= 0 (0: kernel default), got {cfg.bus.receive_buffer_bytes}")
+                    f"must be in [0, {MAX_RECEIVE_BUFFER_BYTES}] (0: kernel default), "
+                    f"got {cfg.bus.receive_buffer_bytes}")
+    if not 0 <= cfg.seed < 2**32:
+        raise _fail(src, "seed", f"must be in [0, 2**32 - 1], got {cfg.seed}")
     if not 0 < cfg.bus.reopen_max_backoff_s <= 10:
         raise _fail(src, "bus.reopen_max_backoff_s",
                     f"must be in (0, 10] s, got {cfg.bus.reopen_max_backoff_s}")
     lim = cfg.input_limits
+    for key in ("current_min_a", "current_max_a", "voltage_min_v", "voltage_max_v",
+                "voltage_step_v", "step_resistance_ohm"):
+        if not math.isfinite(getattr(lim, key)):
+            raise _fail(src, f"input_limits.{key}", f"must be finite, got {getattr(lim, key)}")
     if not lim.current_min_a < lim.current_max_a:
         raise _fail(src, "input_limits.current_max_a", "must be > current_min_a")
     if not 0 <= lim.voltage_min_v < lim.voltage_max_v:
@@ -225,15 +253,30 @@ def validate(cfg: NodeConfig) -> NodeConfig:
     return cfg
 
 
+MAX_CONFIG_BYTES = 1 << 20
+
+
 def load_config(path: str | Path) -> NodeConfig:
     """Read and validate a node YAML file. :raises ConfigError:"""
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
+        if path.is_dir():
+            raise ConfigError(f"{path}: is a directory, not a YAML file")
+        if path.exists() and not path.is_file():  # a FIFO would block the open
+            raise ConfigError(f"{path}: not a regular file")
+        with path.open("rb") as fh:
+            raw = fh.read(MAX_CONFIG_BYTES + 1)
+        if len(raw) > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{path}: larger than {MAX_CONFIG_BYTES} bytes, not a node file")
+        data = yaml.safe_load(raw.decode("utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+        raise ConfigError(f"{path}: not valid YAML: {' '.join(str(exc).split())}") from None
     return from_dict(data, str(path), path.resolve().parent)
 
 
@@ -247,8 +290,10 @@ def with_overrides(cfg: NodeConfig, **overrides: Any) -> NodeConfig:
     given = {k: v for k, v in overrides.items() if v is not None}
     bus = dataclasses.replace(cfg.bus, **{k: given.pop(k) for k in ("interface", "channel")
                                           if k in given})
-    for key in ("cell", "dbc", "state_file"):
+    for key in ("cell", "dbc"):
         if key in given:
             given[key] = Path(given[key]).resolve()
+    if "state_file" in given:
+        given["state_file"] = _absolute(Path(given["state_file"]).expanduser())
     return validate(dataclasses.replace(cfg, bus=bus, source=f"{cfg.source} + command line",
                                         **given))

@@ -184,9 +184,25 @@ def run_in_sandbox(args: argparse.Namespace) -> int:
                 proc.terminate()
 
 
+def _profile_problem(profile: str) -> str | None:
+    """Why the pack node could not play ``profile``, or None (checked before anything
+    starts: the pack node failing inside the demo used to end it with status 0)."""
+    from bms_node.recording import is_csv
+    from sim.profiles import BUILDERS
+
+    if is_csv(profile):
+        return None if Path(profile).is_file() else f"{profile}: no such file"
+    if profile not in BUILDERS:
+        return f"{profile!r}: unknown profile (known: {', '.join(sorted(BUILDERS))}, or a CSV)"
+    return None
+
+
 def _demo(args: argparse.Namespace) -> int:
-    if not args.time_scale > 0:
-        print("bms-node demo: --time-scale must be > 0", file=sys.stderr)
+    if not 0 < args.time_scale <= 1000:
+        print("bms-node demo: --time-scale must be in (0, 1000]", file=sys.stderr)
+        return 2
+    if (problem := _profile_problem(args.profile)) is not None:
+        print(f"bms-node demo: --profile {problem}", file=sys.stderr)
         return 2
     if args.inner or socketcan_problem(args.channel) is None:
         return run_inner(args)

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from bms_node.calibration import GAIN_MAX, GAIN_MIN, CurrentSensor
+from bms_node.cli import output_problem
 from bms_node.estimation import EstimatorConfigError, available_configs
 from bms_node.evaluation import metrics
 from bms_node.evaluation.evaluate import DEFAULT_CONFIGS, evaluate, format_table, to_json
@@ -69,6 +70,14 @@ def main(args: argparse.Namespace) -> int:
     if not GAIN_MIN <= args.current_gain <= GAIN_MAX or not math.isfinite(args.current_offset_a):
         print(f"bms-node evaluate: --current-gain must be in [{GAIN_MIN}, {GAIN_MAX}] and "
               "--current-offset-a finite", file=sys.stderr)
+        return 2
+    if not (math.isfinite(args.band) and args.band > 0) or not (
+            math.isfinite(args.hold) and args.hold >= 0):
+        print(f"bms-node evaluate: --band must be finite and > 0 (got {args.band}) and --hold "
+              f"finite and >= 0 (got {args.hold})", file=sys.stderr)
+        return 2
+    if args.plot is not None and (problem := output_problem(args.plot)) is not None:
+        print(f"bms-node evaluate: --plot {problem}", file=sys.stderr)
         return 2
     sensor = CurrentSensor(args.current_offset_a, args.current_gain)
     source = args.csv if args.csv is not None else PROFILE_PREFIX + args.profile

@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 
+from bms_node.cli import output_problem
 from bms_node.identification.pipeline import Options, identify
 from bms_node.identification.report import format_report
 from bms_node.identification.segments import IdentificationError
@@ -96,6 +97,15 @@ def run(args: argparse.Namespace) -> int:
         return _fail(f"--soc-step {args.soc_step} must divide 1", 2)
     if not args.pulse and not args.drive:
         return _fail("give pulse tests (--pulse) or drive recordings (--drive), or both", 2)
+    for flag, value, lo, hi in (("--soc0", args.soc0, 0.0, 1.0),
+                                ("--capacity-ah", args.capacity_ah, 1e-6, 1e6),
+                                ("--relax-s", args.relax_s, 0.0, 1e6),
+                                ("--settle-s", args.settle_s, 0.0, 1e6)):
+        if value is not None and not lo <= value <= hi:  # also NaN and infinities
+            return _fail(f"{flag} {value} must be in [{lo:g}, {hi:g}]", 2)
+    for flag, out in (("-o", args.output), ("--plot", args.plot)):
+        if out is not None and (problem := output_problem(out)) is not None:
+            return _fail(f"{flag} {problem}", 2)
     argv = list(sys.argv[2:] if args.argv is None else args.argv)
     if "--note" in argv:  # the note is comment text, not part of how the file was made
         k = argv.index("--note")
@@ -114,7 +124,9 @@ def run(args: argparse.Namespace) -> int:
         result = identify(*load[:3], options, check_recs=load[3], report=not args.no_report,
                           drive_recs=load[4])
         dump_cell(result.cell, args.output, header)
-    except (RecordingError, IdentificationError, CellFileError) as exc:
+    except RecordingError as exc:  # an input file is unreadable or malformed: data error
+        return _fail(str(exc), 2)
+    except (IdentificationError, CellFileError) as exc:
         return _fail(str(exc), 1)
     except OSError as exc:
         return _fail(f"{args.output}: cannot write: {exc.strerror}", 1)

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import can
 
+from bms_node.can.bus import BusConfigError
+from bms_node.can.codec import DbcError
 from bms_node.service.config import ConfigError, load_config, with_overrides
 from bms_node.service.logs import setup_logging
 
@@ -39,11 +41,18 @@ def _run(args: argparse.Namespace) -> int:
         daemon = Daemon(cfg, lambda: make_estimator(cfg.estimator, cell,
                                                     soc0=cfg.initial_soc, seed=cfg.seed),
                         IdleCollector())
+    except DbcError as exc:
+        log.error("%s: key 'dbc' (--dbc): %s", cfg.source, exc)
+        return EXIT_CONFIG
     except (CellFileError, ValueError, OSError) as exc:
-        log.error("%s", exc)
+        log.error("%s", " ".join(str(exc).split()))
         return EXIT_CONFIG
     try:
         return daemon.run()
+    except BusConfigError as exc:  # retrying cannot help: keep systemd from restarting
+        log.error("%s: bus.interface/bus.channel (--interface/--channel) %s %s: %s",
+                  cfg.source, cfg.bus.interface, cfg.bus.channel, exc)
+        return EXIT_CONFIG
     except (can.CanError, OSError) as exc:
         log.error("bus %s %s: %s", cfg.bus.interface, cfg.bus.channel, exc)
         return 1
@@ -56,7 +65,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         description="Read PACK_Measurement frames, step the estimator once per sample "
         "(Δt from the sample's alive counter), publish BMS_SOC/BMS_Model/BMS_Diag/"
         "BMS_DiagRx frames. Flags override the YAML file. Exit status: 0 on SIGINT/SIGTERM, "
-        f"{EXIT_CONFIG} on a configuration error, 1 if the bus cannot be opened.")
+        f"{EXIT_CONFIG} on a configuration error (including an unknown or unavailable "
+        "interface and a SocketCAN interface that does not exist), 1 if the bus cannot be "
+        "opened for another reason (worth a restart).")
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
                    help=f"node YAML file (default {DEFAULT_CONFIG})")
     p.add_argument("--interface", help="python-can interface (socketcan, virtual, ...)")

@@ -147,3 +147,51 @@ def test_csv_gz_input_loads_like_csv(files, tmp_path):
     np.testing.assert_array_equal(got.voltage_v, plain.voltage_v)
     with pytest.raises(RecordingError, match=r"unsupported input format '\.gz'"):
         load_recording(str(tmp_path / "run.txt.gz"))
+
+
+HOSTILE_CSVS = {
+    "header only": b"time_s,current_a,voltage_v\n",
+    "not UTF-8": b"time_s,current_a,voltage_v\n0,1,3.3\xff\n",
+    "a very long line": b"time_s,current_a,voltage_v\n0,1," + b"3" * (2 << 20) + b"\n",
+    "1e308 values": b"time_s,current_a,voltage_v\n0,1e308,3.3\n0.1,1,3.3\n",
+    "1e300 time step": b"time_s,current_a,voltage_v\n0,1,3.3\n1e300,1,3.3\n",
+    "soc_true 1.5": b"time_s,current_a,voltage_v,soc_true\n0,1,3.3,1.5\n0.1,1,3.3,1.5\n",
+    "negative voltage": b"time_s,current_a,voltage_v\n0,1,-3.3\n0.1,1,3.3\n",
+    "duplicate columns": b"time_s,current_a,voltage_v,voltage_v\n0,1,3.3,3.2\n",
+    "a directory": None,
+}
+
+
+@pytest.mark.parametrize("case", [*HOSTILE_CSVS, "--band nan", "--hold inf",
+                                  "--soc0-est nan", "--plot into a missing directory"])
+def test_hostile_input_is_one_line_and_exit_2(files, tmp_path, capsys, case):
+    csv, cell = files
+    argv = ["evaluate", "--csv", str(csv), "--cell", str(cell), "--config", "ekf-dpr"]
+    if case in HOSTILE_CSVS:
+        bad = tmp_path / "x.csv"
+        if HOSTILE_CSVS[case] is None:
+            bad.mkdir()
+        else:
+            bad.write_bytes(HOSTILE_CSVS[case])
+        argv[2] = str(bad)
+    elif case.startswith("--plot"):
+        argv += ["--plot", str(tmp_path / "missing" / "p.png")]
+    else:
+        argv += case.split()
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    named = case.split()[0] if case.startswith("--") else "x.csv"
+    assert named in err
+
+
+def test_exit_status_of_a_real_process(tmp_path):
+    """The status the shell sees (a subprocess): a data error is 2, not a traceback's 1;
+    so is an unknown demo profile (it used to exit 0)."""
+    (tmp_path / "x.csv").write_bytes(b"\xef\xbb\xbftime_s,current_a,voltage_v\n")
+    for argv, words in ((["evaluate", "--csv", str(tmp_path / "x.csv")], "header only"),
+                        (["demo", "--profile", "nosuch"], "unknown profile")):
+        proc = subprocess.run([sys.executable, "-m", "bms_node", *argv], capture_output=True,
+                              text=True, timeout=60)
+        assert proc.returncode == 2, proc.stderr
+        assert words in proc.stderr and "Traceback" not in proc.stderr

@@ -137,13 +137,13 @@ def test_cli_reads_gzip_and_writes_a_loadable_file(one_branch_cell, tmp_path, ca
 
 
 @pytest.mark.parametrize(("args", "code", "message"), [
-    (["--drive", "{d}/nope.csv", "--ocv", "{d}/ocv.csv"], 1, "{d}/nope.csv: no such file"),
+    (["--drive", "{d}/nope.csv", "--ocv", "{d}/ocv.csv"], 2, "{d}/nope.csv: no such file"),
     (["--drive", "{d}/drive.csv", "--ocv", "{d}/rest.csv"], 1,
      "{d}/rest.csv: no low-rate OCV branch"),
     (["--drive", "{d}/drive.csv"], 1, "{d}/drive.csv: no capacity"),
     (["--drive", "{d}/drive.csv", "--capacity-ah", "8"], 1, "{d}/drive.csv: no OCV"),
     (["--ocv", "{d}/ocv.csv"], 2, "give pulse tests (--pulse) or drive recordings"),
-    (["--drive", "{d}/bad.csv.gz", "--ocv", "{d}/ocv.csv"], 1, "{d}/bad.csv.gz: cannot read"),
+    (["--drive", "{d}/bad.csv.gz", "--ocv", "{d}/ocv.csv"], 2, "{d}/bad.csv.gz: cannot read"),
 ])
 def test_cli_errors_are_one_line_naming_the_file(one_branch_cell, tmp_path, capsys, args,
                                                  code, message):

@@ -56,7 +56,7 @@ def test_identify_foreign_columns(csvs, capsys, true_cell):
 def test_missing_column_names_file_and_column(csvs, capsys):
     code = main(["--pulse", str(csvs / "pulse.csv"), "--cc", str(csvs / "cc.csv"),
                  "--capacity-ah", "8", "--soc0", "0.9", "-o", str(csvs / "x.yaml")])
-    assert code == 1
+    assert code == 2  # a malformed input file is a data error
     err = capsys.readouterr().err
     assert "pulse.csv: missing column 'time_s'" in err
 
@@ -100,3 +100,35 @@ def test_offset_without_a_low_rate_run_comes_from_the_rests(csvs, tmp_path, caps
                                                             rel=0.02)
     assert main([*args, "--no-offset-correction", "-o", str(tmp_path / "x.yaml")]) == 1
     assert "current-sensor offset hides the rests" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("case", "named"), [
+    ("--soc0 nan", "--soc0"), ("--capacity-ah inf", "--capacity-ah"),
+    ("--relax-s nan", "--relax-s"), ("-o missing/cell.yaml", "missing"),
+    ("--plot missing/fits.png", "missing"), ("-o .", "is a directory"),
+    ("header-only CSV", "header only"), ("BOM, then soc_true 1.5", "soc_true"),
+])
+def test_bad_flags_and_data_fail_before_the_run_with_one_line(csvs, tmp_path, capsys, case,
+                                                               named, monkeypatch):
+    """Checked before identification starts (so a long run is never lost at the end to a
+    missing output directory): one line naming the flag or file, exit 2."""
+    import bms_node.subparsers.identify as cli
+
+    def no_run(*args, **kwargs):
+        raise AssertionError("identification ran")
+    monkeypatch.setattr(cli, "identify", no_run)
+    monkeypatch.chdir(tmp_path)
+    pulse = str(csvs / "pulse.csv")
+    extra = case.split()
+    if case == "header-only CSV":
+        (tmp_path / "h.csv").write_text("Time,I_A,U_V\n")
+        pulse, extra = str(tmp_path / "h.csv"), []
+    elif case.startswith("BOM"):
+        (tmp_path / "b.csv").write_bytes(b"\xef\xbb\xbfTime,I_A,U_V,soc_true\n0,1,3.3,1.5\n")
+        pulse, extra = str(tmp_path / "b.csv"), []
+    argv = ["--pulse", pulse, "--capacity-ah", "8", "--column", "time_s=Time",
+            "--column", "current_a=I_A", "--column", "voltage_v=U_V", "-o", "cell.yaml"]
+    assert main([*argv, *extra]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert named in err

@@ -1,5 +1,6 @@
 """Daemon configuration: the shipped file loads; every error names file and key."""
 
+import os
 from pathlib import Path
 
 import pytest
@@ -42,7 +43,8 @@ def test_state_file_resolves_against_the_file_then_the_command_line(monkeypatch,
     (lambda d: d["bus"].update(chanel="vcan1"), "bus.chanel", "unknown key"),
     (lambda d: d["timing"].update(stale_timeout_s="fast"), "timing.stale_timeout_s",
      "expected a number"),
-    (lambda d: d["timing"].update(stale_timeout_s=0), "timing.stale_timeout_s", "> 0"),
+    (lambda d: d["timing"].update(stale_timeout_s=0), "timing.stale_timeout_s",
+     "must be in [0.002, 600] s"),
     (lambda d: d["timing"].update(max_counter_jump=15), "timing.max_counter_jump", "1..14"),
     (lambda d: d.update(initial_soc=1.5), "initial_soc", "[0, 1]"),
     (lambda d: d.update(cell="nope.yaml"), "cell", "no such file"),
@@ -53,13 +55,31 @@ def test_state_file_resolves_against_the_file_then_the_command_line(monkeypatch,
      "> current_min_a"),
     (lambda d: d.update(state_file="."), "state_file", "is a directory"),
     (lambda d: d.update(state_save_interval_s=2.0), "state_save_interval_s", "(0, 1]"),
-    (lambda d: d["bus"].update(receive_buffer_bytes=-1), "bus.receive_buffer_bytes", ">= 0"),
+    (lambda d: d["bus"].update(receive_buffer_bytes=-1), "bus.receive_buffer_bytes", "[0, "),
     (lambda d: d["bus"].update(reopen_max_backoff_s=0), "bus.reopen_max_backoff_s",
      "(0, 10]"),
     (lambda d: d["current_sensor"].update(gain=0.0), "current_sensor.gain", "[0.5, 2.0]"),
     (lambda d: d["current_sensor"].update(offset_a=float("nan")), "current_sensor.offset_a",
      "smaller than the input current limits"),
     (lambda d: d["current_sensor"].update(zero_a=0.1), "current_sensor.zero_a", "unknown key"),
+    # issue 11: absurd and non-finite values
+    (lambda d: d["timing"].update(watchdog_period_s=1e-9), "timing.watchdog_period_s",
+     "must be in [0.01, 10] s"),
+    (lambda d: d["timing"].update(watchdog_period_s=float("inf")), "timing.watchdog_period_s",
+     "got inf"),
+    (lambda d: d["timing"].update(stale_timeout_s=float("inf")), "timing.stale_timeout_s",
+     "must be in [0.002, 600] s"),
+    (lambda d: d["timing"].update(sample_period_s=float("nan")), "timing.sample_period_s",
+     "got nan"),
+    (lambda d: d["timing"].update(sample_period_s=0.2), "timing.stale_timeout_s",
+     ">= 2 × timing.sample_period_s"),
+    (lambda d: d["input_limits"].update(current_max_a=float("inf")),
+     "input_limits.current_max_a", "must be finite"),
+    (lambda d: d["bus"].update(receive_buffer_bytes=2**31), "bus.receive_buffer_bytes",
+     "[0, 134217728]"),
+    (lambda d: d.update(seed=-1), "seed", "[0, 2**32 - 1], got -1"),
+    (lambda d: d.update(seed=2**32), "seed", "[0, 2**32 - 1]"),
+    (lambda d: d.update(state_file="/dev/null"), "state_file", "is a character device"),
 ])
 def test_bad_values_name_file_and_key(edit, key, words):
     data = base()
@@ -87,3 +107,30 @@ def test_command_line_overrides_win():
     assert cfg.estimator == "ekpf-dpr"
     with pytest.raises(ConfigError, match="command line: key 'initial_soc'"):
         with_overrides(cfg, initial_soc=-0.1)
+
+
+@pytest.mark.parametrize("kind", ["symlink", "fifo", "foreign owner"])
+def test_hostile_state_file_paths_are_config_errors(tmp_path, kind, monkeypatch):
+    """Checked with lstat only (a FIFO is never opened), before anything else starts; the
+    path is not resolve()d, so a symlink is seen as one."""
+    path = tmp_path / "state.json"
+    if kind == "symlink":
+        (tmp_path / "target").write_text("keep")
+        path.symlink_to(tmp_path / "target")
+        words = "is a symbolic link"
+    elif kind == "fifo":
+        os.mkfifo(path)
+        words = "is a FIFO"
+    else:
+        path.write_text("{}")
+        monkeypatch.setattr(os, "geteuid", lambda: os.stat(path).st_uid + 1)
+        words = "not by this process"
+    data = base()
+    data["state_file"] = str(path)
+    with pytest.raises(ConfigError, match="key 'state_file'") as info:
+        from_dict(data, "node.yaml", NODE_YAML.parent)
+    assert words in str(info.value) and str(path) in str(info.value)
+    with pytest.raises(ConfigError, match=words):
+        with_overrides(load_config(NODE_YAML), state_file=str(path))
+    if kind == "symlink":
+        assert (tmp_path / "target").read_text() == "keep"

@@ -16,6 +16,10 @@ innovation, C = [dUocv/dSOC + I·dRb/dSOC, 1, 1] (Eq. 15), gain of Eq. 18, and t
 form P⁺ = (I − K·C)·P·(I − K·C)ᵀ + K·R·Kᵀ. For a scalar measurement K·C has rank one, so
 with h = P·Cᵀ and S = C·P·Cᵀ + R the Joseph form is P − K·hᵀ − h·Kᵀ + S·K·Kᵀ exactly (for
 any gain), which is what is computed entry by entry.
+Where the tangent cannot be trusted over the prior (a wide SOC σ, a far-off start),
+:func:`quadrature_update` replaces it with the exact posterior moments over SOC (or, for
+configurations without it, :func:`measurement_update` splits the update into relinearized
+passes).
 
 Speed: a step is a few dozen numpy calls on arrays of N, so the cost is numpy's per-call
 overhead. Rows that get the same factor are updated by one call on a strided view (rows

@@ -18,6 +18,8 @@ timing:
   stale_timeout_s: 0.3         # no valid sample this long (wall clock): status input stale
   watchdog_period_s: 0.1       # watchdog tick; publishes while no samples arrive
   max_counter_jump: 3          # counter steps accepted as lost samples; more: rejected
+  max_pace: 25                 # measurement time may run <= this x wall time (replays); 1.05 on a vehicle
+  pace_burst_s: 1.0            # ... plus this much (s); samples beyond are dropped: input conflict
 input_limits:                  # a sample outside these is rejected ("range")
   current_min_a: -100.0
   current_max_a: 100.0
@@ -25,6 +27,9 @@ input_limits:                  # a sample outside these is rejected ("range")
   voltage_max_v: 4.0
   voltage_step_v: 0.1          # plausibility: |ΔV| per sample <= this + step_resistance_ohm·|ΔI|
   step_resistance_ohm: 0.02    # upper bound of the cell's ohmic resistance (Ω)
+  current_step_min_ohm: 0.005  # lower bound: a current step moves V by >= this·|ΔI| its way (0: off)
+  current_step_tolerance_v: 0.01  # ... minus this (voltage noise)
+  voltage_drift_v_per_s: 0.05  # both allowances widen by this per s of gap to the last accepted sample
 current_sensor:                # calibration: the estimator gets (reading - offset_a) / gain
   offset_a: 0.0                # the sensor's reading at zero current (A); identify reports it
   gain: 1.0                    # reading / true current

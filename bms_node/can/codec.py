@@ -46,6 +46,7 @@ class Status(enum.IntEnum):
     INPUT_INVALID = 4
     FAULT = 5
     MODEL_MISMATCH = 6
+    INPUT_CONFLICT = 7
 
 
 class FrameError(ValueError):
@@ -145,7 +146,8 @@ class BmsCodec:
     def decode(self, frame: can.Message) -> tuple[str, dict[str, float]]:
         """Check and decode any frame of the DBC; returns (message name, signals in DBC units).
 
-        :raises FrameError: unknown ID, wrong length or RTR ("dlc"), bad CRC ("crc").
+        :raises FrameError: unknown ID, wrong length or RTR ("dlc"), bad CRC ("crc"), a valid
+            CRC over the invalid alive counter 15 ("counter").
         """
         msg = self._by_id.get(frame.arbitration_id)
         if msg is None or frame.is_extended_id:
@@ -155,6 +157,10 @@ class BmsCodec:
                 "dlc", f"{msg.name} (0x{msg.frame_id:X}): length {len(frame.data)}"
                 f"{' (RTR)' if frame.is_remote_frame else ''}, expected {msg.length}")
         if not e2e.check(frame.data, self.data_id(msg)):
+            if e2e.counter_of(frame.data) == 15 and e2e.crc_valid(frame.data,
+                                                                  self.data_id(msg)):
+                raise FrameError("counter", f"{msg.name} (0x{msg.frame_id:X}): alive counter "
+                                 "15 (E2E Profile 1 counts 0..14; 15 is invalid)")
             raise FrameError("crc", f"{msg.name} (0x{msg.frame_id:X}): E2E CRC mismatch "
                              f"(data {bytes(frame.data).hex()})")
         return msg.name, msg.decode(bytes(frame.data), decode_choices=False, scaling=True)

@@ -26,6 +26,16 @@ def check(data: bytes | bytearray, data_id: int) -> bool:
     return bool(p01.e2e_p01_check(bytearray(data), data_id))
 
 
+def crc_valid(data: bytes | bytearray, data_id: int) -> bool:
+    """True if byte 0 is the Profile 1 CRC of ``data``, whatever its counter (``check``
+    also fails the never-sent counter value 15: E2E P1 reserves it)."""
+    if len(data) < 2:
+        return False
+    copy = bytearray(data)
+    p01.e2e_p01_protect(copy, data_id, increment_counter=False)
+    return copy[0] == data[0]
+
+
 def counter_of(data: bytes | bytearray) -> int:
     """The alive counter (low nibble of byte 1)."""
     return data[1] & 0x0F

@@ -44,12 +44,21 @@ class TimingConfig:
     estimator step of this length. ``stale_timeout_s`` (monotonic wall time without a valid
     sample) switches the status to input stale; ``watchdog_period_s`` is how often the
     watchdog checks and, while no samples arrive, publishes.
+
+    ``max_pace``: measurement time may run at most this many times faster than wall time
+    (time-scaled replays: ``bms-sim --time-scale``, ``canplayer``, the demo); over any
+    stretch of wall time the estimator steps through at most ``max_pace`` × that time +
+    ``pace_burst_s`` of measurement time, and samples beyond it are dropped (counted as
+    missed cycles, status input conflict). 1.05 would suit a vehicle, where only real time
+    is legitimate.
     """
 
     sample_period_s: float = 0.1
     stale_timeout_s: float = 0.3
     watchdog_period_s: float = 0.1
     max_counter_jump: int = 3
+    max_pace: float = 25.0
+    pace_burst_s: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -59,7 +68,11 @@ class InputLimits:
     Plausibility (also "range"): from one accepted sample to the next, the voltage may move
     by at most ``voltage_step_v`` plus ``step_resistance_ohm`` × the current's change (an
     upper bound of the cell's ohmic resistance); more is a sensor or wiring fault, not a
-    cell.
+    cell. A current step must move the voltage its way by at least ``current_step_min_ohm``
+    (a lower bound of the ohmic resistance; 0 turns this check off) × |ΔI| −
+    ``current_step_tolerance_v`` (voltage noise): otherwise the current reading jumped,
+    not the current. Both allowances widen by ``voltage_drift_v_per_s`` per second of
+    counter gap to the reference sample.
     """
 
     current_min_a: float = -100.0
@@ -68,6 +81,9 @@ class InputLimits:
     voltage_max_v: float = 4.0
     voltage_step_v: float = 0.1
     step_resistance_ohm: float = 0.02
+    current_step_min_ohm: float = 0.005
+    current_step_tolerance_v: float = 0.01
+    voltage_drift_v_per_s: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -212,6 +228,14 @@ def validate(cfg: NodeConfig) -> NodeConfig:
     for key in ("voltage_step_v", "step_resistance_ohm"):
         if not getattr(lim, key) > 0:
             raise _fail(src, f"input_limits.{key}", f"must be > 0, got {getattr(lim, key)}")
+    for key in ("current_step_min_ohm", "current_step_tolerance_v", "voltage_drift_v_per_s"):
+        if not 0 <= getattr(lim, key) < 1:
+            raise _fail(src, f"input_limits.{key}", f"must be in [0, 1), got {getattr(lim, key)}")
+    if not 1 <= t.max_pace <= 1000:
+        raise _fail(src, "timing.max_pace", f"must be in [1, 1000], got {t.max_pace}")
+    if not t.sample_period_s <= t.pace_burst_s <= 60:
+        raise _fail(src, "timing.pace_burst_s", f"must be in [sample_period_s, 60] s, got "
+                    f"{t.pace_burst_s}")
     sensor = cfg.current_sensor
     if not abs(sensor.offset_a) < max(abs(lim.current_min_a), abs(lim.current_max_a)):
         raise _fail(src, "current_sensor.offset_a",

@@ -252,19 +252,30 @@ class Daemon:
                 loop.call_soon_threadsafe(self.daemon._bus_failed, exc)
 
     def _readable(self) -> None:
-        for _ in range(MAX_FRAMES_PER_WAKE):
-            bus = self.bus
-            if bus is None:
-                return
+        """Read what waits (up to ``MAX_FRAMES_PER_WAKE`` frames), then handle it in order;
+        all but the last are marked as not the newest (the node skips them when it sheds
+        load, see :meth:`EstimatorNode.on_frame`)."""
+        batch: list[can.Message] = []
+        failure: Exception | None = None
+        drained = False
+        bus = self.bus
+        while bus is not None and len(batch) < MAX_FRAMES_PER_WAKE:
             try:
                 frame = receive_nowait(bus)
             except (can.CanError, OSError) as exc:
-                self._bus_failed(exc)
-                return
+                failure = exc
+                break
             if frame is None:  # drained: the next sample is about one period away
-                self._collect_if_idle(time.monotonic(), COLLECT_AFTER_SAMPLES_S)
-                return
-            self._on_frame(frame, time.monotonic())
+                drained = True
+                break
+            batch.append(frame)
+        last = len(batch) - 1
+        for i, frame in enumerate(batch):
+            self._on_frame(frame, time.monotonic(), i == last)
+        if failure is not None:
+            self._bus_failed(failure)
+        elif drained:
+            self._collect_if_idle(time.monotonic(), COLLECT_AFTER_SAMPLES_S)
 
     def _collect_if_idle(self, now_s: float, min_gap_s: float) -> None:
         """Run the idle collector if it has not run for ``min_gap_s`` (s)."""
@@ -321,12 +332,12 @@ class Daemon:
             self._backoff_s = FIRST_BACKOFF_S
 
     # --- frames -----------------------------------------------------------------------
-    def _on_frame(self, frame: can.Message, now_s: float) -> None:
+    def _on_frame(self, frame: can.Message, now_s: float, newest: bool = True) -> None:
         assert self.node is not None
         node = self.node
         try:
             accepted = node.diag.rx_accepted
-            self._send(node.on_frame(frame, now_s))
+            self._send(node.on_frame(frame, now_s, newest))
             if (self._saver is not None and node.diag.rx_accepted != accepted
                     and node.initialized and self._saver.store.take_due(node.sample_time_s)):
                 self._saver.submit(node.snapshot())

@@ -7,7 +7,15 @@ to send, so the same object runs under the daemon's event loop and in unit tests
 Timing model: one estimator step per accepted measurement sample, with Δt taken from the
 measurement's own time base (alive-counter steps × ``sample_period_s``), never from the
 wall clock. The wall clock only drives the watchdog (stale input, publishing while no
-samples arrive).
+samples arrive) and bounds the measurement clock: over any stretch of wall time the
+estimator steps through at most ``timing.max_pace`` × that time + ``timing.pace_burst_s``
+of measurement time (a token bucket, refilled at ``max_pace`` per wall second, capped at
+``pace_burst_s``). A sample beyond the budget is dropped ("shed": counted as accepted and
+as a missed cycle, no step, nothing published), and while shedding only the newest frame
+of a backlog is stepped, so a flood can neither run the model clock ahead nor leave a
+backlog that is replayed after it. Shedding and a second sender on the ID (interleaved or
+repeated alive counters, see :mod:`bms_node.service.rx`) set the status input conflict for
+``CONFLICT_HOLD_S``.
 """
 
 from __future__ import annotations
@@ -37,6 +45,13 @@ from bms_node.service.rx import InputValidator
 from bms_node.service.status import StatusLogic
 
 log = logging.getLogger(__name__)
+
+#: a conflict (second sender, shedding) keeps the status input conflict this long (s)
+CONFLICT_HOLD_S = 2.0
+#: this many frames that look like a second sender's within SECOND_SENDER_WINDOW_S (wall
+#: time) are reported as one (a single replayed frame or counter glitch is not)
+SECOND_SENDER_FRAMES = 3
+SECOND_SENDER_WINDOW_S = 1.0
 
 
 class Estimate(Protocol):
@@ -70,6 +85,8 @@ class Diagnostics:
     rx_accepted: int = 0
     bus_errors: int = 0  # SocketCAN error frames (bus-off, error passive, ...): not input
     missed_cycles: int = 0
+    shed: int = 0  # accepted samples dropped beyond timing.max_pace (also missed cycles)
+    second_sender_frames: int = 0  # frames rejected as "counter" that look like a 2nd sender's
     step_time_s: float = 0.0
     rejected: Counter = field(default_factory=Counter)
 
@@ -92,7 +109,8 @@ class EstimatorNode:
         self.estimator = estimator
         self.codec = codec
         self.cfg = cfg
-        self.validator = InputValidator(codec, cfg.input_limits, cfg.timing.max_counter_jump)
+        self.validator = InputValidator(codec, cfg.input_limits, cfg.timing.max_counter_jump,
+                                        cfg.timing.sample_period_s)
         self.diag = Diagnostics()
         self.status_logic = StatusLogic(cfg.status.tracking_soc_std)
         self.status = Status.INITIALIZING
@@ -109,11 +127,21 @@ class EstimatorNode:
         self._rejected_since_valid = False
         self._stale = False
         self._tick_publishing = True  # no samples: every tick publishes
+        self._credit_s = cfg.timing.pace_burst_s  # measurement time the pace still allows
+        self._credit_at_s = start_s
+        self._conflict_until_s = -math.inf
+        self._foreign_seen = 0  # validator.foreign_frames already looked at
+        self._foreign_times: list[float] = []  # the last SECOND_SENDER_FRAMES of them
+        self._shedding_until_s = -math.inf
         self._log = RateLimitedLog(log)  # rejections, bus errors, model mismatch
 
     # --- events -----------------------------------------------------------------------
-    def on_frame(self, frame: can.Message, now_s: float) -> list[can.Message]:
+    def on_frame(self, frame: can.Message, now_s: float,
+                 newest: bool = True) -> list[can.Message]:
         """Handle a frame from the bus; returns the frames to publish (empty if rejected).
+
+        :param newest: False if more frames already wait behind this one (the daemon's
+            receive batch): while the node is shedding load, such a frame is only checked.
 
         A SocketCAN error frame (the controller's report of bus-off, error passive, ...) is
         not an input frame: it is counted in ``diag.bus_errors`` and logged (rate-limited).
@@ -128,6 +156,8 @@ class EstimatorNode:
         except FrameError as exc:
             self.diag.rejected[exc.reason] += 1
             self._rejected_since_valid = True
+            if self.validator.foreign_frames != self._foreign_seen:
+                self._second_sender(now_s, str(exc))
             self._log.warning(exc.reason, f"rejected input frame ({exc.reason}): {exc}", now_s)
             return []
         if self._stale:
@@ -137,9 +167,20 @@ class EstimatorNode:
         self.diag.missed_cycles += periods - 1
         self._last_valid_s = now_s
         self._rejected_since_valid = False
+        period = self.cfg.timing.sample_period_s
+        # the pace budget: measurement time may not run ahead of wall time × max_pace
+        timing = self.cfg.timing
+        credit = min(self._credit_s + timing.max_pace * (now_s - self._credit_at_s),
+                     timing.pace_burst_s)
+        self._credit_at_s = now_s
+        dt_budget = periods * period
+        if dt_budget > credit + 1e-9 or (not newest and now_s < self._shedding_until_s):
+            self._credit_s = credit
+            self._shed(now_s)
+            return []
+        self._credit_s = credit - dt_budget
         # sample time t = (sample index) × period, Δt = t_k − t_(k−1): the same floats as
         # a recording's time_s = k × period gives bms-node evaluate, so both agree exactly
-        period = self.cfg.timing.sample_period_s
         previous = self._sample_index
         self._sample_index += periods
         dt_s = (self._sample_index * period - previous * period) if previous >= 0 else period
@@ -212,10 +253,38 @@ class EstimatorNode:
         d = self.diag
         rejected = ", ".join(f"{r} {d.rejected[r]}" for r in REJECT_REASONS)
         return (f"accepted {d.rx_accepted}, rejected: {rejected}; missed cycles "
-                f"{d.missed_cycles}; bus error frames {d.bus_errors}; last SOC "
+                f"{d.missed_cycles} (shed beyond the pace {d.shed}); second-sender frames "
+                f"{d.second_sender_frames}; bus error frames {d.bus_errors}; measurement "
+                f"time {max(0.0, self.sample_time_s):.1f} s; last SOC "
                 f"{100 * self.estimate.soc:.2f} % ({self.status.name})")
 
     # --- internals --------------------------------------------------------------------
+    def _second_sender(self, now_s: float, what: str) -> None:
+        """A frame looked like another sender's; several within a second are a conflict."""
+        self._foreign_seen = self.validator.foreign_frames
+        self.diag.second_sender_frames += 1
+        times = self._foreign_times
+        times.append(now_s)
+        if len(times) > SECOND_SENDER_FRAMES:
+            del times[0]
+        if len(times) == SECOND_SENDER_FRAMES and now_s - times[0] <= SECOND_SENDER_WINDOW_S:
+            if now_s >= self._conflict_until_s:
+                log.warning("input conflict: %d frames in %.2f s look like a second sender on "
+                            "PACK_Measurement (last: %s); using the first counter sequence "
+                            "only", SECOND_SENDER_FRAMES, now_s - times[0], what)
+            self._conflict_until_s = now_s + CONFLICT_HOLD_S
+
+    def _shed(self, now_s: float) -> None:
+        """Drop an accepted sample beyond the pace budget (a gap in measurement time)."""
+        self.diag.shed += 1
+        self.diag.missed_cycles += 1
+        if now_s >= self._shedding_until_s:
+            log.warning("input conflict: measurement frames faster than %g x real time "
+                        "(timing.max_pace): dropping samples beyond it, stepping only the "
+                        "newest of a backlog", self.cfg.timing.max_pace)
+        self._shedding_until_s = now_s + CONFLICT_HOLD_S
+        self._conflict_until_s = max(self._conflict_until_s, now_s + CONFLICT_HOLD_S)
+
     def _step(self, sample: Measurement, dt_s: float, now_s: float) -> None:
         est = self.estimator
         start = time.perf_counter()
@@ -254,7 +323,7 @@ class EstimatorNode:
         self.status = self.status_logic.update(
             fault=self.fault, stale=stale, rejected_while_stale=self._rejected_since_valid,
             initialized=self.initialized, soc_std=self.estimate.soc_std,
-            mismatch=self.mismatch)
+            mismatch=self.mismatch, conflict=now_s < self._conflict_until_s)
         self._last_publish_s = now_s
         est = self.estimate
         out = EstimateOut(self.status, est.soc, est.soc_std, est.wp, est.up_v, est.rp_ohm,

@@ -1,12 +1,28 @@
 """Input acceptance: which measurement frames the estimator may use, and why others not.
 
-Checks in order: length/RTR ("dlc") and E2E CRC ("crc") in the codec, then the alive counter
-("counter": repeated, or jumped by more than ``max_counter_jump``), then the value range
-("range", which includes the plausibility check: a voltage step from the last accepted
-sample larger than ``voltage_step_v`` + ``step_resistance_ohm`` × |ΔI|). A frame that passed
-the CRC advances the counter reference even if its value is then rejected, so one bad value
-costs one sample, not a counter resynchronisation. :meth:`InputValidator.resync` (after a
-stale period) also forgets the last sample, so a real change during a gap is accepted.
+Checks in order: length/RTR ("dlc") and E2E CRC ("crc") in the codec (a valid CRC over the
+never-sent counter value 15 is "counter"), then the alive counter ("counter": repeated,
+jumped by more than ``max_counter_jump``, or continuing a second, interleaved counter
+sequence), then the value range ("range", which includes two plausibility checks against
+the last accepted sample: a voltage step larger than ``voltage_step_v`` +
+``step_resistance_ohm`` × |ΔI|, and a current step the voltage did not follow, i.e. ΔV in
+the direction of ΔI smaller than ``current_step_min_ohm`` × |ΔI| − ``current_step_tolerance_v``:
+every real current step moves the terminal voltage through the ohmic resistance at once, a
+sensor dropout to 0 A or a doubled reading does not). Both allowances widen with the counter
+gap to that sample by ``voltage_drift_v_per_s`` per second of gap.
+
+A frame that passed the CRC advances the counter reference even if its value is then
+rejected, so one bad value costs one sample, not a counter resynchronisation.
+
+Counter jumps do not clear anything: the jumped counter is remembered as a second sequence.
+If the next frame continues it and no frame of the first sequence came in between, the
+sender really skipped ahead (lost samples): the second sequence becomes the reference and
+its frame is accepted (one period; the plausibility reference is kept). If frames of both
+sequences keep coming, a second sender shares the ID: the first sequence is kept, the other
+one's frames are rejected as "counter", and each of them (and each repeated counter) counts
+in :attr:`InputValidator.foreign_frames`, which the node turns into a reported fault.
+:meth:`InputValidator.resync` (after a stale period) forgets all references, so a real
+change during a gap is accepted.
 """
 
 from __future__ import annotations
@@ -25,18 +41,26 @@ class InputValidator:
     more when the counter shows lost samples), or raises :class:`FrameError`.
     """
 
-    def __init__(self, codec: BmsCodec, limits: InputLimits, max_counter_jump: int) -> None:
+    def __init__(self, codec: BmsCodec, limits: InputLimits, max_counter_jump: int,
+                 sample_period_s: float = 0.1) -> None:
         self.codec = codec
         self.limits = limits
         self.max_counter_jump = max_counter_jump
+        self._drift_per_step_v = limits.voltage_drift_v_per_s * sample_period_s
         self._last_counter: int | None = None
+        self._alt_counter: int | None = None  # a sequence that left the window (a jump)
+        self._primary_since_alt = False  # a frame of the reference sequence came since
         self._pending_steps = 0
         self._last_sample: Measurement | None = None
+        #: frames that look like another sender's: repeated counters, frames continuing a
+        #: second counter sequence while the first one goes on (cumulative)
+        self.foreign_frames = 0
 
     def resync(self) -> None:
         """Forget the counter and sample references (after a stale period the gap is
         unknown)."""
         self._last_counter = None
+        self._alt_counter = None
         self._pending_steps = 0
         self._last_sample = None
 
@@ -46,18 +70,19 @@ class InputValidator:
         :raises FrameError: with ``reason`` dlc, crc, counter or range.
         """
         m = self.codec.decode_measurement(frame)
-        if self._last_counter is None:
+        last_counter = self._last_counter
+        if last_counter is None:
             delta = 1
         else:
-            delta = e2e.counter_delta(self._last_counter, m.counter)
+            delta = e2e.counter_delta(last_counter, m.counter)
             if delta == 0:
+                self.foreign_frames += 1
                 raise FrameError("counter", f"PACK_Measurement: alive counter {m.counter} "
                                  "repeated")
             if delta > self.max_counter_jump:
-                self.resync()
-                self._last_counter = m.counter
-                raise FrameError("counter", f"PACK_Measurement: alive counter jumped by "
-                                 f"{delta} (max {self.max_counter_jump}) to {m.counter}")
+                delta = self._off_sequence(m.counter, delta)
+            else:
+                self._primary_since_alt = True
         self._last_counter = m.counter
         self._pending_steps += delta
         lim = self.limits
@@ -69,12 +94,44 @@ class InputValidator:
                              f"[{lim.voltage_min_v}, {lim.voltage_max_v}]")
         last = self._last_sample
         if last is not None:
-            allowed = lim.voltage_step_v + lim.step_resistance_ohm * abs(m.current_a
-                                                                         - last.current_a)
-            if abs(m.voltage_v - last.voltage_v) > allowed:
+            d_i = m.current_a - last.current_a
+            d_v = m.voltage_v - last.voltage_v
+            # the reference may be several samples old (rejected or lost ones in between):
+            # the cell may have drifted by that much more
+            gap = e2e.counter_delta(last.counter, m.counter) or e2e.COUNTER_MODULO
+            drift = self._drift_per_step_v * (gap - 1)
+            allowed = lim.voltage_step_v + drift + lim.step_resistance_ohm * abs(d_i)
+            if abs(d_v) > allowed:
                 raise FrameError("range", f"PACK_Measurement: implausible voltage step "
                                  f"{last.voltage_v} -> {m.voltage_v} V with current "
                                  f"{last.current_a} -> {m.current_a} A (max {allowed:.3f} V)")
+            follow = d_v if d_i >= 0.0 else -d_v  # the voltage's move along the current's
+            needed = lim.current_step_min_ohm * abs(d_i) - lim.current_step_tolerance_v - drift
+            if follow < needed:
+                raise FrameError("range", f"PACK_Measurement: implausible current step "
+                                 f"{last.current_a} -> {m.current_a} A with voltage "
+                                 f"{last.voltage_v} -> {m.voltage_v} V (a real step moves "
+                                 f"the voltage by at least {needed:.3f} V its way)")
         self._last_sample = m
         steps, self._pending_steps = self._pending_steps, 0
         return m, steps
+
+    def _off_sequence(self, counter: int, delta: int) -> int:
+        """A counter outside the reference's window: a jump, or a second sender. Returns the
+        periods to count if the frame is accepted (the sender skipped ahead) or raises."""
+        alt = self._alt_counter
+        if alt is not None and 1 <= e2e.counter_delta(alt, counter) <= self.max_counter_jump:
+            if not self._primary_since_alt:  # the old sequence stopped: the sender skipped
+                self._alt_counter = None
+                self._pending_steps = 0
+                return 1  # how many samples were lost is unknown (as after a resync)
+            self._alt_counter = counter
+            self._primary_since_alt = False
+            self.foreign_frames += 1
+            raise FrameError("counter", f"PACK_Measurement: alive counter {counter} continues "
+                             f"a second counter sequence interleaved with this one (at "
+                             f"{self._last_counter}): a second sender?")
+        self._alt_counter = counter
+        self._primary_since_alt = False
+        raise FrameError("counter", f"PACK_Measurement: alive counter jumped by {delta} "
+                         f"(max {self.max_counter_jump}) to {counter}")

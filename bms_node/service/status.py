@@ -13,13 +13,15 @@ __all__ = ["Status", "StatusLogic"]
 class StatusLogic:
     """Chooses the status from what the service knows, with hysteresis on convergence.
 
-    Priority: fault > input invalid / input stale > initializing > model mismatch >
-    tracking / converging.
+    Priority: fault > input invalid / input stale > input conflict > initializing > model
+    mismatch > tracking / converging.
 
     - ``FAULT``: the last estimator step failed (exception or non-finite output).
     - ``INPUT_INVALID``: no valid sample for ``stale_timeout_s`` but frames on the
       input ID arrived and were rejected in that time.
     - ``INPUT_STALE``: no valid sample for ``stale_timeout_s`` and nothing else arrived.
+    - ``INPUT_CONFLICT``: recently more frames on the input ID than one pack sends (a
+      second sender, or faster than ``timing.max_pace``); samples are still used.
     - ``INITIALIZING``: no sample accepted yet.
     - ``MODEL_MISMATCH``: the estimator reports more model error than its model allows for
       (its ``model_mismatch_v`` > 0); tracking is earned anew afterwards.
@@ -31,12 +33,15 @@ class StatusLogic:
     _tracking: bool = False
 
     def update(self, *, fault: bool, stale: bool, rejected_while_stale: bool,
-               initialized: bool, soc_std: float, mismatch: bool = False) -> Status:
+               initialized: bool, soc_std: float, mismatch: bool = False,
+               conflict: bool = False) -> Status:
         """Return this cycle's status."""
         if fault:
             return Status.FAULT
         if stale:
             return Status.INPUT_INVALID if rejected_while_stale else Status.INPUT_STALE
+        if conflict:
+            return Status.INPUT_CONFLICT
         if not initialized:
             return Status.INITIALIZING
         if mismatch:

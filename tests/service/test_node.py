@@ -231,7 +231,115 @@ def test_the_estimator_gets_the_calibrated_current(codec):
                               current_sensor=CurrentSensor(offset_a=0.25, gain=1.02))
     est = RecordingEstimator()
     node = EstimatorNode(est, codec, cfg, start_s=0.0)
-    for k, reading in enumerate((10.25, -20.15, 0.25)):
-        node.on_frame(meas(codec, k, current_a=reading), 0.05 + 0.1 * k)
+    for k, reading in enumerate((10.25, -20.15, 0.25)):  # the voltage follows (10 mΩ)
+        node.on_frame(meas(codec, k, current_a=reading, voltage_v=3.3 + 0.01 * reading),
+                      0.05 + 0.1 * k)
     steps = [c[1] for c in est.calls if c[0] == "step"]
     assert steps == pytest.approx([10.0 / 1.02, -20.4 / 1.02, 0.0], abs=1e-9)
+
+
+def model_time(est):
+    return sum(c[3] for c in est.calls if c[0] == "step")
+
+
+@pytest.mark.parametrize("offset", [2, 3, 13, 14])
+def test_two_interleaved_senders_are_reported_and_keep_real_time(codec, caplog, offset):
+    """Two pack nodes on 0x120, 10 Hz each, counters offset: reported (status and one log
+    line) within 1 s, and the estimator's time stays within 5 % of wall time (it was 3x)."""
+    node, est = make(codec, initial_soc=0.5)
+    reported_at, statuses = None, []
+    with caplog.at_level("WARNING"):
+        for k in range(300):  # 30 s
+            for c, t in ((k, 0.1 * k), (k + offset, 0.1 * k + 0.05)):
+                out = node.on_frame(meas(codec, c % 15), 1.0 + t)
+                if out:
+                    statuses.append(decoded(codec, out)["BMS_SOC"]["Status"])
+                    if statuses[-1] == Status.INPUT_CONFLICT and reported_at is None:
+                        reported_at = t
+    assert reported_at is not None and reported_at <= 1.0
+    assert set(statuses[12:]) == {Status.INPUT_CONFLICT}
+    assert abs(model_time(est) - 30.0) <= 0.05 * 30.0
+    assert caplog.text.count("look like a second sender") == 1
+    assert node.diag.second_sender_frames >= 290
+
+
+def test_one_sender_with_replays_and_jumps_now_and_then_is_no_conflict(codec):
+    node, _ = make(codec, initial_soc=0.5)
+    for k in range(100):
+        node.on_frame(meas(codec, k % 15), 0.1 * k)
+        if k % 20 == 5:  # a replayed frame every 2 s
+            node.on_frame(meas(codec, k % 15), 0.1 * k + 0.01)
+        if k % 20 == 10:  # a stray jumped counter
+            node.on_frame(meas(codec, (k + 7) % 15), 0.1 * k + 0.01)
+        assert node.status != Status.INPUT_CONFLICT
+
+
+@pytest.mark.parametrize("batch", [1, 16])
+def test_a_flood_is_shed_reported_and_never_runs_the_model_clock_ahead(codec, caplog,
+                                                                        batch):
+    """1000 valid frames/s for 5 s: measurement time never more than pace_burst_s (1 s)
+    ahead of max_pace (25) × wall time, the status says input conflict within 1 s, and
+    once the flood ends the node is back to one cycle per sample in real time."""
+    node, est = make(codec, initial_soc=0.5)
+    timing = node.cfg.timing
+    ahead = []
+    orig_step = est.step
+
+    def step(current_a, voltage_v, dt_s):  # record how far ahead each step is
+        ahead.append(model_time(est) + dt_s - timing.max_pace * (now[0] - 1.0))
+        return orig_step(current_a, voltage_v, dt_s)
+
+    now = [1.0]
+    est.step = step
+    node.on_tick(1.0)
+    with caplog.at_level("WARNING"):
+        pub, n = [], 5000
+        for start in range(0, n, batch):
+            ks = range(start, min(n, start + batch))
+            now[0] = 1.0 + (ks[-1] + 1) / 1000
+            for k in ks:
+                out = node.on_frame(meas(codec, k % 15, -5.0, 3.3), now[0],
+                                    newest=k == ks[-1])
+                if out:
+                    pub.append((now[0], decoded(codec, out)["BMS_SOC"]["Status"]))
+    assert max(ahead) <= timing.pace_burst_s + 1e-9
+    assert model_time(est) <= timing.max_pace * 5.0 + timing.pace_burst_s + 1e-9
+    assert node.diag.shed >= n - (timing.max_pace * 5.0 + timing.pace_burst_s) / 0.1
+    first_conflict = next(t for t, s in pub if s == Status.INPUT_CONFLICT)
+    assert first_conflict - 1.0 <= 1.0
+    assert "faster than 25 x real time" in caplog.text
+    # the flood ends; a backlog of 300 frames is read in batches of 64 right after it
+    steps = len(est.calls)
+    t_end = now[0]
+    after = []
+    for start in range(0, 300, 64):
+        ks = range(n + start, n + min(300, start + 64))
+        for k in ks:
+            after += node.on_frame(meas(codec, k % 15, -5.0, 3.3), t_end + 0.001,
+                                   newest=k == ks[-1])
+    assert len(after) <= 4 * 5  # at most one cycle per batch, not 4 frames per frame
+    assert len(est.calls) - steps <= 5
+    # then the pack at 10 Hz: one cycle per sample, conflict over after CONFLICT_HOLD_S
+    statuses = []
+    for j in range(40):
+        out = node.on_frame(meas(codec, (n + 300 + j) % 15, -5.0, 3.3), t_end + 0.1 * (j + 1))
+        assert len(out) == 4
+        statuses.append(decoded(codec, out)["BMS_SOC"]["Status"])
+    assert statuses[-1] == Status.TRACKING and Status.INPUT_CONFLICT in statuses
+
+
+@pytest.mark.parametrize(("period_s", "stall_every", "stall_s"),
+                         [(0.005, 0, 0), (0.007, 50, 0.05), (0.01, 100, 0.08)])
+def test_time_scaled_replays_are_not_shed(codec, period_s, stall_every, stall_s):
+    """20x (bms-sim --time-scale 20), canplayer at 7 ms (~14x) with a 50 ms stall of the
+    daemon every 50 frames (the backlog is handled at once), 10x with 80 ms stalls:
+    every sample is stepped with its own Δt."""
+    node, est = make(codec, initial_soc=0.5)
+    late = 0.0
+    for k in range(3000):
+        arrival = 1.0 + k * period_s
+        if stall_every and k % stall_every == 0:
+            late = arrival + stall_s  # the daemon is busy until then
+        node.on_frame(meas(codec, k % 15), max(arrival, late))
+    assert node.diag.shed == 0 and node.status == Status.TRACKING
+    assert [c[3] for c in est.calls] == pytest.approx([0.1] * 3000, abs=1e-12)

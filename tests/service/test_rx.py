@@ -1,9 +1,11 @@
 """Input acceptance: counter semantics and rejection reasons."""
 
 import can
+import numpy as np
 import pytest
 
-from bms_node.can.codec import BmsCodec, FrameError, Measurement
+from bms_node.can import e2e
+from bms_node.can.codec import MEASUREMENT, BmsCodec, FrameError, Measurement
 from bms_node.service.config import InputLimits
 from bms_node.service.rx import InputValidator
 
@@ -76,3 +78,108 @@ def test_implausible_voltage_step_is_rejected_until_resync(codec):
     assert v.accept(codec.encode_measurement(Measurement(3, -20.0, 3.10)))[1] == 2
     v.resync()  # after a stale gap a real change is accepted
     assert v.accept(codec.encode_measurement(Measurement(9, 0.0, 3.60)))[1] == 1
+
+
+def test_counter_15_with_a_valid_crc_is_a_counter_reject(codec):
+    """E2E Profile 1 counts 0..14: 15 is an invalid counter, not a CRC error."""
+    v = InputValidator(codec, InputLimits(), 3)
+    good = bytearray(frames(codec, [3])[0].data)
+    good[1] = (good[1] & 0xF0) | 15
+    e2e.p01.e2e_p01_protect(good, codec.data_id(codec.message(MEASUREMENT)),
+                            increment_counter=False)
+    with pytest.raises(FrameError, match="counter 15") as info:
+        v.accept(can.Message(arbitration_id=0x120, is_extended_id=False, data=good))
+    assert info.value.reason == "counter"
+    good[0] ^= 0x01  # and a bad CRC over counter 15 stays a CRC error
+    with pytest.raises(FrameError) as info:
+        v.accept(can.Message(arbitration_id=0x120, is_extended_id=False, data=good))
+    assert info.value.reason == "crc"
+
+
+def test_plausibility_reference_survives_a_counter_jump(codec):
+    v = InputValidator(codec, InputLimits(), max_counter_jump=3)
+    v.accept(codec.encode_measurement(Measurement(0, -10.0, 3.30)))
+    with pytest.raises(FrameError, match="jumped by 7"):
+        v.accept(codec.encode_measurement(Measurement(7, -10.0, 3.30)))
+    # the sender skipped ahead (the next frame continues the jump): accepted as before,
+    # but a far voltage is still checked against the last accepted sample
+    with pytest.raises(FrameError, match="implausible voltage step") as info:
+        v.accept(codec.encode_measurement(Measurement(8, -10.0, 2.60)))
+    assert info.value.reason == "range"
+    with pytest.raises(FrameError, match="implausible voltage step"):
+        v.accept(codec.encode_measurement(Measurement(9, -10.0, 2.60)))
+    assert v.accept(codec.encode_measurement(Measurement(10, -10.0, 3.29)))[1] == 3
+    assert v.foreign_frames == 0
+
+
+def test_lost_samples_beyond_the_window_resynchronise_on_the_next_frame(codec):
+    v = InputValidator(codec, InputLimits(), max_counter_jump=3)
+    got = []
+    for c in (0, 1, 2, 9, 10, 11):
+        try:
+            got.append(v.accept(frames(codec, [c])[0])[1])
+        except FrameError as exc:
+            got.append(exc.reason)
+    assert got == [1, 1, 1, "counter", 1, 1]
+    assert v.foreign_frames == 0
+
+
+@pytest.mark.parametrize("current_a", [0.0, -60.0])  # dropout, doubled reading
+def test_a_current_glitch_without_a_voltage_step_is_rejected(codec, current_a):
+    """−30 A at 3.10 V: a reading of 0 A or −60 A at the same voltage is a sensor glitch
+    (a real step would move the voltage by Rb·ΔI ≈ 0.3 V); the next real sample passes."""
+    v = InputValidator(codec, InputLimits(), max_counter_jump=3)
+    v.accept(codec.encode_measurement(Measurement(0, -30.0, 3.100)))
+    with pytest.raises(FrameError, match="implausible current step") as info:
+        v.accept(codec.encode_measurement(Measurement(1, current_a, 3.101)))
+    assert info.value.reason == "range"
+    assert v.accept(codec.encode_measurement(Measurement(2, -29.0, 3.108)))[1] == 2
+    # a real step of the same size, with the voltage following, is accepted
+    m, _ = v.accept(codec.encode_measurement(
+        Measurement(3, current_a, 3.108 + 0.0095 * (current_a + 29.0))))
+    assert m.current_a == current_a
+
+
+def test_udds_passes_and_current_glitches_in_it_are_caught(codec):
+    """A simulated UDDS with sensor noise: no real sample rejected; a 0 A or 2x current
+    sample at 40 random points with |I| > 3 A is rejected at every point."""
+    from sim import scenario
+    rec = scenario.make_recording("udds", soc0=0.9, seed=1)
+    rng = np.random.default_rng(3)
+    loaded = np.flatnonzero(np.abs(rec.current_a) > 3.0)
+    glitches = {int(k): rng.choice([0.0, 2.0]) for k in rng.choice(loaded[1:], 40, False)}
+    v = InputValidator(codec, InputLimits(), max_counter_jump=3)
+    rejected = []
+    for k, (i, u) in enumerate(zip(rec.current_a, rec.voltage_v, strict=True)):
+        reading = i * glitches[k] if k in glitches else i
+        try:
+            v.accept(codec.encode_measurement(Measurement(k % 15, float(reading), float(u))))
+        except FrameError as exc:
+            assert exc.reason == "range"
+            rejected.append(k)
+    assert rejected == sorted(glitches)
+
+
+def interleaved(codec, offset, n):
+    """Two pack nodes on one ID: A counts k, B k + offset, B's frames 50 ms after A's."""
+    out = []
+    for k in range(n):
+        for src, c in (("A", k), ("B", k + offset)):
+            out.append((src, codec.encode_measurement(Measurement(c % 15, -5.0, 3.3))))
+    return out
+
+
+@pytest.mark.parametrize("offset", [1, 2, 3, 7, 13, 14])
+def test_two_interleaved_senders_one_sequence_is_used(codec, offset):
+    v = InputValidator(codec, InputLimits(), max_counter_jump=3)
+    used, periods = [], []
+    for src, f in interleaved(codec, offset, 60):
+        try:
+            periods.append(v.accept(f)[1])
+            used.append(src)
+        except FrameError as exc:
+            assert exc.reason == "counter"
+    assert len(set(used[2:])) == 1  # locked to one sender after at most two samples
+    assert periods[2:] == [1] * (len(periods) - 2)  # one period per sample: real time
+    assert sum(periods) <= len(periods) + 3
+    assert v.foreign_frames >= 55

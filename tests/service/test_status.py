@@ -20,6 +20,9 @@ def test_priorities():
     assert update(logic, mismatch=True) is Status.MODEL_MISMATCH
     assert update(logic, mismatch=True, stale=True) is Status.INPUT_STALE
     assert update(logic, mismatch=True, initialized=False) is Status.INITIALIZING
+    assert update(logic, conflict=True, mismatch=True, initialized=False) \
+        is Status.INPUT_CONFLICT
+    assert update(logic, conflict=True, stale=True) is Status.INPUT_STALE
 
 
 def test_mismatch_ends_tracking_until_it_is_earned_again():
@@ -39,4 +42,4 @@ def test_tracking_with_hysteresis():
 
 
 def test_status_values_are_the_dbc_enum():
-    assert [s.value for s in Status] == list(range(7))
+    assert [s.value for s in Status] == list(range(8))

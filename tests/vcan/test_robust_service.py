@@ -157,9 +157,11 @@ class FuzzRun:
 
 
 def valid(counter: int, k: int) -> can.Message:
-    """A plausible measurement: small discharge, voltage near the LFP plateau."""
-    return CODEC.encode_measurement(Measurement(counter % 15, -2.0 - (k % 7),
-                                                3.30 - 1e-4 * (k % 5)))
+    """A plausible measurement: small discharge, voltage near the LFP plateau, following the
+    current through ~10 mΩ (a current step without one is rejected as a sensor glitch)."""
+    current = -2.0 - (k % 7)
+    return CODEC.encode_measurement(Measurement(counter % 15, current,
+                                                3.33 + 0.01 * current - 1e-4 * (k % 5)))
 
 
 def write_log(path: Path, frames: list[tuple[float, bytes]]) -> None:
@@ -170,8 +172,8 @@ def write_log(path: Path, frames: list[tuple[float, bytes]]) -> None:
 
 def phase1_frames(rng: random.Random) -> tuple[list[tuple[float, bytes]], dict[str, int]]:
     """300 valid samples, each followed at random by a CRC-corrupted copy (one bit flipped),
-    a replay (counter repeated) or a counter jump of 4..12 with a valid CRC. A jump also
-    costs the next valid frame (checked against the jumped counter; then resynchronised)."""
+    a replay (counter repeated) or a counter jump of 4..12 with a valid CRC. A jump costs
+    only itself: the next valid frame continues the sequence from before the jump."""
     out, t = [], 0.0
     sent = {"valid": 0, "crc": 0, "repeat": 0, "jump": 0}
     for counter in range(300):
@@ -218,8 +220,9 @@ def fuzz_frames(rng: random.Random, start_t: float) -> tuple[list[tuple[float, b
             e2e.protect(data, data_id, data[1] & 0x0F if (data[1] & 0x0F) < 15 else 0)
         if dlc != 8:
             expected["dlc"] += 1
-        elif not e2e.check(data, data_id):
-            expected["crc"] += 1
+        elif not e2e.check(data, data_id) and not (
+                e2e.counter_of(data) == 15 and e2e.crc_valid(data, data_id)):
+            expected["crc"] += 1  # (a valid CRC over the invalid counter 15 is "counter")
         else:
             expected["checked"] += 1
         out.append((t, bytes(data)))
@@ -276,8 +279,8 @@ def test_every_crc_and_counter_corrupted_frame_is_rejected(fuzz_run):
     s, d = fuzz_run.sent_phase1, fuzz_run.diag_phase1
     print(f"phase 1 sent {s}; daemon: accepted {d.rx_accepted}, rejected {d.rejected}")
     assert d.rejected["crc"] == s["crc"]
-    assert d.rejected["counter"] == s["repeat"] + 2 * s["jump"]
-    assert d.rx_accepted == s["valid"] - s["jump"]
+    assert d.rejected["counter"] == s["repeat"] + s["jump"]
+    assert d.rx_accepted == s["valid"]
     assert d.rejected["dlc"] == d.rejected["range"] == 0
 
 
@@ -533,3 +536,63 @@ def test_soc_period_under_foreign_traffic(tmp_path, run_process):
           f"{1000 * np.median(delay):.1f} ms, p99 {1000 * np.percentile(delay, 99):.1f} ms")
     assert foreign_rate >= 10_000
     assert np.percentile(dev, 99) <= 0.010
+
+
+# --- scenario 5: a second pack node on the measurement ID ---------------------------------
+MEASUREMENT_TIME = re.compile(r"measurement time ([0-9.]+) s")
+
+
+class CounterCapture(Capture):
+    """Also keeps each measurement frame's (kernel timestamp, alive counter)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.meas: list[tuple[float, int]] = []
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.arbitration_id == MEAS_ID:
+            with self.lock:
+                self.meas.append((msg.timestamp, e2e.counter_of(msg.data)))
+        super().on_message_received(msg)
+
+
+def test_second_sender_is_reported_and_the_model_clock_keeps_real_time(tmp_path):
+    """Two bms-sim at real time on vcan0 (their counters at whatever offset their start
+    times give): the status says input conflict within 1 s of the first interleaved frame,
+    and the daemon's measurement time stays within 5 % of the wall time the samples took
+    (it ran up to 3x: every sample of the other sender counted as 3 periods)."""
+    bench = Bench(tmp_path)
+    bench.capture = cap = CounterCapture()
+    bench.notifier.stop()
+    bench.notifier = can.Notifier(bench.bus, [cap])
+    try:
+        daemon = bench.daemon("--initial-soc", "0.9")
+        wait_for(cap.cycles, 60, "the daemon's first cycle", [daemon])
+        first_sim = bench.sim("--soc0", "0.9", "--duration", "20")
+        wait_for(lambda: first(cap.cycles(), lambda c: c.status in ESTIMATING), 60,
+                 "estimating from the first pack node", [daemon, first_sim])
+        time.sleep(1.0)
+        second = bench.sim("--soc0", "0.5", "--duration", "8")
+        assert second.wait(timeout=60) == 0
+        assert first_sim.wait(timeout=60) == 0
+        time.sleep(0.5)
+        err = terminate(daemon)
+    finally:
+        bench.close()
+    meas = cap.meas
+    # the first frame that does not continue the first sender's sequence
+    k0 = next(i for i in range(20, len(meas))
+              if meas[i][1] != (meas[i - 1][1] + 1) % 15)
+    t_second = meas[k0][0]
+    conflict = first(cap.cycles(t_second - 0.5), lambda c: c.status is Status.INPUT_CONFLICT)
+    assert conflict is not None, err
+    wall = meas[-1][0] - meas[0][0]
+    model = float(MEASUREMENT_TIME.search(err).group(1))
+    counters = sorted({(meas[i][1] - meas[i - 1][1]) % 15 for i in range(k0, k0 + 20)})
+    print(f"second sender from {t_second - meas[0][0]:.1f} s (counter steps {counters}); "
+          f"input conflict {1000 * (conflict.timestamp - t_second):.0f} ms after its first "
+          f"frame; measurement time {model:.1f} s over {wall:.1f} s of samples")
+    assert conflict.timestamp - t_second <= 1.0
+    assert "look like a second sender" in err, err
+    assert abs(model - wall) <= 0.05 * wall
+    assert "Traceback" not in err

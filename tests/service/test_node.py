@@ -242,7 +242,7 @@ def model_time(est):
     return sum(c[3] for c in est.calls if c[0] == "step")
 
 
-@pytest.mark.parametrize("offset", [2, 3, 13, 14])
+@pytest.mark.parametrize("offset", range(15))
 def test_two_interleaved_senders_are_reported_and_keep_real_time(codec, caplog, offset):
     """Two pack nodes on 0x120, 10 Hz each, counters offset: reported (status and one log
     line) within 1 s, and the estimator's time stays within 5 % of wall time (it was 3x)."""

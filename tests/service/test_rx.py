@@ -169,7 +169,7 @@ def interleaved(codec, offset, n):
     return out
 
 
-@pytest.mark.parametrize("offset", [1, 2, 3, 7, 13, 14])
+@pytest.mark.parametrize("offset", range(15))
 def test_two_interleaved_senders_one_sequence_is_used(codec, offset):
     v = InputValidator(codec, InputLimits(), max_counter_jump=3)
     used, periods = [], []

@@ -343,3 +343,44 @@ def test_time_scaled_replays_are_not_shed(codec, period_s, stall_every, stall_s)
         node.on_frame(meas(codec, k % 15), max(arrival, late))
     assert node.diag.shed == 0 and node.status == Status.TRACKING
     assert [c[3] for c in est.calls] == pytest.approx([0.1] * 3000, abs=1e-12)
+
+
+@pytest.fixture(scope="module")
+def udds_glitch_runs():
+    """ekf-dpr (the estimator with online ohmic tracking) through EstimatorNode on a noisy
+    simulated UDDS: final SOC of the clean run, and a function running it with one current
+    sample (−11.8 A, about a minute in) replaced by ``factor`` × the reading."""
+    from bms_node.estimation import make_estimator
+    from bms_node.model.cell import load_cell
+    from sim import scenario
+    codec = BmsCodec()
+    base = load_config(NODE_YAML)
+    cell = load_cell(base.cell)
+    rec = scenario.make_recording("udds", soc0=0.9, seed=1)
+    k_glitch = int(np.flatnonzero(np.abs(rec.current_a) > 10)[200])
+
+    def run(factor, check=True):
+        limits = (base.input_limits if check else
+                  dataclasses.replace(base.input_limits, current_step_min_ohm=0.0))
+        cfg = dataclasses.replace(base, initial_soc=0.5, estimator="ekf-dpr",
+                                  input_limits=limits)
+        node = EstimatorNode(make_estimator("ekf-dpr", cell, soc0=0.5, seed=1), codec, cfg,
+                             0.0)
+        for k, (i, u) in enumerate(zip(rec.current_a, rec.voltage_v, strict=True)):
+            reading = i * factor if k == k_glitch else i
+            node.on_frame(codec.encode_measurement(Measurement(k % 15, float(reading),
+                                                               float(u))), 0.1 * k)
+        return node.estimate.soc
+
+    return run(1.0), run
+
+
+@pytest.mark.parametrize("factor", [0.0, 2.0])
+def test_one_current_glitch_mid_udds_moves_the_final_soc_by_at_most_a_point(
+        udds_glitch_runs, factor):
+    clean, run = udds_glitch_runs
+    moved = abs(run(factor) - clean)
+    print(f"x{factor:g} current sample: final SOC moved {100 * moved:.3f} points")
+    assert moved <= 0.01
+    if factor == 0.0:  # the scenario matters: unchecked, the same sample moves it far
+        assert abs(run(factor, check=False) - clean) > 0.05

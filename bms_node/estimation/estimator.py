@@ -8,6 +8,7 @@ the previous sample's current for the improved-Euler step (Eqs. 8–10) and the 
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -80,6 +81,7 @@ class Estimator:
         self.config = config
         self.cell = cell
         self._tables = ModelTables(cell, config.model)
+        self._cell_id = cell_fingerprint(cell)
         self._particles = config.particles
         self._count = config.particles.count if config.particles else 1
         self._rng = np.random.default_rng(config.seed if seed is None else seed)
@@ -163,6 +165,8 @@ class Estimator:
         return {
             "version": SNAPSHOT_VERSION,
             "config": self.config.name,
+            "cell": self._cell_id,
+            "cell_name": self.cell.name,
             "model": self.config.model,
             "particles": self._count,
             "state": self._state.tolist(),
@@ -202,6 +206,10 @@ class Estimator:
             rng.bit_generator.state = snapshot["rng"]
             tracker_state = snapshot["wp_tracker"]
             ohmic_state = snapshot.get("ohmic_tracker")  # absent in older state files
+            cell_id = snapshot.get("cell", self._cell_id)  # absent in older state files
+            if cell_id != self._cell_id:
+                raise bad(f"made for another cell ({snapshot.get('cell_name')!r}, parameters "
+                          f"{cell_id}); this estimator runs {self.cell.name!r} ({self._cell_id})")
         except (KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, ValueError) and str(exc).startswith("estimator snapshot"):
                 raise
@@ -425,6 +433,17 @@ class Estimator:
             rp_ohm=rp_ohm, voltage_pred_v=voltage_pred_v, innovation_v=innovation_v,
             model_mismatch_v=mismatch, rb_scale=self._tables.rb_scale,
         )
+
+
+def cell_fingerprint(cell: CellParams) -> str:
+    """16 hex digits of SHA-256 over the cell's model parameters (not its name or source):
+    a state saved for one cell file is refused by an estimator on another."""
+    digest = hashlib.sha256()
+    for value in (cell.capacity_ah, cell.coulombic_efficiency, cell.soc_axis, cell.ocv_v,
+                  cell.rb_ohm, cell.rpt_ohm, cell.cp_f, cell.rpc_current_axis_a, cell.rpc_ohm):
+        digest.update(np.asarray(value, dtype=float).tobytes())
+    digest.update(repr(cell.wp_law).encode())
+    return digest.hexdigest()[:16]
 
 
 def uniform_count(particles: ParticleConfig) -> int:

@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import pytest
-from estimation_data import model_recording
+from estimation_data import make_cell, model_recording
 
 from bms_node.estimation import Estimate, load_config, make_estimator
 from bms_node.evaluation.run import run
@@ -176,3 +176,24 @@ def test_a_start_wrong_by_anything_is_still_covered(cell):
         covered[share] = float(np.mean(error <= 2.0 * trace.soc_std))
     assert covered[config.particles.initial_uniform] >= 0.9
     assert covered[0.0] < 0.5
+
+
+def test_a_state_from_another_cell_file_is_refused(cell):
+    """A snapshot names the cell parameters it was made with; an estimator on a different
+    cell file (here 100 Ah, OCV +0.3 V) refuses it, naming both, and keeps its own state.
+    A snapshot from before this check (no cell key) still resumes; the name alone does not
+    count (the same parameters under another name resume)."""
+    est = make_estimator("ekf-dpr", cell, soc0=0.4)
+    est.step(-8.0, 3.27, 0.1)
+    snap = json.loads(json.dumps(est.snapshot()))
+    foreign = make_cell(capacity_ah=100.0, ocv_v=np.asarray(cell.ocv_v) + 0.3)
+    other = make_estimator("ekf-dpr", foreign, soc0=0.7)
+    before = other.snapshot()
+    with pytest.raises(ValueError, match=r"another cell \('.*', parameters [0-9a-f]{16}\)"):
+        other.restore(snap)
+    assert other.snapshot() == before
+    old = {k: v for k, v in snap.items() if k not in ("cell", "cell_name")}
+    other.restore(old)
+    renamed = make_estimator("ekf-dpr", dataclasses.replace(cell, name="renamed"), soc0=0.7)
+    renamed.restore(snap)
+    assert renamed.snapshot()["state"] == snap["state"]

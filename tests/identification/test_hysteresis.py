@@ -12,6 +12,8 @@ from bms_node.model import coulomb_count, lookup, simulate_voltage_given_soc
 from bms_node.recording import Recording
 from sim import profiles
 
+from protocols import cc_steps, pulse_steps
+
 HALF_GAP_V = 0.015
 
 
@@ -40,14 +42,7 @@ def test_one_branch_and_pulse_rests_give_the_half_gap(true_cell):
     discharge pulse test (its 1200 s rests sit on the discharge side) and a ±1C CC pair."""
     cell = dataclasses.replace(true_cell, rpc_ohm=np.tile(true_cell.rpt_ohm, (6, 1)))
     c = cell.capacity_ah
-    pulse = [profiles.rest(600)]
-    for _ in range(3):
-        pulse += [profiles.constant(-0.5 * c, 1440, "step"), profiles.rest(1200)]
-        for rate in (1.0, 2.0):
-            pulse += [profiles.constant(-rate * c, 30, "p"), profiles.rest(300),
-                      profiles.constant(rate * c, 30, "p"), profiles.rest(300)]
-    cc = [profiles.rest(300), profiles.constant(-c, 2880, "cc_discharge"), profiles.rest(600),
-          profiles.constant(c, 2880, "cc_charge"), profiles.rest(300)]
+    pulse, cc = pulse_steps(c), cc_steps(c)
     branch = profiles.concatenate([profiles.rest(600), profiles.constant(0.05 * c, 72000, "c"),
                                    profiles.rest(600)])
     branch = dataclasses.replace(branch, time_s=branch.time_s[::50],

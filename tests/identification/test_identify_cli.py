@@ -9,6 +9,8 @@ from bms_node.model import load_cell, lookup
 from bms_node.subparsers.identify import main
 from sim import profiles
 
+from protocols import cc_steps, pulse_steps
+
 
 def write(path, recording, names=("Time", "I_A", "U_V")):
     table = np.column_stack([recording.time_s, recording.current_a, recording.voltage_v])
@@ -19,14 +21,7 @@ def write(path, recording, names=("Time", "I_A", "U_V")):
 @pytest.fixture(scope="module")
 def csvs(tmp_path_factory, true_cell, make_model_recording):
     c = true_cell.capacity_ah
-    pulse = [profiles.rest(600)]
-    for _ in range(3):
-        pulse += [profiles.constant(-0.5 * c, 1440, "step"), profiles.rest(1200)]
-        for rate in (1.0, 2.0):
-            pulse += [profiles.constant(-rate * c, 30, "p"), profiles.rest(300),
-                      profiles.constant(rate * c, 30, "p"), profiles.rest(300)]
-    cc = [profiles.rest(300), profiles.constant(-c, 2880, "cc_discharge"), profiles.rest(600),
-          profiles.constant(c, 2880, "cc_charge"), profiles.rest(300)]
+    pulse, cc = pulse_steps(c), cc_steps(c)
     folder = tmp_path_factory.mktemp("identify")
     for name, parts in (("pulse", pulse), ("cc", cc)):
         write(folder / f"{name}.csv",

@@ -7,9 +7,10 @@ same filters in python-can.
 :func:`send` and :func:`receive_nowait` take one system call per frame on socketcan, using
 python-can's own frame packing (``build_can_frame``, ``dissect_can_frame``).
 ``SocketcanBus.send`` adds a ``time.time()`` and a ``select()`` to every frame and
-``capture_message`` a ``recvmsg`` with the timestamp as ancillary data; measured in the
-User-Mode Linux sandbox, where each system call costs 60-80 µs: 348 → 90 µs per frame sent,
-160 → 72 µs per frame received. Natively the saving is small but real. Other interfaces go
+``recv`` a ``select()`` before its ``recvmsg``; measured in the User-Mode Linux sandbox,
+where each system call costs 60-80 µs: 348 → 90 µs per frame sent, 160 → 72 µs per frame
+received. Natively the saving is small but real. Received frames keep the kernel's receive
+timestamp (``SO_TIMESTAMPNS``, which python-can enables on the socket). Other interfaces go
 through python-can's ``send``/``recv``.
 """
 
@@ -18,6 +19,7 @@ from __future__ import annotations
 import errno
 import logging
 import socket
+import struct
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -31,6 +33,8 @@ from can.interfaces.socketcan.socketcan import (
 )
 
 STANDARD_ID_MASK = 0x7FF
+_TIMESPEC = struct.Struct("@ll")  # struct timespec: seconds, nanoseconds
+_ANCILLARY_BYTES = socket.CMSG_SPACE(_TIMESPEC.size)
 IFF_UP = 0x1
 #: errno values of opening a bus that a restart will not fix: no such interface, no CAN in
 #: this kernel, an interface that is not CAN (a configuration problem, exit 78). Everything
@@ -144,22 +148,28 @@ def send(bus: can.BusABC, frame: can.Message, timeout_s: float = 0.0) -> None:
 def receive_nowait(bus: can.BusABC) -> can.Message | None:
     """The next frame already received on ``bus``, or None; never blocks.
 
-    On socketcan the socket must be non-blocking; the frame's ``timestamp`` is 0 there (no
-    receive timestamp is fetched: the caller has its own clock).
+    On socketcan the socket must be non-blocking; the frame's ``timestamp`` is the kernel's
+    receive time (s, the realtime clock), 0.0 if the socket does not report one.
 
     :raises can.CanError: a receive error (e.g. the interface went down).
     """
     if not isinstance(bus, SocketcanBus):
         return bus.recv(0)
     try:
-        raw = bus.socket.recv(constants.CANFD_MTU)
+        raw, ancillary, _, _ = bus.socket.recvmsg(constants.CANFD_MTU, _ANCILLARY_BYTES)
     except BlockingIOError:
         return None
     except OSError as exc:
         raise can.CanOperationError(f"Error receiving: {exc.strerror}", exc.errno) from exc
+    timestamp = 0.0
+    for level, kind, value in ancillary:
+        if level == socket.SOL_SOCKET and kind == constants.SO_TIMESTAMPNS:
+            seconds, nanoseconds = _TIMESPEC.unpack_from(value)
+            timestamp = seconds + 1e-9 * nanoseconds
     can_id, dlc, flags, data = dissect_can_frame(raw)
     extended = bool(can_id & constants.CAN_EFF_FLAG)
     return can.Message(
+        timestamp=timestamp,
         arbitration_id=can_id & (0x1FFFFFFF if extended else STANDARD_ID_MASK),
         is_extended_id=extended, is_remote_frame=bool(can_id & constants.CAN_RTR_FLAG),
         is_error_frame=bool(can_id & constants.CAN_ERR_FLAG),

@@ -2,9 +2,12 @@
 
 Receive is event-driven: the bus's file descriptor is watched by the loop
 (``loop.add_reader``, no reader thread, no polling); each wake-up drains up to
-``MAX_FRAMES_PER_WAKE`` frames into :meth:`EstimatorNode.on_frame`, each with the time it is
-handled (a frame that waited in the socket while the loop was busy is still fresh input:
-timing a whole batch from the wake-up made a busy loop look like stale input). On
+``MAX_FRAMES_PER_WAKE`` frames into :meth:`EstimatorNode.on_frame`, each with the time it
+*arrived* (monotonic: now less the frame's age by its receive timestamp, held to
+[0, ``MAX_FRAME_AGE_S``] and never before the frame before it). A frame that waited in the
+socket while the loop was busy is fresh input at its own time: timing a batch from the
+wake-up made a busy loop look like stale input, and made a backlog from a 0.12 s stall of a
+14x replay look like a flood to the pace budget (samples were shed). On
 socketcan the socket is non-blocking; frames go in and out with one system call each
 (:func:`bms_node.can.bus.receive_nowait`, :func:`bms_node.can.bus.send`). This replaces
 python-can's :class:`can.Notifier`, whose loop mode lets a receive error escape into
@@ -52,6 +55,7 @@ from bms_node.service.node import Estimator, EstimatorNode
 log = logging.getLogger(__name__)
 
 MAX_FRAMES_PER_WAKE = 64
+MAX_FRAME_AGE_S = 5.0  # a receive timestamp older than this (clock step) counts as this old
 FIRST_BACKOFF_S = 0.05
 SEND_RETRY_S = 0.25  # after a failed send, watchdog cycles publish again only after this
 COLLECT_AFTER_SAMPLES_S = 0.05  # idle-time garbage collection at most this often (s) ...
@@ -90,6 +94,7 @@ class Daemon:
         self._notifier: can.Notifier | None = None
         self._collector = collector
         self._collected_at = 0.0  # monotonic s of the last idle-time collection
+        self._arrived_at = -float("inf")  # monotonic s the last frame arrived
 
     def stop(self) -> None:
         """Ask the daemon to finish; safe from any thread and from signal handlers."""
@@ -332,12 +337,23 @@ class Daemon:
             self._backoff_s = FIRST_BACKOFF_S
 
     # --- frames -----------------------------------------------------------------------
+    def _arrival_s(self, frame: can.Message, received_s: float) -> float:
+        """Monotonic time (s) ``frame`` arrived: with a receive timestamp (realtime clock),
+        now less the frame's age, the age held to [0, ``MAX_FRAME_AGE_S``]; without one
+        (0.0), ``received_s``, when the daemon got it. Never before the previous frame's."""
+        arrival = received_s
+        if frame.timestamp > 0.0:
+            age_s = min(max(time.time() - frame.timestamp, 0.0), MAX_FRAME_AGE_S)
+            arrival = time.monotonic() - age_s
+        self._arrived_at = max(self._arrived_at, arrival)
+        return self._arrived_at
+
     def _on_frame(self, frame: can.Message, now_s: float, newest: bool = True) -> None:
         assert self.node is not None
         node = self.node
         try:
             accepted = node.diag.rx_accepted
-            self._send(node.on_frame(frame, now_s, newest))
+            self._send(node.on_frame(frame, self._arrival_s(frame, now_s), newest))
             if (self._saver is not None and node.diag.rx_accepted != accepted
                     and node.initialized and self._saver.store.take_due(node.sample_time_s)):
                 self._saver.submit(node.snapshot())

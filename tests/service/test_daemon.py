@@ -104,3 +104,41 @@ def test_collector_owns_gc_while_the_daemon_runs(channel):
     assert 2 <= collector.collections <= 3
     assert collector.enabled_while_running == [False] * collector.collections
     assert gc.isenabled() and gc.get_freeze_count() == 0
+
+
+def test_a_backlog_from_a_stalled_loop_is_stepped_at_its_arrival_times(channel):
+    """The CI failure of 8dddbf9: a 14x replay (7 ms per 0.1 s sample) while the daemon's
+    loop is busy for 0.5 s: 70 frames (7 s of measurement time, beyond the 1 s pace burst)
+    wait in the bus. Timed by their receive timestamps they arrive at 14x, under the 25x
+    pace: every sample is stepped, none shed, no input conflict."""
+    cfg = with_overrides(load_config(NODE_YAML), interface="virtual", channel=channel,
+                         estimator="ekf-dpr", initial_soc=0.5, seed=3)
+    cfg = dataclasses.replace(cfg, log_level="warning")
+    cell = load_cell(cfg.cell)
+    daemon = Daemon(cfg, lambda: make_estimator("ekf-dpr", cell, soc0=0.5, seed=3))
+    monitor = can.Bus(interface="virtual", channel=channel)
+    pack = can.Bus(interface="virtual", channel=channel)
+    thread = threading.Thread(target=daemon.run)
+    thread.start()
+    codec, cycles = BmsCodec(), []
+    asm = CycleAssembler(codec)
+    try:
+        collect(monitor, cycles, asm, lambda: cycles, 5.0)
+        rec = make_recording("udds", seed=1).slice(0, SAMPLES)
+        player = threading.Thread(target=PackNode(pack, codec, rec, time_scale=1 / 0.07).play)
+        player.start()
+        time.sleep(0.15)
+        assert daemon._loop is not None
+        daemon._loop.call_soon_threadsafe(time.sleep, 0.5)  # the loop is busy for 0.5 s
+        player.join(10.0)
+        collect(monitor, cycles, asm, lambda: cycles[-1].rx_accepted == SAMPLES, 10.0)
+    finally:
+        daemon.stop()
+        thread.join(10.0)
+        monitor.shutdown()
+        pack.shutdown()
+    assert daemon.node is not None
+    assert daemon.node.diag.rx_accepted == SAMPLES
+    assert daemon.node.diag.shed == 0 and daemon.node.diag.missed_cycles == 0
+    fresh = [c for c in cycles if c.rx_accepted > 0]
+    assert Status.INPUT_CONFLICT not in {c.status for c in fresh}

@@ -36,6 +36,7 @@ BIN = Path(sys.executable).parent
 PROFILE, SEED, TRUE_SOC0, INITIAL_SOC, ESTIMATOR = "udds", 1, 0.9, 0.5, "ekpf-dpr"
 TIME_SCALE = 10.0
 REPLAY_PERIOD_S = 0.007
+STALL_S = 0.6  # the replayed daemon is stopped this long mid-replay
 DECODED_FRAMES = 1000
 UDDS_SAMPLES = 13690  # the whole UDDS profile (1369 s at 10 Hz)
 SAMPLES = UDDS_SAMPLES
@@ -227,7 +228,11 @@ def test_candump_piped_into_cantools_decode_shows_soc(udds_run):
 def test_canplayer_replay_into_a_fresh_daemon_reproduces_the_soc_trace(udds_run, tmp_path):
     # The run's measurement frames only (its BMS frames would mix with the fresh daemon's),
     # re-timed to one per REPLAY_PERIOD_S: faster than recorded (10 ms), which changes nothing
-    # because the daemon's time base is the alive counter, not the arrival time.
+    # because the daemon's time base is the alive counter, not the arrival time. Mid-replay
+    # the daemon is stopped (SIGSTOP) for STALL_S: ~85 frames (8.5 s of measurement time)
+    # wait in its socket; their receive timestamps say they came at ~14x, under the 25x
+    # pace limit, so none is shed (timed from the wake-up they were: CI on 8dddbf9 lost 2
+    # samples to a 0.12 s stall).
     lines = [x for x in udds_run.log.read_text().splitlines() if " 120#" in x]
     assert len(lines) == SAMPLES
     replay = tmp_path / "measurements.log"
@@ -237,15 +242,21 @@ def test_canplayer_replay_into_a_fresh_daemon_reproduces_the_soc_trace(udds_run,
 
     def feed() -> None:
         player = procs.spawn(["canplayer", "-I", str(replay)], stderr=subprocess.PIPE)
+        time.sleep(5.0)
+        daemon = next(p for p in procs.procs if p.args[1:2] == ["run"])
+        daemon.send_signal(signal.SIGSTOP)
+        time.sleep(STALL_S)
+        daemon.send_signal(signal.SIGCONT)
         _, err = player.communicate(timeout=SAMPLES * REPLAY_PERIOD_S * 2 + 60)
         assert player.returncode == 0, err
 
     try:
-        frames, _ = serve(procs, feed, SAMPLES, 30, tmp_path / "replayed.log")
+        frames, err = serve(procs, feed, SAMPLES, 30, tmp_path / "replayed.log")
     finally:
         procs.close()
     original = sample_cycles(udds_run.cycles)
     replayed = sample_cycles(cycles_of(frames))
+    assert "shed beyond the pace 0)" in err, err
     assert [c.rx_accepted for c in replayed] == list(range(1, SAMPLES + 1))
     assert [c.soc for c in replayed] == [c.soc for c in original]  # bit for bit
     assert [c.wp for c in replayed] == [c.wp for c in original]

@@ -332,7 +332,7 @@ class Estimator:
             self._tracker.update(current_a, dt_s)
         if self._ohmic is not None:
             self._track_ohmic(current_a, voltage_v, dt_s)
-        rp_ohm = float(prior_w.dot(rp))
+        rp_ohm = rp if isinstance(rp, float) else float(prior_w.dot(rp))
         # a cell whose ohmic resistance moved (tracked) is not the cell file's cell: its
         # polarization may be off by as much, a voltage error the SOC must allow for
         moved = abs(self._tables.rb_scale - 1.0) * rp_ohm * abs(current_a)

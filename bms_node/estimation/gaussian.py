@@ -92,6 +92,11 @@ class ModelTables:
         assert np.shares_memory(self._dynamics_rp_flat, self._dynamics)
         self._dynamics_rpt = self._dynamics.copy()  # Rp = Rp,t (Thevenin, or wp = 0)
         self._dynamics_rpt[:2] = _lines(axis, self.rpt)
+        # scalar lookups at one SOC (impedance_soc, or a batch of one row): Python floats,
+        # the same arithmetic as the batched path and as np.interp, without numpy calls
+        self._axis_list = axis.tolist()
+        self._rb_list = self.rb.tolist()
+        self._rb_slopes = (np.diff(self.rb) / np.diff(axis)).tolist()
 
     def _output_lines(self, values: np.ndarray) -> np.ndarray:
         """:func:`_lines` of ``values`` plus a third row, the slope the C row uses."""
@@ -130,20 +135,36 @@ class ModelTables:
             return self.rpt
         return self._rp_weights(current_a, wp) @ self._rp_rows
 
+    def _dynamics_table(self, current_a: float, wp: float) -> np.ndarray:
+        """(4, n + 1) Rp and Cp lines (intercept, slope) per segment at this current and wp."""
+        if not (self.dpr and wp != 0.0):
+            return self._dynamics_rpt
+        np.dot(self._rp_weights(current_a, wp), self._rp_row_lines, out=self._dynamics_rp_flat)
+        return self._dynamics
+
     def dynamics(self, soc: np.ndarray, current_a: float, wp: float) -> np.ndarray:
-        """(2, N) array: Rp (Ω, Eq. 4 at this current in A and wp) and Cp (F) at each SOC
-        (at :attr:`impedance_soc` for every row when that is set)."""
-        if self.impedance_soc is not None:
-            soc = np.full(np.shape(soc), self.impedance_soc)
-        table = self._dynamics_rpt
-        if self.dpr and wp != 0.0:
-            table = self._dynamics
-            np.dot(self._rp_weights(current_a, wp), self._rp_row_lines,
-                   out=self._dynamics_rp_flat)
-        lines = table.take(self.soc_axis.searchsorted(soc, "right"), axis=1)
+        """(2, N) array: Rp (Ω, Eq. 4 at this current in A and wp) and Cp (F) at each SOC."""
+        lines = self._dynamics_table(current_a, wp).take(
+            self.soc_axis.searchsorted(soc, "right"), axis=1)
         values = lines[1::2] * soc
         values += lines[0::2]
         return values
+
+    def dynamics_at(self, soc: float, current_a: float, wp: float) -> tuple[float, float]:
+        """Rp (Ω) and Cp (F) at one SOC: :meth:`dynamics` for a row at ``soc``."""
+        rp0, rp1, cp0, cp1 = self._dynamics_table(current_a, wp)[
+            :, bisect.bisect_right(self._axis_list, soc)].tolist()
+        return rp1 * soc + rp0, cp1 * soc + cp0
+
+    def rb_at(self, soc: float) -> float:
+        """Rb (Ω, the cell file's, unscaled) at one SOC, as ``np.interp`` computes it."""
+        axis, rb = self._axis_list, self._rb_list
+        if soc <= axis[0]:
+            return rb[0]
+        if soc >= axis[-1]:
+            return rb[-1]
+        j = bisect.bisect_right(axis, soc) - 1
+        return self._rb_slopes[j] * (soc - axis[j]) + rb[j]
 
     def output(self, soc: np.ndarray, current_a: float) -> tuple[np.ndarray, np.ndarray]:
         """(Uocv + I·Rb in V, dUocv/dSOC + I·dRb/dSOC in V per unit SOC) at each SOC, for
@@ -151,8 +172,7 @@ class ModelTables:
         that does not span [0, 1] the slope is 0. With :attr:`impedance_soc` set, Rb is
         taken there for every row (and contributes no slope)."""
         if self.impedance_soc is not None:
-            rb_v = current_a * self.rb_scale * float(np.interp(self.impedance_soc,
-                                                               self.soc_axis, self.rb))
+            rb_v = current_a * self.rb_scale * self.rb_at(self.impedance_soc)
             lines = self._ocv_lines
         else:
             rb_v = 0.0
@@ -173,29 +193,49 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
                 next_current_a: float, dt_s: float, wp: float, q_soc: float,
                 q_up_v2: float, bias_decay: float, q_bias_v2: float,
                 bias_var_max_v2: float = np.inf) -> np.ndarray:
-    """Advance the batch from k to k+1 in place; return Rp (Ω) used per row.
+    """Advance the batch from k to k+1 in place; return Rp (Ω) used: one float where
+    every row takes the same impedance (:attr:`ModelTables.impedance_soc` set, or a batch
+    of one row), else an array per row.
 
     ``current_a`` is I_k, ``next_current_a`` I_{k+1}; Rp(SOC_k, I_k, wp_k) and Cp(SOC_k);
     ``q_*`` are this step's process-noise variances, ``bias_decay`` = e^(−Δt/τ_b); the
     bias variance is capped at ``bias_var_max_v2`` (correlations clipped to match).
     """
-    rp, cp = tables.dynamics(state[SOC], current_a, wp)
-    a = dt_s / (cp * rp)
-    phi = 1.0 - a + 0.5 * a * a  # Heun's Up transition, = ((A + F)/2)[1, 1]
-    # improved Euler, Eqs. 8–10 averaged out: SOC by the trapezoid, Up_{k+1} =
-    # phi·Up_k + (Δt/Cp)·((I_k + I_{k+1})/2 − a·I_k/2)  (same as dpr.heun_step)
-    drive = (dt_s * 0.5) * ((current_a + next_current_a) - a * current_a) / cp
     beta = bias_decay
-    state[1::3] *= phi  # Up, P01, P12
-    state[2::3] *= beta  # b, P02, P22
-    state[P12:] *= beta  # P12 by phi·beta, P22 by beta²
-    state[P11] *= phi * phi
-    state[UP] += drive
-    increment = np.zeros((ROWS, 1))  # SOC by the trapezoid, and the process noise Q_w
-    increment[SOC] = tables.cell.coulombic_efficiency * dt_s * 0.5 \
-        * (current_a + next_current_a) / tables.cell.capacity_c
-    increment[P00], increment[P11], increment[P22] = q_soc, q_up_v2, q_bias_v2
-    state += increment
+    d_soc = (tables.cell.coulombic_efficiency * dt_s * 0.5 * (current_a + next_current_a)
+             / tables.cell.capacity_c)  # SOC by the trapezoid
+    at = tables.impedance_soc
+    if at is None and state.shape[1] == 1:
+        at = float(state[SOC, 0])
+    if at is not None:  # one impedance for all rows: scalar factors, two numpy calls
+        rp, cp = tables.dynamics_at(at, current_a, wp)
+        a = dt_s / (cp * rp)
+        phi = 1.0 - a + 0.5 * a * a  # Heun's Up transition, = ((A + F)/2)[1, 1]
+        drive = (dt_s * 0.5) * ((current_a + next_current_a) - a * current_a) / cp
+        # rows SOC, Up, b, P00, P01, P02, P11, P12, P22: Φ·P·Φᵀ is P01·phi, P02·beta,
+        # P11·phi², P12·phi·beta, P22·beta² (the last two in a second call, bit for bit
+        # the products of the batched path below)
+        state *= np.array([[1.0], [phi], [beta], [1.0], [phi], [beta], [phi * phi], [phi],
+                           [beta]])
+        state[P12:] *= beta
+        state += np.array([[d_soc], [drive], [0.0], [q_soc], [0.0], [0.0], [q_up_v2], [0.0],
+                           [q_bias_v2]])
+    else:
+        rp, cp = tables.dynamics(state[SOC], current_a, wp)
+        a = dt_s / (cp * rp)
+        phi = 1.0 - a + 0.5 * a * a
+        # improved Euler, Eqs. 8–10 averaged out: SOC by the trapezoid, Up_{k+1} =
+        # phi·Up_k + (Δt/Cp)·((I_k + I_{k+1})/2 − a·I_k/2)  (same as dpr.heun_step)
+        drive = (dt_s * 0.5) * ((current_a + next_current_a) - a * current_a) / cp
+        state[1::3] *= phi  # Up, P01, P12
+        state[2::3] *= beta  # b, P02, P22
+        state[P12:] *= beta  # P12 by phi·beta, P22 by beta²
+        state[P11] *= phi * phi
+        state[UP] += drive
+        increment = np.zeros((ROWS, 1))  # SOC, and the process noise Q_w
+        increment[SOC] = d_soc
+        increment[P00], increment[P11], increment[P22] = q_soc, q_up_v2, q_bias_v2
+        state += increment
     if np.maximum.reduce(state[P22]) > bias_var_max_v2:
         np.minimum(state[P22], bias_var_max_v2, out=state[P22])
         _guard(state[P00:])

@@ -71,8 +71,13 @@ class ModelTables:
         self.cp = np.asarray(cell.cp_f)
         self.rb_scale = 1.0  # Rb multiplier, set by the estimator's online ohmic tracker
         # None: Rb, Rp, Cp at each row's SOC; a number: at that one SOC for every row (the
-        # filter's estimate, as in a single EKF), so rows differ only in OCV(SOC)
-        self.impedance_soc: float | None = None
+        # filter's estimate, as in a single EKF), so rows differ only in OCV(SOC); an array:
+        # one SOC per row (a pack: each cell's estimate for that cell's rows)
+        self.impedance_soc: float | np.ndarray | None = None
+        # per row (a pack's cells; 1.0 for one cell): capacity × capacity_factor; Rb and Rp
+        # × resistance_factor, Cp ÷ it (the time constant is kept)
+        self.capacity_factor: float | np.ndarray = 1.0
+        self.resistance_factor: float | np.ndarray = 1.0
         self._soc_max = float(axis[-1])
         self._full_axis = float(axis[0]) <= 0.0 and self._soc_max >= 1.0
         # output tables, rows: intercept, slope of the (clamped) value, slope for C
@@ -171,18 +176,30 @@ class ModelTables:
         one current in A; Rb is the cell file's times :attr:`rb_scale`. Beyond an axis
         that does not span [0, 1] the slope is 0. With :attr:`impedance_soc` set, Rb is
         taken there for every row (and contributes no slope)."""
-        if self.impedance_soc is not None:
-            rb_v = current_a * self.rb_scale * self.rb_at(self.impedance_soc)
+        at = self.impedance_soc
+        rb_v: float | np.ndarray | None = None
+        if isinstance(at, float):
+            rb_v = current_a * self.rb_scale * self.rb_at(at)
+        elif at is not None:  # one SOC per row; a (rows, points) grid takes its row's Rb
+            rb = np.interp(at, self.soc_axis, self.rb) * self.resistance_factor
+            rb_v = current_a * self.rb_scale * (rb[:, None] if np.ndim(soc) == 2 else rb)
+        segment = self.soc_axis.searchsorted(soc, "right")
+        if rb_v is not None:
             lines = self._ocv_lines
-        else:
-            rb_v = 0.0
+            intercept, value_slope, slope = lines.take(segment, axis=1)
+        elif isinstance(self.resistance_factor, float):
             lines = self._rb_lines * (current_a * self.rb_scale)
             lines += self._ocv_lines
-        intercept, value_slope, slope = lines.take(self.soc_axis.searchsorted(soc, "right"),
-                                                   axis=1)
+            intercept, value_slope, slope = lines.take(segment, axis=1)
+        else:  # Rb at each row's SOC, scaled per row: OCV and Rb lines taken apart
+            lines = self._ocv_lines
+            rows = self._rb_lines.take(segment, axis=1)
+            rows *= current_a * self.rb_scale * self.resistance_factor
+            rows += lines.take(segment, axis=1)
+            intercept, value_slope, slope = rows
         value = value_slope * soc
         value += intercept
-        if rb_v:
+        if rb_v is not None:
             value += rb_v
         if not self._full_axis:  # a SOC on the last knot takes the last segment's slope
             slope[soc == self._soc_max] = lines[2, -2]
@@ -191,23 +208,26 @@ class ModelTables:
 
 def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
                 next_current_a: float, dt_s: float, wp: float, q_soc: float,
-                q_up_v2: float, bias_decay: float, q_bias_v2: float,
-                bias_var_max_v2: float = np.inf) -> np.ndarray:
+                q_up_v2: float, bias_decay: float | np.ndarray, q_bias_v2: float | np.ndarray,
+                bias_var_max_v2: float = np.inf) -> float | np.ndarray:
     """Advance the batch from k to k+1 in place; return Rp (Ω) used: one float where
     every row takes the same impedance (:attr:`ModelTables.impedance_soc` set, or a batch
     of one row), else an array per row.
 
     ``current_a`` is I_k, ``next_current_a`` I_{k+1}; Rp(SOC_k, I_k, wp_k) and Cp(SOC_k);
-    ``q_*`` are this step's process-noise variances, ``bias_decay`` = e^(−Δt/τ_b); the
+    ``q_*`` are this step's process-noise variances, ``bias_decay`` = e^(−Δt/τ_b) (the
+    bias decay and its noise may be per row, a pack's cells, where the impedance is); the
     bias variance is capped at ``bias_var_max_v2`` (correlations clipped to match).
     """
     beta = bias_decay
     d_soc = (tables.cell.coulombic_efficiency * dt_s * 0.5 * (current_a + next_current_a)
              / tables.cell.capacity_c)  # SOC by the trapezoid
     at = tables.impedance_soc
-    if at is None and state.shape[1] == 1:
+    one_cell = isinstance(tables.resistance_factor, float) and isinstance(
+        tables.capacity_factor, float)
+    if at is None and state.shape[1] == 1 and one_cell:
         at = float(state[SOC, 0])
-    if at is not None:  # one impedance for all rows: scalar factors, two numpy calls
+    if isinstance(at, float):  # one impedance for all rows: scalar factors, two numpy calls
         rp, cp = tables.dynamics_at(at, current_a, wp)
         a = dt_s / (cp * rp)
         phi = 1.0 - a + 0.5 * a * a  # Heun's Up transition, = ((A + F)/2)[1, 1]
@@ -221,7 +241,13 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
         state += np.array([[d_soc], [drive], [0.0], [q_soc], [0.0], [0.0], [q_up_v2], [0.0],
                            [q_bias_v2]])
     else:
-        rp, cp = tables.dynamics(state[SOC], current_a, wp)
+        rp, cp = tables.dynamics(state[SOC] if at is None else at, current_a, wp)
+        factor = tables.resistance_factor
+        if not isinstance(factor, float):
+            rp, cp = rp * factor, cp / factor
+        if not isinstance(tables.capacity_factor, float):
+            state[SOC] += d_soc / tables.capacity_factor
+            d_soc = 0.0
         a = dt_s / (cp * rp)
         phi = 1.0 - a + 0.5 * a * a
         # improved Euler, Eqs. 8–10 averaged out: SOC by the trapezoid, Up_{k+1} =
@@ -232,10 +258,10 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
         state[P12:] *= beta  # P12 by phi·beta, P22 by beta²
         state[P11] *= phi * phi
         state[UP] += drive
-        increment = np.zeros((ROWS, 1))  # SOC, and the process noise Q_w
-        increment[SOC] = d_soc
-        increment[P00], increment[P11], increment[P22] = q_soc, q_up_v2, q_bias_v2
-        state += increment
+        state[SOC] += d_soc  # and the process noise Q_w
+        state[P00] += q_soc
+        state[P11] += q_up_v2
+        state[P22] += q_bias_v2
     if np.maximum.reduce(state[P22]) > bias_var_max_v2:
         np.minimum(state[P22], bias_var_max_v2, out=state[P22])
         _guard(state[P00:])
@@ -243,11 +269,12 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
 
 
 def measurement_update(state: np.ndarray, tables: ModelTables, current_a: float,
-                       voltage_v: float, r_v2: float, gate_sigma: float = 0.0,
+                       voltage_v: float | np.ndarray, r_v2: float, gate_sigma: float = 0.0,
                        split_soc_step: float = np.inf, passes: int = 8,
                        bias_var_min_v2: float = 0.0, quadrature_soc_std: float | None = None
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Correct the batch in place with one voltage measurement (V).
+    """Correct the batch in place with one voltage measurement (V; or one per row: a
+    pack's cell voltages).
 
     Returns (predicted voltage ŷ⁻ per row, innovation y − ŷ⁻ per row, innovation variance
     S per row, measurement variance used per row). With ``gate_sigma`` > 0 the measurement
@@ -289,8 +316,9 @@ _JOSEPH_LEFT = np.concatenate((_I, _I + 3, _I))
 _JOSEPH_RIGHT = np.concatenate((_J + 3, _J, _J))
 
 
-def _correct(state: np.ndarray, tables: ModelTables, current_a: float, voltage_v: float,
-             r_v2: float, gate_sigma: float, max_soc_step: float = np.inf
+def _correct(state: np.ndarray, tables: ModelTables, current_a: float,
+             voltage_v: float | np.ndarray, r_v2: float, gate_sigma: float,
+             max_soc_step: float = np.inf
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """One EKF correction (see :func:`measurement_update`); returns None, leaving the
     state untouched, if it would move some SOC by more than ``max_soc_step``."""
@@ -357,7 +385,7 @@ def _guard(cov: np.ndarray) -> None:
 
 
 def quadrature_update(state: np.ndarray, tables: ModelTables, current_a: float,
-                      voltage_v: float, r_v2: float, gate_sigma: float = 0.0,
+                      voltage_v: float | np.ndarray, r_v2: float, gate_sigma: float = 0.0,
                       points: int = 128
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Correct the batch in place with the exact posterior moments of one voltage (V).
@@ -390,7 +418,7 @@ def quadrature_update(state: np.ndarray, tables: ModelTables, current_a: float,
     mean_u = state[UP] + state[BIAS]
     offset = grid - m[:, None]
     mu = g + mean_u[:, None] + b_u[:, None] * offset  # E[y − v | SOC] on the grid
-    nu = voltage_v - mu
+    nu = (voltage_v if np.ndim(voltage_v) == 0 else voltage_v[:, None]) - mu
     r_used = np.full_like(m, r_v2)
     if gate_sigma > 0.0:
         best = np.min(nu * nu, axis=1)

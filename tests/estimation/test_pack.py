@@ -1,0 +1,131 @@
+"""The batched pack estimator: each cell is the single-cell filter, cells do not interact,
+capacity and resistance factors are the cell file scaled, and the pack's usable SOC."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import yaml
+from estimation_data import make_cell, model_recording
+
+from bms_node.estimation import Estimator, config_from_dict, load_config
+from bms_node.estimation.config import resolve_config_path
+from bms_node.estimation.pack import PackEstimator, pack_soc
+
+STEPS = 3000
+
+
+def configuration(name: str, model: str | None = None):
+    """``name`` without the two features a pack does not support (ohmic tracking, the
+    innovation-fed bias), optionally on another ``model``."""
+    raw = yaml.safe_load(resolve_config_path(name).read_text())
+    raw.pop("ohmic_tracking", None)
+    raw["process_noise"]["bias_adapt_tau_s"] = 0.0
+    if model is not None:
+        raw["model"] = model
+    return config_from_dict(raw)
+
+
+def plain_ekf():
+    """ekf-dpr as a pack runs it: a deterministic filter to compare cell by cell."""
+    return configuration("ekf-dpr")
+
+
+def scaled(cell, capacity: float = 1.0, resistance: float = 1.0):
+    """The cell file with capacity × ``capacity``, Rb and Rp × ``resistance``, Cp ÷ it."""
+    return dataclasses.replace(
+        cell, capacity_ah=cell.capacity_ah * capacity, rb_ohm=cell.rb_ohm * resistance,
+        rpt_ohm=cell.rpt_ohm * resistance, rpc_ohm=cell.rpc_ohm * resistance,
+        cp_f=cell.cp_f / resistance)
+
+
+def single_trace(config, cell, rec, soc0):
+    est = Estimator(config, cell, soc0=soc0, seed=5)
+    out = [est.step(i, v, 0.1) for i, v in zip(rec.current_a[:STEPS], rec.voltage_v[:STEPS],
+                                                strict=True)]
+    return np.array([[e.soc, e.soc_std, e.up_v] for e in out])
+
+
+@pytest.mark.parametrize(("config", "capacity", "resistance"), [
+    (plain_ekf(), 1.0, 1.0), (load_config("ekpf-dpr"), 1.0, 1.0),
+    # w_p is the pack's (C-rate of the file's capacity): factors are compared on Thevenin
+    (configuration("ekf-dpr", "thevenin"), 0.9, 1.2),
+    (configuration("ekpf-dpr", "thevenin"), 0.9, 1.2)],
+    ids=["ekf-dpr", "ekpf-dpr", "ekf-thevenin-scaled", "ekpf-thevenin-scaled"])
+def test_a_pack_of_one_is_the_single_cell_filter_on_its_scaled_cell(config, capacity,
+                                                                    resistance):
+    cell = make_cell()
+    rec = model_recording(scaled(cell, capacity, resistance), soc0=0.3)
+    expected = single_trace(config, scaled(cell, capacity, resistance), rec, 0.6)
+    pack = PackEstimator(config, cell, 1, soc0=0.6, capacity_factors=[capacity],
+                         resistance_factors=[resistance], seed=5)
+    got = np.array([[e.soc[0], e.soc_std[0], e.up_v[0]] for e in (
+        pack.step(i, [v], 0.1) for i, v in zip(rec.current_a[:STEPS], rec.voltage_v[:STEPS],
+                                                strict=True))])
+    np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-12)
+
+
+def test_cells_do_not_interact_each_is_its_own_filter():
+    """Three EKF cells with their own capacity, resistance, start SOC and voltages: each
+    equals a single-cell run on its scaled cell file."""
+    cell, config = make_cell(), configuration("ekf-dpr", "thevenin")
+    factors = [(1.0, 1.0, 0.2), (0.93, 1.1, 0.45), (1.04, 0.85, 0.8)]
+    recs = [model_recording(scaled(cell, c, r), soc0=s, seed=k)
+            for k, (c, r, s) in enumerate(factors)]
+    pack = PackEstimator(config, cell, 3, soc0=0.5, seed=5,
+                         capacity_factors=[f[0] for f in factors],
+                         resistance_factors=[f[1] for f in factors])
+    got = np.array([[[e.soc[c], e.soc_std[c], e.up_v[c]] for c in range(3)] for e in (
+        pack.step(recs[0].current_a[k], [r.voltage_v[k] for r in recs], 0.1)
+        for k in range(STEPS))])
+    for c, (cap, res, _) in enumerate(factors):
+        single = dataclasses.replace(recs[c], current_a=recs[0].current_a)
+        expected = single_trace(config, scaled(cell, cap, res), single, 0.5)
+        np.testing.assert_allclose(got[:, c], expected, rtol=1e-9, atol=1e-12)
+
+
+def test_ekpf_pack_tracks_cells_at_different_soc():
+    """EKPF-200 on four cells from 15 to 80 % (the same current, the estimate starting at
+    50 %): every cell within 2σ of its truth at the end, and within 2 points where the
+    truth ends on the steep low end of the OCV (below 10 %)."""
+    cell = make_cell()
+    starts = [0.15, 0.2, 0.6, 0.8]
+    recs = [model_recording(cell, duration_s=1200.0, soc0=s, seed=k)
+            for k, s in enumerate(starts)]
+    pack = PackEstimator(load_config("ekpf-dpr"), cell, 4, soc0=0.5, seed=2)
+    for k in range(len(recs[0].time_s)):
+        e = pack.step(recs[0].current_a[k], [r.voltage_v[k] for r in recs], 0.1)
+    truth = np.array([r.soc_true[-1] for r in recs])
+    error = e.soc - truth
+    assert np.all(truth[:2] < 0.1) and np.all(truth[2:] > 0.4)
+    assert np.all(np.abs(error[:2]) < 0.02), error
+    assert np.all(np.abs(error) <= 2.0 * e.soc_std), (error, e.soc_std)
+
+
+def test_unsupported_configuration_is_named():
+    with pytest.raises(ValueError, match="ohmic_tracking"):
+        PackEstimator(load_config("ekf-dpr"), make_cell(), 4)
+    with pytest.raises(ValueError, match="capacity_factors: expected one number or 4"):
+        PackEstimator(load_config("ekpf-dpr"), make_cell(), 4, capacity_factors=[1.0, 1.0])
+    pack = PackEstimator(load_config("ekpf-dpr"), make_cell(), 4)
+    with pytest.raises(ValueError, match="voltages_v: expected 4 finite values"):
+        pack.step(-5.0, [3.3, 3.3, float("nan"), 3.3], 0.1)
+
+
+def test_pack_soc_is_limited_by_the_weakest_cell_each_way():
+    q = np.array([8.0, 8.0, 8.0])
+    equal = pack_soc(np.full(3, 0.6), np.full(3, 0.01), q)
+    assert equal.soc == pytest.approx(0.6) and equal.soc_std == pytest.approx(0.01)
+    # cell 1 empties first (0.2 of 8 Ah left), cell 2 fills first (0.1 of 8 Ah room):
+    # 1.6 A·h deliverable, 0.8 A·h to take: 1.6 / 2.4
+    spread = pack_soc(np.array([0.5, 0.2, 0.9]), np.array([0.01, 0.02, 0.03]), q)
+    assert (spread.min_cell, spread.max_cell) == (1, 2)
+    assert spread.soc == pytest.approx(1.6 / 2.4)
+    # σ: ∂SOC/∂SOC_1 = R·Q_1/T² = 0.8·8/2.4², ∂SOC/∂SOC_2 = D·Q_2/T² = 1.6·8/2.4²
+    assert spread.soc_std == pytest.approx(np.hypot(0.8 * 8 / 5.76 * 0.02,
+                                                    1.6 * 8 / 5.76 * 0.03))
+    # a small cell limits discharge although its SOC is not the lowest
+    small = pack_soc(np.array([0.30, 0.32]), np.array([0.01, 0.01]), np.array([8.0, 6.0]))
+    assert small.min_cell == 1

@@ -21,6 +21,7 @@ import numpy as np
 from bms_node.estimation import EstimatorConfig, gaussian, load_config, make_estimator
 from bms_node.estimation.config import ParticleConfig
 from bms_node.estimation.estimator import measurement_variance, uniform_count
+from bms_node.estimation.pack import PackEstimator
 from bms_node.evaluation.run import run
 from bms_node.model import load_cell, lookup
 from bms_node.model.params import CellParams
@@ -265,6 +266,32 @@ def bench(cell: CellParams, steps: int = 2000, repeats: int = 5, particles: int 
     return out
 
 
+def bench_pack(cell: CellParams, counts: list[int], steps: int = 300, particles: int = 200,
+               seed: int = 0) -> list[dict]:
+    """µs per batched step of C cells × EKPF-M (:class:`PackEstimator`) for each C in
+    ``counts``, on a simulated pack (``sim.pack``: UDDS from 90 %, default spread) whose
+    factors the estimator does not know; timed after 300 warm-up steps."""
+    from sim.pack import draw_cells, simulate_pack
+
+    config = _particle_config(load_config("ekpf-dpr"), particles)
+    warm = 300
+    pack = simulate_pack("udds", draw_cells(max(counts), 0.9, seed), seed)
+    current = pack.current_a[:warm + steps].tolist()
+    out = []
+    for n in counts:
+        est = PackEstimator(config, cell, n, soc0=0.5, seed=seed)
+        voltages = pack.voltage_v[:warm + steps, :n]
+        for k in range(warm):
+            est.step(current[k], voltages[k], 0.1)
+        began = time.perf_counter()
+        for k in range(warm, warm + steps):
+            est.step(current[k], voltages[k], 0.1)
+        step_us = (time.perf_counter() - began) / steps * 1e6
+        out.append({"cells": n, "us_per_step": step_us, "us_per_cell_step": step_us / n,
+                    "core_share_at_10hz": step_us * 10.0 / 1e6})
+    return out
+
+
 def format_report(r: dict) -> str:
     """Human-readable report of :func:`bench` output."""
     lines = [
@@ -279,6 +306,13 @@ def format_report(r: dict) -> str:
         f"  agreement vectorized vs loop   {r['loop_vs_vectorized_max_soc_diff']:10.2e} "
         "max |ΔSOC|",
     ]
+    if r.get("pack"):
+        lines.append(f"pack, C cells × EKPF M={r['particles']} in one batched step "
+                     "(PackEstimator, simulated UDDS pack):")
+        lines += [f"  {p['cells']:4d} cells  {p['us_per_step'] / 1e3:8.2f} ms per step  "
+                  f"{p['us_per_cell_step']:7.1f} µs per cell  "
+                  f"{100 * p['core_share_at_10hz']:5.1f} % of one core at 10 Hz"
+                  for p in r["pack"]]
     if "full_run_s" in r:
         lines += [
             f"7-hour Table 6 run ({r['full_run_samples']} samples), EKPF M={r['particles']}:",
@@ -299,6 +333,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="steps timed for the loop reference (slow)")
     p.add_argument("--no-full-run", action="store_true",
                    help="skip the 7-hour Table 6 run")
+    p.add_argument("--cells", type=int, nargs="+", metavar="N",
+                   help="also time a pack of N cells (one batched step; e.g. 1 16 96 200)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print JSON")
 
@@ -306,8 +342,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run_from_args(args: argparse.Namespace) -> int:
     """Run the benchmark with parsed options; prints the report."""
     cell = load_cell(args.cell)
+    if args.cells is not None and min(args.cells) < 1:
+        print("bms-node bench: --cells must be >= 1", file=sys.stderr)
+        return 2
     result = bench(cell, args.steps, args.repeats, args.particles, args.reference_steps,
                    not args.no_full_run, args.seed)
+    if args.cells:
+        result["pack"] = bench_pack(cell, args.cells, particles=args.particles, seed=args.seed)
     print(json.dumps(result, indent=2) if args.json else format_report(result))
     return 0
 

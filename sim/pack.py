@@ -1,0 +1,109 @@
+"""A simulated series pack: N simulated cells that differ, driven by one current.
+
+Cell i is the simulated cell (:mod:`sim.cell`) with its capacity, every resistance (ohmic
+and RC branches; time constants kept) and its start SOC scaled by seeded factors drawn
+uniformly within ± the spread (:class:`PackSpread`: capacity ±3 %, resistance ±10 %,
+start SOC ±3 points by default); a *weak* cell, if asked, has further × ``weak_capacity``
+and × ``weak_resistance``. The pack current is the profile's (series: every cell carries
+it); each cell voltage gets its own sensor noise, the current one sensor for all.
+Current positive = charge; SI units.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from bms_node.recording import Recording
+from sim import profiles
+from sim.cell import SimCellParams, load_params, simulate
+from sim.profiles import Profile
+from sim.sensor import Sensor, SensorParams
+
+
+@dataclass(frozen=True)
+class PackSpread:
+    """Cell-to-cell spread: uniform within ± each value; ``weak_cell`` (0-based, None for
+    none) also gets × ``weak_capacity`` and × ``weak_resistance``."""
+
+    capacity_frac: float = 0.03
+    resistance_frac: float = 0.10
+    soc_frac: float = 0.03
+    weak_cell: int | None = None
+    weak_capacity: float = 0.85
+    weak_resistance: float = 1.3
+
+
+@dataclass(frozen=True)
+class PackCells:
+    """Per-cell factors (arrays of N) of a simulated pack, and each cell's start SOC."""
+
+    capacity_factor: np.ndarray
+    resistance_factor: np.ndarray
+    soc0: np.ndarray
+
+
+@dataclass(frozen=True)
+class PackRecording:
+    """One run of a pack: ``time_s`` (T), pack ``current_a`` (T, measured), cell voltages
+    ``voltage_v`` (T, N, measured) and ``soc_true`` (T, N)."""
+
+    time_s: np.ndarray
+    current_a: np.ndarray
+    voltage_v: np.ndarray
+    soc_true: np.ndarray
+    cells: PackCells
+
+    def cell(self, index: int) -> Recording:
+        """Cell ``index`` as a single-cell recording (pack current, its own voltage)."""
+        return Recording(self.time_s, self.current_a, self.voltage_v[:, index],
+                         self.soc_true[:, index], source=f"pack cell {index}")
+
+
+def draw_cells(count: int, soc0: float, seed: int, spread: PackSpread = PackSpread()
+               ) -> PackCells:
+    """Seeded factors of ``count`` cells around the start SOC ``soc0`` (fraction)."""
+    if count < 1:
+        raise ValueError(f"a pack needs at least 1 cell, got {count}")
+    if spread.weak_cell is not None and not 0 <= spread.weak_cell < count:
+        raise ValueError(f"weak cell {spread.weak_cell} outside 0..{count - 1}")
+    rng = np.random.default_rng(seed)
+    capacity = 1.0 + spread.capacity_frac * rng.uniform(-1.0, 1.0, count)
+    resistance = 1.0 + spread.resistance_frac * rng.uniform(-1.0, 1.0, count)
+    start = np.clip(soc0 + spread.soc_frac * rng.uniform(-1.0, 1.0, count), 0.0, 1.0)
+    if spread.weak_cell is not None:
+        capacity[spread.weak_cell] *= spread.weak_capacity
+        resistance[spread.weak_cell] *= spread.weak_resistance
+    return PackCells(capacity, resistance, start)
+
+
+def cell_params(base: SimCellParams, capacity_factor: float,
+                resistance_factor: float) -> SimCellParams:
+    """``base`` with capacity and every resistance scaled (RC time constants kept)."""
+    return dataclasses.replace(
+        base, name=f"{base.name} x{capacity_factor:.3f}Q x{resistance_factor:.3f}R",
+        capacity_ah=base.capacity_ah * capacity_factor,
+        ohmic=dataclasses.replace(base.ohmic, r_ohm=base.ohmic.r_ohm * resistance_factor),
+        branches=tuple(dataclasses.replace(b, r_ohm=b.r_ohm * resistance_factor)
+                       for b in base.branches))
+
+
+def simulate_pack(profile: str | Profile, cells: PackCells, seed: int = 0, noise: bool = True,
+                  base: SimCellParams | None = None,
+                  sensor_params: SensorParams | None = None) -> PackRecording:
+    """Run ``profile`` (a name for :func:`sim.profiles.build` or a :class:`Profile`) through
+    every cell of ``cells``; sensor seeds ``seed`` (current, cell 0's voltage), seed + i."""
+    if isinstance(profile, str):
+        profile = profiles.build(profile)
+    base = base or load_params()
+    runs = []
+    for i in range(len(cells.soc0)):
+        truth = simulate(profile, float(cells.soc0[i]),
+                         cell_params(base, float(cells.capacity_factor[i]),
+                                     float(cells.resistance_factor[i])))
+        runs.append(Sensor(sensor_params, seed + i).apply(truth) if noise else truth)
+    return PackRecording(runs[0].time_s, runs[0].current_a,
+                         np.stack([r.voltage_v for r in runs], axis=1),
+                         np.stack([r.soc_true for r in runs], axis=1), cells)

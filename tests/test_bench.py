@@ -1,0 +1,28 @@
+"""``bms-node bench``'s pack figures: one entry per pack size, from real batched steps."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from bms_node.bench import DEFAULT_CELL, bench_pack, format_report
+from bms_node.model import load_cell
+
+
+def test_pack_bench_times_each_size_and_reports_it():
+    rows = bench_pack(load_cell(DEFAULT_CELL), [1, 3], steps=5, particles=20)
+    assert [r["cells"] for r in rows] == [1, 3]
+    assert all(r["us_per_step"] > 0 and r["us_per_cell_step"] * r["cells"]
+               == r["us_per_step"] for r in rows)
+    report = format_report({"numpy_add_200_us": 0.3, "repeats": 1, "steps": 1,
+                            "ekf_us_per_step": 1.0, "ekpf_us_per_step": 1.0, "particles": 20,
+                            "loop_ekpf_us_per_step": 1.0, "reference_steps": 1,
+                            "ekpf_speedup": 1.0, "loop_vs_vectorized_max_soc_diff": 0.0,
+                            "pack": rows})
+    assert "   3 cells" in report and "% of one core at 10 Hz" in report
+
+
+def test_bad_pack_size_is_a_usage_error():
+    done = subprocess.run([sys.executable, "-m", "bms_node", "bench", "--cells", "0"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "--cells must be >= 1" in done.stderr

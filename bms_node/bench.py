@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bms_node import resources
 from bms_node.estimation import EstimatorConfig, gaussian, load_config, make_estimator
 from bms_node.estimation.config import ParticleConfig
 from bms_node.estimation.estimator import measurement_variance, uniform_count
@@ -26,8 +27,6 @@ from bms_node.model import load_cell, lookup
 from bms_node.model.params import CellParams
 from bms_node.model.wp import WpTracker
 from bms_node.recording import Recording
-
-DEFAULT_CELL = Path(__file__).resolve().parents[1] / "config" / "cells" / "lfp-8ah.yaml"
 
 
 class LoopEKPF:
@@ -291,7 +290,8 @@ def format_report(r: dict) -> str:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options shared by ``bms-node bench`` and ``python -m bms_node.bench``."""
-    p.add_argument("--cell", type=Path, default=DEFAULT_CELL, help="cell parameter file")
+    p.add_argument("--cell", type=Path, default=resources.cell_path(),
+                   help="cell parameter file (default: the shipped lfp-8ah)")
     p.add_argument("--steps", type=int, default=2000, help="timed steps per repeat")
     p.add_argument("--repeats", type=int, default=5, help="repeats (median reported)")
     p.add_argument("--particles", type=int, default=200, help="EKPF particle count M")
@@ -300,12 +300,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-full-run", action="store_true",
                    help="skip the 7-hour Table 6 run")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quick", action="store_true",
+                   help="a few-second check that it runs: 200 steps, 1 repeat, 10 reference "
+                   "steps, no full run (replaces those options)")
     p.add_argument("--json", action="store_true", help="print JSON")
 
 
 def run_from_args(args: argparse.Namespace) -> int:
     """Run the benchmark with parsed options; prints the report."""
     cell = load_cell(args.cell)
+    if args.quick:
+        args.steps, args.repeats, args.reference_steps, args.no_full_run = 200, 1, 10, True
     result = bench(cell, args.steps, args.repeats, args.particles, args.reference_steps,
                    not args.no_full_run, args.seed)
     print(json.dumps(result, indent=2) if args.json else format_report(result))

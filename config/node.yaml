@@ -1,12 +1,13 @@
-# bms-node daemon configuration (`bms-node run --config config/node.yaml`).
-# Relative paths are relative to this file. Command-line flags override these values.
+# bms-node daemon configuration (`bms-node run --config FILE`; `bms-node config --write FILE`
+# writes this default for you to edit). Relative paths are relative to this file; `dbc` and
+# `cell` take a shipped name or a path. Command-line flags override these values.
 bus:
   interface: socketcan         # any python-can interface: socketcan, virtual, udp_multicast
   channel: vcan0
   receive_buffer_bytes: 1048576  # SO_RCVBUF asked for (kernel caps it at net.core.rmem_max)
   reopen_max_backoff_s: 0.5    # after a bus error: reopen after 0.05 s, doubling up to this
-dbc: ../dbc/bms.dbc
-cell: cells/lfp-8ah.yaml
+dbc: bms                       # the shipped dbc/bms.dbc, or a path to a .dbc file
+cell: lfp-8ah                  # a shipped cell (config/cells/NAME.yaml), or a .yaml path
 estimator: ekpf-dpr            # ekf-thevenin | ekf-dpr | ekpf-dpr, or a YAML path
 initial_soc: null              # fraction 0..1; null: from the first voltage sample (ekpf-dpr: from knowing nothing, under load too)
 seed: 0                        # estimator random seed (particle filter)

@@ -30,13 +30,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import yaml
 
+from bms_node import resources
 from bms_node.identification.recursion import linear_recursion
 from bms_node.recording import Recording
 
 if TYPE_CHECKING:
     from sim.profiles import Profile
 
-DEFAULT_PARAMS = Path(__file__).parent / "cells" / "lfp-8ah-sim.yaml"
+DEFAULT_PARAMS = resources.sim_cell_path()
 _SOC_TOLERANCE = 1e-9
 
 

@@ -28,6 +28,7 @@ from pathlib import Path
 import can
 import numpy as np
 
+from bms_node import __version__
 from bms_node.can.bus import open_bus, send
 from bms_node.can.codec import BmsCodec, Measurement, Truth
 from bms_node.recording import LIMITS, Recording, RecordingError, is_csv, open_text, read_csv
@@ -143,7 +144,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "unchanged: 0.1 s per counter step)")
     p.add_argument("--duration", type=float,
                    help="stop after this much profile time (s); default the whole profile")
-    p.add_argument("--dbc", type=Path, help="DBC file (default dbc/bms.dbc)")
+    p.add_argument("--dbc", type=Path, help="DBC file (default: the shipped dbc/bms.dbc)")
+    p.add_argument("--version", action="version", version=f"bms-sim {__version__}")
     return p
 
 

@@ -12,11 +12,11 @@ divided by a per-cell power scale (see :func:`cell_current_a`). Sign: charge pos
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-DATA = Path(__file__).parent / "data"
+from bms_node import resources
+
 CYCLES = ("udds", "us06", "hwfet")
 
 
@@ -41,7 +41,7 @@ def load_cycle(name: str) -> tuple[np.ndarray, np.ndarray]:
     """Return ``(time_s, speed_m_per_s)`` of a drive cycle in ``sim/data`` (1 Hz)."""
     if name not in CYCLES:
         raise ValueError(f"unknown drive cycle {name!r} (have {', '.join(CYCLES)})")
-    table = np.loadtxt(DATA / f"{name}.csv", delimiter=",", skiprows=1)
+    table = np.loadtxt(resources.drive_cycle_path(name), delimiter=",", skiprows=1)
     return table[:, 0], table[:, 1]
 
 

@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import subprocess
 from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 
 import pytest
 
 from bms_node.can.bus import socketcan_problem
+from bms_node.service import config
 
 from processes import ProcessGroup
 
@@ -38,6 +40,14 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
             "(or tools/run-tests, which does that for all vcan tests).",
             pytrace=False,
         )
+
+
+@pytest.fixture(autouse=True)
+def no_machine_config(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``bms-node run`` without --config reads $BMS_NODE_CONFIG or /etc/bms-node/node.yaml:
+    the tests see neither, whatever this machine has (the shipped default instead)."""
+    monkeypatch.delenv(config.ENV_CONFIG, raising=False)
+    monkeypatch.setattr(config, "SYSTEM_CONFIG", Path("/nonexistent/bms-node/node.yaml"))
 
 
 @pytest.fixture

@@ -43,8 +43,10 @@ class DbcError(ValueError):
 
 
 def default_dbc_path() -> Path:
-    """``dbc/bms.dbc`` of this source tree."""
-    return Path(__file__).resolve().parents[2] / "dbc" / "bms.dbc"
+    """The shipped ``dbc/bms.dbc`` (:func:`bms_node.resources.dbc_path`)."""
+    from bms_node import resources
+
+    return resources.dbc_path()
 
 
 class Status(enum.IntEnum):

@@ -13,9 +13,9 @@ from typing import Any
 
 import yaml
 
+from bms_node import resources
 from bms_node.estimation.ohmic import OhmicSettings
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "config" / "estimators"
 FORMAT_VERSION = 1
 FILTERS = ("ekf", "ekpf")
 MODELS = ("dpr", "thevenin")
@@ -285,16 +285,16 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
 
 
 def resolve_config_path(config: str | Path) -> Path:
-    """A name (``ekpf-dpr``) → ``config/estimators/ekpf-dpr.yaml``; a path stays a path."""
-    path = Path(config)
-    if path.suffix in (".yaml", ".yml") or path.parent != Path("."):
-        return path
-    return CONFIG_DIR / f"{config}.yaml"
+    """A name (``ekpf-dpr``) → the shipped ``config/estimators/ekpf-dpr.yaml``; a path stays
+    a path."""
+    if resources.is_name(str(config), (".yaml", ".yml")):
+        return resources.estimator_path(str(config))
+    return Path(config)
 
 
 def available_configs() -> list[str]:
     """Names of the configurations shipped in ``config/estimators/``."""
-    return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+    return resources.estimator_names()
 
 
 def load_config(config: str | Path) -> EstimatorConfig:

@@ -1,7 +1,8 @@
-"""Daemon configuration: ``config/node.yaml`` → :class:`NodeConfig`.
+"""Daemon configuration: ``node.yaml`` → :class:`NodeConfig`, and which file to read.
 
 Every error names the file and the key. Relative paths in the file are resolved against the
-file's own directory, so the daemon can be started from anywhere.
+file's own directory, so the daemon can be started from anywhere; ``cell`` and ``dbc`` may
+also name a shipped file (``lfp-8ah``, ``bms``), as ``estimator`` names a configuration.
 """
 
 from __future__ import annotations
@@ -16,12 +17,30 @@ from typing import Any
 
 import yaml
 
-from bms_node import persistence
+from bms_node import persistence, resources
 from bms_node.calibration import GAIN_MAX, GAIN_MIN, CurrentSensor
 
 
 class ConfigError(ValueError):
     """The daemon configuration is wrong; the message names file and key."""
+
+
+ENV_CONFIG = "BMS_NODE_CONFIG"
+SYSTEM_CONFIG = Path("/etc/bms-node/node.yaml")
+
+
+def find_config(flag: Path | None, environ: Mapping[str, str] = os.environ
+                ) -> tuple[Path, str]:
+    """The node YAML ``bms-node run`` reads and why: ``--config``, else
+    ``$BMS_NODE_CONFIG``, else :data:`SYSTEM_CONFIG` if it exists, else the shipped
+    default (:func:`bms_node.resources.node_yaml_path`)."""
+    if flag is not None:
+        return flag, "--config"
+    if environ.get(ENV_CONFIG):
+        return Path(environ[ENV_CONFIG]), f"${ENV_CONFIG}"
+    if SYSTEM_CONFIG.exists():
+        return SYSTEM_CONFIG, "system configuration"
+    return resources.node_yaml_path(), "shipped default"
 
 
 @dataclass(frozen=True)
@@ -122,6 +141,10 @@ LOG_LEVELS = ("debug", "info", "warning", "error")
 TIMING_BOUNDS_S = {"sample_period_s": (0.001, 60.0), "stale_timeout_s": (0.002, 600.0),
                    "watchdog_period_s": (0.01, 10.0)}
 MAX_RECEIVE_BUFFER_BYTES = 1 << 27  # 128 MiB; the kernel caps it at net.core.rmem_max
+#: Keys that may name a shipped file: the suffixes that make a value a path instead, the
+#: lookup by name, and the shipped names.
+_SHIPPED = {"cell": ((".yaml", ".yml"), resources.cell_path, resources.cell_names),
+            "dbc": ((".dbc",), resources.dbc_path, resources.dbc_names)}
 _SECTIONS = {"bus": BusConfig, "timing": TimingConfig, "input_limits": InputLimits,
              "current_sensor": CurrentSensor, "status": StatusConfig}
 
@@ -133,6 +156,19 @@ def _absolute(p: Path) -> Path:
 
 def _fail(source: str, key: str, message: str) -> ConfigError:
     return ConfigError(f"{source}: key {key!r}: {message}")
+
+
+def _shipped_or_path(source: str, key: str, value: str, base: Path) -> Path:
+    """``cell``/``dbc``: a shipped file by name, or a path (relative to ``base``)."""
+    suffixes, lookup, names = _SHIPPED[key]
+    if not resources.is_name(value, suffixes):
+        p = Path(value).expanduser()
+        return p if p.is_absolute() else (base / p).resolve()
+    p = lookup(value)
+    if not p.is_file():
+        raise _fail(source, key, f"{value!r} is not a shipped {key} (shipped: "
+                    f"{', '.join(names())}; or a path to a {suffixes[0]} file)")
+    return p
 
 
 def _typed(source: str, key: str, value: Any, kind: type) -> Any:
@@ -181,7 +217,9 @@ def from_dict(data: Any, source: str = "<memory>", base: Path | None = None) -> 
             return _absolute(base / p)
         return p if p.is_absolute() else (base / p).resolve()
 
-    kwargs: dict[str, Any] = {"cell": path("cell"), "dbc": path("dbc"), "source": source}
+    kwargs: dict[str, Any] = {"source": source}
+    for key in _SHIPPED:
+        kwargs[key] = _shipped_or_path(source, key, _typed(source, key, data[key], str), base)
     estimator = _typed(source, "estimator", data["estimator"], str)
     # a name (ekpf-dpr) stays a name; anything that looks like a file is resolved
     kwargs["estimator"] = (str(path("estimator"))
@@ -307,17 +345,17 @@ def load_config(path: str | Path) -> NodeConfig:
 def with_overrides(cfg: NodeConfig, **overrides: Any) -> NodeConfig:
     """Return ``cfg`` with the non-None ``overrides`` applied (CLI flags).
 
-    Keys: ``interface``, ``channel`` (bus), ``cell``, ``dbc``, ``state_file`` (paths,
-    relative to the working directory), ``estimator``, ``initial_soc``, ``seed``,
-    ``log_level``.
+    Keys: ``interface``, ``channel`` (bus), ``cell``, ``dbc`` (a shipped name or a path),
+    ``state_file`` (paths relative to the working directory), ``estimator``,
+    ``initial_soc``, ``seed``, ``log_level``.
     """
     given = {k: v for k, v in overrides.items() if v is not None}
     bus = dataclasses.replace(cfg.bus, **{k: given.pop(k) for k in ("interface", "channel")
                                           if k in given})
-    for key in ("cell", "dbc"):
+    source = f"{cfg.source} + command line"
+    for key in _SHIPPED:
         if key in given:
-            given[key] = Path(given[key]).resolve()
+            given[key] = _shipped_or_path(source, key, str(given[key]), Path.cwd())
     if "state_file" in given:
         given["state_file"] = _absolute(Path(given["state_file"]).expanduser())
-    return validate(dataclasses.replace(cfg, bus=bus, source=f"{cfg.source} + command line",
-                                        **given))
+    return validate(dataclasses.replace(cfg, bus=bus, source=source, **given))

@@ -109,9 +109,10 @@ class Daemon:
         """
         bus_cfg = self.cfg.bus
         self.bus = self._open_bus()
-        log.info("listening on %s %s for %s (0x%X); estimator %s, cell %s",
+        log.info("listening on %s %s for %s (0x%X); estimator %s, cell %s; configuration %s",
                  bus_cfg.interface, bus_cfg.channel, MEASUREMENT,
-                 self.codec.frame_id(MEASUREMENT), self.cfg.estimator, self.cfg.cell)
+                 self.codec.frame_id(MEASUREMENT), self.cfg.estimator, self.cfg.cell,
+                 self.cfg.source)
         if self._store is not None:
             self._saver = persistence.BackgroundSaver(self._store, self._on_save_error)
         try:

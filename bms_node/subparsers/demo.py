@@ -19,12 +19,10 @@ import threading
 import time
 from pathlib import Path
 
+from bms_node import resources
 from bms_node.can.bus import open_bus, socketcan_problem
 from bms_node.can.codec import OUTPUTS, TRUTH, BmsCodec
 from bms_node.can.cycles import Cycle, CycleAssembler
-
-ROOT = Path(__file__).resolve().parents[2]
-SANDBOX = ROOT / "tools" / "vcan-sandbox"
 
 
 class Display:
@@ -65,7 +63,9 @@ def format_cycle(c: Cycle, truth: tuple[float, float] | None) -> str:
 
 def _spawn_all(args: argparse.Namespace) -> tuple[list[str], list[str]]:
     bin_dir = Path(sys.executable).parent
-    daemon = [str(bin_dir / "bms-node"), "run", "--channel", args.channel,
+    # the shipped node.yaml, not $BMS_NODE_CONFIG or /etc/bms-node/node.yaml: a demo
+    daemon = [str(bin_dir / "bms-node"), "run", "--config", str(resources.node_yaml_path()),
+              "--channel", args.channel,
               "--estimator", args.estimator, "--seed", str(args.seed)]
     if args.initial_soc is not None:
         daemon += ["--initial-soc", str(args.initial_soc)]
@@ -145,19 +145,20 @@ def run_inner(args: argparse.Namespace) -> int:
     if last is not None:
         print(format_cycle(last, asm.truth))
     print(f"{reason}: {last.rx_accepted if last else 0} samples estimated. "
-          f"Decode the log: cantools decode dbc/bms.dbc < {log_path}", flush=True)
+          f"Decode the log: cantools decode {resources.dbc_path()} < {log_path}", flush=True)
     return 0
 
 
 def run_in_sandbox(args: argparse.Namespace) -> int:
     """Re-run this demo inside tools/vcan-sandbox; Ctrl-C becomes a stop file."""
-    if not SANDBOX.is_file():
-        print(f"bms-node demo: {args.channel} is not usable here and {SANDBOX} is missing",
+    sandbox = resources.sandbox_path()
+    if not sandbox.is_file():
+        print(f"bms-node demo: {args.channel} is not usable here and {sandbox} is missing",
               file=sys.stderr)
         return 1
     with tempfile.TemporaryDirectory(prefix="bms-demo-") as tmp:
         stop_file = Path(tmp) / "stop"
-        cmd = [str(SANDBOX), sys.executable, "-m", "bms_node", "demo", "--inner",
+        cmd = [str(sandbox), sys.executable, "-m", "bms_node", "demo", "--inner",
                "--stop-file", str(stop_file), "--channel", args.channel,
                "--profile", args.profile, "--time-scale", str(args.time_scale),
                "--seed", str(args.seed), "--estimator", args.estimator,

@@ -8,6 +8,7 @@ import math
 import sys
 from pathlib import Path
 
+from bms_node import resources
 from bms_node.calibration import GAIN_MAX, GAIN_MIN, CurrentSensor
 from bms_node.cli import output_problem
 from bms_node.estimation import EstimatorConfigError, available_configs
@@ -16,8 +17,6 @@ from bms_node.evaluation.evaluate import DEFAULT_CONFIGS, evaluate, format_table
 from bms_node.evaluation.inputs import PROFILE_PREFIX, load_recording
 from bms_node.model import CellFileError, load_cell
 from bms_node.recording import RecordingError
-
-DEFAULT_CELL = Path(__file__).resolve().parents[2] / "config" / "cells" / "lfp-8ah.yaml"
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
@@ -36,8 +35,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                         help="simulated profile from sim.profiles (default: validation, "
                              "the paper's Table 6)")
     source.add_argument("--csv", type=Path, help="recorded input instead of a profile")
-    p.add_argument("--cell", type=Path, default=DEFAULT_CELL,
-                   help="cell parameter file (default: config/cells/lfp-8ah.yaml)")
+    p.add_argument("--cell", type=Path, default=resources.cell_path(),
+                   help="cell parameter file (default: the shipped lfp-8ah)")
     p.add_argument("--soc0-est", type=float, default=0.5,
                    help="estimator's initial SOC (default 0.5, the paper's 50 %%)")
     p.add_argument("--soc0-true", type=float, default=0.1,

@@ -11,23 +11,31 @@ import can
 
 from bms_node.can.bus import BusConfigError
 from bms_node.can.codec import DbcError
-from bms_node.service.config import ConfigError, load_config, with_overrides
+from bms_node.service.config import (
+    ENV_CONFIG,
+    SYSTEM_CONFIG,
+    ConfigError,
+    find_config,
+    load_config,
+    with_overrides,
+)
 from bms_node.service.logs import setup_logging
 
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "config" / "node.yaml"
 log = logging.getLogger("bms_node.run")
 EXIT_CONFIG = 78  # EX_CONFIG (sysexits.h); the unit's RestartPreventExitStatus= names it
 
 
 def _run(args: argparse.Namespace) -> int:
+    path, origin = find_config(args.config)
     try:
         cfg = with_overrides(
-            load_config(args.config), interface=args.interface, channel=args.channel,
+            load_config(path), interface=args.interface, channel=args.channel,
             cell=args.cell, dbc=args.dbc, estimator=args.estimator,
             initial_soc=args.initial_soc, seed=args.seed, log_level=args.log_level,
             state_file=args.state_file)
     except ConfigError as exc:
-        print(f"bms-node run: {exc}", file=sys.stderr)
+        chosen = "" if origin == "--config" else f" (configuration from {origin})"
+        print(f"bms-node run: {exc}{chosen}", file=sys.stderr)
         return EXIT_CONFIG
     setup_logging(cfg.log_level)
 
@@ -68,12 +76,13 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         f"{EXIT_CONFIG} on a configuration error (including an unknown or unavailable "
         "interface and a SocketCAN interface that does not exist), 1 if the bus cannot be "
         "opened for another reason (worth a restart).")
-    p.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
-                   help=f"node YAML file (default {DEFAULT_CONFIG})")
+    p.add_argument("--config", type=Path,
+                   help=f"node YAML file (default: ${ENV_CONFIG}, else {SYSTEM_CONFIG} if it "
+                   "exists, else the shipped default; `bms-node config` says which)")
     p.add_argument("--interface", help="python-can interface (socketcan, virtual, ...)")
     p.add_argument("--channel", help="bus channel (vcan0, can0, ...)")
-    p.add_argument("--cell", help="cell parameter YAML")
-    p.add_argument("--dbc", help="DBC file")
+    p.add_argument("--cell", help="cell parameter YAML, or a shipped cell's name")
+    p.add_argument("--dbc", help="DBC file, or a shipped DBC's name")
     p.add_argument("--estimator", help="estimator configuration name or YAML path")
     p.add_argument("--initial-soc", type=float,
                    help="initial SOC estimate, fraction 0..1 (default: from first voltage)")

@@ -6,7 +6,15 @@ from pathlib import Path
 import pytest
 import yaml
 
-from bms_node.service.config import ConfigError, from_dict, load_config, with_overrides
+from bms_node import resources
+from bms_node.service import config
+from bms_node.service.config import (
+    ConfigError,
+    find_config,
+    from_dict,
+    load_config,
+    with_overrides,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 NODE_YAML = ROOT / "config" / "node.yaml"
@@ -48,6 +56,8 @@ def test_state_file_resolves_against_the_file_then_the_command_line(monkeypatch,
     (lambda d: d["timing"].update(max_counter_jump=15), "timing.max_counter_jump", "1..14"),
     (lambda d: d.update(initial_soc=1.5), "initial_soc", "[0, 1]"),
     (lambda d: d.update(cell="nope.yaml"), "cell", "no such file"),
+    (lambda d: d.update(cell="nope"), "cell", "'nope' is not a shipped cell (shipped: lfp-8ah"),
+    (lambda d: d.update(dbc="other"), "dbc", "'other' is not a shipped dbc (shipped: bms;"),
     (lambda d: d.pop("dbc"), "dbc", "missing"),
     (lambda d: d.update(log_level="loud"), "log_level", "one of"),
     (lambda d: d.update(seed=True), "seed", "integer"),
@@ -134,3 +144,35 @@ def test_hostile_state_file_paths_are_config_errors(tmp_path, kind, monkeypatch)
         with_overrides(load_config(NODE_YAML), state_file=str(path))
     if kind == "symlink":
         assert (tmp_path / "target").read_text() == "keep"
+
+
+def test_cell_and_dbc_names_and_paths_resolve_from_anywhere(tmp_path, monkeypatch):
+    """The shipped file names them (a copy elsewhere still finds them); paths stay paths,
+    relative to the file, or to the working directory for a flag."""
+    copy = tmp_path / "node.yaml"
+    copy.write_bytes(NODE_YAML.read_bytes())
+    cfg = load_config(copy)
+    assert (cfg.cell, cfg.dbc) == (resources.cell_path("lfp-8ah"), resources.dbc_path("bms"))
+    data = base()
+    data["cell"] = "cells/mine.yaml"
+    (tmp_path / "cells").mkdir()
+    (tmp_path / "cells" / "mine.yaml").write_text("x")
+    assert from_dict(data, "n.yaml", tmp_path).cell == tmp_path / "cells" / "mine.yaml"
+    monkeypatch.chdir(tmp_path / "cells")
+    assert with_overrides(cfg, cell="mine.yaml").cell == tmp_path / "cells" / "mine.yaml"
+    assert with_overrides(cfg, dbc="bms").dbc == resources.dbc_path()
+    with pytest.raises(ConfigError, match="command line: key 'cell': 'mine' is not a shipped"):
+        with_overrides(cfg, cell="mine")
+
+
+def test_config_lookup_order(tmp_path, monkeypatch):
+    """--config, then $BMS_NODE_CONFIG, then /etc/bms-node/node.yaml, then the shipped one."""
+    system = tmp_path / "etc-node.yaml"
+    monkeypatch.setattr(config, "SYSTEM_CONFIG", system)
+    assert find_config(None, {}) == (resources.node_yaml_path(), "shipped default")
+    system.write_text("")
+    assert find_config(None, {}) == (system, "system configuration")
+    assert find_config(None, {"BMS_NODE_CONFIG": ""}) == (system, "system configuration")
+    env = {"BMS_NODE_CONFIG": "/srv/n.yaml"}
+    assert find_config(None, env) == (Path("/srv/n.yaml"), "$BMS_NODE_CONFIG")
+    assert find_config(Path("a.yaml"), env) == (Path("a.yaml"), "--config")

@@ -8,6 +8,7 @@ import can
 import numpy as np
 import pytest
 
+from bms_node import __version__
 from bms_node.can.codec import BmsCodec
 from bms_node.recording import RecordingError
 from sim.node import PackNode, load_samples, main
@@ -81,3 +82,10 @@ def test_bad_arguments_exit_2_before_touching_the_bus(capsys, restore_logging):
     assert main(["--profile", "nope", "--interface", "virtual"]) == 2
     assert "unknown profile 'nope'" in capsys.readouterr().err
     assert main(["--time-scale", "0", "--interface", "virtual"]) == 2
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["--version"])
+    assert info.value.code == 0
+    assert capsys.readouterr().out == f"bms-sim {__version__}\n"

@@ -442,10 +442,9 @@ PHASE_WALKING_PERIOD_S = 0.1037
 
 
 def node_config(tmp: Path, **timing: float) -> Path:
-    """config/node.yaml with ``timing`` keys overridden, written to ``tmp``."""
+    """config/node.yaml with ``timing`` keys overridden, written to ``tmp`` (its ``dbc`` and
+    ``cell`` name shipped files, so the copy finds them from anywhere)."""
     cfg = yaml.safe_load(NODE_YAML.read_text())
-    for key in ("dbc", "cell"):
-        cfg[key] = str((NODE_YAML.parent / cfg[key]).resolve())
     cfg["timing"].update(timing)
     path = tmp / "node.yaml"
     path.write_text(yaml.safe_dump(cfg))

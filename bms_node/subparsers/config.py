@@ -1,0 +1,41 @@
+"""``bms-node config``: which node.yaml ``bms-node run`` reads; write the default to edit."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from bms_node import resources
+from bms_node.cli import output_problem
+from bms_node.service.config import ENV_CONFIG, SYSTEM_CONFIG, find_config
+
+
+def _config(args: argparse.Namespace) -> int:
+    if args.write is None:
+        path, origin = find_config(None)
+        print(f"{path} ({origin})")
+        return 0
+    if args.write.exists() and not args.force:
+        print(f"bms-node config: --write {args.write}: exists (--force replaces it)",
+              file=sys.stderr)
+        return 2
+    if (problem := output_problem(args.write)) is not None:
+        print(f"bms-node config: --write {problem}", file=sys.stderr)
+        return 2
+    args.write.write_bytes(resources.node_yaml_path().read_bytes())
+    print(f"wrote {args.write}: edit it, then `bms-node run --config {args.write}`")
+    return 0
+
+
+def add_subparser(subparsers: argparse._SubParsersAction) -> None:
+    """Register ``config``."""
+    p = subparsers.add_parser(
+        "config", help="show which node.yaml `bms-node run` reads, or write the default",
+        description=f"Without options: print the node YAML file `bms-node run` reads without "
+        f"--config (${ENV_CONFIG}, else {SYSTEM_CONFIG} if it exists, else the shipped "
+        "default) and why. --write FILE: write the shipped default there to edit.")
+    p.add_argument("--write", type=Path, metavar="FILE",
+                   help="write the default node.yaml to FILE (refused if FILE exists)")
+    p.add_argument("--force", action="store_true", help="with --write: replace FILE")
+    p.set_defaults(func=_config)

@@ -1,4 +1,5 @@
-"""``bms-node config``: which node.yaml ``bms-node run`` reads; write the default to edit."""
+"""``bms-node config``: which node.yaml ``bms-node run`` reads; write the default to edit;
+where a shipped file is (for ``cantools decode``, the systemd unit, the sandbox)."""
 
 from __future__ import annotations
 
@@ -10,8 +11,15 @@ from bms_node import resources
 from bms_node.cli import output_problem
 from bms_node.service.config import ENV_CONFIG, SYSTEM_CONFIG, find_config
 
+SHIPPED = {"dbc": resources.dbc_path, "node.yaml": resources.node_yaml_path,
+           "cell": resources.cell_path, "unit": resources.unit_file_path,
+           "vcan-sandbox": resources.sandbox_path}
+
 
 def _config(args: argparse.Namespace) -> int:
+    if args.path is not None:
+        print(SHIPPED[args.path]())
+        return 0
     if args.write is None:
         path, origin = find_config(None)
         print(f"{path} ({origin})")
@@ -34,8 +42,12 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         "config", help="show which node.yaml `bms-node run` reads, or write the default",
         description=f"Without options: print the node YAML file `bms-node run` reads without "
         f"--config (${ENV_CONFIG}, else {SYSTEM_CONFIG} if it exists, else the shipped "
-        "default) and why. --write FILE: write the shipped default there to edit.")
-    p.add_argument("--write", type=Path, metavar="FILE",
+        "default) and why. --write FILE: write the shipped default there to edit. "
+        "--path NAME: print where a shipped file is.")
+    what = p.add_mutually_exclusive_group()
+    what.add_argument("--path", choices=SHIPPED,
+                      help="print the path of a shipped file (cell: the default cell)")
+    what.add_argument("--write", type=Path, metavar="FILE",
                    help="write the default node.yaml to FILE (refused if FILE exists)")
     p.add_argument("--force", action="store_true", help="with --write: replace FILE")
     p.set_defaults(func=_config)

@@ -35,3 +35,10 @@ def test_write_into_a_missing_directory_is_one_line(tmp_path, capsys):
     assert capsys.readouterr().err.strip().splitlines() == [
         f"bms-node config: --write {tmp_path / 'no' / 'node.yaml'}: directory "
         f"{tmp_path / 'no'} does not exist"]
+
+
+def test_path_names_each_shipped_file(capsys):
+    for name, path in (("dbc", resources.dbc_path()), ("unit", resources.unit_file_path()),
+                       ("vcan-sandbox", resources.sandbox_path())):
+        assert main(["config", "--path", name]) == 0
+        assert capsys.readouterr().out == f"{path}\n"

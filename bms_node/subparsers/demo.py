@@ -1,7 +1,8 @@
 """``bms-node demo``: the whole system live on vcan0.
 
-Starts ``candump -L`` (the log), the daemon (``bms-node run``) and the pack node
-(``bms-sim``), then shows the decoded BMS_SOC and SIM_Truth frames in the terminal until the
+Starts the daemon (``bms-node run``) and the pack node (``bms-sim``), logs every frame on
+the bus in candump ``-L`` format (python-can's writer, in this process: no can-utils
+needed), and shows the decoded BMS_SOC and SIM_Truth frames in the terminal until the
 profile ends, ``--duration`` passes, or Ctrl-C. Where this machine has no usable vcan0, the
 demo runs itself inside ``tools/vcan-sandbox`` (a User-Mode Linux kernel with vcan0); Ctrl-C
 then asks the inner demo to stop through a file, so it still stops cleanly.
@@ -19,9 +20,11 @@ import threading
 import time
 from pathlib import Path
 
+import can
+
 from bms_node import resources
 from bms_node.can.bus import open_bus, socketcan_problem
-from bms_node.can.codec import OUTPUTS, TRUTH, BmsCodec
+from bms_node.can.codec import BmsCodec
 from bms_node.can.cycles import Cycle, CycleAssembler
 
 
@@ -85,21 +88,20 @@ def run_inner(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     daemon_cmd, sim_cmd = _spawn_all(args)
-    codec = BmsCodec()
-    bus = open_bus("socketcan", args.channel, [codec.frame_id(n) for n in (*OUTPUTS, TRUTH)])
-    asm = CycleAssembler(codec)
+    asm = CycleAssembler(BmsCodec())
     display = Display()
     procs: list[subprocess.Popen] = []
     last: Cycle | None = None
     reason = "profile finished"
-    try:
-        with log_path.open("w") as log_fh, daemon_log.open("w") as err_fh:
-            def spawn(cmd: list[str], **kwargs) -> subprocess.Popen:
-                procs.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stderr=err_fh,
-                                              **kwargs))
-                return procs[-1]
+    bus = open_bus("socketcan", args.channel)  # every frame: the log has them all
+    with log_path.open("w") as log_fh, daemon_log.open("w") as err_fh:
+        log = can.CanutilsLogWriter(log_fh, channel=args.channel)
 
-            spawn(["candump", "-L", args.channel], stdout=log_fh)
+        def spawn(cmd: list[str]) -> subprocess.Popen:
+            procs.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stderr=err_fh))
+            return procs[-1]
+
+        try:
             daemon = spawn(daemon_cmd)
             print(f"bms-node demo on {args.channel}: {args.profile} at {args.time_scale:g}x; "
                   f"candump -L log {log_path}; daemon and pack log {daemon_log}", flush=True)
@@ -124,24 +126,29 @@ def run_inner(args: argparse.Namespace) -> int:
                             reason = f"pack node exited {sim.returncode} (see {daemon_log})"
                         break
                 frame = bus.recv(0.1)
-                cycle = asm.add(frame) if frame is not None else None
+                if frame is None:
+                    continue
+                log.on_message_received(frame)
+                cycle = asm.add(frame)
                 if cycle is None:
                     continue
                 if sim is None:  # the daemon publishes, so it listens: start the pack node
                     sim = spawn(sim_cmd)
                 last = cycle
                 display.show(format_cycle(cycle, asm.truth))
-    finally:
-        display.close()
-        for proc in reversed(procs):  # pack node, daemon, then candump, one after the other
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        bus.shutdown()
+        finally:
+            display.close()
+            for proc in reversed(procs):  # pack node, then daemon, one after the other
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+            while (frame := bus.recv(0)) is not None:  # what they sent before they stopped
+                log.on_message_received(frame)
+            bus.shutdown()
     if last is not None:
         print(format_cycle(last, asm.truth))
     print(f"{reason}: {last.rx_accepted if last else 0} samples estimated. "
@@ -215,7 +222,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "demo", help="live demo on vcan0: pack node + daemon, SOC in the terminal",
         description="Run the pack node and the daemon on vcan0 (inside tools/vcan-sandbox "
-        "where this machine has no vcan), log the bus with candump -L, and show the decoded "
+        "where this machine has no vcan), log the bus in candump -L format, and show the decoded "
         "SOC, true SOC, w_p and status live. Stops at the profile's end, after --duration, "
         "or on Ctrl-C.")
     p.add_argument("--profile", default="validation",

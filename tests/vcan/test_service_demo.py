@@ -50,5 +50,7 @@ def test_demo_shows_soc_writes_candump_log_and_stops_on_ctrl_c(tmp_path):
     daemon_log = log.with_suffix(".daemon.log").read_text()
     assert "bms_node.service.daemon: stopped: accepted" in daemon_log  # SIGTERM, clean exit
     assert "bms_node.sim: stopped after" in daemon_log
-    rec = read_candump(log)  # can-utils' candump -L wrote it; it decodes
+    rec = read_candump(log)  # the demo wrote it in candump -L format; it decodes
+    text = log.read_text()  # every frame on the bus, the daemon's too
+    assert all(f" {frame_id}#" in text for frame_id in ("120", "320", "321", "322", "7A0"))
     assert len(rec) >= 40 and rec.soc_true is not None

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import signal
 import subprocess
 import sys
@@ -174,9 +175,11 @@ def run_in_sandbox(args: argparse.Namespace) -> int:
                             ("--soc0", args.soc0)):
             if value is not None:
                 cmd += [flag, str(value)]
-        # own session: a terminal's Ctrl-C reaches this process only, which asks the demo
-        # inside the VM to stop (the sandbox would kill the VM on SIGINT)
-        proc = subprocess.Popen(cmd, start_new_session=True)
+        # this venv's bin/ first on PATH: the sandbox may need its patchelf (PyPI) for the
+        # kernel. Own session: a terminal's Ctrl-C reaches this process only, which asks the
+        # demo inside the VM to stop (the sandbox would kill the VM on SIGINT)
+        path = os.pathsep.join((str(Path(sys.executable).parent), os.environ.get("PATH", "")))
+        proc = subprocess.Popen(cmd, start_new_session=True, env={**os.environ, "PATH": path})
         asked: list[float] = []
 
         def ask(*_: object) -> None:

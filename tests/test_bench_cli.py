@@ -1,16 +1,27 @@
-"""``bms-node bench``'s pack figures: one entry per pack size, from real batched steps."""
+"""``bms-node bench``: the whole benchmark path in a few seconds (``--quick``), and the
+pack figures: one entry per pack size, from real batched steps."""
 
-from __future__ import annotations
-
+import json
 import subprocess
 import sys
 
-from bms_node.bench import DEFAULT_CELL, bench_pack, format_report
+from bms_node import resources
+from bms_node.bench import bench_pack, format_report
+from bms_node.cli import main
 from bms_node.model import load_cell
 
 
+def test_quick_runs_every_measurement_but_the_full_run(capsys):
+    assert main(["bench", "--quick", "--json", "--steps", "5000"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert (result["steps"], result["repeats"], result["reference_steps"]) == (200, 1, 10)
+    assert "full_run_s" not in result
+    assert result["ekf_us_per_step"] > 0 and result["ekpf_us_per_step"] > 0
+    assert result["loop_vs_vectorized_max_soc_diff"] < 1e-9
+
+
 def test_pack_bench_times_each_size_and_reports_it():
-    rows = bench_pack(load_cell(DEFAULT_CELL), [1, 3], steps=5, particles=20)
+    rows = bench_pack(load_cell(resources.cell_path()), [1, 3], steps=5, particles=20)
     assert [r["cells"] for r in rows] == [1, 3]
     assert all(r["us_per_step"] > 0 and r["us_per_cell_step"] * r["cells"]
                == r["us_per_step"] for r in rows)

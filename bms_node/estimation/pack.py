@@ -164,15 +164,16 @@ class PackEstimator:
     def step(self, current_a: float, voltages_v: Sequence[float] | np.ndarray,
              dt_s: float) -> PackEstimate:
         """Time update over ``dt_s`` (s) with the pack current (A, charge > 0), then correct
-        each cell with its voltage (V, C values)."""
+        each cell with its voltage (V, C values; NaN: that cell's voltage is missing in
+        this sample, its cell is only predicted)."""
         current_a, dt_s = float(current_a), float(dt_s)
         if not math.isfinite(current_a):
             raise ValueError(f"current_a must be finite, got {current_a!r}")
         if not (math.isfinite(dt_s) and 0.0 < dt_s <= MAX_DT_S):
             raise ValueError(f"dt_s must be in (0, {MAX_DT_S}] s, got {dt_s!r}")
         voltages = np.asarray(voltages_v, dtype=float)
-        if voltages.shape != (self.cells,) or not np.all(np.isfinite(voltages)):
-            raise ValueError(f"voltages_v: expected {self.cells} finite values, got "
+        if voltages.shape != (self.cells,) or np.any(np.isinf(voltages)):
+            raise ValueError(f"voltages_v: expected {self.cells} finite values or NaN, got "
                              f"{voltages.tolist() if voltages.size <= 8 else voltages.shape}")
         return self._advance(current_a, dt_s, voltages)
 
@@ -230,13 +231,21 @@ class PackEstimator:
         transient = (self._transient_a * math.exp(-dt_s / cfg.transient_tau_s)
                      + abs(current_a - previous))
         r_v2 = measurement_variance(cfg, current_a, transient, dt_s)
+        missing = np.isnan(voltages)
+        rows = np.repeat(missing, m)
+        predicted = state.copy() if missing.any() else state
         _, innovation, s_var, _ = gaussian.measurement_update(
-            state, tables, current_a, np.repeat(voltages, m), r_v2, cfg.gate_sigma,
-            cfg.split_soc_step, SPLIT_PASSES, cfg.bias_floor_std_v**2, cfg.quadrature_soc_std)
-        e_mean = self._cell_mean(prior_w, innovation)
+            state, tables, current_a, np.repeat(np.where(missing, 0.0, voltages), m), r_v2,
+            cfg.gate_sigma, cfg.split_soc_step, SPLIT_PASSES, cfg.bias_floor_std_v**2,
+            cfg.quadrature_soc_std)
+        if missing.any():  # no voltage: those rows keep their prediction, their weights
+            state[:, rows] = predicted[:, rows]
+            innovation[rows] = 0.0
+        e_mean = np.where(missing, np.nan, self._cell_mean(prior_w, innovation))
         log_w, weights = self._log_w, self._w
         if part is not None:
-            state, log_w, weights = self._reweight(state, log_w, innovation, s_var, dt_s)
+            state, log_w, weights = self._reweight(state, log_w, innovation, s_var, dt_s,
+                                                   rows)
         if not math.isfinite(np.add.reduce(state, axis=None)):
             raise FloatingPointError("pack estimator produced non-finite state; step discarded")
         self._state, self._log_w, self._w = state, log_w, weights
@@ -248,9 +257,11 @@ class PackEstimator:
         return self.last
 
     def _reweight(self, post: np.ndarray, log_w: np.ndarray, innovation: np.ndarray,
-                  s_var: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Each cell's particles × their predictive likelihood N(y; ŷ⁻, S); systematic
-        resampling of the cells whose N_eff fell below the threshold."""
+                  s_var: np.ndarray, dt_s: float, missing_rows: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each cell's particles × their predictive likelihood N(y; ŷ⁻, S) (none for the
+        rows of cells without a voltage); systematic resampling of the cells whose N_eff
+        fell below the threshold."""
         part, c, m = self.config.particles, self.cells, self._m
         assert part is not None
         temper = 1.0 if part.likelihood_tau_s <= 0.0 else min(1.0, dt_s / part.likelihood_tau_s)
@@ -259,6 +270,7 @@ class PackEstimator:
         log_lik /= q_s
         log_lik += np.log(q_s)
         log_lik *= -0.5 * temper
+        log_lik[missing_rows] = 0.0
         log_w = log_w + log_lik.reshape(c, m)
         log_w -= log_w.max(axis=1, keepdims=True)
         weights = np.exp(log_w)

@@ -110,8 +110,31 @@ def test_unsupported_configuration_is_named():
     with pytest.raises(ValueError, match="capacity_factors: expected one number or 4"):
         PackEstimator(load_config("ekpf-dpr"), make_cell(), 4, capacity_factors=[1.0, 1.0])
     pack = PackEstimator(load_config("ekpf-dpr"), make_cell(), 4)
-    with pytest.raises(ValueError, match="voltages_v: expected 4 finite values"):
-        pack.step(-5.0, [3.3, 3.3, float("nan"), 3.3], 0.1)
+    with pytest.raises(ValueError, match="voltages_v: expected 4 finite values or NaN"):
+        pack.step(-5.0, [3.3, 3.3, float("inf"), 3.3], 0.1)
+
+
+def test_a_cell_without_its_voltage_is_only_predicted():
+    """Cell 1's voltage is missing (NaN) for 50 steps mid-run: its SOC moves by the charge
+    counted alone, its σ grows, cell 0 is exactly as in a run where cell 1 had every
+    voltage (EKF: deterministic)."""
+    cell, config = make_cell(), plain_ekf()
+    rec = model_recording(cell, soc0=0.3)
+    full = PackEstimator(config, cell, 2, soc0=0.5)
+    gap = PackEstimator(config, cell, 2, soc0=0.5)
+    for k in range(1000):
+        i, v = rec.current_a[k], rec.voltage_v[k]
+        a = full.step(i, [v, v], 0.1)
+        b = gap.step(i, [v, float("nan") if 900 <= k < 950 else v], 0.1)
+        if k == 899:
+            before = b
+        if k == 949:
+            after = b
+        assert a.soc[0] == b.soc[0] and a.soc_std[0] == b.soc_std[0]
+    charge = np.sum(0.5 * (rec.current_a[899:949] + rec.current_a[900:950])) * 0.1
+    assert after.soc[1] - before.soc[1] == pytest.approx(charge / cell.capacity_c, rel=1e-6)
+    assert after.soc_std[1] > before.soc_std[1]
+    assert np.isnan(after.innovation_v[1]) and not np.isnan(after.innovation_v[0])
 
 
 def test_pack_soc_is_limited_by_the_weakest_cell_each_way():

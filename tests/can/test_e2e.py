@@ -1,7 +1,8 @@
-"""E2E Profile 1: CRC-8 SAE J1850 known answers and counter arithmetic."""
+"""E2E Profile 1: CRC known answers (frames protected by the ``autosar-e2e`` package, which
+this code replaced) and counter arithmetic."""
 
 import pytest
-from e2e import crc
+from crccheck.crc import Crc8SaeJ1850
 
 from bms_node.can import e2e
 
@@ -20,8 +21,25 @@ def test_crc8_known_answers():
     # AUTOSAR SWS CRC Library check values for Crc_CalculateCRC8 (init 0xFF, xor-out 0xFF)
     assert crc8_sae_j1850(b"123456789") == 0x4B
     assert crc8_sae_j1850(bytes(4)) == 0x59
-    assert crc.calculate_crc8(b"123456789") == 0x4B
-    assert crc.calculate_crc8(bytes(4)) == 0x59
+    assert Crc8SaeJ1850.calc(b"123456789") == 0x4B
+    assert Crc8SaeJ1850.calc(bytes(4)) == 0x59
+    # the net Profile 1 CRC: same polynomial, init and xorout 0 (CRC-8/GSM-A, check 0x37)
+    assert crc8_sae_j1850(b"123456789", 0, 0) == 0x37 == e2e.Crc8Profile1.calc(b"123456789")
+
+
+# (DataID, protected frame) as autosar-e2e 1.0.0's e2e_p01_protect wrote them
+AUTOSAR_E2E_FRAMES = [(0x120, "1550112233445566"), (0x320, "3a03000000000000"),
+                      (0x7A0, "1aa1b2c3d4e5f607"), (0xABCD, "b10e"), (0x123, "affeffffffffffff")]
+
+
+@pytest.mark.parametrize(("data_id", "frame"), AUTOSAR_E2E_FRAMES)
+def test_crc_matches_frames_of_the_autosar_e2e_package(data_id, frame):
+    data = bytes.fromhex(frame)
+    assert e2e.check(data, data_id)
+    copy = bytearray(data)
+    copy[0] = 0
+    e2e.protect(copy, data_id, e2e.counter_of(data))
+    assert bytes(copy) == data
 
 
 @pytest.mark.parametrize("data_id", [0x120, 0x320, 0x7A0, 0xABCD])
@@ -52,6 +70,12 @@ def test_check_rejects_wrong_data_id_and_short_frames():
     e2e.protect(data, 0x120, counter=0)
     assert not e2e.check(data, 0x121)
     assert not e2e.check(b"\x00", 0x120)
+
+
+def test_counter_15_fails_check_but_not_the_crc():
+    data = bytearray(b"\x00\x0f" + bytes(6))
+    data[0] = e2e.crc(data, 0x120)
+    assert e2e.crc_valid(data, 0x120) and not e2e.check(data, 0x120)
 
 
 def test_counter_sequence_wraps_at_14():

@@ -29,12 +29,23 @@ OUTPUTS = (SOC, MODEL, DIAG, DIAG_RX)
 #: Reasons an input frame is rejected; the order is the DBC's BMS_DiagRx signal order.
 REJECT_REASONS = ("dlc", "crc", "counter", "range")
 _REJECT_SIGNALS = {"dlc": "RejDlc", "crc": "RejCrc", "counter": "RejCounter", "range": "RejRange"}
-#: The signals this code reads or writes, per message (besides the E2E ``CRC``/``Counter``).
+#: Each message's E2E signals (CRC in byte 0, alive counter in the low nibble of byte 1):
+#: named per message, so signal names are unique across the DBC (an ARXML export of it,
+#: where a signal is a path under the cluster, then loads back into cantools).
+E2E_SIGNALS = {MEASUREMENT: ("Meas_CRC", "Meas_Counter"), TRUTH: ("Truth_CRC", "Truth_Counter"),
+               SOC: ("SOC_CRC", "SOC_Counter"), MODEL: ("Model_CRC", "Model_Counter"),
+               DIAG: ("Diag_CRC", "Diag_Counter"), DIAG_RX: ("DiagRx_CRC", "DiagRx_Counter")}
+#: The signals this code reads or writes, per message (besides the E2E ones).
 REQUIRED_SIGNALS = {
     MEASUREMENT: ("Current", "Voltage"), TRUTH: ("SOC_True", "Up_True"),
     SOC: ("Status", "SOC", "SOC_Std", "Wp"), MODEL: ("Up", "Rp", "Innovation"),
     DIAG: ("RxAccepted", "StepTime", "MissedCycles"), DIAG_RX: tuple(_REJECT_SIGNALS.values()),
 }
+
+
+def counter_signal(name: str) -> str:
+    """The alive-counter signal of message ``name`` (e.g. ``SOC_Counter`` of BMS_SOC)."""
+    return E2E_SIGNALS[name][1]
 
 
 class DbcError(ValueError):
@@ -143,7 +154,7 @@ class BmsCodec:
         """Encode ``signals`` (DBC units, saturated to each signal's range) into an
         E2E-protected frame. ``counter`` defaults to this codec's next counter for ``name``."""
         msg = self._messages[name]
-        values = {"CRC": 0, "Counter": 0}
+        values: dict[str, float] = dict.fromkeys(E2E_SIGNALS[name], 0)
         for sig in msg.signals:
             if sig.name in signals:
                 values[sig.name] = _saturate(sig, signals[sig.name])
@@ -188,7 +199,8 @@ class BmsCodec:
         if name != MEASUREMENT:
             raise FrameError("dlc", f"frame 0x{frame.arbitration_id:X} is {name}, "
                              f"not {MEASUREMENT}")
-        return Measurement(int(s["Counter"]), float(s["Current"]), float(s["Voltage"]))
+        return Measurement(int(s[counter_signal(MEASUREMENT)]), float(s["Current"]),
+                           float(s["Voltage"]))
 
     def encode_truth(self, t: Truth, timestamp: float = 0.0) -> can.Message:
         """SIM_Truth frame for the true state ``t``."""
@@ -200,7 +212,7 @@ class BmsCodec:
         name, s = self.decode(frame)
         if name != TRUTH:
             raise FrameError("dlc", f"frame 0x{frame.arbitration_id:X} is {name}, not {TRUTH}")
-        return Truth(int(s["Counter"]), s["SOC_True"] / 100.0, s["Up_True"] / 1000.0)
+        return Truth(int(s[counter_signal(TRUTH)]), s["SOC_True"] / 100.0, s["Up_True"] / 1000.0)
 
     def encode_outputs(self, est: EstimateOut, diag: DiagnosticsOut,
                        timestamp: float = 0.0) -> list[can.Message]:
@@ -246,11 +258,12 @@ def _checked_message(db: cantools.database.can.Database, path: Path, name: str) 
     except KeyError:
         raise DbcError(f"{path}: message {name} is missing") from None
     signals = {sig.name: sig for sig in msg.signals}
-    for sig_name in ("CRC", "Counter", *REQUIRED_SIGNALS[name]):
+    crc_name, counter_name = E2E_SIGNALS[name]
+    for sig_name in (crc_name, counter_name, *REQUIRED_SIGNALS[name]):
         if sig_name not in signals:
             raise DbcError(f"{path}: message {name}: signal {sig_name} is missing "
                            f"(has {', '.join(signals) or 'none'})")
-    for sig_name, start, length in (("CRC", 0, 8), ("Counter", 8, 4)):
+    for sig_name, start, length in ((crc_name, 0, 8), (counter_name, 8, 4)):
         sig = signals[sig_name]
         if (sig.start, sig.length, sig.byte_order) != (start, length, "little_endian"):
             raise DbcError(f"{path}: message {name}: signal {sig_name} must be "

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import can
 
-from bms_node.can.codec import DIAG_RX, OUTPUTS, SOC, TRUTH, BmsCodec, Status
+from bms_node.can.codec import DIAG_RX, OUTPUTS, SOC, TRUTH, BmsCodec, Status, counter_signal
 
 
 @dataclass(frozen=True)
@@ -63,7 +63,8 @@ class CycleAssembler:
             if self._parts:
                 self.broken_cycles += 1
             self._parts = {}
-        elif SOC not in self._parts or self._parts[SOC][1]["Counter"] != sig["Counter"]:
+        elif SOC not in self._parts or (self._parts[SOC][1][counter_signal(SOC)]
+                                         != sig[counter_signal(name)]):
             self.broken_cycles += 1
             self._parts = {}
             return None
@@ -73,7 +74,7 @@ class CycleAssembler:
         (ts, s), (_, m), (_, d), (_, r) = (self._parts[n] for n in OUTPUTS)
         self._parts = {}
         return Cycle(
-            timestamp=ts, counter=int(s["Counter"]), status=Status(int(s["Status"])),
+            timestamp=ts, counter=int(s[counter_signal(SOC)]), status=Status(int(s["Status"])),
             soc=s["SOC"] / 100.0, soc_std=s["SOC_Std"] / 100.0, wp=s["Wp"],
             up_v=m["Up"] / 1000.0, rp_ohm=m["Rp"] / 1000.0, innovation_v=m["Innovation"] / 1000.0,
             rx_accepted=int(d["RxAccepted"]), step_time_s=d["StepTime"] * 1e-6,

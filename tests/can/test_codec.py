@@ -12,6 +12,7 @@ from bms_node.can.codec import (
     Measurement,
     Status,
     Truth,
+    counter_signal,
 )
 
 
@@ -97,8 +98,8 @@ def test_outputs_saturate_and_count(codec):
     assert model["Up"] == pytest.approx(-3276.8) and model["Rp"] == pytest.approx(12.3)
     assert d["RxAccepted"] == 70000 - 65536 and d["StepTime"] == 65535
     assert rx["RejCrc"] == 1 and rx["RejDlc"] == 2 and rx["RejRange"] == 0
-    assert [s["Counter"] for _, s in first] == [0, 0, 0, 0]
-    assert [s["Counter"] for _, s in second] == [1, 1, 1, 1]
+    assert [s[counter_signal(name)] for name, s in first] == [0, 0, 0, 0]
+    assert [s[counter_signal(name)] for name, s in second] == [1, 1, 1, 1]
 
 
 def test_every_output_frame_passes_e2e_check(codec):

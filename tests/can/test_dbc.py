@@ -1,7 +1,10 @@
 """dbc/bms.dbc: loads cleanly in two independent parsers and agrees with the code."""
 
 import logging
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import canmatrix.formats
 import cantools
@@ -11,12 +14,13 @@ from bms_node.can import codec
 from bms_node.can.codec import Status, default_dbc_path
 
 EXPECTED_SIGNALS = {
-    codec.MEASUREMENT: {"CRC", "Counter", "Current", "Voltage"},
-    codec.TRUTH: {"CRC", "Counter", "SOC_True", "Up_True"},
-    codec.SOC: {"CRC", "Counter", "Status", "SOC", "SOC_Std", "Wp"},
-    codec.MODEL: {"CRC", "Counter", "Up", "Rp", "Innovation"},
-    codec.DIAG: {"CRC", "Counter", "RxAccepted", "StepTime", "MissedCycles"},
-    codec.DIAG_RX: {"CRC", "Counter", "RejDlc", "RejCrc", "RejCounter", "RejRange"},
+    codec.MEASUREMENT: {"Meas_CRC", "Meas_Counter", "Current", "Voltage"},
+    codec.TRUTH: {"Truth_CRC", "Truth_Counter", "SOC_True", "Up_True"},
+    codec.SOC: {"SOC_CRC", "SOC_Counter", "Status", "SOC", "SOC_Std", "Wp"},
+    codec.MODEL: {"Model_CRC", "Model_Counter", "Up", "Rp", "Innovation"},
+    codec.DIAG: {"Diag_CRC", "Diag_Counter", "RxAccepted", "StepTime", "MissedCycles"},
+    codec.DIAG_RX: {"DiagRx_CRC", "DiagRx_Counter", "RejDlc", "RejCrc", "RejCounter",
+                    "RejRange"},
 }
 
 
@@ -58,7 +62,8 @@ def test_every_message_is_cyclic_100ms_with_e2e_header(db):
         assert m.length == 8, m.name
         assert m.comment, m.name
         assert int(m.dbc.attributes["E2EDataID"].value) == m.frame_id, m.name
-        crc, counter = m.get_signal_by_name("CRC"), m.get_signal_by_name("Counter")
+        crc_name, counter_name = codec.E2E_SIGNALS[m.name]
+        crc, counter = m.get_signal_by_name(crc_name), m.get_signal_by_name(counter_name)
         assert (crc.start, crc.length, counter.start, counter.length) == (0, 8, 8, 4), m.name
         assert (counter.minimum, counter.maximum) == (0, 14), m.name
         for s in m.signals:
@@ -95,3 +100,29 @@ def test_output_units_and_resolution(db):
 def test_status_value_table_is_the_status_enum(db):
     choices = db.get_message_by_name(codec.SOC).get_signal_by_name("Status").choices
     assert {int(k): str(v) for k, v in choices.items()} == {s.value: s.name for s in Status}
+
+
+def _layout(db: cantools.database.can.Database) -> dict:
+    """Per frame ID: length, senders and each signal's name and bit layout."""
+    return {m.frame_id: (m.length, m.senders,
+                         {s.name: (s.start, s.length, s.byte_order) for s in m.signals})
+            for m in db.messages}
+
+
+def test_arxml_export_loads_back_into_cantools(db, tmp_path):
+    # unique signal names: before, 'CRC'/'Counter' in all 6 messages gave "multiple elements
+    # with path '/Cluster/CAN/CAN/CRC'". AUTOSAR 3.2.3: canmatrix's 4.1.0 export lacks the
+    # BASE-TYPE-ENCODING cantools requires. Scaling, ranges and cycle times do not survive
+    # either version (README, E2E parameters).
+    matrix = canmatrix.formats.loadp_flat(str(default_dbc_path()))
+    api_out = tmp_path / "api.arxml"
+    canmatrix.formats.dumpp({"": matrix}, str(api_out), arVersion="3.2.3")
+    cli_out = tmp_path / "cli.arxml"
+    canconvert = Path(sys.executable).with_name("canconvert")  # installed with canmatrix
+    subprocess.run([str(canconvert), "--arxmlExportVersion", "3.2.3", str(default_dbc_path()),
+                    str(cli_out)], check=True, capture_output=True, timeout=120)
+    for out in (api_out, cli_out):
+        back = cantools.database.load_file(str(out))
+        assert _layout(back) == _layout(db)
+        assert {m.frame_id: m.name for m in back.messages} == {
+            m.frame_id: f"FRAME_{m.name}" for m in db.messages}

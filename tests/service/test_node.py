@@ -78,7 +78,7 @@ def test_each_accepted_sample_steps_once_and_publishes_four_frames(codec):
     assert [c[0] for c in est.calls] == ["init", "step", "step"]
     assert d["BMS_SOC"]["SOC"] == pytest.approx(100 * est.soc, abs=0.006)
     assert d["BMS_SOC"]["Status"] == Status.TRACKING  # std 0.01 <= 0.02
-    assert d["BMS_Diag"]["RxAccepted"] == 2 and d["BMS_SOC"]["Counter"] == 1
+    assert d["BMS_Diag"]["RxAccepted"] == 2 and d["BMS_SOC"]["SOC_Counter"] == 1
 
 
 def test_dt_comes_from_the_counter_not_the_clock(codec):

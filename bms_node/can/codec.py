@@ -11,6 +11,7 @@ import enum
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import can
 import cantools
@@ -46,6 +47,25 @@ REQUIRED_SIGNALS = {
 def counter_signal(name: str) -> str:
     """The alive-counter signal of message ``name`` (e.g. ``SOC_Counter`` of BMS_SOC)."""
     return E2E_SIGNALS[name][1]
+
+
+class MeasurementDecoder(Protocol):
+    """Where input samples come from: :class:`BmsCodec` (PACK_Measurement) or a signal map's
+    :class:`~bms_node.can.signal_map.MappedInput` (a foreign DBC)."""
+
+    @property
+    def input_name(self) -> str:
+        """Name of the measurement message (for messages)."""
+        ...
+
+    @property
+    def input_frame_id(self) -> int:
+        """CAN ID of the measurement message."""
+        ...
+
+    def decode_measurement(self, frame: can.Message) -> Measurement:
+        """One cell's sample (A, positive = charge; V). :raises FrameError:"""
+        ...
 
 
 class DbcError(ValueError):
@@ -129,7 +149,7 @@ class BmsCodec:
     def __init__(self, dbc_path: str | Path | None = None) -> None:
         path = Path(dbc_path) if dbc_path is not None else default_dbc_path()
         self.path = path
-        self.db = _load_dbc(path)
+        self.db = load_dbc(path)
         self._messages = {name: _checked_message(self.db, path, name)
                           for name in (MEASUREMENT, TRUTH, *OUTPUTS)}
         self._by_id = {m.frame_id: m for m in self.db.messages}
@@ -143,6 +163,14 @@ class BmsCodec:
     def frame_id(self, name: str) -> int:
         """CAN ID of message ``name``."""
         return self._messages[name].frame_id
+
+    #: the input message
+    input_name = MEASUREMENT
+
+    @property
+    def input_frame_id(self) -> int:
+        """CAN ID of PACK_Measurement, the input."""
+        return self._messages[MEASUREMENT].frame_id
 
     def data_id(self, message: DbcMessage) -> int:
         """E2E DataID of ``message`` (DBC attribute ``E2EDataID``)."""
@@ -233,12 +261,18 @@ class BmsCodec:
         ]
 
 
-def _load_dbc(path: Path) -> cantools.database.can.Database:
+def load_dbc(path: Path, strict: bool = True,
+             database_format: str | None = "dbc") -> cantools.database.can.Database:
+    """Load a CAN database (``database_format`` None: any cantools format, by suffix).
+
+    :raises DbcError: naming the file.
+    """
     if not path.is_file():
         raise DbcError(f"{path}: no such DBC file" if not path.exists()
                        else f"{path}: not a regular file")
     try:
-        db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
+        db = cantools.database.load_file(str(path), database_format=database_format,
+                                         strict=strict)
     except OSError as exc:
         raise DbcError(f"{path}: cannot read: {exc.strerror or exc}") from None
     except UnicodeDecodeError as exc:

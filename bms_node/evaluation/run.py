@@ -31,13 +31,17 @@ class Trace:
         return float(np.mean(self.model_mismatch_v > 0.0)) if len(self.time_s) else 0.0
 
 
-def run(estimator: Estimator, recording: Recording) -> Trace:
-    """Feed every sample of ``recording`` to ``estimator.step``.
+def step_lengths(t: np.ndarray) -> np.ndarray:
+    """Δt of each sample (s): t_k − t_{k−1}; the first sample uses the first interval
+    (0.1 s for a single sample)."""
+    return np.diff(t, prepend=t[0] - (t[1] - t[0] if len(t) > 1 else 0.1))
 
-    dt of sample k is t_k − t_{k−1}; the first sample uses the first interval.
-    """
+
+def run(estimator: Estimator, recording: Recording) -> Trace:
+    """Feed every sample of ``recording`` to ``estimator.step`` with Δt from
+    :func:`step_lengths`."""
     t = recording.time_s
-    dt = np.diff(t, prepend=t[0] - (t[1] - t[0] if len(t) > 1 else 0.1))
+    dt = step_lengths(t)
     n = len(t)
     out = np.empty((7, n))
     step = estimator.step

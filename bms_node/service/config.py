@@ -113,6 +113,8 @@ class NodeConfig:
     status: StatusConfig = field(default_factory=StatusConfig)
     state_file: Path | None = None
     state_save_interval_s: float = 0.5
+    #: input from the vehicle's own DBC (bms_node.can.signal_map); None: PACK_Measurement
+    signal_map: Path | None = None
     source: str = field(default="<memory>", compare=False)
 
 
@@ -197,6 +199,8 @@ def from_dict(data: Any, source: str = "<memory>", base: Path | None = None) -> 
         kwargs["log_level"] = _typed(source, "log_level", data["log_level"], str)
     if data.get("state_file") is not None:
         kwargs["state_file"] = path("state_file", follow=False)
+    if data.get("signal_map") is not None:
+        kwargs["signal_map"] = path("signal_map")
     if "state_save_interval_s" in data:
         kwargs["state_save_interval_s"] = _typed(source, "state_save_interval_s",
                                                  data["state_save_interval_s"], float)
@@ -209,8 +213,8 @@ def validate(cfg: NodeConfig) -> NodeConfig:
     :raises ConfigError: naming the file and key.
     """
     src = cfg.source
-    for key, p in (("cell", cfg.cell), ("dbc", cfg.dbc)):
-        if not p.is_file():
+    for key, p in (("cell", cfg.cell), ("dbc", cfg.dbc), ("signal_map", cfg.signal_map)):
+        if p is not None and not p.is_file():
             raise _fail(src, key, f"no such file: {p}")
     if cfg.initial_soc is not None and not 0.0 <= cfg.initial_soc <= 1.0:
         raise _fail(src, "initial_soc", f"must be in [0, 1], got {cfg.initial_soc}")
@@ -307,14 +311,14 @@ def load_config(path: str | Path) -> NodeConfig:
 def with_overrides(cfg: NodeConfig, **overrides: Any) -> NodeConfig:
     """Return ``cfg`` with the non-None ``overrides`` applied (CLI flags).
 
-    Keys: ``interface``, ``channel`` (bus), ``cell``, ``dbc``, ``state_file`` (paths,
-    relative to the working directory), ``estimator``, ``initial_soc``, ``seed``,
-    ``log_level``.
+    Keys: ``interface``, ``channel`` (bus), ``cell``, ``dbc``, ``signal_map``,
+    ``state_file`` (paths, relative to the working directory), ``estimator``,
+    ``initial_soc``, ``seed``, ``log_level``.
     """
     given = {k: v for k, v in overrides.items() if v is not None}
     bus = dataclasses.replace(cfg.bus, **{k: given.pop(k) for k in ("interface", "channel")
                                           if k in given})
-    for key in ("cell", "dbc"):
+    for key in ("cell", "dbc", "signal_map"):
         if key in given:
             given[key] = Path(given[key]).resolve()
     if "state_file" in given:

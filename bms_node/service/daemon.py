@@ -35,6 +35,7 @@ import asyncio
 import contextlib
 import errno
 import logging
+import math
 import signal
 import socket
 import threading
@@ -46,7 +47,8 @@ from can.interfaces.socketcan.socketcan import SocketcanBus
 
 from bms_node import persistence, systemd
 from bms_node.can.bus import open_bus, receive_nowait, send
-from bms_node.can.codec import MEASUREMENT, BmsCodec
+from bms_node.can.codec import BmsCodec, MeasurementDecoder
+from bms_node.can.signal_map import MappedInput, SignalMapError, load_signal_map
 from bms_node.service.collector import IdleCollector
 from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog
@@ -62,6 +64,30 @@ COLLECT_AFTER_SAMPLES_S = 0.05  # idle-time garbage collection at most this ofte
 COLLECT_WITHOUT_SAMPLES_S = 1.0  # ... and from the cycle when no sample came for this long
 
 
+def input_decoder(cfg: NodeConfig, codec: BmsCodec) -> MeasurementDecoder:
+    """``codec`` (PACK_Measurement), or the signal map's input if ``cfg.signal_map`` is set.
+
+    :raises SignalMapError: the map or its DBC is unusable, its message has a 29-bit ID (the
+        kernel input filter takes 11-bit IDs), or its sample period is not
+        ``timing.sample_period_s``.
+    """
+    if cfg.signal_map is None:
+        return codec
+    smap = load_signal_map(cfg.signal_map)
+    decoder = MappedInput(smap)
+    if decoder.is_extended_id:
+        raise SignalMapError(f"{smap.source}: key 'message': {decoder.input_name} has the "
+                             f"29-bit ID 0x{decoder.input_frame_id:X}; the daemon reads 11-bit "
+                             "IDs only (bms-node evaluate reads both)")
+    if not math.isclose(decoder.sample_period_s, cfg.timing.sample_period_s, rel_tol=1e-9):
+        raise SignalMapError(f"{smap.source}: key 'sample_period_s': {decoder.input_name} comes "
+                             f"every {decoder.sample_period_s:g} s (the map's sample_period_s "
+                             f"or the DBC's GenMsgCycleTime), but {cfg.source} has "
+                             f"timing.sample_period_s {cfg.timing.sample_period_s:g} s: make "
+                             "them equal")
+    return decoder
+
+
 class Daemon:
     """Owns the bus, the node and the state file for one run.
 
@@ -74,6 +100,7 @@ class Daemon:
                  collector: IdleCollector | None = None) -> None:
         self.cfg = cfg
         self.codec = BmsCodec(cfg.dbc)
+        self.decoder = input_decoder(cfg, self.codec)
         self.estimator = make_estimator()
         self.node: EstimatorNode | None = None
         self.bus: can.BusABC | None = None
@@ -110,8 +137,9 @@ class Daemon:
         bus_cfg = self.cfg.bus
         self.bus = self._open_bus()
         log.info("listening on %s %s for %s (0x%X); estimator %s, cell %s",
-                 bus_cfg.interface, bus_cfg.channel, MEASUREMENT,
-                 self.codec.frame_id(MEASUREMENT), self.cfg.estimator, self.cfg.cell)
+                 bus_cfg.interface, bus_cfg.channel,
+                 self.decoder.input_name, self.decoder.input_frame_id,
+                 self.cfg.estimator, self.cfg.cell)
         if self._store is not None:
             self._saver = persistence.BackgroundSaver(self._store, self._on_save_error)
         try:
@@ -133,7 +161,7 @@ class Daemon:
     # --- start-up ---------------------------------------------------------------------
     def _open_bus(self) -> can.BusABC:
         bus_cfg = self.cfg.bus
-        bus = open_bus(bus_cfg.interface, bus_cfg.channel, [self.codec.frame_id(MEASUREMENT)])
+        bus = open_bus(bus_cfg.interface, bus_cfg.channel, [self.decoder.input_frame_id])
         sock = getattr(bus, "socket", None)
         wanted = bus_cfg.receive_buffer_bytes
         if wanted and isinstance(sock, socket.socket):
@@ -169,7 +197,8 @@ class Daemon:
         if handle_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, self.stop)
-        self.node = EstimatorNode(self.estimator, self.codec, self.cfg, time.monotonic())
+        self.node = EstimatorNode(self.estimator, self.codec, self.cfg, time.monotonic(),
+                                  self.decoder)
         self._restore(self.node)
         self._send(self.node.publish_now(time.monotonic()))
         self._watch()

@@ -37,6 +37,7 @@ from bms_node.can.codec import (
     EstimateOut,
     FrameError,
     Measurement,
+    MeasurementDecoder,
     Status,
 )
 from bms_node.service.config import NodeConfig
@@ -102,15 +103,17 @@ class EstimatorNode:
     :param estimator: a fresh estimator, made with ``cfg.initial_soc``. If that is None, the
         first accepted sample initializes it from its voltage (OCV) before the first step.
     :param start_s: monotonic time at start (the watchdog counts staleness from it).
+    :param decoder: where input samples come from (default ``codec``: PACK_Measurement; a
+        signal map's :class:`~bms_node.can.signal_map.MappedInput` gives one cell's values).
     """
 
     def __init__(self, estimator: Estimator, codec: BmsCodec, cfg: NodeConfig,
-                 start_s: float) -> None:
+                 start_s: float, decoder: MeasurementDecoder | None = None) -> None:
         self.estimator = estimator
         self.codec = codec
         self.cfg = cfg
-        self.validator = InputValidator(codec, cfg.input_limits, cfg.timing.max_counter_jump,
-                                        cfg.timing.sample_period_s)
+        self.validator = InputValidator(decoder or codec, cfg.input_limits,
+                                        cfg.timing.max_counter_jump, cfg.timing.sample_period_s)
         self.diag = Diagnostics()
         self.status_logic = StatusLogic(cfg.status.tracking_soc_std)
         self.status = Status.INITIALIZING

@@ -30,7 +30,7 @@ from __future__ import annotations
 import can
 
 from bms_node.can import e2e
-from bms_node.can.codec import BmsCodec, FrameError, Measurement
+from bms_node.can.codec import FrameError, Measurement, MeasurementDecoder
 from bms_node.service.config import InputLimits
 
 
@@ -41,7 +41,7 @@ class InputValidator:
     more when the counter shows lost samples), or raises :class:`FrameError`.
     """
 
-    def __init__(self, codec: BmsCodec, limits: InputLimits, max_counter_jump: int,
+    def __init__(self, codec: MeasurementDecoder, limits: InputLimits, max_counter_jump: int,
                  sample_period_s: float = 0.1) -> None:
         self.codec = codec
         self.limits = limits

@@ -9,14 +9,18 @@ import sys
 from pathlib import Path
 
 from bms_node.calibration import GAIN_MAX, GAIN_MIN, CurrentSensor
+from bms_node.can.codec import DbcError
+from bms_node.can.signal_map import SignalMapError, load_signal_map
 from bms_node.cli import output_problem
 from bms_node.estimation import EstimatorConfigError, available_configs
 from bms_node.evaluation import metrics
 from bms_node.evaluation.evaluate import DEFAULT_CONFIGS, evaluate, format_table, to_json
 from bms_node.evaluation.inputs import PROFILE_PREFIX, load_recording
+from bms_node.evaluation.trace import write_trace
 from bms_node.model import CellFileError, load_cell
 from bms_node.recording import RecordingError
 
+EXIT_CONFIG = 78  # a bad signal map or DBC, as for bms-node run
 DEFAULT_CELL = Path(__file__).resolve().parents[2] / "config" / "cells" / "lfp-8ah.yaml"
 
 
@@ -24,9 +28,12 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     """Register ``evaluate``."""
     p = subparsers.add_parser(
         "evaluate", help="score estimators against the true SOC (Table 7 style)",
-        description="Run estimator configurations over a simulated profile or a recorded "
-        "CSV (time_s,current_a,voltage_v[,soc_true]) and print convergence time and SOC "
-        "errors (definitions under the table).")
+        description="Run estimator configurations over a simulated profile, a recorded "
+        "CSV (time_s,current_a,voltage_v[,soc_true]) or a CAN log (.asc, .blf, .trc, .log, "
+        "python-can .csv, .mf4 with asammdf; also .gz) and print convergence time and SOC "
+        "errors (definitions under the table). A log is decoded with dbc/bms.dbc, or with "
+        "--signal-map and the vehicle's own DBC. Exit status 2 on bad input or flags, 78 on "
+        "a bad signal map or DBC.")
     p.add_argument("--config", action="append", metavar="NAME|PATH",
                    help=f"estimator configuration (repeatable; default: all of "
                         f"{', '.join(DEFAULT_CONFIGS)}; shipped: "
@@ -35,7 +42,16 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     source.add_argument("--profile", default="validation",
                         help="simulated profile from sim.profiles (default: validation, "
                              "the paper's Table 6)")
-    source.add_argument("--csv", type=Path, help="recorded input instead of a profile")
+    source.add_argument("--csv", type=Path, metavar="FILE",
+                        help="recorded input instead of a profile (same as LOG)")
+    source.add_argument("log", nargs="?", type=Path, metavar="LOG",
+                        help="recorded input: a recording CSV or a CAN log")
+    p.add_argument("--dbc", type=Path, metavar="DBC",
+                   help="DBC to decode a CAN log with (default dbc/bms.dbc; with "
+                        "--signal-map: the vehicle's DBC, instead of the map's dbc key)")
+    p.add_argument("--signal-map", type=Path, metavar="YAML",
+                   help="which message/signals of the DBC are pack current and voltage, "
+                        "sign, series/parallel count, E2E (README: Signal map)")
     p.add_argument("--cell", type=Path, default=DEFAULT_CELL,
                    help="cell parameter file (default: config/cells/lfp-8ah.yaml)")
     p.add_argument("--soc0-est", type=float, default=0.5,
@@ -56,6 +72,10 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--hold", type=float, default=metrics.HOLD_S,
                    help="time the error must stay in the band, s (default %(default)s)")
     p.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    p.add_argument("--trace", type=Path, metavar="CSV",
+                   help="write the per-sample estimate (time_s, dt_s, soc, soc_std, up_v, wp, "
+                        "innovation_v, model_mismatch_v, status, soc_true if known) of "
+                        "every configuration")
     p.add_argument("--plot", type=Path, metavar="PNG",
                    help="write a Fig. 14 style plot (needs the 'plot' extra)")
     p.set_defaults(func=main)
@@ -76,21 +96,38 @@ def main(args: argparse.Namespace) -> int:
         print(f"bms-node evaluate: --band must be finite and > 0 (got {args.band}) and --hold "
               f"finite and >= 0 (got {args.hold})", file=sys.stderr)
         return 2
-    if args.plot is not None and (problem := output_problem(args.plot)) is not None:
-        print(f"bms-node evaluate: --plot {problem}", file=sys.stderr)
+    for flag, out in (("--plot", args.plot), ("--trace", args.trace)):
+        if out is not None and (problem := output_problem(out)) is not None:
+            print(f"bms-node evaluate: {flag} {problem}", file=sys.stderr)
+            return 2
+    recorded = args.csv if args.csv is not None else args.log
+    if recorded is None and (args.signal_map is not None or args.dbc is not None):
+        print("bms-node evaluate: --signal-map and --dbc decode a CAN log: give the log "
+              "(LOG or --csv), not a --profile", file=sys.stderr)
         return 2
     sensor = CurrentSensor(args.current_offset_a, args.current_gain)
-    source = args.csv if args.csv is not None else PROFILE_PREFIX + args.profile
+    source = recorded if recorded is not None else PROFILE_PREFIX + args.profile
+    try:
+        signal_map = load_signal_map(args.signal_map) if args.signal_map is not None else None
+        recording = load_recording(source, soc0_true=args.soc0_true, seed=args.seed,
+                                   noise=not args.no_noise, dbc=args.dbc,
+                                   signal_map=signal_map)
+    except (SignalMapError, DbcError) as exc:
+        print(f"bms-node evaluate: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except RecordingError as exc:
+        print(f"bms-node evaluate: {exc}", file=sys.stderr)
+        return 2
     try:
         cell = load_cell(args.cell)
-        recording = load_recording(source, soc0_true=args.soc0_true, seed=args.seed,
-                                   noise=not args.no_noise)
         results = evaluate(args.config or DEFAULT_CONFIGS, cell, sensor.apply(recording),
                            args.soc0_est,
                            seed=args.seed, band_pct=args.band, hold_s=args.hold)
     except (CellFileError, EstimatorConfigError, RecordingError) as exc:
         print(f"bms-node evaluate: {exc}", file=sys.stderr)
         return 2
+    if args.trace is not None:
+        write_trace(results, recording, args.trace)
     if args.plot is not None:
         from bms_node.evaluation.plot import PlotUnavailableError, plot_results
 
@@ -103,7 +140,7 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"source": str(source), "cell": str(args.cell),
                           "soc0_est": args.soc0_est,
-                          "soc0_true": None if args.csv else args.soc0_true,
+                          "soc0_true": None if recorded is not None else args.soc0_true,
                           "seed": args.seed, "current_offset_a": sensor.offset_a,
                           "current_gain": sensor.gain, "band_pct": args.band, "hold_s": args.hold,
                           "results": to_json(results)}, indent=2))

@@ -25,7 +25,7 @@ def _run(args: argparse.Namespace) -> int:
             load_config(args.config), interface=args.interface, channel=args.channel,
             cell=args.cell, dbc=args.dbc, estimator=args.estimator,
             initial_soc=args.initial_soc, seed=args.seed, log_level=args.log_level,
-            state_file=args.state_file)
+            state_file=args.state_file, signal_map=args.signal_map)
     except ConfigError as exc:
         print(f"bms-node run: {exc}", file=sys.stderr)
         return EXIT_CONFIG
@@ -73,7 +73,10 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--interface", help="python-can interface (socketcan, virtual, ...)")
     p.add_argument("--channel", help="bus channel (vcan0, can0, ...)")
     p.add_argument("--cell", help="cell parameter YAML")
-    p.add_argument("--dbc", help="DBC file")
+    p.add_argument("--dbc", help="DBC file (the BMS frames; the input too without a signal map)")
+    p.add_argument("--signal-map", type=Path,
+                   help="read pack current and voltage from the vehicle's own DBC (README: "
+                   "Signal map; default: the YAML's signal_map, else PACK_Measurement)")
     p.add_argument("--estimator", help="estimator configuration name or YAML path")
     p.add_argument("--initial-soc", type=float,
                    help="initial SOC estimate, fraction 0..1 (default: from first voltage)")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gzip
+import importlib.util
 import json
 import subprocess
 import sys
@@ -133,9 +134,18 @@ def test_bad_input_is_a_clear_error(files, capsys, args, message):
 
 
 def test_load_recording_rejects_unknown_format(tmp_path):
-    path = tmp_path / "run.mf4"
+    path = tmp_path / "run.xyz"
     path.write_text("x")
-    with pytest.raises(RecordingError, match=r"run\.mf4: unsupported input format"):
+    with pytest.raises(RecordingError, match=r"run\.xyz: unsupported input format"):
+        load_recording(path)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("asammdf") is not None,
+                    reason="asammdf installed: .mf4 is read")
+def test_mf4_without_asammdf_says_what_to_install(tmp_path):
+    path = tmp_path / "run.mf4"
+    path.write_bytes(b"MDF     4.10")
+    with pytest.raises(RecordingError, match=r"run\.mf4: reading \.mf4 needs .*asammdf"):
         load_recording(path)
 
 

@@ -95,9 +95,8 @@ START_UP_CASES = {
     "Voltage renamed": (lambda t: _dbc(t, lambda b: b.replace(b" Voltage :", b" Volts :")),
                         78, ["PACK_Measurement: signal Voltage is missing"]),
     "Counter renamed": (
-        lambda t: _dbc(t, lambda b: b.replace(b" Counter : 8|4@1+ (1,0) [0|14] \"\" BMS",
-                                              b" Alive : 8|4@1+ (1,0) [0|14] \"\" BMS")),
-        78, ["PACK_Measurement: signal Counter is missing"]),
+        lambda t: _dbc(t, lambda b: b.replace(b" Meas_Counter :", b" Alive :")),
+        78, ["PACK_Measurement: signal Meas_Counter is missing"]),
     "config a directory": (lambda t: ["--config", str(t)], 78, ["is a directory"]),
     "config not UTF-8": (lambda t: ["--config", str(_write(t / "n.yaml", b"cell: \xff\n"))],
                          78, ["n.yaml: not UTF-8"]),

@@ -85,8 +85,7 @@ def test_counter_15_with_a_valid_crc_is_a_counter_reject(codec):
     v = InputValidator(codec, InputLimits(), 3)
     good = bytearray(frames(codec, [3])[0].data)
     good[1] = (good[1] & 0xF0) | 15
-    e2e.p01.e2e_p01_protect(good, codec.data_id(codec.message(MEASUREMENT)),
-                            increment_counter=False)
+    good[0] = e2e.crc(good, codec.data_id(codec.message(MEASUREMENT)))
     with pytest.raises(FrameError, match="counter 15") as info:
         v.accept(can.Message(arbitration_id=0x120, is_extended_id=False, data=good))
     assert info.value.reason == "counter"

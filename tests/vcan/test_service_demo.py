@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from bms_node.io.candump import read_candump
+from bms_node.io.canlog import read_log
 
 pytestmark = pytest.mark.vcan
 BIN = Path(sys.executable).parent
@@ -50,5 +50,5 @@ def test_demo_shows_soc_writes_candump_log_and_stops_on_ctrl_c(tmp_path):
     daemon_log = log.with_suffix(".daemon.log").read_text()
     assert "bms_node.service.daemon: stopped: accepted" in daemon_log  # SIGTERM, clean exit
     assert "bms_node.sim: stopped after" in daemon_log
-    rec = read_candump(log)  # can-utils' candump -L wrote it; it decodes
+    rec = read_log(log)  # can-utils' candump -L wrote it; it decodes
     assert len(rec) >= 40 and rec.soc_true is not None

@@ -1,11 +1,11 @@
-"""candump -L logs → Recording: the daemon's acceptance rules and time base."""
+"""CAN logs → Recording: the daemon's acceptance rules and time base."""
 
 import can
 import numpy as np
 import pytest
 
 from bms_node.can.codec import BmsCodec, Measurement, Truth
-from bms_node.io.candump import read_candump
+from bms_node.io.canlog import read_log
 from bms_node.recording import RecordingError
 
 
@@ -31,7 +31,7 @@ def test_measurements_truth_and_time_from_counter(codec, tmp_path):
                                  data=bytes([bad.data[0] ^ 1]) + bytes(bad.data[1:])))
     frames.append(can.Message(arbitration_id=0x320, is_extended_id=False, data=bytes(8)))
     write_log(tmp_path / "run.log", frames)
-    rec = read_candump(tmp_path / "run.log", codec)
+    rec = read_log(tmp_path / "run.log", codec)
     np.testing.assert_allclose(rec.time_s, [0.0, 0.1, 0.2, 0.4, 0.5], atol=1e-12)
     np.testing.assert_allclose(rec.current_a, [0, -1, -2, -4, -5])
     np.testing.assert_allclose(rec.voltage_v, [3.2, 3.201, 3.202, 3.204, 3.205])
@@ -42,21 +42,21 @@ def test_measurements_truth_and_time_from_counter(codec, tmp_path):
 def test_log_without_truth_has_no_soc_true(codec, tmp_path):
     write_log(tmp_path / "m.log", [codec.encode_measurement(Measurement(k, 1.0, 3.3))
                                    for k in range(3)])
-    rec = read_candump(tmp_path / "m.log", codec)
+    rec = read_log(tmp_path / "m.log", codec)
     assert len(rec) == 3 and rec.soc_true is None
 
 
 def test_errors_name_the_file(codec, tmp_path):
     with pytest.raises(RecordingError, match="no such file"):
-        read_candump(tmp_path / "absent.log", codec)
+        read_log(tmp_path / "absent.log", codec)
     empty = tmp_path / "other.log"
     write_log(empty, [can.Message(arbitration_id=0x555, data=b"\x01")])
     with pytest.raises(RecordingError, match=r"other\.log: no valid PACK_Measurement"):
-        read_candump(empty, codec)
+        read_log(empty, codec)
     garbage = tmp_path / "garbage.log"
     garbage.write_text("this is not a candump line\n")
     with pytest.raises(RecordingError, match=r"garbage\.log"):
-        read_candump(garbage, codec)
+        read_log(garbage, codec)
 
 
 def test_evaluate_reads_candump_logs_by_suffix(codec, tmp_path):
@@ -75,5 +75,5 @@ def test_log_cut_before_the_last_truth_frame_keeps_truth(codec, tmp_path):
         frames.append(codec.encode_measurement(Measurement(k, 1.0, 3.3)))
         frames.append(codec.encode_truth(Truth(k, 0.5, 0.0)))
     write_log(tmp_path / "cut.log", frames[:-1])
-    rec = read_candump(tmp_path / "cut.log", codec)
+    rec = read_log(tmp_path / "cut.log", codec)
     assert len(rec) == 2 and rec.soc_true is not None

@@ -56,9 +56,12 @@ class Recording:
         if n > 1:
             bad = np.flatnonzero(np.diff(self.time_s) <= 0)
             if bad.size:
+                r = int(bad[0])
                 raise RecordingError(
-                    f"{self.source}: time_s not strictly increasing at row {bad[0] + 2}"
-                )
+                    f"{self.source}: time_s not strictly increasing at row {r + 3} "
+                    f"({self.time_s[r + 1]:g} s after {self.time_s[r]:g} s): time_s is each "
+                    "sample's own time; for a CAN log with bursty timestamps evaluate the "
+                    "log itself, which sequences its frames (README: Reading CAN logs)")
 
     def __len__(self) -> int:
         return len(self.time_s)

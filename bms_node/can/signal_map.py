@@ -101,6 +101,7 @@ def from_dict(data: Any, source: str = "<memory>", base: Path | None = None) -> 
                         f"got {value!r}")
         return value
 
+    message, current = text("message"), text("current")
     voltages = [k for k in ("pack_voltage", "cell_voltage") if k in data]
     if len(voltages) != 1:
         raise _fail(source, "pack_voltage", "give exactly one of pack_voltage (divided by "
@@ -138,7 +139,7 @@ def from_dict(data: Any, source: str = "<memory>", base: Path | None = None) -> 
         if not dbc_path.is_absolute():
             dbc_path = (base or Path.cwd()) / dbc_path
     return SignalMap(
-        message=text("message"), current=text("current"), current_sign=sign,  # type: ignore[arg-type]
+        message=message, current=current, current_sign=sign,  # type: ignore[arg-type]
         voltage=text(voltages[0]), voltage_is_pack=voltages[0] == "pack_voltage",  # type: ignore[arg-type]
         series=count("series"), parallel=count("parallel"), e2e=enabled, e2e_data_id=data_id,
         sample_period_s=period, current_unit=data.get("current_unit"),

@@ -79,17 +79,20 @@ def _frames(path: Path):
         raise RecordingError(f"{path}: reading {log_suffix(path)} needs python-can's "
                              "optional asammdf (pip install 'python-can[mf4]'), or convert "
                              "the log first: python -m can.logconvert IN OUT.blf") from None
-    except (OSError, ValueError) as exc:
-        raise RecordingError(f"{path}: cannot read: {' '.join(str(exc).split())}") from None
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except Exception as exc:  # python-can's readers raise many kinds (struct, zlib, BLF, ...)
+        raise _unreadable(path, exc) from None
     try:
         with reader:
             yield from reader
-    except RecordingError:
-        raise
-    except Exception as exc:  # python-can's readers raise many kinds (struct, zlib, BLF, ...)
-        kind = log_suffix(path)
-        raise RecordingError(f"{path}: not a readable {kind} log: "
-                             f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}") from None
+    except Exception as exc:  # as above, while reading on
+        raise _unreadable(path, exc) from None
+
+
+def _unreadable(path: Path, exc: Exception) -> RecordingError:
+    return RecordingError(f"{path}: not a readable {log_suffix(path)} log: "
+                          f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}")
 
 
 def read_log(path: str | Path, codec: BmsCodec | None = None,
@@ -147,7 +150,9 @@ def read_log(path: str | Path, codec: BmsCodec | None = None,
     if not current:
         raise RecordingError(f"{path}: no valid {name} frame (0x{meas_id:X}); rejected: "
                              f"{dict(rejected) or 'none'}"
-                             + (f"; first: {first_rejection}" if first_rejection else ""))
+                             + (f"; first: {first_rejection}" if first_rejection else "")
+                             + ("" if decoder is None or not first_rejection else
+                                " (one cell's values, after the map's scaling)"))
     soc, up = np.array(soc_true), np.array(up_true)
     n = len(current)
     missing = np.flatnonzero(np.isnan(soc))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import gzip
 import importlib.util
 import json
@@ -205,3 +206,52 @@ def test_exit_status_of_a_real_process(tmp_path):
                               text=True, timeout=60)
         assert proc.returncode == 2, proc.stderr
         assert words in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("truth", [True, False])
+def test_trace_has_every_sample_of_every_config(files, tmp_path, capsys, truth):
+    csv_path, cell = files
+    rec = load_recording(str(csv_path))
+    if not truth:
+        write_csv(Recording(rec.time_s, rec.current_a, rec.voltage_v), tmp_path / "bare.csv")
+        csv_path = tmp_path / "bare.csv"
+    out = tmp_path / "trace.csv"
+    assert main(["evaluate", str(csv_path), "--cell", str(cell), "--soc0-est", "0.55",
+                 "--config", "ekf-dpr", "--config", "ekf-thevenin", "--json",
+                 "--trace", str(out)]) == 0
+    results = {r["config"]: r for r in json.loads(capsys.readouterr().out)["results"]}
+    with out.open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    expected = ["config", "time_s", "dt_s", "soc", "soc_std", "up_v", "wp", "innovation_v",
+                "model_mismatch_v", "status", *(["soc_true"] if truth else [])]
+    assert list(rows[0]) == expected
+    assert len(rows) == 2 * len(rec)
+    for name in ("ekf-dpr", "ekf-thevenin"):
+        mine = [r for r in rows if r["config"] == name]
+        np.testing.assert_allclose([float(r["time_s"]) for r in mine], rec.time_s, atol=1e-9)
+        assert float(mine[-1]["soc"]) == pytest.approx(results[name]["final_soc"], abs=1e-9)
+        assert {r["status"] for r in mine} <= {"CONVERGING", "TRACKING"}
+        assert mine[-1]["status"] == "TRACKING" and mine[0]["status"] == "CONVERGING"
+    if truth:
+        np.testing.assert_allclose([float(r["soc_true"]) for r in rows[:len(rec)]],
+                                   rec.soc_true, atol=1e-9)
+
+
+def test_trace_into_a_missing_directory_fails_before_the_run(files, tmp_path, capsys):
+    csv_path, cell = files
+    assert main(["evaluate", str(csv_path), "--cell", str(cell), "--trace",
+                 str(tmp_path / "no" / "t.csv")]) == 2
+    assert "--trace" in capsys.readouterr().err
+
+
+def test_signal_map_needs_a_log(capsys):
+    assert main(["evaluate", "--profile", "udds", "--signal-map", "m.yaml"]) == 2
+    assert "give the log" in capsys.readouterr().err
+
+
+def test_unsorted_csv_time_names_row_and_values(tmp_path):
+    path = tmp_path / "t.csv"
+    path.write_text("time_s,current_a,voltage_v\n0,1,3.3\n0.1,1,3.3\n0.1,1,3.3\n")
+    with pytest.raises(RecordingError, match=r"t\.csv: time_s not strictly increasing at row "
+                                             r"4 \(0\.1 s after 0\.1 s\)"):
+        load_recording(path)

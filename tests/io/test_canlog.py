@@ -1,11 +1,13 @@
 """CAN logs → Recording: the daemon's acceptance rules and time base."""
 
+import gzip
+
 import can
 import numpy as np
 import pytest
 
 from bms_node.can.codec import BmsCodec, Measurement, Truth
-from bms_node.io.canlog import read_log
+from bms_node.io.canlog import read_log, timestamp_index
 from bms_node.recording import RecordingError
 
 
@@ -77,3 +79,50 @@ def test_log_cut_before_the_last_truth_frame_keeps_truth(codec, tmp_path):
     write_log(tmp_path / "cut.log", frames[:-1])
     rec = read_log(tmp_path / "cut.log", codec)
     assert len(rec) == 2 and rec.soc_true is not None
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".blf", ".trc", ".csv", ".log", ".asc.gz",
+                                    ".blf.gz"])
+def test_every_python_can_format_reads_like_candump(codec, tmp_path, suffix):
+    """python-can's writers for each format; the recording is the candump log's."""
+    from bms_node.evaluation.inputs import load_recording
+
+    frames = []
+    for k in (0, 1, 2, 4, 5):
+        frames.append(codec.encode_measurement(Measurement(k, -0.5 * k, 3.25 + 0.001 * k)))
+        frames.append(codec.encode_truth(Truth(k, 0.6 - 0.01 * k, 0.0)))
+    write_log(tmp_path / "ref.log", frames)
+    plain = tmp_path / f"run{suffix.removesuffix('.gz')}"
+    with can.Logger(str(plain)) as writer:
+        for frame in frames:
+            writer.on_message_received(frame)
+    if suffix.endswith(".gz"):  # python-can writes no .blf.gz, but reads it
+        (tmp_path / f"run{suffix}").write_bytes(gzip.compress(plain.read_bytes()))
+    ref, got = read_log(tmp_path / "ref.log", codec), load_recording(tmp_path / f"run{suffix}")
+    for key in ("time_s", "current_a", "voltage_v", "soc_true"):
+        np.testing.assert_array_equal(getattr(got, key), getattr(ref, key), err_msg=key)
+
+
+@pytest.mark.parametrize(("stamps", "expected"), [
+    ([0.0, 0.1, 0.2, 0.3], [0, 1, 2, 3]),  # regular
+    ([0.0, 0.0, 0.0, 0.5, 0.5, 0.5], [0, 1, 2, 5, 6, 7]),  # bursts at one instant
+    ([0.0, 1e-6, 2e-6, 0.3], [0, 1, 2, 3]),  # near-duplicates, then on time
+    ([0.0, 0.1, 0.05, 0.3], [0, 1, 2, 3]),  # a timestamp going backward
+    ([0.0, 0.1, 0.4, 0.5], [0, 1, 4, 5]),  # two samples lost
+    ([0.0, 0.1, 0.24, 0.36], [0, 1, 2, 4]),  # 0.14 s late: on the clock; 0.36: 1 lost
+])
+def test_timestamp_index_sequences_bursts_and_keeps_gaps(stamps, expected):
+    assert timestamp_index(stamps, 0.1, "x").tolist() == expected
+
+
+def test_timestamp_gap_over_a_day_is_refused():
+    with pytest.raises(RecordingError, match=r"x: measurement frame 2 at timestamp .*more "
+                                             r"than 86400 s"):
+        timestamp_index([0.0, 2e5], 0.1, "x")
+
+
+def test_unreadable_blf_is_one_line(tmp_path):
+    bad = tmp_path / "bad.blf"
+    bad.write_bytes(b"LOGG" + bytes(200))
+    with pytest.raises(RecordingError, match=r"bad\.blf: not a readable \.blf log"):
+        read_log(bad)

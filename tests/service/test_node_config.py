@@ -134,3 +134,17 @@ def test_hostile_state_file_paths_are_config_errors(tmp_path, kind, monkeypatch)
         with_overrides(load_config(NODE_YAML), state_file=str(path))
     if kind == "symlink":
         assert (tmp_path / "target").read_text() == "keep"
+
+
+def test_signal_map_resolves_against_the_file_and_must_exist(monkeypatch, tmp_path):
+    (tmp_path / "vehicle.yaml").write_text("message: X\n")
+    data = {**base(), "signal_map": "vehicle.yaml", "cell": str(NODE_YAML.parent / "cells" /
+                                                               "lfp-8ah.yaml"),
+            "dbc": str(ROOT / "dbc" / "bms.dbc")}
+    assert from_dict(data, "node.yaml", tmp_path).signal_map == tmp_path / "vehicle.yaml"
+    assert load_config(NODE_YAML).signal_map is None
+    with pytest.raises(ConfigError, match=r"node\.yaml: key 'signal_map': no such file: "):
+        from_dict({**data, "signal_map": "absent.yaml"}, "node.yaml", tmp_path)
+    monkeypatch.chdir(tmp_path)
+    cfg = with_overrides(load_config(NODE_YAML), signal_map="vehicle.yaml")
+    assert cfg.signal_map == tmp_path / "vehicle.yaml"

@@ -10,6 +10,7 @@ import uuid
 from pathlib import Path
 
 import can
+import cantools
 import numpy as np
 import pytest
 
@@ -142,3 +143,56 @@ def test_a_backlog_from_a_stalled_loop_is_stepped_at_its_arrival_times(channel):
     assert daemon.node.diag.shed == 0 and daemon.node.diag.missed_cycles == 0
     fresh = [c for c in cycles if c.rx_accepted > 0]
     assert Status.INPUT_CONFLICT not in {c.status for c in fresh}
+
+
+FOREIGN_DBC = """VERSION ""
+
+BU_: BATT
+
+BO_ 1300 BATT_Pack: 8 BATT
+ SG_ PackCurrent : 0|32@1- (1,0) [-2147483648|2147483647] "mA" Vector__XXX
+ SG_ PackVoltage : 32|16@1+ (0.001,0) [0|65.535] "V" Vector__XXX
+"""
+
+
+def test_daemon_on_a_signal_map_reads_the_vehicles_frames(channel, tmp_path):
+    """The vehicle's own 4s2p, discharge-positive frames in, the offline run's SOC out."""
+    (tmp_path / "vehicle.dbc").write_text(FOREIGN_DBC)
+    (tmp_path / "map.yaml").write_text(
+        "dbc: vehicle.dbc\nmessage: BATT_Pack\ncurrent: PackCurrent\ncurrent_sign: "
+        "discharge-positive\npack_voltage: PackVoltage\nseries: 4\nparallel: 2\n"
+        "sample_period_s: 0.1\n")
+    cfg = with_overrides(load_config(NODE_YAML), interface="virtual", channel=channel,
+                         estimator="ekf-dpr", initial_soc=0.5, seed=3,
+                         signal_map=str(tmp_path / "map.yaml"))
+    cfg = dataclasses.replace(cfg, log_level="warning")
+    cell = load_cell(cfg.cell)
+    daemon = Daemon(cfg, lambda: make_estimator("ekf-dpr", cell, soc0=0.5, seed=3))
+    monitor = can.Bus(interface="virtual", channel=channel)
+    pack = can.Bus(interface="virtual", channel=channel)
+    thread = threading.Thread(target=daemon.run)
+    thread.start()
+    codec, cycles = BmsCodec(), []
+    asm = CycleAssembler(codec)
+    rec = make_recording("udds", seed=1).slice(0, SAMPLES)
+    msg = cantools.database.load_file(str(tmp_path / "vehicle.dbc")).get_message_by_name(
+        "BATT_Pack")
+    try:
+        collect(monitor, cycles, asm, lambda: cycles, 5.0)
+        for i, v in zip(rec.current_a.tolist(), rec.voltage_v.tolist(), strict=True):
+            pack.send(can.Message(arbitration_id=msg.frame_id, is_extended_id=False,
+                                  data=msg.encode({"PackCurrent": round(-2000 * i),
+                                                   "PackVoltage": 4 * v})))
+            time.sleep(0.005)  # 20x real time, inside timing.max_pace
+        collect(monitor, cycles, asm, lambda: cycles[-1].rx_accepted == SAMPLES, 10.0)
+    finally:
+        daemon.stop()
+        thread.join(10.0)
+        monitor.shutdown()
+        pack.shutdown()
+    fresh = [c for c in cycles if c.rx_accepted > 0]
+    assert [c.rx_accepted for c in fresh] == list(range(1, SAMPLES + 1))
+    assert all(c.missed_cycles == 0 and not any(c.rejected.values()) for c in fresh)
+    trace = run_offline(make_estimator("ekf-dpr", cell, soc0=0.5, seed=3), rec)
+    np.testing.assert_array_equal(np.round([c.soc * 1e4 for c in fresh]),
+                                  np.round(trace.soc * 1e4))

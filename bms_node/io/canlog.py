@@ -152,7 +152,9 @@ def read_log(path: str | Path, codec: BmsCodec | None = None,
                              f"{dict(rejected) or 'none'}"
                              + (f"; first: {first_rejection}" if first_rejection else "")
                              + ("" if decoder is None or not first_rejection else
-                                " (one cell's values, after the map's scaling)"))
+                                " (one cell's values, after the map's scaling)")
+                             + ("; another vehicle's bus needs a signal map and its DBC"
+                                if decoder is None and not rejected else ""))
     soc, up = np.array(soc_true), np.array(up_true)
     n = len(current)
     missing = np.flatnonzero(np.isnan(soc))

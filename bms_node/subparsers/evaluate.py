@@ -150,6 +150,8 @@ def main(args: argparse.Namespace) -> int:
               + ("" if sensor.identity else f"   current sensor: offset {sensor.offset_a:+g} A,"
                  f" gain {sensor.gain:g}"))
         if recording.soc_true is None:
-            print("(no soc_true column: accuracy cannot be scored)")
+            print("(no soc_true column: accuracy cannot be scored) final SOC: " + ", ".join(
+                f"{r.config.name} {100 * r.trace.soc[-1]:.2f} % ± {100 * r.trace.soc_std[-1]:.2f}"
+                for r in results))
         print(format_table(results, args.band, args.hold))
     return 0

@@ -255,3 +255,15 @@ def test_unsorted_csv_time_names_row_and_values(tmp_path):
     with pytest.raises(RecordingError, match=r"t\.csv: time_s not strictly increasing at row "
                                              r"4 \(0\.1 s after 0\.1 s\)"):
         load_recording(path)
+
+
+def test_without_truth_the_table_says_the_final_soc(files, tmp_path, capsys):
+    csv_path, cell = files
+    rec = load_recording(str(csv_path))
+    write_csv(Recording(rec.time_s, rec.current_a, rec.voltage_v), tmp_path / "bare.csv")
+    argv = ["evaluate", str(tmp_path / "bare.csv"), "--cell", str(cell), "--config", "ekf-dpr"]
+    assert main([*argv, "--json"]) == 0
+    [row] = json.loads(capsys.readouterr().out)["results"]
+    assert main(argv) == 0
+    assert (f"final SOC: ekf-dpr {100 * row['final_soc']:.2f} % ± "
+            f"{100 * row['final_soc_std']:.2f}") in capsys.readouterr().out

@@ -1,19 +1,24 @@
-"""``bms-node identify``: cell parameters from test recordings (CSV) → a cell YAML file."""
+"""``bms-node identify``: cell parameters from test recordings (CSV or CAN logs) → a cell
+YAML file."""
 
 from __future__ import annotations
 
 import argparse
 import shlex
 import sys
+from pathlib import Path
 
 import numpy as np
 
+from bms_node.can.codec import DbcError
+from bms_node.can.signal_map import SignalMap, SignalMapError, load_signal_map
 from bms_node.cli import output_problem
+from bms_node.evaluation.inputs import is_python_can_csv, load_recording
 from bms_node.identification.pipeline import Options, identify
 from bms_node.identification.report import format_report
 from bms_node.identification.segments import IdentificationError
 from bms_node.model import CellFileError, dump_cell
-from bms_node.recording import RecordingError, read_csv
+from bms_node.recording import Recording, RecordingError, is_csv, read_csv
 
 COLUMN_KEYS = ("time_s", "current_a", "voltage_v", "soc_true", "segment")
 
@@ -38,7 +43,10 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         "(constant-current runs, Eq. 3), OCV and hysteresis half-gap (low-rate branches) and "
         "the wp rise law (Eq. 6) from test recordings; write a cell YAML and print the fit "
         "quality. CSV (or .csv.gz) columns: time_s, current_a (charge > 0), "
-        "voltage_v[, soc_true]; other names via --column.")
+        "voltage_v[, soc_true]; other names via --column. Or CAN logs in any format "
+        "python-can reads (.blf, .asc, .trc, .log, ...), decoded with dbc/bms.dbc or "
+        "--signal-map and the vehicle's DBC (as in bms-node evaluate). Exit status 2 on bad "
+        "input or flags, 78 on a bad signal map or DBC, 1 if the identification fails.")
     p.add_argument("--pulse", nargs="+", default=[], metavar="CSV",
                    help="pulse-test recordings (30 s pulses between rests); optional with "
                         "--drive")
@@ -65,6 +73,12 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                         "(default: each file's soc_true column)")
     p.add_argument("--column", action="append", default=[], metavar="OURS=THEIRS",
                    help="column name mapping, e.g. --column current_a=I_A (repeatable)")
+    p.add_argument("--dbc", type=Path, metavar="DBC",
+                   help="DBC to decode CAN logs with (default dbc/bms.dbc; with --signal-map: "
+                        "the vehicle's DBC, instead of the map's dbc key)")
+    p.add_argument("--signal-map", type=Path, metavar="YAML",
+                   help="which signals of the DBC are pack current and voltage, sign, "
+                        "series/parallel count (README: Signal map)")
     p.add_argument("--soc-step", type=float, default=0.025,
                    help="spacing of the cell file's SOC axis (default 0.025)")
     p.add_argument("--relax-s", type=float, default=Options.relax_s,
@@ -119,8 +133,14 @@ def run(args: argparse.Namespace) -> int:
         "Written by `bms-node identify` (bms_node/identification); the command is in "
         "'source'.")
     try:
-        load = [[read_csv(f, columns) for f in files]
+        smap = load_signal_map(args.signal_map) if args.signal_map is not None else None
+        load = [[_read(Path(f), columns, args.dbc, smap) for f in files]
                 for files in (args.pulse, args.cc, args.ocv, args.check, args.drive)]
+    except (SignalMapError, DbcError) as exc:
+        return _fail(str(exc), 78)
+    except RecordingError as exc:  # an input file is unreadable or malformed: data error
+        return _fail(str(exc), 2)
+    try:
         result = identify(*load[:3], options, check_recs=load[3], report=not args.no_report,
                           drive_recs=load[4])
         dump_cell(result.cell, args.output, header)
@@ -142,6 +162,14 @@ def run(args: argparse.Namespace) -> int:
         plot_identification(result, args.plot)
         print(f"wrote {args.plot}")
     return 0
+
+
+def _read(path: Path, columns: dict[str, str], dbc: Path | None,
+          smap: SignalMap | None) -> Recording:
+    """A recording CSV (``--column`` names) or a CAN log (``--dbc``, ``--signal-map``)."""
+    if is_csv(path) and not is_python_can_csv(path):
+        return read_csv(path, columns)
+    return load_recording(path, dbc=dbc, signal_map=smap)
 
 
 def _fail(message: str, code: int) -> int:

@@ -127,3 +127,61 @@ def test_bad_flags_and_data_fail_before_the_run_with_one_line(csvs, tmp_path, ca
     err = capsys.readouterr().err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     assert named in err
+
+
+IDENT_DBC = """VERSION ""
+
+BU_: BATT
+
+BO_ 1301 BATT_Pack: 8 BATT
+ SG_ PackCurrent : 0|32@1- (1,0) [-2147483648|2147483647] "mA" Vector__XXX
+ SG_ PackVoltage : 32|32@1+ (0.000001,0) [0|4294.967295] "V" Vector__XXX
+"""
+IDENT_MAP = """dbc: pack.dbc
+message: BATT_Pack
+current: PackCurrent
+current_sign: discharge-positive
+pack_voltage: PackVoltage
+series: 2
+sample_period_s: 0.1
+"""
+
+
+def test_identify_reads_a_vehicles_can_logs(csvs, tmp_path, capsys, true_cell,
+                                            make_model_recording):
+    """The pulse and CC tests as .blf/.asc logs of a 2-series pack on the vehicle's own DBC
+    identify the cell the CSVs identify."""
+    import can
+    import cantools
+
+    (tmp_path / "pack.dbc").write_text(IDENT_DBC)
+    (tmp_path / "map.yaml").write_text(IDENT_MAP)
+    msg = cantools.database.load_file(str(tmp_path / "pack.dbc")).get_message_by_name(
+        "BATT_Pack")
+    c = true_cell.capacity_ah
+    for name, parts, suffix in (("pulse", pulse_steps(c), ".blf"), ("cc", cc_steps(c), ".asc")):
+        rec = make_model_recording(true_cell, profiles.concatenate(parts), soc0=0.9)
+        with can.Logger(str(tmp_path / f"{name}{suffix}")) as writer:
+            for t, i, v in zip(rec.time_s.tolist(), rec.current_a.tolist(),
+                               rec.voltage_v.tolist(), strict=True):
+                writer.on_message_received(can.Message(
+                    timestamp=1e9 + t, arbitration_id=msg.frame_id, is_extended_id=False,
+                    data=msg.encode({"PackCurrent": round(-1000 * i), "PackVoltage": 2 * v})))
+    common = ["--capacity-ah", "8", "--soc0", "0.9", "--no-report", "--name", "x"]
+    assert main(["--pulse", str(tmp_path / "pulse.blf"), "--cc", str(tmp_path / "cc.asc"),
+                 "--signal-map", str(tmp_path / "map.yaml"), "-o", str(tmp_path / "log.yaml"),
+                 *common]) == 0
+    assert main(["--pulse", str(csvs / "pulse.csv"), "--cc", str(csvs / "cc.csv"),
+                 "--column", "time_s=Time", "--column", "current_a=I_A", "--column",
+                 "voltage_v=U_V", "-o", str(tmp_path / "csv.yaml"), *common]) == 0
+    capsys.readouterr()
+    from_log, from_csv = load_cell(tmp_path / "log.yaml"), load_cell(tmp_path / "csv.yaml")
+    for soc in (0.3, 0.5, 0.7):
+        for param in (lookup.rb, lookup.rpt):
+            assert float(param(from_log, soc)) == pytest.approx(float(param(from_csv, soc)),
+                                                                rel=1e-3)
+            assert float(param(from_log, soc)) == pytest.approx(float(param(true_cell, soc)),
+                                                                rel=0.02)
+    assert main(["--pulse", str(tmp_path / "pulse.blf"), "--capacity-ah", "8", "--signal-map",
+                 str(tmp_path / "absent.yaml"), "-o", str(tmp_path / "y.yaml")]) == 78
+    assert "absent.yaml: no such file" in capsys.readouterr().err

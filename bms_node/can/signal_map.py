@@ -84,11 +84,9 @@ def from_dict(data: Any, source: str = "<memory>", base: Path | None = None) -> 
         if key not in KEYS:
             raise _fail(source, str(key), f"unknown key (allowed: {', '.join(KEYS)})")
 
-    def text(key: str, required: bool = True) -> str | None:
+    def text(key: str) -> str:
         if key not in data:
-            if required:
-                raise _fail(source, key, "missing")
-            return None
+            raise _fail(source, key, "missing")
         value = data[key]
         if not isinstance(value, str) or not value.strip():
             raise _fail(source, key, f"expected a name, got {value!r}")
@@ -132,15 +130,14 @@ def from_dict(data: Any, source: str = "<memory>", base: Path | None = None) -> 
     for key, units in (("current_unit", CURRENT_UNITS), ("voltage_unit", VOLTAGE_UNITS)):
         if key in data and data[key] not in units:
             raise _fail(source, key, f"must be one of {', '.join(units)}, got {data[key]!r}")
-    dbc = text("dbc", required=False)
     dbc_path = None
-    if dbc is not None:
-        dbc_path = Path(dbc).expanduser()
+    if "dbc" in data:
+        dbc_path = Path(text("dbc")).expanduser()
         if not dbc_path.is_absolute():
             dbc_path = (base or Path.cwd()) / dbc_path
     return SignalMap(
-        message=message, current=current, current_sign=sign,  # type: ignore[arg-type]
-        voltage=text(voltages[0]), voltage_is_pack=voltages[0] == "pack_voltage",  # type: ignore[arg-type]
+        message=message, current=current, current_sign=sign,
+        voltage=text(voltages[0]), voltage_is_pack=voltages[0] == "pack_voltage",
         series=count("series"), parallel=count("parallel"), e2e=enabled, e2e_data_id=data_id,
         sample_period_s=period, current_unit=data.get("current_unit"),
         voltage_unit=data.get("voltage_unit"), dbc=dbc_path, source=source)

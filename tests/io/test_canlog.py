@@ -1,11 +1,13 @@
-"""candump -L logs → Recording: the daemon's acceptance rules and time base."""
+"""CAN logs → Recording: the daemon's acceptance rules and time base."""
+
+import gzip
 
 import can
 import numpy as np
 import pytest
 
 from bms_node.can.codec import BmsCodec, Measurement, Truth
-from bms_node.io.candump import read_candump
+from bms_node.io.canlog import read_log, timestamp_index
 from bms_node.recording import RecordingError
 
 
@@ -31,7 +33,7 @@ def test_measurements_truth_and_time_from_counter(codec, tmp_path):
                                  data=bytes([bad.data[0] ^ 1]) + bytes(bad.data[1:])))
     frames.append(can.Message(arbitration_id=0x320, is_extended_id=False, data=bytes(8)))
     write_log(tmp_path / "run.log", frames)
-    rec = read_candump(tmp_path / "run.log", codec)
+    rec = read_log(tmp_path / "run.log", codec)
     np.testing.assert_allclose(rec.time_s, [0.0, 0.1, 0.2, 0.4, 0.5], atol=1e-12)
     np.testing.assert_allclose(rec.current_a, [0, -1, -2, -4, -5])
     np.testing.assert_allclose(rec.voltage_v, [3.2, 3.201, 3.202, 3.204, 3.205])
@@ -42,21 +44,21 @@ def test_measurements_truth_and_time_from_counter(codec, tmp_path):
 def test_log_without_truth_has_no_soc_true(codec, tmp_path):
     write_log(tmp_path / "m.log", [codec.encode_measurement(Measurement(k, 1.0, 3.3))
                                    for k in range(3)])
-    rec = read_candump(tmp_path / "m.log", codec)
+    rec = read_log(tmp_path / "m.log", codec)
     assert len(rec) == 3 and rec.soc_true is None
 
 
 def test_errors_name_the_file(codec, tmp_path):
     with pytest.raises(RecordingError, match="no such file"):
-        read_candump(tmp_path / "absent.log", codec)
+        read_log(tmp_path / "absent.log", codec)
     empty = tmp_path / "other.log"
     write_log(empty, [can.Message(arbitration_id=0x555, data=b"\x01")])
     with pytest.raises(RecordingError, match=r"other\.log: no valid PACK_Measurement"):
-        read_candump(empty, codec)
+        read_log(empty, codec)
     garbage = tmp_path / "garbage.log"
     garbage.write_text("this is not a candump line\n")
     with pytest.raises(RecordingError, match=r"garbage\.log"):
-        read_candump(garbage, codec)
+        read_log(garbage, codec)
 
 
 def test_evaluate_reads_candump_logs_by_suffix(codec, tmp_path):
@@ -75,5 +77,52 @@ def test_log_cut_before_the_last_truth_frame_keeps_truth(codec, tmp_path):
         frames.append(codec.encode_measurement(Measurement(k, 1.0, 3.3)))
         frames.append(codec.encode_truth(Truth(k, 0.5, 0.0)))
     write_log(tmp_path / "cut.log", frames[:-1])
-    rec = read_candump(tmp_path / "cut.log", codec)
+    rec = read_log(tmp_path / "cut.log", codec)
     assert len(rec) == 2 and rec.soc_true is not None
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".blf", ".trc", ".csv", ".log", ".asc.gz",
+                                    ".blf.gz"])
+def test_every_python_can_format_reads_like_candump(codec, tmp_path, suffix):
+    """python-can's writers for each format; the recording is the candump log's."""
+    from bms_node.evaluation.inputs import load_recording
+
+    frames = []
+    for k in (0, 1, 2, 4, 5):
+        frames.append(codec.encode_measurement(Measurement(k, -0.5 * k, 3.25 + 0.001 * k)))
+        frames.append(codec.encode_truth(Truth(k, 0.6 - 0.01 * k, 0.0)))
+    write_log(tmp_path / "ref.log", frames)
+    plain = tmp_path / f"run{suffix.removesuffix('.gz')}"
+    with can.Logger(str(plain)) as writer:
+        for frame in frames:
+            writer.on_message_received(frame)
+    if suffix.endswith(".gz"):  # python-can writes no .blf.gz, but reads it
+        (tmp_path / f"run{suffix}").write_bytes(gzip.compress(plain.read_bytes()))
+    ref, got = read_log(tmp_path / "ref.log", codec), load_recording(tmp_path / f"run{suffix}")
+    for key in ("time_s", "current_a", "voltage_v", "soc_true"):
+        np.testing.assert_array_equal(getattr(got, key), getattr(ref, key), err_msg=key)
+
+
+@pytest.mark.parametrize(("stamps", "expected"), [
+    ([0.0, 0.1, 0.2, 0.3], [0, 1, 2, 3]),  # regular
+    ([0.0, 0.0, 0.0, 0.5, 0.5, 0.5], [0, 1, 2, 5, 6, 7]),  # bursts at one instant
+    ([0.0, 1e-6, 2e-6, 0.3], [0, 1, 2, 3]),  # near-duplicates, then on time
+    ([0.0, 0.1, 0.05, 0.3], [0, 1, 2, 3]),  # a timestamp going backward
+    ([0.0, 0.1, 0.4, 0.5], [0, 1, 4, 5]),  # two samples lost
+    ([0.0, 0.1, 0.24, 0.36], [0, 1, 2, 4]),  # 0.14 s late: on the clock; 0.36: 1 lost
+])
+def test_timestamp_index_sequences_bursts_and_keeps_gaps(stamps, expected):
+    assert timestamp_index(stamps, 0.1, "x").tolist() == expected
+
+
+def test_timestamp_gap_over_a_day_is_refused():
+    with pytest.raises(RecordingError, match=r"x: measurement frame 2 at timestamp .*more "
+                                             r"than 86400 s"):
+        timestamp_index([0.0, 2e5], 0.1, "x")
+
+
+def test_unreadable_blf_is_one_line(tmp_path):
+    bad = tmp_path / "bad.blf"
+    bad.write_bytes(b"LOGG" + bytes(200))
+    with pytest.raises(RecordingError, match=r"bad\.blf: not a readable \.blf log"):
+        read_log(bad)

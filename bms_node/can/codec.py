@@ -35,12 +35,22 @@ _REJECT_SIGNALS = {"dlc": "RejDlc", "crc": "RejCrc", "counter": "RejCounter", "r
 #: where a signal is a path under the cluster, then loads back into cantools).
 E2E_SIGNALS = {MEASUREMENT: ("Meas_CRC", "Meas_Counter"), TRUTH: ("Truth_CRC", "Truth_Counter"),
                SOC: ("SOC_CRC", "SOC_Counter"), MODEL: ("Model_CRC", "Model_Counter"),
-               DIAG: ("Diag_CRC", "Diag_Counter"), DIAG_RX: ("DiagRx_CRC", "DiagRx_Counter")}
+               DIAG: ("Diag_CRC", "Diag_Counter"), DIAG_RX: ("DiagRx_CRC", "DiagRx_Counter"),
+               # a pack's frames (bms_node.can.pack_codec)
+               "PACK_CellVoltage": ("CellV_CRC", "CellV_Counter"),
+               "SIM_CellTruth": ("CellTruth_CRC", "CellTruth_Counter"),
+               "BMS_PackSOC": ("PackSOC_CRC", "PackSOC_Counter"),
+               "BMS_PackLimits": ("PackLim_CRC", "PackLim_Counter"),
+               "BMS_CellSOC": ("CellSOC_CRC", "CellSOC_Counter")}
 #: The signals this code reads or writes, per message (besides the E2E ones).
 REQUIRED_SIGNALS = {
     MEASUREMENT: ("Current", "Voltage"), TRUTH: ("SOC_True", "Up_True"),
     SOC: ("Status", "SOC", "SOC_Std", "Wp"), MODEL: ("Up", "Rp", "Innovation"),
     DIAG: ("RxAccepted", "StepTime", "MissedCycles"), DIAG_RX: tuple(_REJECT_SIGNALS.values()),
+    "PACK_CellVoltage": ("CellV_Group",), "SIM_CellTruth": ("CellTruth_Group",),
+    "BMS_PackSOC": ("PackStatus", "PackSOC", "PackSOC_Std", "CellCount"),
+    "BMS_PackLimits": ("MinCellSOC", "MaxCellSOC", "MinCell", "MaxCell"),
+    "BMS_CellSOC": ("CellSOC_Group",),
 }
 
 
@@ -156,6 +166,8 @@ class BmsCodec:
                           for name in (MEASUREMENT, TRUTH, *OUTPUTS)}
         self._by_id = {m.frame_id: m for m in self.db.messages}
         self._counters = {name: e2e.CounterSequence() for name in self._messages}
+        self._signals = {name: {sig.name: sig for sig in msg.signals}
+                         for name, msg in self._messages.items()}
 
     # --- look-ups ---------------------------------------------------------------------
     def message(self, name: str) -> DbcMessage:
@@ -183,11 +195,12 @@ class BmsCodec:
                timestamp: float = 0.0) -> can.Message:
         """Encode ``signals`` (DBC units, saturated to each signal's range) into an
         E2E-protected frame. ``counter`` defaults to this codec's next counter for ``name``."""
-        msg = self._messages[name]
+        msg, table = self._messages[name], self._signals[name]
         values: dict[str, float] = dict.fromkeys(E2E_SIGNALS[name], 0)
-        for sig in msg.signals:
-            if sig.name in signals:
-                values[sig.name] = _saturate(sig, signals[sig.name])
+        for key, value in signals.items():
+            sig = table.get(key)
+            if sig is not None:
+                values[key] = _saturate(sig, value)
         data = bytearray(msg.encode(values, strict=True))
         if counter is None:
             counter = self._counters[name].next()
@@ -247,7 +260,6 @@ class BmsCodec:
     def encode_outputs(self, est: EstimateOut, diag: DiagnosticsOut,
                        timestamp: float = 0.0) -> list[can.Message]:
         """The four BMS frames of one cycle, each with its own next alive counter."""
-        rejected = {_REJECT_SIGNALS[r]: diag.rejected.get(r, 0) % 4096 for r in REJECT_REASONS}
         return [
             self.encode(SOC, {"Status": int(est.status), "SOC": 100.0 * est.soc,
                               "SOC_Std": 100.0 * est.soc_std, "Wp": est.wp},
@@ -255,6 +267,14 @@ class BmsCodec:
             self.encode(MODEL, {"Up": 1000.0 * est.up_v, "Rp": 1000.0 * est.rp_ohm,
                                 "Innovation": 1000.0 * est.innovation_v},
                         timestamp=timestamp),
+            *self.encode_diagnostics(diag, timestamp),
+        ]
+
+    def encode_diagnostics(self, diag: DiagnosticsOut,
+                           timestamp: float = 0.0) -> list[can.Message]:
+        """BMS_Diag and BMS_DiagRx of one cycle."""
+        rejected = {_REJECT_SIGNALS[r]: diag.rejected.get(r, 0) % 4096 for r in REJECT_REASONS}
+        return [
             self.encode(DIAG, {"RxAccepted": diag.rx_accepted % 65536,
                                "StepTime": diag.step_time_s * 1e6,
                                "MissedCycles": diag.missed_cycles % 65536},

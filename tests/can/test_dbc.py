@@ -1,6 +1,7 @@
 """dbc/bms.dbc: loads cleanly in two independent parsers and agrees with the code."""
 
 import logging
+import re
 import subprocess
 import sys
 import warnings
@@ -12,6 +13,7 @@ import pytest
 
 from bms_node.can import codec
 from bms_node.can.codec import Status, default_dbc_path
+from bms_node.can.pack_codec import PackCodec
 
 EXPECTED_SIGNALS = {
     codec.MEASUREMENT: {"Meas_CRC", "Meas_Counter", "Current", "Voltage"},
@@ -21,7 +23,19 @@ EXPECTED_SIGNALS = {
     codec.DIAG: {"Diag_CRC", "Diag_Counter", "RxAccepted", "StepTime", "MissedCycles"},
     codec.DIAG_RX: {"DiagRx_CRC", "DiagRx_Counter", "RejDlc", "RejCrc", "RejCounter",
                     "RejRange"},
+    # the pack's frames, every cell's signals named (tools/pack-dbc): 200 cells
+    "PACK_CellVoltage": {"CellV_CRC", "CellV_Counter", "CellV_Group",
+                         *(f"Cell{n}_V" for n in range(1, 201))},
+    "SIM_CellTruth": {"CellTruth_CRC", "CellTruth_Counter", "CellTruth_Group",
+                      *(f"Cell{n}_SOC_True" for n in range(1, 201))},
+    "BMS_PackSOC": {"PackSOC_CRC", "PackSOC_Counter", "PackStatus", "PackSOC", "PackSOC_Std",
+                    "CellCount"},
+    "BMS_PackLimits": {"PackLim_CRC", "PackLim_Counter", "MinCellSOC", "MaxCellSOC", "MinCell",
+                       "MaxCell"},
+    "BMS_CellSOC": {"CellSOC_CRC", "CellSOC_Counter", "CellSOC_Group",
+                    *(f"Cell{n}_SOC{s}" for n in range(1, 201) for s in ("", "_Std"))},
 }
+CELL_SIGNAL = re.compile(r"Cell\d+_")  # one per cell: the multiplexer's comment covers them
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +65,7 @@ def test_canmatrix_loads_without_warnings(caplog):
 def test_messages_and_signals_match_code(db):
     assert {m.name: {s.name for s in m.signals} for m in db.messages} == EXPECTED_SIGNALS
     ids = {m.name: m.frame_id for m in db.messages}
-    c = codec.BmsCodec()
+    c = PackCodec(200)
     assert {name: c.frame_id(name) for name in EXPECTED_SIGNALS} == ids
     assert len(set(ids.values())) == len(ids)
 
@@ -67,7 +81,7 @@ def test_every_message_is_cyclic_100ms_with_e2e_header(db):
         assert (crc.start, crc.length, counter.start, counter.length) == (0, 8, 8, 4), m.name
         assert (counter.minimum, counter.maximum) == (0, 14), m.name
         for s in m.signals:
-            assert s.comment, f"{m.name}.{s.name}"
+            assert s.comment or CELL_SIGNAL.match(s.name), f"{m.name}.{s.name}"
             assert s.minimum is not None and s.maximum is not None, f"{m.name}.{s.name}"
 
 
@@ -121,8 +135,15 @@ def test_arxml_export_loads_back_into_cantools(db, tmp_path):
     canconvert = Path(sys.executable).with_name("canconvert")  # installed with canmatrix
     subprocess.run([str(canconvert), "--arxmlExportVersion", "3.2.3", str(default_dbc_path()),
                     str(cli_out)], check=True, capture_output=True, timeout=120)
+    # canmatrix's export drops multiplexing: the pack frames' cell signals then overlap,
+    # which strict loading refuses; every layout survives (README, which formats keep what)
+    multiplexed = {m.frame_id for m in db.messages if m.is_multiplexed()}
     for out in (api_out, cli_out):
-        back = cantools.database.load_file(str(out))
+        back = cantools.database.load_file(str(out), strict=False)
+        assert not any(m.is_multiplexed() for m in back.messages)
         assert _layout(back) == _layout(db)
+        with pytest.raises(cantools.database.UnsupportedDatabaseFormatError, match="overlapping"):
+            cantools.database.load_file(str(out))
+        assert len(multiplexed) == 3
         assert {m.frame_id: m.name for m in back.messages} == {
             m.frame_id: f"FRAME_{m.name}" for m in db.messages}

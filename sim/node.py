@@ -31,12 +31,16 @@ import numpy as np
 from bms_node import __version__
 from bms_node.can.bus import open_bus, send
 from bms_node.can.codec import BmsCodec, Measurement, Truth
+from bms_node.can.pack_codec import PackCodec
+from bms_node.estimation.pack import pack_soc
 from bms_node.recording import LIMITS, Recording, RecordingError, is_csv, open_text, read_csv
 from bms_node.service.collector import IdleCollector
 from bms_node.service.logs import setup_logging
+from sim.pack import PackRecording
 
 log = logging.getLogger("bms_node.sim")
 SAMPLE_PERIOD_S = 0.1
+MAX_CELLS = 200  # the DBC's cell signals (tools/pack-dbc)
 
 
 def load_samples(profile: str, soc0: float | None, seed: int, noise: bool) -> Recording:
@@ -126,6 +130,31 @@ class PackNode:
         self.stopped.set()
 
 
+class SeriesPackNode(PackNode):
+    """A pack of series cells (:mod:`sim.pack`): each sample is PACK_Measurement (pack
+    current, pack voltage = the sum of the cells'), the PACK_CellVoltage frames, SIM_Truth
+    (the pack's true usable SOC, :func:`bms_node.estimation.pack.pack_soc` of the true cell
+    SOCs and capacities) and the SIM_CellTruth frames, all with the sample's counter."""
+
+    def __init__(self, bus: can.BusABC, codec: PackCodec, pack: PackRecording,
+                 capacity_ah: np.ndarray, time_scale: float = 1.0,
+                 on_idle: Callable[[], object] | None = None) -> None:
+        truth = np.array([pack_soc(row, np.zeros_like(row), capacity_ah).soc
+                          for row in pack.soc_true])
+        rec = Recording(pack.time_s, pack.current_a, pack.voltage_v.sum(axis=1), truth,
+                        np.zeros(len(truth)), source="sim pack")
+        super().__init__(bus, codec, rec, time_scale, on_idle)
+        self.pack_codec = codec
+        self.pack = pack
+
+    def frames(self, k: int) -> list[can.Message]:
+        """Measurement, cell voltages, pack truth, cell truths of sample ``k``."""
+        counter = k % 15
+        first, *truth = super().frames(k)
+        return [first, *self.pack_codec.encode_cell_voltages(counter, self.pack.voltage_v[k]),
+                *truth, *self.pack_codec.encode_cell_truth(counter, self.pack.soc_true[k])]
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Command-line parser of ``bms-sim``."""
     p = argparse.ArgumentParser(
@@ -145,8 +174,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float,
                    help="stop after this much profile time (s); default the whole profile")
     p.add_argument("--dbc", type=Path, help="DBC file (default: the shipped dbc/bms.dbc)")
+    p.add_argument("--cells", type=int,
+                   help="a pack of N series cells (sim.pack: seeded spread of capacity +-3 %%, "
+                   "resistance +-10 %%, start SOC +-3 points): cell voltage frames too")
+    p.add_argument("--weak-cell", type=int, metavar="N",
+                   help="with --cells: cell N (1-based) has 85 %% capacity, 130 %% resistance")
     p.add_argument("--version", action="version", version=f"bms-sim {__version__}")
     return p
+
+
+def load_pack(args: argparse.Namespace) -> tuple[PackRecording, np.ndarray]:
+    """The pack ``--cells`` asks for, and its cells' true capacities (A·h).
+
+    :raises ValueError: a bad cell count, weak cell or profile (a CSV is one cell's).
+    """
+    from sim import pack as sim_pack
+    from sim.cell import load_params
+    from sim.profiles import DEFAULT_SOC0
+
+    if not 1 <= args.cells <= MAX_CELLS:
+        raise ValueError(f"--cells must be in 1..{MAX_CELLS}, got {args.cells}")
+    if is_csv(Path(args.profile)):
+        raise ValueError("--cells plays a profile name (udds, validation, ...), not a CSV")
+    weak = None if args.weak_cell is None else args.weak_cell - 1
+    if weak is not None and not 0 <= weak < args.cells:
+        raise ValueError(f"--weak-cell must be in 1..{args.cells}, got {args.weak_cell}")
+    soc0 = args.soc0 if args.soc0 is not None else DEFAULT_SOC0.get(args.profile, 0.1)
+    cells = sim_pack.draw_cells(args.cells, soc0, args.seed,
+                                sim_pack.PackSpread(weak_cell=weak))
+    pack = sim_pack.simulate_pack(args.profile, cells, args.seed, not args.no_noise)
+    return pack, load_params().capacity_ah * cells.capacity_factor
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -156,20 +213,32 @@ def main(argv: list[str] | None = None) -> int:
     if not args.time_scale > 0:
         log.error("--time-scale must be > 0, got %s", args.time_scale)
         return 2
+    if args.weak_cell is not None and args.cells is None:
+        log.error("--weak-cell needs --cells")
+        return 2
     try:
-        rec = load_samples(args.profile, args.soc0, args.seed, not args.no_noise)
-    except (RecordingError, ValueError) as exc:
+        if args.cells is not None:
+            pack, capacity_ah = load_pack(args)
+        else:
+            rec = load_samples(args.profile, args.soc0, args.seed, not args.no_noise)
+        codec = BmsCodec(args.dbc) if args.cells is None else PackCodec(args.cells, args.dbc)
+    except (RecordingError, ValueError) as exc:  # DbcError is a ValueError
         log.error("%s", exc)
         return 2
     samples = None if args.duration is None else round(args.duration / SAMPLE_PERIOD_S)
-    codec = BmsCodec(args.dbc)
     try:
         bus = open_bus(args.interface, args.channel, receive_ids=[])
     except (can.CanError, OSError) as exc:
         log.error("bus %s %s: %s", args.interface, args.channel, exc)
         return 1
     collector = IdleCollector()
-    node = PackNode(bus, codec, rec, args.time_scale, on_idle=collector.collect)
+    if args.cells is not None:
+        assert isinstance(codec, PackCodec)
+        node: PackNode = SeriesPackNode(bus, codec, pack, capacity_ah, args.time_scale,
+                                        on_idle=collector.collect)
+        rec = node.rec
+    else:
+        node = PackNode(bus, codec, rec, args.time_scale, on_idle=collector.collect)
     signal.signal(signal.SIGINT, node.stop)
     signal.signal(signal.SIGTERM, node.stop)
     log.info("playing %s: %d samples (%.1f s) at %gx on %s %s", args.profile,

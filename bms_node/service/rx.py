@@ -1,28 +1,31 @@
 """Input acceptance: which measurement frames the estimator may use, and why others not.
 
 Checks in order: length/RTR ("dlc") and E2E CRC ("crc") in the codec (a valid CRC over the
-never-sent counter value 15 is "counter"), then the alive counter ("counter": repeated,
-jumped by more than ``max_counter_jump``, or continuing a second, interleaved counter
-sequence), then the value range ("range", which includes two plausibility checks against
-the last accepted sample: a voltage step larger than ``voltage_step_v`` +
-``step_resistance_ohm`` × |ΔI|, and a current step the voltage did not follow, i.e. ΔV in
-the direction of ΔI smaller than ``current_step_min_ohm`` × |ΔI| − ``current_step_tolerance_v``:
-every real current step moves the terminal voltage through the ohmic resistance at once, a
-sensor dropout to 0 A or a doubled reading does not). Both allowances widen with the counter
-gap to that sample by ``voltage_drift_v_per_s`` per second of gap.
+never-sent counter value 15 is "counter"), then the value range ("range", which includes two
+plausibility checks against the last accepted sample: a voltage step larger than
+``voltage_step_v`` + ``step_resistance_ohm`` × |ΔI|, and a current step the voltage did not
+follow, i.e. ΔV in the direction of ΔI smaller than ``current_step_min_ohm`` × |ΔI| −
+``current_step_tolerance_v``: every real current step moves the terminal voltage through the
+ohmic resistance at once, a sensor dropout to 0 A or a doubled reading does not; both
+allowances widen with the counter gap to that sample by ``voltage_drift_v_per_s`` per second
+of gap), then the alive counter ("counter": repeated, jumped by more than
+``max_counter_jump``, or continuing a second, interleaved counter sequence).
 
-A frame that passed the CRC advances the counter reference even if its value is then
-rejected, so one bad value costs one sample, not a counter resynchronisation.
+A frame whose values fail changes no counter state: an 8-bit CRC passes one random frame in
+256, so a frame with implausible values is taken for noise, not for a sample of our sender,
+and cannot move the counter reference (a flood of random frames on the ID used to move it
+and cost real samples). One bad value of the real sender still costs one sample: the next
+frame counts the gap from the last accepted one (up to ``max_counter_jump``).
 
-Counter jumps do not clear anything: the jumped counter is remembered as a second sequence.
-If the next frame continues it and no frame of the first sequence came in between, the
-sender really skipped ahead (lost samples): the second sequence becomes the reference and
-its frame is accepted (one period; the plausibility reference is kept). If frames of both
-sequences keep coming, a second sender shares the ID: the first sequence is kept, the other
-one's frames are rejected as "counter", and each of them (and each repeated counter) counts
-in :attr:`InputValidator.foreign_frames`, which the node turns into a reported fault.
-:meth:`InputValidator.resync` (after a stale period) forgets all references, so a real
-change during a gap is accepted.
+Counter jumps do not clear anything: a jumped counter with plausible values is remembered as
+a second sequence. If the next frame continues it and no frame of the first sequence came in
+between, the sender really skipped ahead (lost samples): the second sequence becomes the
+reference and its frame is accepted (the periods since the jumped frame; the plausibility
+reference is kept). If frames of both sequences keep coming, a second sender shares the ID:
+the first sequence is kept, the other one's frames are rejected as "counter", and each of
+them (and each repeated counter) counts in :attr:`InputValidator.foreign_frames`, which the
+node turns into a reported fault. :meth:`InputValidator.resync` (after a stale period)
+forgets all references, so a real change during a gap is accepted.
 """
 
 from __future__ import annotations
@@ -50,7 +53,6 @@ class InputValidator:
         self._last_counter: int | None = None
         self._alt_counter: int | None = None  # a sequence that left the window (a jump)
         self._primary_since_alt = False  # a frame of the reference sequence came since
-        self._pending_steps = 0
         self._last_sample: Measurement | None = None
         #: frames that look like another sender's: repeated counters, frames continuing a
         #: second counter sequence while the first one goes on (cumulative)
@@ -61,30 +63,34 @@ class InputValidator:
         unknown)."""
         self._last_counter = None
         self._alt_counter = None
-        self._pending_steps = 0
         self._last_sample = None
 
     def accept(self, frame: can.Message) -> tuple[Measurement, int]:
         """Check ``frame``; return (sample, sample periods since the previous accepted one).
 
-        :raises FrameError: with ``reason`` dlc, crc, counter or range.
+        :raises FrameError: with ``reason`` dlc, crc, range or counter.
         """
         m = self.codec.decode_measurement(frame)
+        self._check_values(m)
         last_counter = self._last_counter
         if last_counter is None:
-            delta = 1
+            periods = 1
         else:
-            delta = e2e.counter_delta(last_counter, m.counter)
-            if delta == 0:
+            periods = e2e.counter_delta(last_counter, m.counter)
+            if periods == 0:
                 self.foreign_frames += 1
                 raise FrameError("counter", f"PACK_Measurement: alive counter {m.counter} "
                                  "repeated")
-            if delta > self.max_counter_jump:
-                delta = self._off_sequence(m.counter, delta)
+            if periods > self.max_counter_jump:
+                periods = self._off_sequence(m.counter, periods)
             else:
                 self._primary_since_alt = True
         self._last_counter = m.counter
-        self._pending_steps += delta
+        self._last_sample = m
+        return m, periods
+
+    def _check_values(self, m: Measurement) -> None:
+        """Range, then plausibility against the last accepted sample. :raises FrameError:"""
         lim = self.limits
         if not lim.current_min_a <= m.current_a <= lim.current_max_a:
             raise FrameError("range", f"PACK_Measurement: current {m.current_a} A outside "
@@ -93,38 +99,38 @@ class InputValidator:
             raise FrameError("range", f"PACK_Measurement: voltage {m.voltage_v} V outside "
                              f"[{lim.voltage_min_v}, {lim.voltage_max_v}]")
         last = self._last_sample
-        if last is not None:
-            d_i = m.current_a - last.current_a
-            d_v = m.voltage_v - last.voltage_v
-            # the reference may be several samples old (rejected or lost ones in between):
-            # the cell may have drifted by that much more
-            gap = e2e.counter_delta(last.counter, m.counter) or e2e.COUNTER_MODULO
-            drift = self._drift_per_step_v * (gap - 1)
-            allowed = lim.voltage_step_v + drift + lim.step_resistance_ohm * abs(d_i)
-            if abs(d_v) > allowed:
-                raise FrameError("range", f"PACK_Measurement: implausible voltage step "
-                                 f"{last.voltage_v} -> {m.voltage_v} V with current "
-                                 f"{last.current_a} -> {m.current_a} A (max {allowed:.3f} V)")
-            follow = d_v if d_i >= 0.0 else -d_v  # the voltage's move along the current's
-            needed = lim.current_step_min_ohm * abs(d_i) - lim.current_step_tolerance_v - drift
-            if follow < needed:
-                raise FrameError("range", f"PACK_Measurement: implausible current step "
-                                 f"{last.current_a} -> {m.current_a} A with voltage "
-                                 f"{last.voltage_v} -> {m.voltage_v} V (a real step moves "
-                                 f"the voltage by at least {needed:.3f} V its way)")
-        self._last_sample = m
-        steps, self._pending_steps = self._pending_steps, 0
-        return m, steps
+        if last is None:
+            return
+        d_i = m.current_a - last.current_a
+        d_v = m.voltage_v - last.voltage_v
+        # the reference may be several samples old (rejected or lost ones in between): the
+        # cell may have drifted by that much more
+        gap = e2e.counter_delta(last.counter, m.counter) or e2e.COUNTER_MODULO
+        drift = self._drift_per_step_v * (gap - 1)
+        allowed = lim.voltage_step_v + drift + lim.step_resistance_ohm * abs(d_i)
+        if abs(d_v) > allowed:
+            raise FrameError("range", f"PACK_Measurement: implausible voltage step "
+                             f"{last.voltage_v} -> {m.voltage_v} V with current "
+                             f"{last.current_a} -> {m.current_a} A (max {allowed:.3f} V)")
+        follow = d_v if d_i >= 0.0 else -d_v  # the voltage's move along the current's
+        needed = lim.current_step_min_ohm * abs(d_i) - lim.current_step_tolerance_v - drift
+        if follow < needed:
+            raise FrameError("range", f"PACK_Measurement: implausible current step "
+                             f"{last.current_a} -> {m.current_a} A with voltage "
+                             f"{last.voltage_v} -> {m.voltage_v} V (a real step moves "
+                             f"the voltage by at least {needed:.3f} V its way)")
 
     def _off_sequence(self, counter: int, delta: int) -> int:
         """A counter outside the reference's window: a jump, or a second sender. Returns the
         periods to count if the frame is accepted (the sender skipped ahead) or raises."""
         alt = self._alt_counter
-        if alt is not None and 1 <= e2e.counter_delta(alt, counter) <= self.max_counter_jump:
+        ahead = None if alt is None else e2e.counter_delta(alt, counter)
+        if ahead is not None and 1 <= ahead <= self.max_counter_jump:
             if not self._primary_since_alt:  # the old sequence stopped: the sender skipped
+                # ahead; periods count from the jumped frame (how many samples were lost
+                # before it is unknown, as after a resync)
                 self._alt_counter = None
-                self._pending_steps = 0
-                return 1  # how many samples were lost is unknown (as after a resync)
+                return ahead
             self._alt_counter = counter
             self._primary_since_alt = False
             self.foreign_frames += 1

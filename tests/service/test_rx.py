@@ -1,5 +1,7 @@
 """Input acceptance: counter semantics and rejection reasons."""
 
+import contextlib
+
 import can
 import numpy as np
 import pytest
@@ -183,3 +185,44 @@ def test_two_interleaved_senders_one_sequence_is_used(codec, offset):
     assert periods[2:] == [1] * (len(periods) - 2)  # one period per sample: real time
     assert sum(periods) <= len(periods) + 3
     assert v.foreign_frames >= 55
+
+
+def random_frames(codec, rng, n, protected_share):
+    """``n`` random 8-byte frames on 0x120; ``protected_share`` of them get a valid E2E CRC
+    over a random counter 0..14 (the others pass the 8-bit CRC by chance, 1 in 256)."""
+    data_id = codec.data_id(codec.message(MEASUREMENT))
+    out = []
+    for _ in range(n):
+        data = bytearray(rng.integers(0, 256, 8, dtype=np.uint8).tobytes())
+        if rng.random() < protected_share:
+            e2e.protect(data, data_id, int(rng.integers(0, e2e.COUNTER_MODULO)))
+        out.append(can.Message(arbitration_id=0x120, is_extended_id=False, data=data))
+    return out
+
+
+@pytest.mark.parametrize("protected_share", [0.0, 0.125, 1.0])
+def test_random_frames_passing_the_crc_cannot_move_the_counter_reference(codec,
+                                                                         protected_share):
+    """A `cangen -I 120 -L 8 -g 0`-like flood, 100 random frames between two samples of a
+    real 10 Hz UDDS stream (1000/s), some with a deliberately valid CRC: >= 99 % of the
+    real samples are accepted, one period each (measured 100 %; it was 90.7 % with chance
+    CRCs only, 32.0 % with 1 in 8 valid, 30.5 % with all valid: the random counters moved
+    the reference), and no random frame counts as a second sender."""
+    from sim import scenario
+    rec = scenario.make_recording("udds", soc0=0.9, seed=1).slice(0, 1000)
+    rng = np.random.default_rng(5)
+    v = InputValidator(codec, InputLimits(), max_counter_jump=3)
+    periods, crc_passed = [], 0
+    for k, (i, u) in enumerate(zip(rec.current_a, rec.voltage_v, strict=True)):
+        with contextlib.suppress(FrameError):
+            periods.append(v.accept(codec.encode_measurement(
+                Measurement(k % 15, float(i), float(u))))[1])
+        for frame in random_frames(codec, rng, 100, protected_share):
+            with pytest.raises(FrameError) as info:
+                v.accept(frame)
+            crc_passed += info.value.reason not in ("crc", "dlc")
+    expected = len(rec) * 100 * (protected_share + (1.0 - protected_share) / 256)
+    assert crc_passed >= 0.8 * expected  # the flood is what it says
+    assert len(periods) >= 0.99 * len(rec)
+    assert sum(periods) == len(periods)
+    assert v.foreign_frames == 0

@@ -160,6 +160,22 @@ class Estimator:
         self.last = self._estimate(rp_ohm, voltage_v, np.nan)
         return self.last
 
+    def widen_soc(self, extra_std: float) -> None:
+        """Widen the SOC by ``extra_std`` (1σ, SOC fraction): it may have moved by that much
+        unobserved (e.g. while the daemon was off). Split as :meth:`_draw` splits the start
+        σ: ``initial_spread`` of the variance moves the particles (random shifts, clipped
+        to [0, 1]), the rest is added to each particle's SOC variance; Up and bias are
+        kept. Unclipped, the mixture's SOC variance grows by ``extra_std``²."""
+        extra_std = float(extra_std)
+        if not (math.isfinite(extra_std) and extra_std >= 0.0):
+            raise ValueError(f"extra_std must be finite and >= 0, got {extra_std!r}")
+        s = self._state
+        spread = self._particles.initial_spread if self._particles and self._count > 1 else 0.0
+        if spread > 0.0:
+            shift = math.sqrt(spread) * extra_std * self._rng.standard_normal(self._count)
+            s[SOC] = np.clip(s[SOC] + shift, 0.0, 1.0)
+        s[P00] += (1.0 - spread) * extra_std * extra_std
+
     def snapshot(self) -> dict[str, Any]:
         """JSON-serializable state that :meth:`restore` resumes exactly."""
         return {

@@ -97,6 +97,21 @@ class StatusConfig:
 
 
 @dataclass(frozen=True)
+class RestCheckConfig:
+    """The first rest after a start: when the cell has rested (|I| ≤ ``current_c`` ×
+    capacity, i.e. C-rate, for ``duration_s`` of measurement time), its voltage is taken
+    as an OCV to within the cell's hysteresis half-gap (``ocv_hysteresis_v``) +
+    ``voltage_tolerance_v`` (V: relaxation left after that rest, sensor, OCV table). A SOC
+    (resumed, or from the first voltage) whose ± ``sigmas`` σ lies wholly outside the SOC
+    range this band allows contradicts the voltage: the estimator restarts from it."""
+
+    current_c: float = 0.05
+    duration_s: float = 30.0
+    voltage_tolerance_v: float = 0.05
+    sigmas: float = 3.0
+
+
+@dataclass(frozen=True)
 class NodeConfig:
     """Everything ``bms-node run`` needs."""
 
@@ -111,6 +126,7 @@ class NodeConfig:
     input_limits: InputLimits = field(default_factory=InputLimits)
     current_sensor: CurrentSensor = field(default_factory=CurrentSensor)  # on the reading
     status: StatusConfig = field(default_factory=StatusConfig)
+    rest_check: RestCheckConfig = field(default_factory=RestCheckConfig)
     state_file: Path | None = None
     state_save_interval_s: float = 0.5
     source: str = field(default="<memory>", compare=False)
@@ -121,9 +137,13 @@ LOG_LEVELS = ("debug", "info", "warning", "error")
 #: 94 % CPU measured); above the upper bounds the daemon would never report stale input.
 TIMING_BOUNDS_S = {"sample_period_s": (0.001, 60.0), "stale_timeout_s": (0.002, 600.0),
                    "watchdog_period_s": (0.01, 10.0)}
+#: Accepted ranges of the rest_check keys (C-rate, s, V, σ).
+REST_CHECK_BOUNDS = {"current_c": (0.001, 1.0), "duration_s": (1.0, 3600.0),
+                     "voltage_tolerance_v": (0.0, 0.5), "sigmas": (1.0, 10.0)}
 MAX_RECEIVE_BUFFER_BYTES = 1 << 27  # 128 MiB; the kernel caps it at net.core.rmem_max
 _SECTIONS = {"bus": BusConfig, "timing": TimingConfig, "input_limits": InputLimits,
-             "current_sensor": CurrentSensor, "status": StatusConfig}
+             "current_sensor": CurrentSensor, "status": StatusConfig,
+             "rest_check": RestCheckConfig}
 
 
 def _absolute(p: Path) -> Path:
@@ -271,6 +291,11 @@ def validate(cfg: NodeConfig) -> NodeConfig:
     if not GAIN_MIN <= sensor.gain <= GAIN_MAX:
         raise _fail(src, "current_sensor.gain",
                     f"must be in [{GAIN_MIN}, {GAIN_MAX}], got {sensor.gain}")
+    rest = cfg.rest_check
+    for key, (lo, hi) in REST_CHECK_BOUNDS.items():
+        value = getattr(rest, key)
+        if not lo <= value <= hi:  # also refuses NaN and infinities
+            raise _fail(src, f"rest_check.{key}", f"must be in [{lo:g}, {hi:g}], got {value}")
     if not 0 < cfg.status.tracking_soc_std < 1:
         raise _fail(src, "status.tracking_soc_std",
                     f"must be in (0, 1), got {cfg.status.tracking_soc_std}")

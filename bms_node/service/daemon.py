@@ -23,7 +23,9 @@ A cycle coroutine on absolute monotonic deadlines calls :meth:`EstimatorNode.on_
 every ``watchdog_period_s`` and feeds the systemd watchdog from there (only the cycle
 feeds it, so a stalled loop stops feeding). Everything runs on the loop's thread, so the
 node needs no locks. With a state file, the state is restored at start, saved at most every
-``state_save_interval_s`` of *measurement* time on a worker thread, and once more at exit.
+``state_save_interval_s`` of *measurement* time on a worker thread, and once more at exit
+(stamped with the wall time of the last accepted sample: the next start widens the SOC σ for
+the time since, see :meth:`EstimatorNode.restore`).
 SIGINT/SIGTERM stop the loop. Given an :class:`IdleCollector`, Python's cyclic garbage
 collector runs only when the socket has been drained after a sample (or, without samples,
 once a second from the cycle), never while a frame waits.
@@ -122,8 +124,12 @@ class Daemon:
             if self.bus is not None:
                 self.bus.shutdown()
             if self._saver is not None:
-                if self.node is not None and self.node.initialized:
-                    self._saver.submit(self.node.snapshot())
+                node = self.node
+                if node is not None and node.initialized and node.diag.rx_accepted:
+                    # stamped with the last sample's wall time: a pack left without input
+                    # may have been charged since, and the next start widens SOC for it
+                    last_sample = time.time() - (time.monotonic() - node.last_sample_s)
+                    self._saver.submit(node.snapshot(), last_sample)
                 self._saver.close()
             systemd.stopping()
         if self.node is not None:
@@ -151,14 +157,17 @@ class Daemon:
         start = ("from the first voltage sample (OCV)" if self.cfg.initial_soc is None
                  else f"from the configured initial SOC {self.cfg.initial_soc}")
         try:
-            node.restore(self._store.load())
+            saved = self._store.read()
+            off_s = time.time() - saved.saved_at_unix_s
+            widened = node.restore(saved.payload, off_s if off_s >= 0.0 else None)
         except persistence.StateFileMissing as exc:
             log.info("%s; starting %s", exc, start)
         except (persistence.StateFileError, ValueError) as exc:
             log.error("cannot resume: %s; starting %s", exc, start)
         else:
-            log.info("resumed from state file %s: SOC %.2f %%", self._store.path,
-                     100 * node.estimate.soc)
+            log.info("resumed from state file %s saved %.1f s ago: SOC %.2f %% ± %.2f %% "
+                     "(1σ widened by %.2f %% for the time off)", self._store.path, off_s,
+                     100 * node.estimate.soc, 100 * node.estimate.soc_std, 100 * widened)
 
     async def _serve(self) -> None:
         loop = self._loop = asyncio.get_running_loop()

@@ -16,6 +16,13 @@ of a backlog is stepped, so a flood can neither run the model clock ahead nor le
 backlog that is replayed after it. Shedding and a second sender on the ID (interleaved or
 repeated alive counters, see :mod:`bms_node.service.rx`) set the status input conflict for
 ``CONFLICT_HOLD_S``.
+
+Starts: a resumed state's SOC σ is widened by what the time off could have done (the cell's
+largest current over that time: a pack can be charged or driven while the daemon is off); a
+state so old that this reaches knowing nothing is not resumed. At the first rest after a
+start (``rest_check``) the SOC (a resumed one, or one from the first voltage) is checked
+against the rested voltage; if they contradict each other, the estimator restarts from the
+voltage (:meth:`Estimator.init_from_voltage`). Either outcome is logged.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import can
+import numpy as np
 
 from bms_node.can.bus import describe_error_frame
 from bms_node.can.codec import (
@@ -39,6 +47,7 @@ from bms_node.can.codec import (
     Measurement,
     Status,
 )
+from bms_node.model.params import CellParams
 from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog
 from bms_node.service.rx import InputValidator
@@ -52,6 +61,8 @@ CONFLICT_HOLD_S = 2.0
 #: time) are reported as one (a single replayed frame or counter glitch is not)
 SECOND_SENDER_FRAMES = 3
 SECOND_SENDER_WINDOW_S = 1.0
+#: SOC σ of knowing nothing (uniform on [0, 1]): a resumed state widened to this is dropped
+UNIFORM_SOC_STD = math.sqrt(1.0 / 12.0)
 
 
 class Estimate(Protocol):
@@ -69,9 +80,13 @@ class Estimate(Protocol):
 class Estimator(Protocol):
     """The part of :func:`bms_node.estimation.make_estimator`'s result the node uses."""
 
+    cell: CellParams
+
     def step(self, current_a: float, voltage_v: float, dt_s: float) -> Estimate: ...
 
-    def init_from_voltage(self, voltage_v: float) -> None: ...
+    def init_from_voltage(self, voltage_v: float) -> object: ...
+
+    def widen_soc(self, extra_std: float) -> None: ...
 
     def snapshot(self) -> dict: ...
 
@@ -121,6 +136,11 @@ class EstimatorNode:
                                     cfg.initial_soc if cfg.initial_soc is not None else 0.0,
                                     1.0, 0.0, 0.0, 0.0, 0.0)
         self._needs_voltage_init = cfg.initial_soc is None
+        # the first rest checks the SOC against the voltage: what is checked ("estimate
+        # from the first voltage", "resumed state"), or None (done, or a configured SOC)
+        self._rest_check: str | None = ("estimate from the first voltage"
+                                        if cfg.initial_soc is None else None)
+        self._rested_s = 0.0  # measurement time of the current run of rest samples
         self._sample_index = -1  # of the last accepted sample, counted in sample periods
         self._last_valid_s = start_s
         self._last_publish_s = start_s
@@ -221,6 +241,11 @@ class EstimatorNode:
         """Measurement time of the last accepted sample since start (s; -period before one)."""
         return self._sample_index * self.cfg.timing.sample_period_s
 
+    @property
+    def last_sample_s(self) -> float:
+        """Monotonic time (s) the last sample was accepted (the start time before one)."""
+        return self._last_valid_s
+
     def publish_now(self, now_s: float) -> list[can.Message]:
         """This cycle's frames with the current estimate (e.g. the restored one at start)."""
         return self._publish(now_s, stale=self._stale)
@@ -232,9 +257,17 @@ class EstimatorNode:
                 "estimate": {"soc": e.soc, "soc_std": e.soc_std, "wp": e.wp, "up_v": e.up_v,
                              "rp_ohm": e.rp_ohm}}
 
-    def restore(self, payload: dict) -> None:
-        """Resume from :meth:`snapshot` output. :raises ValueError: it does not fit (the
-        node is unchanged then)."""
+    def restore(self, payload: dict, off_s: float | None) -> float:
+        """Resume from :meth:`snapshot` output saved ``off_s`` wall seconds ago (None:
+        unknown, e.g. the clock went back). Returns the SOC σ added for the time off.
+
+        While the daemon is off the pack may be charged or driven at up to the cell file's
+        largest current |I|max: the SOC may have moved by up to a = |I|max × ``off_s`` /
+        capacity, taken as uniform on ±a, so σ² grows by a²/3. A state whose σ would reach
+        that of knowing nothing (1/√12: after about 7.5 min at 32 A on 8 Ah) is not resumed.
+
+        :raises ValueError: it does not fit or is too old (the node is unchanged then).
+        """
         try:
             e = payload["estimate"]
             values = [float(e[k]) for k in ("soc", "soc_std", "wp", "up_v", "rp_ohm")]
@@ -243,10 +276,27 @@ class EstimatorNode:
             raise ValueError(f"node snapshot malformed ({exc!r})") from None
         if not all(math.isfinite(v) for v in values) or not 0.0 <= values[0] <= 1.0:
             raise ValueError(f"node snapshot: implausible estimate {values}")
+        cell = self.estimator.cell
+        current_a = max(-cell.limits.current_min_a, cell.limits.current_max_a)
+        if off_s is None or not 0.0 <= off_s < math.inf:
+            raise ValueError(f"node snapshot: saved at an unknown time ({off_s} s ago by the "
+                             "wall clock): the pack may have been charged or discharged since")
+        moved = min(1.0, current_a * off_s / cell.capacity_c)
+        extra = moved / math.sqrt(3.0)
+        soc_std = math.hypot(values[1], extra)
+        if soc_std >= UNIFORM_SOC_STD:
+            raise ValueError(f"node snapshot: saved {off_s:.0f} s ago; at up to "
+                             f"{current_a:.3g} A the pack may have been charged or "
+                             f"discharged by {100 * moved:.0f} % since")
         self.estimator.restore(snapshot)
+        if extra > 0.0:
+            self.estimator.widen_soc(extra)
+        values[1] = soc_std
         self.estimate = EstimateOut(Status.TRACKING, *values, 0.0)
         self.initialized = True
         self._needs_voltage_init = False
+        self._rest_check = "resumed state"
+        return extra
 
     def summary(self) -> str:
         """One line of the counters, for the log at exit."""
@@ -287,11 +337,14 @@ class EstimatorNode:
 
     def _step(self, sample: Measurement, dt_s: float, now_s: float) -> None:
         est = self.estimator
+        current_a = self.cfg.current_sensor.true_current_a(sample.current_a)
         start = time.perf_counter()
         try:
+            rested = self._rest_check is not None and self._rested(current_a, dt_s)
             if not self.initialized and self._needs_voltage_init:
                 est.init_from_voltage(sample.voltage_v)
-            current_a = self.cfg.current_sensor.true_current_a(sample.current_a)
+            elif rested:
+                self._check_at_rest(sample.voltage_v)
             out = est.step(current_a, sample.voltage_v, dt_s)
             values = (out.soc, out.soc_std, out.wp, out.up_v, out.rp_ohm, out.innovation_v)
             if not all(math.isfinite(v) for v in values):
@@ -318,6 +371,36 @@ class EstimatorNode:
         self.mismatch = mismatch
         self.initialized = True
         self.estimate = EstimateOut(Status.TRACKING, *values)
+
+    def _rested(self, current_a: float, dt_s: float) -> bool:
+        """Count this sample into the current run of rest; True once it lasts long enough."""
+        rest = self.cfg.rest_check
+        if abs(current_a) > rest.current_c * self.estimator.cell.capacity_ah:
+            self._rested_s = 0.0
+            return False
+        self._rested_s += dt_s
+        return self._rested_s >= rest.duration_s - 1e-9
+
+    def _check_at_rest(self, voltage_v: float) -> None:
+        """The first rest: compare the SOC with what the rested voltage (V) allows and say
+        which is trusted; if the voltage wins, restart the estimator from it."""
+        cell, rest, e = self.estimator.cell, self.cfg.rest_check, self.estimate
+        what, self._rest_check = self._rest_check, None
+        hysteresis_v = float(np.interp(voltage_v, cell.ocv_v, cell.ocv_hysteresis_v)
+                             if np.ndim(cell.ocv_hysteresis_v) else cell.ocv_hysteresis_v)
+        band_v = hysteresis_v + rest.voltage_tolerance_v
+        low, high = (float(np.interp(v, cell.ocv_v, cell.soc_axis))
+                     for v in (voltage_v - band_v, voltage_v + band_v))
+        spread = rest.sigmas * e.soc_std
+        detail = (f"{voltage_v:.3f} V after {self._rested_s:.0f} s at rest says SOC "
+                  f"{100 * low:.1f}-{100 * high:.1f} % (OCV ± {1000 * band_v:.0f} mV), the "
+                  f"estimate {100 * e.soc:.1f} % ± {100 * spread:.1f} % ({rest.sigmas:g} σ)")
+        if low <= e.soc + spread and e.soc - spread <= high:
+            log.info("%s agrees with the rested voltage: %s", what, detail)
+            return
+        log.warning("%s contradicts the rested voltage: %s; restarting from the voltage",
+                    what, detail)
+        self.estimator.init_from_voltage(voltage_v)
 
     def _publish(self, now_s: float, stale: bool) -> list[can.Message]:
         self.status = self.status_logic.update(

@@ -197,3 +197,29 @@ def test_a_state_from_another_cell_file_is_refused(cell):
     renamed = make_estimator("ekf-dpr", dataclasses.replace(cell, name="renamed"), soc0=0.7)
     renamed.restore(snap)
     assert renamed.snapshot()["state"] == snap["state"]
+
+
+@pytest.mark.parametrize("name", ["ekf-dpr", "ekpf-dpr"])
+def test_widen_soc_grows_the_soc_variance_and_keeps_the_rest(cell, name):
+    """widen_soc(0.05) at 50 % ± 2 %: SOC σ² grows by 0.05² (exactly for the EKF; the EKPF
+    within the sampling error of 200 random shifts), the mean stays (±1 %), Up and bias
+    stay; a negative or NaN width is refused."""
+    config = dataclasses.replace(load_config(name), soc0_std=0.02)
+    if config.particles is not None:
+        config = dataclasses.replace(config, particles=dataclasses.replace(
+            config.particles, initial_uniform=0.0))
+    est = make_estimator(config, cell, soc0=0.5, seed=3)
+    est.step(0.0, 3.311, 0.1)
+    before = est.snapshot()
+    std0 = est.predict_only(0.0, 1e-9).soc_std
+    est.restore(before)
+    est.widen_soc(0.05)
+    state, old = np.array(est.snapshot()["state"]), np.array(before["state"])
+    assert np.array_equal(state[1:3], old[1:3])  # Up and bias means
+    after = est.predict_only(0.0, 1e-9)
+    rel = 1e-6 if name == "ekf-dpr" else 0.2
+    assert after.soc_std**2 - std0**2 == pytest.approx(0.05**2, rel=rel)
+    assert after.soc == pytest.approx(0.5, abs=0.01)
+    for bad in (-0.01, float("nan")):
+        with pytest.raises(ValueError, match="extra_std"):
+            est.widen_soc(bad)

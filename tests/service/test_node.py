@@ -11,6 +11,7 @@ import pytest
 
 from bms_node.calibration import CurrentSensor
 from bms_node.can.codec import BmsCodec, Measurement, Status
+from bms_node.model.cell import load_cell
 from bms_node.service.config import load_config
 from bms_node.service.node import EstimatorNode
 
@@ -20,6 +21,8 @@ NODE_YAML = Path(__file__).resolve().parents[2] / "config" / "node.yaml"
 class RecordingEstimator:
     """Coulomb counter that records its calls; fails on demand."""
 
+    cell = load_cell(load_config(NODE_YAML).cell)
+
     def __init__(self, soc=0.5):
         self.soc, self.calls, self.fail_next = soc, [], None
         self.mismatch_v = 0.0
@@ -27,6 +30,9 @@ class RecordingEstimator:
     def init_from_voltage(self, voltage_v):
         self.calls.append(("init", voltage_v))
         self.soc = voltage_v - 3.0
+
+    def widen_soc(self, extra_std):
+        self.calls.append(("widen", extra_std))
 
     def step(self, current_a, voltage_v, dt_s):
         self.calls.append(("step", current_a, voltage_v, dt_s))
@@ -187,7 +193,7 @@ def test_snapshot_restore_resumes_and_publishes_the_saved_estimate(codec):
     node.on_frame(meas(codec, 0, voltage_v=3.6), 0.0)
     saved = node.snapshot()
     fresh, est = make(codec)
-    fresh.restore(saved)
+    fresh.restore(saved, off_s=0.0)
     assert est.soc == node.estimator.soc
     out = decoded(codec, fresh.publish_now(0.0))["BMS_SOC"]
     assert out["SOC"] == pytest.approx(100 * node.estimate.soc, abs=0.01)
@@ -206,7 +212,7 @@ def test_snapshot_restore_resumes_and_publishes_the_saved_estimate(codec):
 def test_bad_snapshot_raises_and_leaves_the_node_fresh(codec, payload):
     node, est = make(codec)
     with pytest.raises(ValueError):
-        node.restore(payload)
+        node.restore(payload, off_s=0.0)
     assert not node.initialized and est.soc == 0.5
 
 
@@ -384,3 +390,63 @@ def test_one_current_glitch_mid_udds_moves_the_final_soc_by_at_most_a_point(
     assert moved <= 0.01
     if factor == 0.0:  # the scenario matters: unchecked, the same sample moves it far
         assert abs(run(factor, check=False) - clean) > 0.05
+
+
+def resumed(codec, soc, off_s):
+    """A node resumed from a state at ``soc`` (σ 1 %) saved ``off_s`` wall seconds ago."""
+    node, est = make(codec)
+    payload = {"estimator": {"soc": soc},
+               "estimate": dict(soc=soc, soc_std=0.01, wp=0.0, up_v=0.0, rp_ohm=0.0)}
+    return node, est, node.restore(payload, off_s=off_s)
+
+
+def test_resume_widens_sigma_by_what_the_time_off_could_have_done(codec):
+    """Off 60 s with a cell of up to 32 A on 8 Ah: the SOC may have moved by up to 6.7 %
+    (uniform), σ 1 % -> 4.0 %; published so (not tracking). A state so old that σ would
+    reach 1/√12 (knowing nothing), or saved at an unknown time, is not resumed."""
+    cell = RecordingEstimator.cell
+    current_a = max(-cell.limits.current_min_a, cell.limits.current_max_a)
+    node, est, extra = resumed(codec, 0.4, 60.0)
+    moved = current_a * 60.0 / cell.capacity_c
+    assert extra == pytest.approx(moved / np.sqrt(3.0)) and est.calls == [("widen", extra)]
+    assert node.estimate.soc_std == pytest.approx(np.hypot(0.01, extra))
+    out = decoded(codec, node.publish_now(0.0))["BMS_SOC"]
+    assert out["SOC_Std"] == pytest.approx(100 * np.hypot(0.01, extra), abs=0.01)
+    assert out["Status"] == Status.CONVERGING
+    for off_s in (None, 1000.0):
+        with pytest.raises(ValueError, match="charged or discharged"):
+            resumed(codec, 0.4, off_s)
+    node, est, extra = resumed(codec, 0.4, 0.0)
+    assert extra == 0.0 and est.calls == [] and node.estimate.soc_std == 0.01
+
+
+def rest(node, codec, voltage_v, seconds, first=0):
+    for k in range(first, first + round(10 * seconds)):
+        node.on_frame(meas(codec, k % 15, current_a=0.1, voltage_v=voltage_v), 0.1 * k)
+
+
+def test_a_resumed_state_the_rested_voltage_contradicts_restarts_from_it(codec, caplog):
+    """Resumed at 20 % ± 1 %, then 30 s at 0.1 A (<= 0.05C = 0.4 A) at 3.355 V (the OCV
+    of ~90 %): the check says so and restarts the estimator from the voltage, once."""
+    node, est, _ = resumed(codec, 0.2, 0.0)
+    with caplog.at_level("INFO"):
+        rest(node, codec, 3.355, 29.9)
+        assert [c for c in est.calls if c[0] == "init"] == []
+        rest(node, codec, 3.355, 30.0, first=299)
+    assert [c for c in est.calls if c[0] == "init"] == [("init", pytest.approx(3.355))]
+    assert "resumed state contradicts the rested voltage: 3.355 V after 30 s" in caplog.text
+    assert "; restarting from the voltage" in caplog.text
+
+
+def test_a_resumed_state_the_rested_voltage_allows_is_kept(codec, caplog):
+    """Resumed at 20 %, rest at 3.262 V (the cell file's OCV at 20 %): agreed, no restart;
+    a load sample in between starts the rest count again."""
+    node, est, _ = resumed(codec, 0.2, 0.0)
+    with caplog.at_level("INFO"):
+        rest(node, codec, 3.262, 20.0)
+        node.on_frame(meas(codec, 200 % 15, current_a=-8.0, voltage_v=3.16), 20.0)
+        rest(node, codec, 3.262, 29.9, first=201)
+        assert "rested voltage" not in caplog.text
+        rest(node, codec, 3.262, 1.0, first=500)
+    assert not [c for c in est.calls if c[0] == "init"]
+    assert "resumed state agrees with the rested voltage: 3.262 V after 30 s" in caplog.text

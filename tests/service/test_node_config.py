@@ -80,6 +80,14 @@ def test_state_file_resolves_against_the_file_then_the_command_line(monkeypatch,
     (lambda d: d.update(seed=-1), "seed", "[0, 2**32 - 1], got -1"),
     (lambda d: d.update(seed=2**32), "seed", "[0, 2**32 - 1]"),
     (lambda d: d.update(state_file="/dev/null"), "state_file", "is a character device"),
+    (lambda d: d["rest_check"].update(current_c=0.0), "rest_check.current_c",
+     "must be in [0.001, 1], got 0.0"),
+    (lambda d: d["rest_check"].update(duration_s=float("nan")), "rest_check.duration_s",
+     "got nan"),
+    (lambda d: d["rest_check"].update(voltage_tolerance_v=-0.01),
+     "rest_check.voltage_tolerance_v", "must be in [0, 0.5]"),
+    (lambda d: d["rest_check"].update(sigmas=0.5), "rest_check.sigmas", "[1, 10]"),
+    (lambda d: d["rest_check"].update(seconds=30), "rest_check.seconds", "unknown key"),
 ])
 def test_bad_values_name_file_and_key(edit, key, words):
     data = base()

@@ -159,7 +159,7 @@ class Daemon:
         try:
             saved = self._store.read()
             off_s = time.time() - saved.saved_at_unix_s
-            widened = node.restore(saved.payload, off_s if off_s >= 0.0 else None)
+            widened = node.restore(saved.payload, off_s)
         except persistence.StateFileMissing as exc:
             log.info("%s; starting %s", exc, start)
         except (persistence.StateFileError, ValueError) as exc:

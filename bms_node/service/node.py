@@ -257,9 +257,9 @@ class EstimatorNode:
                 "estimate": {"soc": e.soc, "soc_std": e.soc_std, "wp": e.wp, "up_v": e.up_v,
                              "rp_ohm": e.rp_ohm}}
 
-    def restore(self, payload: dict, off_s: float | None) -> float:
-        """Resume from :meth:`snapshot` output saved ``off_s`` wall seconds ago (None:
-        unknown, e.g. the clock went back). Returns the SOC σ added for the time off.
+    def restore(self, payload: dict, off_s: float) -> float:
+        """Resume from :meth:`snapshot` output saved ``off_s`` wall seconds ago (negative:
+        the clock went back, the time off is unknown). Returns the SOC σ added for it.
 
         While the daemon is off the pack may be charged or driven at up to the cell file's
         largest current |I|max: the SOC may have moved by up to a = |I|max × ``off_s`` /
@@ -278,9 +278,10 @@ class EstimatorNode:
             raise ValueError(f"node snapshot: implausible estimate {values}")
         cell = self.estimator.cell
         current_a = max(-cell.limits.current_min_a, cell.limits.current_max_a)
-        if off_s is None or not 0.0 <= off_s < math.inf:
-            raise ValueError(f"node snapshot: saved at an unknown time ({off_s} s ago by the "
-                             "wall clock): the pack may have been charged or discharged since")
+        if not 0.0 <= off_s < math.inf:
+            raise ValueError(f"node snapshot: saved {-off_s:.0f} s in the future by the wall "
+                             "clock: the time off is unknown, the pack may have been charged "
+                             "or discharged since")
         moved = min(1.0, current_a * off_s / cell.capacity_c)
         extra = moved / math.sqrt(3.0)
         soc_std = math.hypot(values[1], extra)

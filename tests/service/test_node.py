@@ -403,7 +403,8 @@ def resumed(codec, soc, off_s):
 def test_resume_widens_sigma_by_what_the_time_off_could_have_done(codec):
     """Off 60 s with a cell of up to 32 A on 8 Ah: the SOC may have moved by up to 6.7 %
     (uniform), σ 1 % -> 4.0 %; published so (not tracking). A state so old that σ would
-    reach 1/√12 (knowing nothing), or saved at an unknown time, is not resumed."""
+    reach 1/√12 (knowing nothing), or saved "in the future" (the clock went back), is not
+    resumed."""
     cell = RecordingEstimator.cell
     current_a = max(-cell.limits.current_min_a, cell.limits.current_max_a)
     node, est, extra = resumed(codec, 0.4, 60.0)
@@ -413,8 +414,9 @@ def test_resume_widens_sigma_by_what_the_time_off_could_have_done(codec):
     out = decoded(codec, node.publish_now(0.0))["BMS_SOC"]
     assert out["SOC_Std"] == pytest.approx(100 * np.hypot(0.01, extra), abs=0.01)
     assert out["Status"] == Status.CONVERGING
-    for off_s in (None, 1000.0):
-        with pytest.raises(ValueError, match="charged or discharged"):
+    for off_s, words in ((1000.0, "saved 1000 s ago; at up to 32 A"),
+                         (-10.0, "saved 10 s in the future"), (float("nan"), "nan s")):
+        with pytest.raises(ValueError, match=words):
             resumed(codec, 0.4, off_s)
     node, est, extra = resumed(codec, 0.4, 0.0)
     assert extra == 0.0 and est.calls == [] and node.estimate.soc_std == 0.01

@@ -73,7 +73,8 @@ def charged_offline() -> Recording:
 def test_a_state_from_before_an_offline_charge_is_not_resumed(charged_offline, caplog):
     """Saved at 20 %, the pack charged to 90 % in the 6120 s the daemon was off: 32 A for
     that long could have moved the SOC anywhere, so the state is refused (it resumed at
-    20 % ± 1 %, TRACKING, 48-77 points low), and the start from the voltage never reports
+    20 % ± 1 %: TRACKING with |e| > 2σ on 8738 of these 12 000 samples, -69.6 % after the
+    rest), and the start from the voltage never reports
     TRACKING with |e| > 2σ (measured after the 10 min at rest: -19.6 % ± 16.9 %; the
     estimator does not take a 30 s rest's voltage on the plateau for an OCV)."""
     rec = charged_offline

@@ -100,3 +100,38 @@ def test_resume_corrupt_and_save_at_exit(channel, tmp_path, caplog):
             third.stop()
     assert any("cannot resume: state file" in r.getMessage() and "checksum" in r.getMessage()
                and "(OCV)" in r.getMessage() for r in caplog.records), caplog.text
+
+
+def test_resume_widens_for_the_time_off_and_refuses_an_old_state(channel, tmp_path, caplog):
+    """The same state file stamped 2 s ago resumes with the SOC σ widened (log line) and
+    stamped 1 h ago (32 A could have moved the SOC anywhere) is refused: OCV start; the
+    save at exit carries the last sample's time, not the exit's."""
+    state = tmp_path / "state.json"
+    first = Running(channel, state, initial_soc=0.7)
+    try:
+        first.collect(lambda: first.cycles)
+        first.play(20)
+        first.collect(lambda: first.cycles[-1].rx_accepted == 20)
+        time.sleep(1.0)  # no input for 1 s before the exit
+    finally:
+        first.stop()
+    store = persistence.StateStore(state)
+    saved = store.read()
+    assert time.time() - saved.saved_at_unix_s >= 1.0
+    std = saved.payload["estimate"]["soc_std"]
+    for age_s, words in ((2.0, "resumed from state file"), (3600.0, "cannot resume")):
+        store.save(saved.payload, time.time() - age_s)
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="bms_node"):
+            run = Running(channel, state, initial_soc=None)
+            try:
+                run.collect(lambda r=run: r.cycles)
+            finally:
+                run.stop()
+        line = next(r.getMessage() for r in caplog.records if words in r.getMessage())
+        print(line)
+        if age_s == 2.0:
+            assert run.cycles[0].soc_std > std and "1σ widened by" in line
+        else:
+            assert run.cycles[0].status is Status.INITIALIZING
+            assert "saved 3600 s ago; at up to 32 A" in line and "(OCV)" in line

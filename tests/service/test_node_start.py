@@ -112,7 +112,7 @@ def test_a_wrong_clock_is_caught_by_the_first_rest(charged_offline, caplog):
     assert "resumed state contradicts the rested voltage: 3.355 V after 30 s" in caplog.text
 
 
-def test_a_fresh_state_resumes_with_its_sigma():
+def test_a_fresh_state_resumes_with_its_sigma(caplog):
     """Saved at 90 % 5 s ago and the pack still there: resumed with σ widened by 0.3 %, the
     first rest agrees (no restart), and the estimate stays within 0.2 % for 1 min."""
     rec = make_recording(profiles.concatenate([profiles.rest(60.0)]), soc0=0.9, seed=1)
@@ -123,8 +123,10 @@ def test_a_fresh_state_resumes_with_its_sigma():
     assert node.estimate.soc_std == pytest.approx(np.hypot(saved_std, 0.0032), rel=0.01)
     calls = []
     node.estimator.init_from_voltage = calls.append
-    soc, std, status = feed(node, rec)
-    assert calls == [] and node._rest_check is None  # checked, agreed, not restarted
+    with caplog.at_level(logging.INFO):
+        soc, std, status = feed(node, rec)
+    assert calls == []  # not restarted
+    assert "resumed state agrees with the rested voltage: 3.348 V after 30 s" in caplog.text
     assert np.max(np.abs(soc - 0.9)) < 0.002 and std[-1] < 0.015
     assert status[-1] == Status.TRACKING
 

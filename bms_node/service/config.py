@@ -116,6 +116,20 @@ class StatusConfig:
 
 
 @dataclass(frozen=True)
+class PackConfig:
+    """A pack of ``cells`` series cells (PACK_CellVoltage frames, one estimate per cell,
+    :mod:`bms_node.service.pack_node`), all of the one cell file; per cell optionally a
+    capacity and a resistance factor (× the file's capacity; × Rb and Rp)."""
+
+    cells: int
+    capacity_factors: tuple[float, ...] | None = None
+    resistance_factors: tuple[float, ...] | None = None
+
+
+MAX_PACK_CELLS = 200  # the DBC's cell signals (tools/pack-dbc)
+
+
+@dataclass(frozen=True)
 class RestCheckConfig:
     """The first rest after a start: when the cell has rested (|I| ≤ ``current_c`` ×
     capacity, i.e. C-rate, for ``duration_s`` of measurement time), its voltage is taken
@@ -150,6 +164,8 @@ class NodeConfig:
     state_save_interval_s: float = 0.5
     #: input from the vehicle's own DBC (bms_node.can.signal_map); None: PACK_Measurement
     signal_map: Path | None = None
+    #: a pack of series cells; None: one cell (PACK_Measurement's voltage is the cell's)
+    pack: PackConfig | None = None
     source: str = field(default="<memory>", compare=False)
 
 
@@ -262,7 +278,42 @@ def from_dict(data: Any, source: str = "<memory>", base: Path | None = None) -> 
     if "state_save_interval_s" in data:
         kwargs["state_save_interval_s"] = _typed(source, "state_save_interval_s",
                                                  data["state_save_interval_s"], float)
+    if data.get("pack") is not None:
+        kwargs["pack"] = _pack(source, data["pack"])
     return validate(NodeConfig(**kwargs))
+
+
+def _pack(source: str, data: Any) -> PackConfig:
+    """The ``pack`` section: ``cells`` (int), optional ``capacity_factors`` and
+    ``resistance_factors`` (one number per cell)."""
+    if not isinstance(data, Mapping):
+        raise _fail(source, "pack", f"expected a mapping, got {type(data).__name__}")
+    allowed = [f.name for f in dataclasses.fields(PackConfig)]
+    for key in data:
+        if key not in allowed:
+            raise _fail(source, f"pack.{key}", f"unknown key (allowed: {', '.join(allowed)})")
+    if "cells" not in data:
+        raise _fail(source, "pack.cells", "missing")
+    cells = _typed(source, "pack.cells", data["cells"], int)
+    if not 1 <= cells <= MAX_PACK_CELLS:
+        raise _fail(source, "pack.cells", f"must be in 1..{MAX_PACK_CELLS}, got {cells}")
+    factors: dict[str, tuple[float, ...] | None] = {}
+    for key in ("capacity_factors", "resistance_factors"):
+        value = data.get(key)
+        if value is None:
+            factors[key] = None
+            continue
+        if not isinstance(value, list) or len(value) != cells:
+            raise _fail(source, f"pack.{key}", f"expected a list of {cells} numbers (one per "
+                        f"cell), got {value!r:.80}")
+        numbers = tuple(_typed(source, f"pack.{key}[{i}]", v, float)
+                        for i, v in enumerate(value))
+        bad = [i for i, v in enumerate(numbers) if not 0.2 <= v <= 5.0]
+        if bad:
+            raise _fail(source, f"pack.{key}[{bad[0]}]", f"must be in [0.2, 5], got "
+                        f"{numbers[bad[0]]}")
+        factors[key] = numbers
+    return PackConfig(cells, factors["capacity_factors"], factors["resistance_factors"])
 
 
 def validate(cfg: NodeConfig) -> NodeConfig:
@@ -274,6 +325,11 @@ def validate(cfg: NodeConfig) -> NodeConfig:
     for key, p in (("cell", cfg.cell), ("dbc", cfg.dbc), ("signal_map", cfg.signal_map)):
         if p is not None and not p.is_file():
             raise _fail(src, key, f"no such file: {p}")
+    if cfg.pack is not None:  # what a pack does not have yet, named rather than ignored
+        for key, value in (("signal_map", cfg.signal_map), ("state_file", cfg.state_file)):
+            if value is not None:
+                raise _fail(src, key, f"not supported with a pack (pack.cells "
+                            f"{cfg.pack.cells}) yet; remove it or the pack section")
     if cfg.initial_soc is not None and not 0.0 <= cfg.initial_soc <= 1.0:
         raise _fail(src, "initial_soc", f"must be in [0, 1], got {cfg.initial_soc}")
     if cfg.log_level not in LOG_LEVELS:

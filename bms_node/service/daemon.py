@@ -50,11 +50,14 @@ from can.interfaces.socketcan.socketcan import SocketcanBus
 from bms_node import persistence, systemd
 from bms_node.can.bus import open_bus, receive_nowait, send
 from bms_node.can.codec import BmsCodec, MeasurementDecoder
+from bms_node.can.pack_codec import CELL_VOLTAGE, PackCodec
 from bms_node.can.signal_map import MappedInput, SignalMapError, load_signal_map
+from bms_node.estimation.pack import PackEstimator
 from bms_node.service.collector import IdleCollector
 from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog
 from bms_node.service.node import Estimator, EstimatorNode
+from bms_node.service.pack_node import PackEstimatorNode
 
 log = logging.getLogger(__name__)
 
@@ -98,13 +101,14 @@ class Daemon:
         automatic collection, as for daemons run inside a test process).
     """
 
-    def __init__(self, cfg: NodeConfig, make_estimator: Callable[[], Estimator],
+    def __init__(self, cfg: NodeConfig, make_estimator: Callable[[], Estimator | PackEstimator],
                  collector: IdleCollector | None = None) -> None:
         self.cfg = cfg
-        self.codec = BmsCodec(cfg.dbc)
+        self.codec = BmsCodec(cfg.dbc) if cfg.pack is None else PackCodec(cfg.pack.cells,
+                                                                           cfg.dbc)
         self.decoder = input_decoder(cfg, self.codec)
         self.estimator = make_estimator()
-        self.node: EstimatorNode | None = None
+        self.node: EstimatorNode | PackEstimatorNode | None = None
         self.bus: can.BusABC | None = None
         self._send_log = RateLimitedLog(log)
         self._bus_log = RateLimitedLog(log)
@@ -167,7 +171,10 @@ class Daemon:
     # --- start-up ---------------------------------------------------------------------
     def _open_bus(self) -> can.BusABC:
         bus_cfg = self.cfg.bus
-        bus = open_bus(bus_cfg.interface, bus_cfg.channel, [self.decoder.input_frame_id])
+        inputs = [self.decoder.input_frame_id]
+        if isinstance(self.codec, PackCodec):
+            inputs.append(self.codec.frame_id(CELL_VOLTAGE))
+        bus = open_bus(bus_cfg.interface, bus_cfg.channel, inputs)
         sock = getattr(bus, "socket", None)
         wanted = bus_cfg.receive_buffer_bytes
         if wanted and isinstance(sock, socket.socket):
@@ -206,9 +213,14 @@ class Daemon:
         if handle_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, self.stop)
-        self.node = EstimatorNode(self.estimator, self.codec, self.cfg, time.monotonic(),
-                                  self.decoder)
-        self._restore(self.node)
+        if isinstance(self.codec, PackCodec):
+            assert isinstance(self.estimator, PackEstimator)
+            self.node = PackEstimatorNode(self.estimator, self.codec, self.cfg,
+                                          time.monotonic())
+        else:
+            self.node = EstimatorNode(self.estimator, self.codec, self.cfg, time.monotonic(),
+                                      self.decoder)
+            self._restore(self.node)
         self._send(self.node.publish_now(time.monotonic()))
         self._watch()
         if self._collector is not None:

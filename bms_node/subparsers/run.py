@@ -46,9 +46,21 @@ def _run(args: argparse.Namespace) -> int:
 
     try:
         cell = load_cell(cfg.cell)
-        daemon = Daemon(cfg, lambda: make_estimator(cfg.estimator, cell,
-                                                    soc0=cfg.initial_soc, seed=cfg.seed),
-                        IdleCollector())
+        pack = cfg.pack
+        if pack is None:
+            def build() -> object:
+                return make_estimator(cfg.estimator, cell, soc0=cfg.initial_soc,
+                                      seed=cfg.seed)
+        else:
+            from bms_node.estimation import load_config as load_estimator
+            from bms_node.estimation.pack import PackEstimator
+
+            def build() -> object:
+                return PackEstimator(load_estimator(cfg.estimator), cell, pack.cells,
+                                     soc0=cfg.initial_soc, seed=cfg.seed,
+                                     capacity_factors=pack.capacity_factors,
+                                     resistance_factors=pack.resistance_factors)
+        daemon = Daemon(cfg, build, IdleCollector())
     except DbcError as exc:
         log.error("%s: key 'dbc' (--dbc): %s", cfg.source, exc)
         return EXIT_CONFIG

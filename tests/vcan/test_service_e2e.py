@@ -36,7 +36,7 @@ BIN = Path(sys.executable).parent
 PROFILE, SEED, TRUE_SOC0, INITIAL_SOC, ESTIMATOR = "udds", 1, 0.9, 0.5, "ekpf-dpr"
 TIME_SCALE = 10.0
 REPLAY_PERIOD_S = 0.007
-STALL_S = 0.6  # the replayed daemon is stopped this long mid-replay
+STALL_S = 1.2  # the replayed daemon is stopped this long mid-replay
 DECODED_FRAMES = 1000
 UDDS_SAMPLES = 13690  # the whole UDDS profile (1369 s at 10 Hz)
 SAMPLES = UDDS_SAMPLES
@@ -229,10 +229,12 @@ def test_canplayer_replay_into_a_fresh_daemon_reproduces_the_soc_trace(udds_run,
     # The run's measurement frames only (its BMS frames would mix with the fresh daemon's),
     # re-timed to one per REPLAY_PERIOD_S: faster than recorded (10 ms), which changes nothing
     # because the daemon's time base is the alive counter, not the arrival time. Mid-replay
-    # the daemon is stopped (SIGSTOP) for STALL_S: ~85 frames (8.5 s of measurement time)
+    # the daemon is stopped (SIGSTOP) for STALL_S: ~170 frames (17 s of measurement time)
     # wait in its socket; their receive timestamps say they came at ~14x, under the 25x
     # pace limit, so none is shed (timed from the wake-up they were: CI on 8dddbf9 lost 2
-    # samples to a 0.12 s stall).
+    # samples to a 0.12 s stall). A replay whose sender may itself stall sends a burst when
+    # it catches up (canplayer sends late frames at once: 23 shed in a busy CI run), so this
+    # daemon allows a 5 s burst (timing.pace_burst_s, a setting for replays; default 1 s).
     lines = [x for x in udds_run.log.read_text().splitlines() if " 120#" in x]
     assert len(lines) == SAMPLES
     replay = tmp_path / "measurements.log"
@@ -250,8 +252,13 @@ def test_canplayer_replay_into_a_fresh_daemon_reproduces_the_soc_trace(udds_run,
         _, err = player.communicate(timeout=SAMPLES * REPLAY_PERIOD_S * 2 + 60)
         assert player.returncode == 0, err
 
+    config = tmp_path / "node.yaml"
+    config.write_text((ROOT / "config" / "node.yaml").read_text().replace(
+        "pace_burst_s: 1.0 ", "pace_burst_s: 5.0 "))
+    assert "pace_burst_s: 5.0" in config.read_text()
     try:
-        frames, err = serve(procs, feed, SAMPLES, 30, tmp_path / "replayed.log")
+        frames, err = serve(procs, feed, SAMPLES, 30, tmp_path / "replayed.log",
+                            [*DAEMON_ARGS, "--config", str(config)])
     finally:
         procs.close()
     original = sample_cycles(udds_run.cycles)

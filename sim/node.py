@@ -202,7 +202,9 @@ def load_pack(args: argparse.Namespace) -> tuple[PackRecording, np.ndarray]:
     soc0 = args.soc0 if args.soc0 is not None else DEFAULT_SOC0.get(args.profile, 0.1)
     cells = sim_pack.draw_cells(args.cells, soc0, args.seed,
                                 sim_pack.PackSpread(weak_cell=weak))
-    pack = sim_pack.simulate_pack(args.profile, cells, args.seed, not args.no_noise)
+    samples = None if args.duration is None else max(1, round(args.duration / SAMPLE_PERIOD_S))
+    pack = sim_pack.simulate_pack(args.profile, cells, args.seed, not args.no_noise,
+                                  samples=samples)
     return pack, load_params().capacity_ah * cells.capacity_factor
 
 

@@ -92,11 +92,16 @@ def cell_params(base: SimCellParams, capacity_factor: float,
 
 def simulate_pack(profile: str | Profile, cells: PackCells, seed: int = 0, noise: bool = True,
                   base: SimCellParams | None = None,
-                  sensor_params: SensorParams | None = None) -> PackRecording:
-    """Run ``profile`` (a name for :func:`sim.profiles.build` or a :class:`Profile`) through
-    every cell of ``cells``; sensor seeds ``seed`` (current, cell 0's voltage), seed + i."""
+                  sensor_params: SensorParams | None = None,
+                  samples: int | None = None) -> PackRecording:
+    """Run ``profile`` (a name for :func:`sim.profiles.build` or a :class:`Profile`; its
+    first ``samples`` samples if given) through every cell of ``cells``; sensor seeds
+    ``seed`` (current, cell 0's voltage), seed + i."""
     if isinstance(profile, str):
         profile = profiles.build(profile)
+    if samples is not None:
+        profile = Profile(profile.time_s[:samples], profile.current_a[:samples],
+                          profile.segment[:samples])
     base = base or load_params()
     runs = []
     for i in range(len(cells.soc0)):

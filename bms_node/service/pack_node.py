@@ -4,12 +4,14 @@ Like :class:`bms_node.service.node.EstimatorNode` (no bus, no clock of its own) 
 of ``pack.cells`` series cells. One sample is the PACK_Measurement frame (pack current and
 voltage; the alive counter, range and plausibility checks of :class:`InputValidator`, with
 voltage limits and resistances × the cell count) plus the PACK_CellVoltage frames with the
-same counter. A sample is stepped once all its frames are in, or, when a frame of a later
-sample arrives first, with the cells it lacks as missing (those cells are only predicted:
-an instant is never mixed with another). A cell voltage outside ``input_limits`` counts as
-rejected ("range") and is missing; a pack voltage more than ``PACK_SUM_TOLERANCE_V`` +
-1 % from the sum of the cells is counted (``pack_sum_mismatch``) and logged, and the
-cells are used. Cell frames without their PACK_Measurement are dropped.
+same counter. A sample is stepped once all its frames are in, or, when the measurement
+of a later sample arrives first, with the cells it lacks as missing (those cells are
+only predicted: an instant is never mixed with another). The watchdog never closes a
+sample: after a stall its frames may still wait in the socket. A cell voltage outside
+``input_limits`` counts as rejected ("range") and is missing; a pack voltage more than
+``PACK_SUM_TOLERANCE_V`` + 1 % from the sum of the cells is counted
+(``pack_sum_mismatch``) and logged, and the cells are used. Cell frames without their
+PACK_Measurement are dropped.
 
 Each step publishes BMS_PackSOC, BMS_PackLimits, the BMS_CellSOC frames, BMS_Diag and
 BMS_DiagRx; the watchdog tick publishes the last estimate while samples lapse (input stale
@@ -129,8 +131,7 @@ class PackEstimatorNode:
         if now_s - self._last_publish_s < lapse:
             return []
         stale = now_s - self._last_valid_s > timing.stale_timeout_s
-        if stale:
-            out = self._close(now_s)  # a sample whose cells never all came
+        if stale:  # a pending sample stays open: its frames may wait in the socket
             if not self._stale:
                 log.warning("no valid input sample for %.2f s: status input %s",
                             now_s - self._last_valid_s,
@@ -139,8 +140,6 @@ class PackEstimatorNode:
             if self.initialized:
                 self.diag.missed_cycles += 1
             self.validator.resync()
-            if out:
-                return out
         if not publish:
             return []
         self._tick_publishing = True

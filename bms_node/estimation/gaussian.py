@@ -31,6 +31,7 @@ segment search and one ``take`` interpolate several tables at once.
 from __future__ import annotations
 
 import bisect
+import copy
 
 import numpy as np
 
@@ -102,6 +103,15 @@ class ModelTables:
         self._axis_list = axis.tolist()
         self._rb_list = self.rb.tolist()
         self._rb_slopes = (np.diff(self.rb) / np.diff(axis)).tolist()
+
+    def for_rows(self, rows: slice) -> ModelTables:
+        """These tables for the batch rows ``rows`` (per-row settings sliced, tables shared)."""
+        part = copy.copy(self)
+        for name in ("impedance_soc", "capacity_factor", "resistance_factor"):
+            value = getattr(self, name)
+            if isinstance(value, np.ndarray):
+                setattr(part, name, value[rows])
+        return part
 
     def _output_lines(self, values: np.ndarray) -> np.ndarray:
         """:func:`_lines` of ``values`` plus a third row, the slope the C row uses."""
@@ -384,7 +394,29 @@ def _guard(cov: np.ndarray) -> None:
         cov[_OFF] = off
 
 
+QUADRATURE_ROWS = 2048  # rows per block of the quadrature grid (bounds its memory)
+
+
 def quadrature_update(state: np.ndarray, tables: ModelTables, current_a: float,
+                      voltage_v: float | np.ndarray, r_v2: float, gate_sigma: float = 0.0,
+                      points: int = 128
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`quadrature_block` over the batch, ``QUADRATURE_ROWS`` rows at a time: the
+    grid is rows × ``points`` arrays, ~20 MB each for a pack of 96 cells × 200 particles
+    in one block (the daemon peaked at 366 MB). Rows are independent, so this is exact."""
+    n = state.shape[1]
+    if n <= QUADRATURE_ROWS:
+        return quadrature_block(state, tables, current_a, voltage_v, r_v2, gate_sigma, points)
+    parts = []
+    for start in range(0, n, QUADRATURE_ROWS):
+        rows = slice(start, min(n, start + QUADRATURE_ROWS))
+        volts = voltage_v if np.ndim(voltage_v) == 0 else voltage_v[rows]
+        parts.append(quadrature_block(state[:, rows], tables.for_rows(rows), current_a, volts,
+                                      r_v2, gate_sigma, points))
+    return tuple(np.concatenate(columns) for columns in zip(*parts, strict=True))
+
+
+def quadrature_block(state: np.ndarray, tables: ModelTables, current_a: float,
                       voltage_v: float | np.ndarray, r_v2: float, gate_sigma: float = 0.0,
                       points: int = 128
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

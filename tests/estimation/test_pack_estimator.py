@@ -152,3 +152,34 @@ def test_pack_soc_is_limited_by_the_weakest_cell_each_way():
     # a small cell limits discharge although its SOC is not the lowest
     small = pack_soc(np.array([0.30, 0.32]), np.array([0.01, 0.01]), np.array([8.0, 6.0]))
     assert small.min_cell == 1
+
+
+def test_the_quadrature_in_blocks_is_the_quadrature(monkeypatch):
+    """Rows are independent: blocks of 150 rows (across cells' particle sets) give the
+    same pack run, bit for bit, as one block. Half the SOC variance in each particle
+    (σ 21 % > quadrature_soc_std) makes every step take the quadrature."""
+    from bms_node.estimation import gaussian
+
+    cell = make_cell()
+    recs = [model_recording(cell, duration_s=3.0, soc0=s, seed=k)
+            for k, s in enumerate((0.2, 0.5, 0.8))]
+    raw = yaml.safe_load(resolve_config_path("ekpf-dpr").read_text())
+    raw["particles"]["initial_spread"] = 0.5
+    config = config_from_dict(raw)
+    blocks = []
+    block = gaussian.quadrature_block
+    monkeypatch.setattr(gaussian, "quadrature_block",
+                        lambda state, *a, **k: blocks.append(state.shape[1]) or block(
+                            state, *a, **k))
+
+    def trace():
+        pack = PackEstimator(config, cell, 3, soc0=0.5, seed=4)
+        return np.array([pack.step(recs[0].current_a[k], [r.voltage_v[k] for r in recs],
+                                   0.1).soc for k in range(len(recs[0].time_s))])
+
+    whole = trace()
+    assert set(blocks) == {600}
+    blocks.clear()
+    monkeypatch.setattr(gaussian, "QUADRATURE_ROWS", 150)
+    np.testing.assert_array_equal(trace(), whole)
+    assert set(blocks) == {150}

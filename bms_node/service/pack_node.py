@@ -31,7 +31,7 @@ import numpy as np
 
 from bms_node.can.codec import FrameError, Measurement, Status
 from bms_node.can.pack_codec import CELL_VOLTAGE, VOLTAGE_CELLS, PackCodec, PackOut, groups
-from bms_node.estimation.pack import PackEstimate, PackEstimator, pack_soc
+from bms_node.estimation.pack import PackEstimate, PackEstimator, PackSoc, pack_soc
 from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog
 from bms_node.service.node import Diagnostics
@@ -89,6 +89,9 @@ class PackEstimatorNode:
         self._cell_voltage_id = codec.frame_id(CELL_VOLTAGE)
         self._pending: _Sample | None = None
         self._estimate: PackEstimate | None = None
+        #: the last stepped sample: its alive counter and sample periods (for offline use)
+        self.last_counter = -1
+        self.last_periods = 0
         self._last_valid_s = start_s
         self._last_publish_s = start_s
         self._rejected_since_valid = False
@@ -153,7 +156,7 @@ class PackEstimatorNode:
         """One line of the counters, for the log at exit."""
         d = self.diag
         rejected = ", ".join(f"{r} {n}" for r, n in sorted(d.rejected.items()))
-        soc = "none" if self._estimate is None else f"{100 * self._pack().soc:.2f} %"
+        soc = "none" if self._estimate is None else f"{100 * self.last_pack.soc:.2f} %"
         return (f"pack of {self.cells} cells: accepted {d.rx_accepted} samples "
                 f"({self.incomplete_samples} with cells missing), rejected: {rejected or 'none'}"
                 f"; missed cycles {d.missed_cycles}; pack-sum mismatches "
@@ -205,6 +208,7 @@ class PackEstimatorNode:
                                   f"to {total:.3f} V: using the cells", now_s)
         self.diag.rx_accepted += 1
         self.diag.missed_cycles += pending.periods - 1
+        self.last_counter, self.last_periods = pending.counter, pending.periods
         dt_s = pending.periods * self.cfg.timing.sample_period_s
         current_a = self.cfg.current_sensor.true_current_a(m.current_a)
         began = time.perf_counter()
@@ -219,9 +223,17 @@ class PackEstimatorNode:
         self._tick_publishing = False
         return self._publish(now_s, stale=False)
 
-    def _pack(self):
-        e = self._estimate
-        assert e is not None
+    @property
+    def last_estimate(self) -> PackEstimate:
+        """The estimate of the last stepped sample. :raises ValueError: none yet."""
+        if self._estimate is None:
+            raise ValueError("no sample stepped yet")
+        return self._estimate
+
+    @property
+    def last_pack(self) -> PackSoc:
+        """The pack SOC of :attr:`last_estimate`."""
+        e = self.last_estimate
         return pack_soc(e.soc, e.soc_std, self.estimator.capacity_ah)
 
     def _publish(self, now_s: float, stale: bool) -> list[can.Message]:
@@ -231,7 +243,7 @@ class PackEstimatorNode:
             cell_soc, cell_std = np.zeros(self.cells), np.ones(self.cells)
             mismatch = False
         else:
-            p = self._pack()
+            p = self.last_pack
             pack_soc_, pack_std, low, high = p.soc, p.soc_std, p.min_cell, p.max_cell
             cell_soc, cell_std = e.soc, e.soc_std
             mismatch = bool(np.any(e.model_mismatch_v > 0.0))

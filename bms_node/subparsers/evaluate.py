@@ -8,6 +8,8 @@ import math
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from bms_node import resources
 from bms_node.calibration import GAIN_MAX, GAIN_MIN, CurrentSensor
 from bms_node.can.codec import DbcError
@@ -18,8 +20,10 @@ from bms_node.evaluation import metrics
 from bms_node.evaluation.evaluate import DEFAULT_CONFIGS, evaluate, format_table, to_json
 from bms_node.evaluation.inputs import PROFILE_PREFIX, load_recording
 from bms_node.evaluation.trace import write_trace
+from bms_node.io.canlog import log_suffix
 from bms_node.model import CellFileError, load_cell
 from bms_node.recording import RecordingError
+from bms_node.service.config import MAX_PACK_CELLS
 
 EXIT_CONFIG = 78  # a bad signal map or DBC, as for bms-node run
 
@@ -72,6 +76,10 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--hold", type=float, default=metrics.HOLD_S,
                    help="time the error must stay in the band, s (default %(default)s)")
     p.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    p.add_argument("--cells", type=int, metavar="N",
+                   help="LOG is a CAN log of a pack of N series cells (PACK_Measurement + "
+                        "PACK_CellVoltage, e.g. candump -L of bms-sim --cells N): run the "
+                        "pack estimator as the daemon does and score every cell and the pack")
     p.add_argument("--trace", type=Path, metavar="CSV",
                    help="write the per-sample estimate (time_s, dt_s, soc, soc_std, up_v, wp, "
                         "innovation_v, model_mismatch_v, status, soc_true if known) of "
@@ -101,6 +109,8 @@ def main(args: argparse.Namespace) -> int:
             print(f"bms-node evaluate: {flag} {problem}", file=sys.stderr)
             return 2
     recorded = args.csv if args.csv is not None else args.log
+    if args.cells is not None:
+        return _pack(args, recorded)
     if recorded is None and (args.signal_map is not None or args.dbc is not None):
         print("bms-node evaluate: --signal-map and --dbc decode a CAN log: give the log "
               "(LOG or --csv), not a --profile", file=sys.stderr)
@@ -155,3 +165,71 @@ def main(args: argparse.Namespace) -> int:
                 for r in results))
         print(format_table(results, args.band, args.hold))
     return 0
+
+
+def _pack(args: argparse.Namespace, log: Path | None) -> int:
+    """``evaluate --cells N LOG``: per-cell and pack scores of the pack estimator."""
+    from bms_node.estimation import load_config
+    from bms_node.evaluation.pack import evaluate_pack_log
+    from bms_node.service.config import load_config as load_node_config
+
+    if log is None or log_suffix(log) is None:
+        print("bms-node evaluate: --cells needs a CAN log of the pack (LOG: .log, .asc, "
+              ".blf, ...)", file=sys.stderr)
+        return 2
+    if not 1 <= args.cells <= MAX_PACK_CELLS or (args.config and len(args.config) != 1):
+        print(f"bms-node evaluate: --cells must be in 1..{MAX_PACK_CELLS}, with at most one "
+              "--config", file=sys.stderr)
+        return 2
+    name = args.config[0] if args.config else "ekpf-dpr"
+    try:
+        result = evaluate_pack_log(log, load_config(name), load_cell(args.cell), args.cells,
+                                   load_node_config(resources.node_yaml_path()),
+                                   soc0=args.soc0_est, seed=args.seed, dbc=args.dbc)
+    except DbcError as exc:
+        print(f"bms-node evaluate: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except (RecordingError, CellFileError, EstimatorConfigError, ValueError) as exc:
+        print(f"bms-node evaluate: {exc}", file=sys.stderr)
+        return 2
+    cells = result.cell_metrics(args.band, args.hold)
+    pack = result.pack_metrics(args.band, args.hold)
+    cells_2sigma, pack_2sigma = result.within_2sigma()
+    if args.json:
+        print(json.dumps({"source": str(log), "config": name, "cells": args.cells,
+                          "samples": len(result.time_s),
+                          "cell_metrics": [m.to_dict() for m in cells],
+                          "pack_metrics": None if pack is None else pack.to_dict(),
+                          "cell_within_2sigma_all": [None if np.isnan(v) else float(v)
+                                                     for v in cells_2sigma],
+                          "pack_within_2sigma_all": pack_2sigma,
+                          "final_pack_soc": float(result.pack_soc[-1]),
+                          "final_min_cell": int(result.min_cell[-1]) + 1}, indent=2))
+        return 0
+    print(f"input: {log}   {args.cells} cells, {name}, {len(result.time_s)} samples, "
+          f"estimator start SOC {100 * args.soc0_est:.0f} %")
+    print(f"{'':10s} {'conv. s':>9s} {'mean %':>7s} {'max %':>7s} {'2σ all':>8s} "
+          f"{'end est %':>10s} {'true %':>7s}")
+    rows = [(f"cell {c + 1}", m, cells_2sigma[c], result.soc[-1, c], result.soc_std[-1, c],
+             result.soc_true[-1, c]) for c, m in enumerate(cells)]
+    rows.append(("pack", pack, pack_2sigma, result.pack_soc[-1], result.pack_soc_std[-1],
+                 result.pack_soc_true[-1]))
+    for label, m, within, est, std, true in rows:
+        print(_pack_row(label, m, within, est, std, true))
+    print(f"lowest cell at the end: {int(result.min_cell[-1]) + 1} (1-based); metrics after "
+          f"convergence (|e| < {args.band:g} % for {args.hold:g} s)")
+    return 0
+
+
+def _pack_row(label: str, m: metrics.Metrics | None, within: float | None, est: float,
+              std: float, true: float) -> str:
+    """One line of the ``--cells`` table: convergence, mean and max error after it, the
+    share of all samples within 2σ (dashes where there is no truth to score)."""
+    def pct(value: float | None, spec: str = "7.2f") -> str:
+        ok = value is not None and not math.isnan(value)
+        return f"{value:{spec}}" if ok else "      -"
+
+    conv = "never" if m is None or m.convergence_s is None else f"{m.convergence_s:.0f}"
+    within = None if within is None or math.isnan(within) else 100 * within
+    return (f"{label:10s} {conv:>9s} {pct(m and m.mean_error_pct)} {pct(m and m.max_error_pct)} "
+            f"{pct(within, '7.1f')}% {100 * est:6.2f}±{100 * std:4.1f} {100 * true:7.2f}")

@@ -73,7 +73,7 @@ def test_every_sample_is_stepped_and_published_and_the_weak_cell_is_the_minimum(
     limits = db.decode_message(out[1].arbitration_id, out[1].data)
     assert limits["MinCell"] == 4  # 1-based: the weak cell
     truth = pack[1].soc_true[2999]
-    est = node._estimate
+    est = node.last_estimate
     assert np.all(np.abs(est.soc - truth) <= 2.0 * est.soc_std)
     assert node.status in (Status.CONVERGING, Status.TRACKING)
 
@@ -87,7 +87,7 @@ def test_a_missing_cell_frame_leaves_its_cells_predicted_only(pack):
             del frames[2]  # the second PACK_CellVoltage frame: cells 4-6
         node.on_frame(frames[0], 0.1 * k)
         if k == 151:  # sample 151's measurement closed sample 150 without its cells 4-6
-            est = node._estimate
+            est = node.last_estimate
             assert np.isnan(est.innovation_v[3:6]).all()
             assert not np.isnan(est.innovation_v[np.r_[0:3, 6]]).any()
         for frame in frames[1:]:

@@ -2,12 +2,14 @@
 is what ``bms-node evaluate``'s runner computes on the same samples, to the last bit that
 the frame carries."""
 
+import contextlib
 import dataclasses
 import gc
 import threading
 import time
 import uuid
 from pathlib import Path
+from types import SimpleNamespace
 
 import can
 import cantools
@@ -42,10 +44,12 @@ def collect(bus, cycles, asm, until, timeout_s):
             cycles.append(c)
 
 
-@pytest.mark.parametrize("estimator", ["ekf-dpr", "ekpf-dpr"])
-def test_bus_soc_equals_offline_run(channel, estimator):
+@contextlib.contextmanager
+def virtual_daemon(channel: str, estimator: str = "ekf-dpr", **overrides):
+    """The daemon on python-can's virtual bus in a thread (the estimator from 50 %, seed 3),
+    with a monitor bus and a pack bus on the channel; stopped and joined on exit."""
     cfg = with_overrides(load_config(NODE_YAML), interface="virtual", channel=channel,
-                         estimator=estimator, initial_soc=0.5, seed=3)
+                         estimator=estimator, initial_soc=0.5, seed=3, **overrides)
     cfg = dataclasses.replace(cfg, log_level="warning")
     cell = load_cell(cfg.cell)
     daemon = Daemon(cfg, lambda: make_estimator(estimator, cell, soc0=0.5, seed=3))
@@ -53,20 +57,28 @@ def test_bus_soc_equals_offline_run(channel, estimator):
     pack = can.Bus(interface="virtual", channel=channel)
     thread = threading.Thread(target=daemon.run)
     thread.start()
-    codec, cycles = BmsCodec(), []
-    asm = CycleAssembler(codec)
     try:
-        collect(monitor, cycles, asm, lambda: cycles, 5.0)
-        assert cycles and cycles[0].status is Status.INITIALIZING
-        rec = make_recording("udds", seed=1).slice(0, SAMPLES)
-        PackNode(pack, codec, rec, time_scale=20).play()
-        collect(monitor, cycles, asm, lambda: cycles[-1].rx_accepted == SAMPLES, 10.0)
+        yield SimpleNamespace(daemon=daemon, monitor=monitor, pack=pack, cell=cell,
+                              thread=thread)
     finally:
         daemon.stop()
         thread.join(10.0)
         monitor.shutdown()
         pack.shutdown()
-    assert not thread.is_alive()
+
+
+@pytest.mark.parametrize("estimator", ["ekf-dpr", "ekpf-dpr"])
+def test_bus_soc_equals_offline_run(channel, estimator):
+    codec, cycles = BmsCodec(), []
+    asm = CycleAssembler(codec)
+    with virtual_daemon(channel, estimator) as v:
+        collect(v.monitor, cycles, asm, lambda: cycles, 5.0)
+        assert cycles and cycles[0].status is Status.INITIALIZING
+        rec = make_recording("udds", seed=1).slice(0, SAMPLES)
+        PackNode(v.pack, codec, rec, time_scale=20).play()
+        collect(v.monitor, cycles, asm, lambda: cycles[-1].rx_accepted == SAMPLES, 10.0)
+    assert not v.thread.is_alive()
+    cell = v.cell
     fresh = [c for c in cycles if c.rx_accepted > 0]
     assert [c.rx_accepted for c in fresh] == list(range(1, SAMPLES + 1))
     assert asm.bad_frames == 0 and asm.broken_cycles == 0
@@ -112,32 +124,20 @@ def test_a_backlog_from_a_stalled_loop_is_stepped_at_its_arrival_times(channel):
     loop is busy for 0.5 s: 70 frames (7 s of measurement time, beyond the 1 s pace burst)
     wait in the bus. Timed by their receive timestamps they arrive at 14x, under the 25x
     pace: every sample is stepped, none shed, no input conflict."""
-    cfg = with_overrides(load_config(NODE_YAML), interface="virtual", channel=channel,
-                         estimator="ekf-dpr", initial_soc=0.5, seed=3)
-    cfg = dataclasses.replace(cfg, log_level="warning")
-    cell = load_cell(cfg.cell)
-    daemon = Daemon(cfg, lambda: make_estimator("ekf-dpr", cell, soc0=0.5, seed=3))
-    monitor = can.Bus(interface="virtual", channel=channel)
-    pack = can.Bus(interface="virtual", channel=channel)
-    thread = threading.Thread(target=daemon.run)
-    thread.start()
     codec, cycles = BmsCodec(), []
     asm = CycleAssembler(codec)
-    try:
-        collect(monitor, cycles, asm, lambda: cycles, 5.0)
+    with virtual_daemon(channel) as v:
+        daemon = v.daemon
+        collect(v.monitor, cycles, asm, lambda: cycles, 5.0)
         rec = make_recording("udds", seed=1).slice(0, SAMPLES)
-        player = threading.Thread(target=PackNode(pack, codec, rec, time_scale=1 / 0.07).play)
+        player = threading.Thread(target=PackNode(v.pack, codec, rec,
+                                                  time_scale=1 / 0.07).play)
         player.start()
         time.sleep(0.15)
         assert daemon._loop is not None
         daemon._loop.call_soon_threadsafe(time.sleep, 0.5)  # the loop is busy for 0.5 s
         player.join(10.0)
-        collect(monitor, cycles, asm, lambda: cycles[-1].rx_accepted == SAMPLES, 10.0)
-    finally:
-        daemon.stop()
-        thread.join(10.0)
-        monitor.shutdown()
-        pack.shutdown()
+        collect(v.monitor, cycles, asm, lambda: cycles[-1].rx_accepted == SAMPLES, 10.0)
     assert daemon.node is not None
     assert daemon.node.diag.rx_accepted == SAMPLES
     assert daemon.node.diag.shed == 0 and daemon.node.diag.missed_cycles == 0
@@ -162,34 +162,20 @@ def test_daemon_on_a_signal_map_reads_the_vehicles_frames(channel, tmp_path):
         "dbc: vehicle.dbc\nmessage: BATT_Pack\ncurrent: PackCurrent\ncurrent_sign: "
         "discharge-positive\npack_voltage: PackVoltage\nseries: 4\nparallel: 2\n"
         "sample_period_s: 0.1\n")
-    cfg = with_overrides(load_config(NODE_YAML), interface="virtual", channel=channel,
-                         estimator="ekf-dpr", initial_soc=0.5, seed=3,
-                         signal_map=str(tmp_path / "map.yaml"))
-    cfg = dataclasses.replace(cfg, log_level="warning")
-    cell = load_cell(cfg.cell)
-    daemon = Daemon(cfg, lambda: make_estimator("ekf-dpr", cell, soc0=0.5, seed=3))
-    monitor = can.Bus(interface="virtual", channel=channel)
-    pack = can.Bus(interface="virtual", channel=channel)
-    thread = threading.Thread(target=daemon.run)
-    thread.start()
     codec, cycles = BmsCodec(), []
     asm = CycleAssembler(codec)
     rec = make_recording("udds", seed=1).slice(0, SAMPLES)
     msg = cantools.database.load_file(str(tmp_path / "vehicle.dbc")).get_message_by_name(
         "BATT_Pack")
-    try:
-        collect(monitor, cycles, asm, lambda: cycles, 5.0)
+    with virtual_daemon(channel, signal_map=str(tmp_path / "map.yaml")) as d:
+        collect(d.monitor, cycles, asm, lambda: cycles, 5.0)
         for i, v in zip(rec.current_a.tolist(), rec.voltage_v.tolist(), strict=True):
-            pack.send(can.Message(arbitration_id=msg.frame_id, is_extended_id=False,
-                                  data=msg.encode({"PackCurrent": round(-2000 * i),
-                                                   "PackVoltage": 4 * v})))
+            d.pack.send(can.Message(arbitration_id=msg.frame_id, is_extended_id=False,
+                                    data=msg.encode({"PackCurrent": round(-2000 * i),
+                                                     "PackVoltage": 4 * v})))
             time.sleep(0.005)  # 20x real time, inside timing.max_pace
-        collect(monitor, cycles, asm, lambda: cycles[-1].rx_accepted == SAMPLES, 10.0)
-    finally:
-        daemon.stop()
-        thread.join(10.0)
-        monitor.shutdown()
-        pack.shutdown()
+        collect(d.monitor, cycles, asm, lambda: cycles[-1].rx_accepted == SAMPLES, 10.0)
+    cell = d.cell
     fresh = [c for c in cycles if c.rx_accepted > 0]
     assert [c.rx_accepted for c in fresh] == list(range(1, SAMPLES + 1))
     assert all(c.missed_cycles == 0 and not any(c.rejected.values()) for c in fresh)

@@ -83,12 +83,27 @@ def stop(proc: subprocess.Popen, timeout_s: float = 20.0) -> tuple[int, str]:
     return proc.returncode, err
 
 
+def replay_config(folder: Path) -> Path:
+    """node.yaml for a time-scaled feed: ``timing.pace_burst_s`` 5 s instead of 1 s. A pack
+    node or canplayer descheduled for a moment sends the samples it is late with at once
+    (at 10x, a 0.1 s stall is 10 samples: beyond the default burst they are shed, as CI
+    saw with canplayer); the pace limit itself is tested in test_robust_service.py."""
+    config = folder / "replay-node.yaml"
+    config.write_text((ROOT / "config" / "node.yaml").read_text().replace(
+        "pace_burst_s: 1.0 ", "pace_burst_s: 5.0 "))
+    assert "pace_burst_s: 5.0" in config.read_text()
+    return config
+
+
 def serve(procs: ProcessGroup, feed, expected_samples: int, timeout_s: float,
           log: Path, daemon_args: list[str] = DAEMON_ARGS) -> tuple[list[can.Message], str]:
     """Record the bus with ``candump -L`` into ``log``, start a daemon on vcan0 (with
-    ``daemon_args``), wait until it publishes, ``feed()`` it, wait until it has accepted
-    ``expected_samples`` samples, stop it with SIGTERM.
+    ``daemon_args``; without a ``--config`` there, the shipped node.yaml with a 5 s pace
+    burst, :func:`replay_config`), wait until it publishes, ``feed()`` it, wait until it
+    has accepted ``expected_samples`` samples, stop it with SIGTERM.
     Returns (every frame of the log, the daemon's stderr)."""
+    if "--config" not in daemon_args:
+        daemon_args = [*daemon_args, "--config", str(replay_config(log.parent))]
     codec = BmsCodec()
     progress = Progress(codec)
     bus = can.Bus(interface="socketcan", channel="vcan0",
@@ -233,8 +248,8 @@ def test_canplayer_replay_into_a_fresh_daemon_reproduces_the_soc_trace(udds_run,
     # wait in its socket; their receive timestamps say they came at ~14x, under the 25x
     # pace limit, so none is shed (timed from the wake-up they were: CI on 8dddbf9 lost 2
     # samples to a 0.12 s stall). A replay whose sender may itself stall sends a burst when
-    # it catches up (canplayer sends late frames at once: 23 shed in a busy CI run), so this
-    # daemon allows a 5 s burst (timing.pace_burst_s, a setting for replays; default 1 s).
+    # it catches up (canplayer sends late frames at once: 23 shed in a busy CI run), so
+    # serve's daemon allows a 5 s burst (replay_config: timing.pace_burst_s, for replays).
     lines = [x for x in udds_run.log.read_text().splitlines() if " 120#" in x]
     assert len(lines) == SAMPLES
     replay = tmp_path / "measurements.log"
@@ -252,13 +267,8 @@ def test_canplayer_replay_into_a_fresh_daemon_reproduces_the_soc_trace(udds_run,
         _, err = player.communicate(timeout=SAMPLES * REPLAY_PERIOD_S * 2 + 60)
         assert player.returncode == 0, err
 
-    config = tmp_path / "node.yaml"
-    config.write_text((ROOT / "config" / "node.yaml").read_text().replace(
-        "pace_burst_s: 1.0 ", "pace_burst_s: 5.0 "))
-    assert "pace_burst_s: 5.0" in config.read_text()
     try:
-        frames, err = serve(procs, feed, SAMPLES, 30, tmp_path / "replayed.log",
-                            [*DAEMON_ARGS, "--config", str(config)])
+        frames, err = serve(procs, feed, SAMPLES, 30, tmp_path / "replayed.log")
     finally:
         procs.close()
     original = sample_cycles(udds_run.cycles)

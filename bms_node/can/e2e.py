@@ -28,9 +28,20 @@ class Crc8Profile1(Crc8Base):
     _check_result = 0x37
 
 
+#: CRC of each single byte: with init 0 and no final XOR, crc = TABLE[crc ^ byte] per byte
+#: (about 1 µs a frame; crccheck's bitwise ``calc`` takes 6-7 µs, and the daemon and the
+#: pack node compute 5 or 2 CRCs per sample)
+_TABLE = bytes(Crc8Profile1.calc(bytes((byte,))) for byte in range(256))
+
+
 def crc(data: bytes | bytearray, data_id: int) -> int:
-    """Profile 1 CRC of frame ``data`` (byte 0 is not covered) for DataID ``data_id``."""
-    return Crc8Profile1.calc(bytes((data_id & 0xFF, (data_id >> 8) & 0xFF)) + bytes(data[1:]))
+    """Profile 1 CRC of frame ``data`` (byte 0 is not covered) for DataID ``data_id``:
+    :class:`Crc8Profile1` over [DataID low byte, DataID high byte, data[1], ...]."""
+    table = _TABLE
+    value = table[table[data_id & 0xFF] ^ ((data_id >> 8) & 0xFF)]
+    for byte in memoryview(data)[1:]:
+        value = table[value ^ byte]
+    return value
 
 
 def protect(data: bytearray, data_id: int, counter: int) -> None:

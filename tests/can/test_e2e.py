@@ -1,6 +1,8 @@
 """E2E Profile 1: CRC known answers (frames protected by the ``autosar-e2e`` package, which
 this code replaced) and counter arithmetic."""
 
+import random
+
 import pytest
 from crccheck.crc import Crc8SaeJ1850
 
@@ -25,6 +27,14 @@ def test_crc8_known_answers():
     assert Crc8SaeJ1850.calc(bytes(4)) == 0x59
     # the net Profile 1 CRC: same polynomial, init and xorout 0 (CRC-8/GSM-A, check 0x37)
     assert crc8_sae_j1850(b"123456789", 0, 0) == 0x37 == e2e.Crc8Profile1.calc(b"123456789")
+
+
+def test_table_driven_crc_is_the_crccheck_definition():
+    rng = random.Random(7)
+    for _ in range(2000):
+        data, data_id = rng.randbytes(rng.randint(2, 8)), rng.randint(0, 0xFFFF)
+        assert e2e.crc(data, data_id) == e2e.Crc8Profile1.calc(
+            bytes((data_id & 0xFF, data_id >> 8)) + data[1:])
 
 
 # (DataID, protected frame) as autosar-e2e 1.0.0's e2e_p01_protect wrote them

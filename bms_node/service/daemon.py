@@ -142,9 +142,12 @@ class Daemon:
         """
         bus_cfg = self.cfg.bus
         self.bus = self._open_bus()
-        log.info("listening on %s %s for %s (0x%X); estimator %s, cell %s; configuration %s",
+        pack = ("" if not isinstance(self.codec, PackCodec) else
+                f" and {CELL_VOLTAGE} (0x{self.codec.frame_id(CELL_VOLTAGE):X}), a pack of "
+                f"{self.codec.cells} cells")
+        log.info("listening on %s %s for %s (0x%X)%s; estimator %s, cell %s; configuration %s",
                  bus_cfg.interface, bus_cfg.channel,
-                 self.decoder.input_name, self.decoder.input_frame_id,
+                 self.decoder.input_name, self.decoder.input_frame_id, pack,
                  self.cfg.estimator, self.cfg.cell, self.cfg.source)
         if self._store is not None:
             self._saver = persistence.BackgroundSaver(self._store, self._on_save_error)

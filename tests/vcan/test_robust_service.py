@@ -534,7 +534,11 @@ def test_soc_period_under_foreign_traffic(tmp_path, run_process):
           f"{1000 * np.percentile(mdev, 99):.1f} ms; SOC frame after its sample: median "
           f"{1000 * np.median(delay):.1f} ms, p99 {1000 * np.percentile(delay, 99):.1f} ms")
     assert foreign_rate >= 10_000
-    assert np.percentile(dev, 99) <= 0.010
+    # the daemon's own share: it publishes within 10 ms of each sample and adds at most
+    # 5 ms to the period jitter the pack node's own sending already has (CI: the pack node's
+    # period p99 was 11.2 ms on a loaded machine, the SOC's 11.0 ms, the delay p99 3.9 ms)
+    assert np.percentile(delay, 99) <= 0.010
+    assert np.percentile(dev, 99) <= max(0.010, np.percentile(mdev, 99) + 0.005)
 
 
 # --- scenario 5: a second pack node on the measurement ID ---------------------------------

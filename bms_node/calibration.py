@@ -10,6 +10,7 @@ low-rate run; where the same sensor measures on the vehicle, that is the value t
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import overload
 
 import numpy as np
 
@@ -33,6 +34,11 @@ class CurrentSensor:
     def identity(self) -> bool:
         """True if the calibration changes nothing."""
         return self.offset_a == 0.0 and self.gain == 1.0
+
+    @overload
+    def true_current_a(self, measured_a: float) -> float: ...
+    @overload
+    def true_current_a(self, measured_a: np.ndarray) -> np.ndarray: ...
 
     def true_current_a(self, measured_a: float | np.ndarray) -> float | np.ndarray:
         """The calibrated current (A) of one reading or an array of them."""

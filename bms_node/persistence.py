@@ -482,6 +482,7 @@ class BackgroundSaver:
             self._unreported += 1
             return
         if self._unreported and isinstance(exc, StateFileError):
+            assert last is not None  # saves go unreported only after one was reported
             exc = type(exc)(exc.path, f"{exc.detail} ({self._unreported} more failed "
                             f"saves in the last {now - last:.0f} s)")
         self._reported_at, self._unreported = now, 0

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -111,4 +112,5 @@ def simulate_pack(profile: str | Profile, cells: PackCells, seed: int = 0, noise
         runs.append(Sensor(sensor_params, seed + i).apply(truth) if noise else truth)
     return PackRecording(runs[0].time_s, runs[0].current_a,
                          np.stack([r.voltage_v for r in runs], axis=1),
-                         np.stack([r.soc_true for r in runs], axis=1), cells)
+                         # simulate() sets soc_true, and the sensor keeps it
+                         np.stack([cast(np.ndarray, r.soc_true) for r in runs], axis=1), cells)

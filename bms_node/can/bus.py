@@ -68,7 +68,7 @@ def socketcan_problem(channel: str) -> str | None:
     return None
 
 
-def input_filters(frame_ids: Iterable[int]) -> list[can.typechecking.CanFilterExtended]:
+def input_filters(frame_ids: Iterable[int]) -> list[can.typechecking.CanFilter]:
     """Exact-match filters for 11-bit ``frame_ids`` (extended frames excluded)."""
     return [{"can_id": i, "can_mask": STANDARD_ID_MASK, "extended": False}
             for i in sorted(set(frame_ids))]

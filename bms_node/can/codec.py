@@ -11,7 +11,7 @@ import enum
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Protocol, cast
 
 import can
 import cantools
@@ -188,7 +188,9 @@ class BmsCodec:
 
     def data_id(self, message: DbcMessage) -> int:
         """E2E DataID of ``message`` (DBC attribute ``E2EDataID``)."""
-        return int(message.dbc.attributes["E2EDataID"].value)
+        dbc = message.dbc
+        assert dbc is not None  # a message loaded from a DBC file carries its attributes
+        return int(dbc.attributes["E2EDataID"].value)
 
     # --- generic ----------------------------------------------------------------------
     def encode(self, name: str, signals: Mapping[str, float], counter: int | None = None,
@@ -228,7 +230,9 @@ class BmsCodec:
                                  "15 (E2E Profile 1 counts 0..14; 15 is invalid)")
             raise FrameError("crc", f"{msg.name} (0x{msg.frame_id:X}): E2E CRC mismatch "
                              f"(data {bytes(frame.data).hex()})")
-        return msg.name, msg.decode(bytes(frame.data), decode_choices=False, scaling=True)
+        # no container messages in the DBC and no choices decoded: a dict of numbers
+        return msg.name, cast(dict[str, float],
+                              msg.decode(bytes(frame.data), decode_choices=False, scaling=True))
 
     # --- typed ------------------------------------------------------------------------
     def encode_measurement(self, m: Measurement, timestamp: float = 0.0) -> can.Message:

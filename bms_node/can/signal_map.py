@@ -29,7 +29,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import can
 import cantools
@@ -266,7 +266,9 @@ class MappedInput:
         else:
             counter = self._numbering.next()
         try:
-            values = msg.decode(bytes(frame.data), decode_choices=False, scaling=True)
+            # not a container message, no choices decoded: numbers by signal name
+            values = cast(Mapping[str, float],
+                          msg.decode(bytes(frame.data), decode_choices=False, scaling=True))
             current = float(values[self.map.current]) * self._current_scale
             voltage = float(values[self.map.voltage]) * self._voltage_scale
         except (cantools.database.DecodeError, KeyError, TypeError, ValueError) as exc:

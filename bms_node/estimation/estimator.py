@@ -283,6 +283,7 @@ class Estimator:
             z = self._rng.standard_normal((2, self._count))
             s[SOC] = np.clip(soc + math.sqrt(spread) * soc_std * z[0], 0.0, 1.0)
             s[UP] = up_v + math.sqrt(spread) * cfg.up0_std_v * z[1]
+            assert self._particles is not None  # spread > 0 only with particles
             even = uniform_count(self._particles)
             s[SOC, :even] = (np.arange(even) + 0.5) / max(even, 1)
         s[P00] = (1.0 - spread) * soc_std**2

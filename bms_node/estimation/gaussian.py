@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import bisect
 import copy
+from typing import cast
 
 import numpy as np
 
@@ -300,13 +301,14 @@ def measurement_update(state: np.ndarray, tables: ModelTables, current_a: float,
     """
     quadrature = quadrature_soc_std is not None
     first = None
-    if not quadrature or np.maximum.reduce(state[P00]) <= quadrature_soc_std**2:
+    if quadrature_soc_std is None or np.maximum.reduce(state[P00]) <= quadrature_soc_std**2:
         first = _correct(state, tables, current_a, voltage_v, r_v2, gate_sigma,
                          split_soc_step)
     if first is None and quadrature:
         first = quadrature_update(state, tables, current_a, voltage_v, r_v2, gate_sigma)
     elif first is None:  # one tangent step would move SOC too far: progressive passes
         first = _correct(state, tables, current_a, voltage_v, r_v2 * passes, gate_sigma)
+        assert first is not None  # no max_soc_step: _correct always updates
         for _ in range(passes - 1):
             _correct(state, tables, current_a, voltage_v, r_v2 * passes, gate_sigma)
         predicted, innovation, s_pass, r_pass = first
@@ -410,10 +412,12 @@ def quadrature_update(state: np.ndarray, tables: ModelTables, current_a: float,
     parts = []
     for start in range(0, n, QUADRATURE_ROWS):
         rows = slice(start, min(n, start + QUADRATURE_ROWS))
-        volts = voltage_v if np.ndim(voltage_v) == 0 else voltage_v[rows]
+        volts = voltage_v if np.ndim(voltage_v) == 0 else cast(np.ndarray, voltage_v)[rows]
         parts.append(quadrature_block(state[:, rows], tables.for_rows(rows), current_a, volts,
                                       r_v2, gate_sigma, points))
-    return tuple(np.concatenate(columns) for columns in zip(*parts, strict=True))
+    predicted, innovation, s_var, r_used = (np.concatenate(columns)
+                                            for columns in zip(*parts, strict=True))
+    return predicted, innovation, s_var, r_used
 
 
 def quadrature_block(state: np.ndarray, tables: ModelTables, current_a: float,
@@ -450,7 +454,7 @@ def quadrature_block(state: np.ndarray, tables: ModelTables, current_a: float,
     mean_u = state[UP] + state[BIAS]
     offset = grid - m[:, None]
     mu = g + mean_u[:, None] + b_u[:, None] * offset  # E[y − v | SOC] on the grid
-    nu = (voltage_v if np.ndim(voltage_v) == 0 else voltage_v[:, None]) - mu
+    nu = (voltage_v if np.ndim(voltage_v) == 0 else cast(np.ndarray, voltage_v)[:, None]) - mu
     r_used = np.full_like(m, r_v2)
     if gate_sigma > 0.0:
         best = np.min(nu * nu, axis=1)

@@ -56,12 +56,16 @@ def format_table(results: Sequence[Result], band_pct: float = metrics.BAND_PCT,
     lines = [header, "-" * len(header)]
     for r in results:
         m = r.metrics
+        conv, mean, worst, rms_z, within, soc_std = (
+            (None,) * 6 if m is None else
+            (m.convergence_s, m.mean_error_pct, m.max_error_pct, m.rms_z,
+             m.within_2sigma and 100 * m.within_2sigma, m.mean_soc_std_pct))
         lines.append(
             f"{r.config.name:<14} {r.config.filter:<6} {r.config.model:<9} "
-            f"{num(m and m.convergence_s, '.0f'):>10} {num(m and m.mean_error_pct, '.2f'):>7} "
-            f"{num(m and m.max_error_pct, '.2f'):>6} {num(m and m.rms_z, '.2f'):>6} "
-            f"{num(m and m.within_2sigma and 100 * m.within_2sigma, '.0f'):>6}% "
-            f"{num(m and m.mean_soc_std_pct, '.2f'):>9} {r.elapsed_s:>6.1f}")
+            f"{num(conv, '.0f'):>10} {num(mean, '.2f'):>7} "
+            f"{num(worst, '.2f'):>6} {num(rms_z, '.2f'):>6} "
+            f"{num(within, '.0f'):>6}% "
+            f"{num(soc_std, '.2f'):>9} {r.elapsed_s:>6.1f}")
     lines += [
         "",
         f"SOC error e = estimate − true SOC (percentage points). converge s: first time |e| < "

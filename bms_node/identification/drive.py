@@ -27,6 +27,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import cast
 
 import numpy as np
 
@@ -118,12 +119,12 @@ class _Layout:
 def rb_from_steps(data: list[DriveData], capacity_ah: float) -> float:
     """A start value for Rb (Ω): the median of ΔU/ΔI over one-sample current steps of at
     least 0.2C (includes a little polarization)."""
-    ratios = []
+    steps: list[np.ndarray] = []
     for d in data:
         di, dv = np.diff(d.current_a), np.diff(d.voltage_v)
         big = np.abs(di) >= 0.2 * capacity_ah
-        ratios.append(dv[big] / di[big])
-    ratios = np.concatenate(ratios) if ratios else np.empty(0)
+        steps.append(dv[big] / di[big])
+    ratios = np.concatenate(steps) if steps else np.empty(0)
     ratios = ratios[ratios > 0]
     if not ratios.size:
         raise IdentificationError(
@@ -173,7 +174,8 @@ class _Problem:
         law = self.base.wp_law
         if self.has("rise_scale"):
             rise = float(self.value(theta, "rise_scale")[0])
-            law = replace(law, rise_poly=tuple(rise * c for c in law.rise_poly))
+            law = replace(law, rise_poly=cast(tuple[float, float, float],  # same length
+                                              tuple(rise * c for c in law.rise_poly)))
         return replace(self.base, ocv_v=ocv, rb_ohm=rb, rpt_ohm=rpt, cp_f=cp,
                        rpc_ohm=self.base.rpc_ohm * scale, wp_law=law), h
 
@@ -294,7 +296,7 @@ def fit_drive(base: CellParams, ocv: OcvModel, data: list[DriveData], fit_half_g
     rb1 = float(np.interp(mid, base.soc_axis, base.rb_ohm))
     rpt1 = float(np.interp(mid, base.soc_axis, base.rpt_ohm))
     tau1 = rpt1 * float(np.interp(mid, base.soc_axis, base.cp_f))
-    best = None
+    best: tuple[float, np.ndarray] | None = None
     for tau in sorted({tau1, *TAU_STARTS_S}):
         theta = _start(coarse, np.array([rb1]), np.array([rpt1]), np.array([tau]), h0, 0.0)
         theta, _ = _levenberg_marquardt(coarse.objective, theta,
@@ -303,6 +305,7 @@ def fit_drive(base: CellParams, ocv: OcvModel, data: list[DriveData], fit_half_g
         cost = float(np.sum(coarse.objective(theta) ** 2))
         if best is None or cost < best[0]:
             best = (cost, theta)
+    assert best is not None  # the loop ran at least once (tau1)
     theta1 = best[1]
 
     # stage 2: tables on the knots, from stage 1

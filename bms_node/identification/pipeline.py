@@ -16,7 +16,9 @@ Whatever the data cannot give is said in :attr:`Identification.notes` and falls 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from typing import cast
 
 import numpy as np
 
@@ -233,8 +235,8 @@ def _rpc_rows(cc_recs: list[Recording], runs: dict, soc: dict, curve: ocv_mod.Oc
 
 def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
              ocv_recs: list[Recording], options: Options | None = None,
-             check_recs: list[Recording] = (), report: bool = True,
-             drive_recs: list[Recording] = ()) -> Identification:
+             check_recs: Sequence[Recording] = (), report: bool = True,
+             drive_recs: Sequence[Recording] = ()) -> Identification:
     """Identify a cell from pulse tests and/or drive recordings, constant-current runs and
     low-rate OCV branches (see the module docstring).
 
@@ -450,8 +452,9 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
             notes.append(f"drive: the wp rise rate is not identifiable from the drive "
                          f"({where}; {why})")
         else:
-            law = replace(cell.wp_law, rise_poly=tuple(rise_scale * c
-                                                       for c in cell.wp_law.rise_poly))
+            law = replace(cell.wp_law, rise_poly=cast(tuple[float, float, float],  # same length
+                                                      tuple(rise_scale * c
+                                                            for c in cell.wp_law.rise_poly)))
             cell = replace(cell, wp_law=law)
             notes.append(f"drive: wp rise rate scaled by {rise_scale:.3f} to fit the drive")
 
@@ -483,4 +486,8 @@ def open_loop_error(cell: CellParams, rec: Recording, soc: np.ndarray, kind: str
         inside.append(float(np.sqrt(np.mean(err[inner] ** 2))) if inner.any() else np.nan)
         if midline is None:
             midline = float(np.sqrt(np.mean((sim.voltage_v - rec.voltage_v) ** 2)))
-    return VoltageFit(rec.source, kind, len(rec), *out, midline, *inside)
+    assert midline is not None  # set on the first model
+    rmse_dpr, max_dpr, rmse_thevenin, max_thevenin = out
+    inner_dpr, inner_thevenin = inside
+    return VoltageFit(rec.source, kind, len(rec), rmse_dpr, max_dpr, rmse_thevenin,
+                      max_thevenin, midline, inner_dpr, inner_thevenin)

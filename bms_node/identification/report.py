@@ -69,6 +69,7 @@ def format_report(result: Identification) -> str:
 
 def _drive_lines(result: Identification) -> list[str]:
     fit = result.drive_fit
+    assert fit is not None  # called only for a result with a drive fit
     out = [f"drive fit (Levenberg–Marquardt on the open-loop voltage, {fit.samples} samples "
            f"inside SOC 0.05–0.95, {fit.iterations} iterations): weighted RMS "
            f"{fit.rmse_v * 1e3:.2f} mV; knots at SOC "

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -101,5 +102,5 @@ def merge_rows(rows: list[RpcRow], capacity_ah: float, tolerance_c: float = 0.05
         weights = np.where(covered.any(axis=0), covered, 1.0)
         out.append(RpcRow(float(np.mean([r.current_a for r in group])),
                           np.sum(values * weights, axis=0) / np.sum(weights, axis=0),
-                          covered.any(axis=0)))
+                          cast(np.ndarray, covered.any(axis=0))))  # 2-D: an array
     return out

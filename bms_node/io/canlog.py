@@ -36,7 +36,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from bms_node.can.codec import MEASUREMENT, TRUTH, BmsCodec, FrameError
+from bms_node.can.codec import MEASUREMENT, TRUTH, BmsCodec, FrameError, MeasurementDecoder
 from bms_node.can.signal_map import MappedInput
 from bms_node.recording import MAX_TIME_STEP_S, Recording, RecordingError
 from bms_node.service.config import InputLimits
@@ -111,6 +111,7 @@ def read_log(path: str | Path, codec: BmsCodec | None = None,
         raise RecordingError(f"{path}: no such file" if not path.exists()
                              else f"{path}: not a regular file")
     codec = codec or BmsCodec()
+    source: MeasurementDecoder
     if decoder is not None:
         source, name, extended = decoder, decoder.input_name, decoder.is_extended_id
         period, has_counter, truth_id = decoder.sample_period_s, decoder.has_counter, None

@@ -204,7 +204,7 @@ def load_cell(path: str | Path) -> CellParams:
 
 def to_dict(cell: CellParams) -> dict[str, Any]:
     """The cell as plain Python data in the file schema (``from_dict`` reads it back)."""
-    def floats(a: np.ndarray) -> list:
+    def floats(a: np.ndarray | float) -> list:
         return np.asarray(a, dtype=float).tolist()
 
     law = cell.wp_law

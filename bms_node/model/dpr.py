@@ -39,7 +39,7 @@ def state_derivative(cell: CellParams, up_v: ArrayLike, current_a: ArrayLike,
 
 
 def euler_step(cell: CellParams, soc: ArrayLike, up_v: ArrayLike, current_a: ArrayLike,
-               dt_s: float, rp_ohm: ArrayLike, cp_f: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+               dt_s: float, rp_ohm: ArrayLike, cp_f: ArrayLike) -> tuple[ArrayLike, ArrayLike]:
     """Explicit Euler (Eq. 7): ``x_{k+1} = A·x_k + B·I_k`` with A, B from Rp, Cp at step k."""
     a = dt_s / (cp_f * rp_ohm)
     soc_next = soc + cell.coulombic_efficiency * dt_s / cell.capacity_c * current_a
@@ -49,7 +49,7 @@ def euler_step(cell: CellParams, soc: ArrayLike, up_v: ArrayLike, current_a: Arr
 
 def heun_step(cell: CellParams, soc: ArrayLike, up_v: ArrayLike, current_a: ArrayLike,
               next_current_a: ArrayLike, dt_s: float, rp_ohm: ArrayLike,
-              cp_f: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+              cp_f: ArrayLike) -> tuple[ArrayLike, ArrayLike]:
     """Improved Euler (Eqs. 8–10): mean of predictor ``A·x_k + B·I_k`` and corrector
     ``F·x_k + B·I_{k+1} − G·I_k``; ``a = Δt/(Cp·Rp)`` from Rp, Cp at step k."""
     a = dt_s / (cp_f * rp_ohm)
@@ -63,7 +63,7 @@ def heun_step(cell: CellParams, soc: ArrayLike, up_v: ArrayLike, current_a: Arra
 
 def step(cell: CellParams, soc: ArrayLike, up_v: ArrayLike, current_a: ArrayLike,
          next_current_a: ArrayLike, dt_s: float, wp: ArrayLike,
-         method: str = "heun") -> tuple[np.ndarray, np.ndarray]:
+         method: str = "heun") -> tuple[ArrayLike, ArrayLike]:
     """One step from k to k+1 with Rp(SOC_k, I_k, wp_k) and Cp(SOC_k); ``method`` is
     ``"heun"`` (improved Euler) or ``"euler"`` (explicit Euler, uses I_k only)."""
     rp_ohm = polarization_resistance(cell, soc, current_a, wp)

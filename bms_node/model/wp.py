@@ -11,14 +11,15 @@ from bms_node.model.params import WpLaw
 
 
 def wp_rate_per_s(law: WpLaw, current_c: np.ndarray | float, e30_c: np.ndarray | float,
-                  didt_c_per_s: np.ndarray | float) -> np.ndarray:
+                  didt_c_per_s: np.ndarray | float) -> np.ndarray | np.float64:
     """dwp/dt in 1/s by Eq. 6, from the current (C-rate, charge > 0), e30 (C) and dI/dt (C/s).
 
     Branches: ``e30 >= e30_threshold_c`` → ``fall_fluct_per_s``; else ``|dI/dt| >
     didt_fall_c_per_s`` → ``fall_step_per_s``; else ``|dI/dt| > didt_hold_c_per_s`` → 0; else
     ``a·I² + b·I + c``.
     """
-    if all(isinstance(v, float | int) for v in (current_c, e30_c, didt_c_per_s)):
+    if (isinstance(current_c, float | int) and isinstance(e30_c, float | int)
+            and isinstance(didt_c_per_s, float | int)):
         return np.float64(_rate(law, current_c, e30_c, didt_c_per_s))
     current_c = np.asarray(current_c, dtype=float)
     slope = np.abs(np.asarray(didt_c_per_s, dtype=float))
@@ -100,7 +101,7 @@ class WpTracker:
         mean = first / total
         return max(second / total - mean * mean, 0.0) ** 0.5
 
-    def state(self) -> dict[str, float | list[list[float]] | None]:
+    def state(self) -> dict[str, float | list[float] | list[list[float]] | None]:
         """JSON-serializable state; :meth:`set_state` restores it exactly."""
         return {"wp": self.wp, "previous_current_a": self.previous_current_a,
                 "updates": self._updates, "sums": list(self._sums),

@@ -160,7 +160,8 @@ class Daemon:
                 self.bus.shutdown()
             if self._saver is not None:
                 node = self.node
-                if node is not None and node.initialized and node.diag.rx_accepted:
+                # (a pack has no state file: the config refuses one, so no saver either)
+                if isinstance(node, EstimatorNode) and node.initialized and node.diag.rx_accepted:
                     # stamped with the last sample's wall time: a pack left without input
                     # may have been charged since, and the next start widens SOC for it
                     last_sample = time.time() - (time.monotonic() - node.last_sample_s)
@@ -221,6 +222,7 @@ class Daemon:
             self.node = PackEstimatorNode(self.estimator, self.codec, self.cfg,
                                           time.monotonic())
         else:
+            assert not isinstance(self.estimator, PackEstimator)
             self.node = EstimatorNode(self.estimator, self.codec, self.cfg, time.monotonic(),
                                       self.decoder)
             self._restore(self.node)
@@ -407,7 +409,8 @@ class Daemon:
         try:
             accepted = node.diag.rx_accepted
             self._send(node.on_frame(frame, self._arrival_s(frame, now_s), newest))
-            if (self._saver is not None and node.diag.rx_accepted != accepted
+            if (self._saver is not None and isinstance(node, EstimatorNode)  # no pack saver
+                    and node.diag.rx_accepted != accepted
                     and node.initialized and self._saver.store.take_due(node.sample_time_s)):
                 self._saver.submit(node.snapshot())
         except Exception:  # never let one frame stop the receive path

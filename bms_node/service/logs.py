@@ -74,6 +74,8 @@ class RateLimitedLog:
             self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
             return
         more = self._suppressed.pop(kind, 0)
-        suffix = f" ({more} more {kind} events in the last {now - last:.0f} s)" if more else ""
+        # more > 0 only for a kind logged before, so last is set (the test says so to mypy)
+        suffix = (f" ({more} more {kind} events in the last {now - last:.0f} s)"
+                  if more and last is not None else "")
         self._last[kind] = now
         self.logger.warning("%s%s", message, suffix)

@@ -67,15 +67,29 @@ UNIFORM_SOC_STD = math.sqrt(1.0 / 12.0)
 
 
 class Estimate(Protocol):
-    """What an estimator step returns (SI units, SOC a fraction)."""
+    """What an estimator step returns (SI units, SOC a fraction; read-only: a frozen
+    dataclass fits)."""
 
-    soc: float
-    soc_std: float
-    up_v: float
-    wp: float
-    rp_ohm: float
-    innovation_v: float
-    model_mismatch_v: float  # V beyond the model error the model allows for; 0: consistent
+    @property
+    def soc(self) -> float: ...
+    @property
+    def soc_std(self) -> float: ...
+    @property
+    def up_v(self) -> float: ...
+    @property
+    def wp(self) -> float: ...
+    @property
+    def rp_ohm(self) -> float: ...
+    @property
+    def innovation_v(self) -> float: ...
+    @property
+    def model_mismatch_v(self) -> float:
+        """V beyond the model error the model allows for; 0: consistent."""
+        ...
+    @property
+    def rb_scale(self) -> float:
+        """Factor on the cell file's Rb from online ohmic tracking (1: none)."""
+        ...
 
 
 class Estimator(Protocol):
@@ -295,8 +309,8 @@ class EstimatorNode:
         self.estimator.restore(snapshot)
         if extra > 0.0:
             self.estimator.widen_soc(extra)
-        values[1] = soc_std
-        self.estimate = EstimateOut(Status.TRACKING, *values, 0.0)
+        soc, _, wp, up_v, rp_ohm = values  # the saved estimate with the widened SOC σ
+        self.estimate = EstimateOut(Status.TRACKING, soc, soc_std, wp, up_v, rp_ohm, 0.0)
         self.initialized = True
         self._needs_voltage_init = False
         self._rest_check = "resumed state"

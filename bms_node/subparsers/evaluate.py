@@ -210,6 +210,7 @@ def _pack(args: argparse.Namespace, log: Path | None) -> int:
           f"estimator start SOC {100 * args.soc0_est:.0f} %")
     print(f"{'':10s} {'conv. s':>9s} {'mean %':>7s} {'max %':>7s} {'2σ all':>8s} "
           f"{'end est %':>10s} {'true %':>7s}")
+    rows: list[tuple[str, metrics.Metrics | None, float | None, float, float, float]]
     rows = [(f"cell {c + 1}", m, cells_2sigma[c], result.soc[-1, c], result.soc_std[-1, c],
              result.soc_true[-1, c]) for c, m in enumerate(cells)]
     rows.append(("pack", pack, pack_2sigma, result.pack_soc[-1], result.pack_soc_std[-1],
@@ -231,5 +232,7 @@ def _pack_row(label: str, m: metrics.Metrics | None, within: float | None, est: 
 
     conv = "never" if m is None or m.convergence_s is None else f"{m.convergence_s:.0f}"
     within = None if within is None or math.isnan(within) else 100 * within
-    return (f"{label:10s} {conv:>9s} {pct(m and m.mean_error_pct)} {pct(m and m.max_error_pct)} "
+    mean = None if m is None else m.mean_error_pct
+    worst = None if m is None else m.max_error_pct
+    return (f"{label:10s} {conv:>9s} {pct(mean)} {pct(worst)} "
             f"{pct(within, '7.1f')}% {100 * est:6.2f}±{100 * std:4.1f} {100 * true:7.2f}")

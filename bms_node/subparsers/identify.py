@@ -141,8 +141,8 @@ def run(args: argparse.Namespace) -> int:
     except RecordingError as exc:  # an input file is unreadable or malformed: data error
         return _fail(str(exc), 2)
     try:
-        result = identify(*load[:3], options, check_recs=load[3], report=not args.no_report,
-                          drive_recs=load[4])
+        result = identify(load[0], load[1], load[2], options, check_recs=load[3],
+                          report=not args.no_report, drive_recs=load[4])
         dump_cell(result.cell, args.output, header)
     except RecordingError as exc:  # an input file is unreadable or malformed: data error
         return _fail(str(exc), 2)

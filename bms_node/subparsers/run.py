@@ -6,6 +6,7 @@ import argparse
 import logging
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import can
 
@@ -20,6 +21,10 @@ from bms_node.service.config import (
     with_overrides,
 )
 from bms_node.service.logs import setup_logging
+
+if TYPE_CHECKING:  # imported where used, in _run
+    from bms_node.estimation.pack import PackEstimator
+    from bms_node.service.node import Estimator
 
 log = logging.getLogger("bms_node.run")
 EXIT_CONFIG = 78  # EX_CONFIG (sysexits.h); the unit's RestartPreventExitStatus= names it
@@ -48,14 +53,14 @@ def _run(args: argparse.Namespace) -> int:
         cell = load_cell(cfg.cell)
         pack = cfg.pack
         if pack is None:
-            def build() -> object:
+            def build() -> Estimator | PackEstimator:
                 return make_estimator(cfg.estimator, cell, soc0=cfg.initial_soc,
                                       seed=cfg.seed)
         else:
             from bms_node.estimation import load_config as load_estimator
             from bms_node.estimation.pack import PackEstimator
 
-            def build() -> object:
+            def build() -> Estimator | PackEstimator:
                 return PackEstimator(load_estimator(cfg.estimator), cell, pack.cells,
                                      soc0=cfg.initial_soc, seed=cfg.seed,
                                      capacity_factors=pack.capacity_factors,

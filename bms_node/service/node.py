@@ -53,6 +53,7 @@ from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog
 from bms_node.service.rx import InputValidator
 from bms_node.service.status import StatusLogic
+from bms_node.service.watchdog import InputWatch
 
 log = logging.getLogger(__name__)
 
@@ -159,11 +160,7 @@ class EstimatorNode:
                                         if cfg.initial_soc is None else None)
         self._rested_s = 0.0  # measurement time of the current run of rest samples
         self._sample_index = -1  # of the last accepted sample, counted in sample periods
-        self._last_valid_s = start_s
-        self._last_publish_s = start_s
-        self._rejected_since_valid = False
-        self._stale = False
-        self._tick_publishing = True  # no samples: every tick publishes
+        self._watch = InputWatch(cfg.timing, start_s, log)
         self._credit_s = cfg.timing.pace_burst_s  # measurement time the pace still allows
         self._credit_at_s = start_s
         self._conflict_until_s = -math.inf
@@ -192,18 +189,14 @@ class EstimatorNode:
             sample, periods = self.validator.accept(frame)
         except FrameError as exc:
             self.diag.rejected[exc.reason] += 1
-            self._rejected_since_valid = True
+            self._watch.rejected_since_valid = True
             if self.validator.foreign_frames != self._foreign_seen:
                 self._second_sender(now_s, str(exc))
             self._log.warning(exc.reason, f"rejected input frame ({exc.reason}): {exc}", now_s)
             return []
-        if self._stale:
-            log.info("input back after %.1f s", now_s - self._last_valid_s)
-            self._stale = False
+        self._watch.valid(now_s)
         self.diag.rx_accepted += 1
         self.diag.missed_cycles += periods - 1
-        self._last_valid_s = now_s
-        self._rejected_since_valid = False
         period = self.cfg.timing.sample_period_s
         # the pace budget: measurement time may not run ahead of wall time × max_pace
         timing = self.cfg.timing
@@ -222,35 +215,27 @@ class EstimatorNode:
         self._sample_index += periods
         dt_s = (self._sample_index * period - previous * period) if previous >= 0 else period
         self._step(sample, dt_s, now_s)
-        self._tick_publishing = False
+        self._watch.tick_publishing = False
         return self._publish(now_s, stale=False)
 
     def on_tick(self, now_s: float, publish: bool = True) -> list[can.Message]:
         """Watchdog, every ``watchdog_period_s``: publish if the sample-driven publication
-        has lapsed (with the input-stale status once ``stale_timeout_s`` has passed).
+        has lapsed (with the input-stale status once ``stale_timeout_s`` has passed;
+        :class:`bms_node.service.watchdog.InputWatch`).
 
         :param publish: False while there is no bus to publish on (no frames are encoded;
             the stale bookkeeping still runs).
         """
-        timing = self.cfg.timing
-        # samples publish; once they lapse (1.5 periods), every tick does (at most one
-        # publication per 0.75 period, so a tick right after a sample adds no extra cycle)
-        lapse = (0.75 if self._tick_publishing else 1.5) * timing.watchdog_period_s
-        if now_s - self._last_publish_s < lapse:
+        stale = self._watch.tick(now_s)
+        if stale is None:
             return []
-        stale = now_s - self._last_valid_s > timing.stale_timeout_s
         if stale:
-            if not self._stale:
-                log.warning("no valid input sample for %.2f s: status input %s",
-                            now_s - self._last_valid_s,
-                            "invalid" if self._rejected_since_valid else "stale")
-            self._stale = True
             if self.initialized:  # before the first sample no cycle is expected
                 self.diag.missed_cycles += 1
             self.validator.resync()
         if not publish:
             return []
-        self._tick_publishing = True
+        self._watch.tick_publishing = True
         return self._publish(now_s, stale=stale)
 
     @property
@@ -261,11 +246,11 @@ class EstimatorNode:
     @property
     def last_sample_s(self) -> float:
         """Monotonic time (s) the last sample was accepted (the start time before one)."""
-        return self._last_valid_s
+        return self._watch.last_valid_s
 
     def publish_now(self, now_s: float) -> list[can.Message]:
         """This cycle's frames with the current estimate (e.g. the restored one at start)."""
-        return self._publish(now_s, stale=self._stale)
+        return self._publish(now_s, stale=self._watch.stale)
 
     def snapshot(self) -> dict:
         """JSON-able state to resume from (estimator snapshot + last estimate)."""
@@ -422,10 +407,11 @@ class EstimatorNode:
 
     def _publish(self, now_s: float, stale: bool) -> list[can.Message]:
         self.status = self.status_logic.update(
-            fault=self.fault, stale=stale, rejected_while_stale=self._rejected_since_valid,
+            fault=self.fault, stale=stale,
+            rejected_while_stale=self._watch.rejected_since_valid,
             initialized=self.initialized, soc_std=self.estimate.soc_std,
             mismatch=self.mismatch, conflict=now_s < self._conflict_until_s)
-        self._last_publish_s = now_s
+        self._watch.last_publish_s = now_s
         est = self.estimate
         out = EstimateOut(self.status, est.soc, est.soc_std, est.wp, est.up_v, est.rp_ohm,
                           est.innovation_v)

@@ -37,6 +37,7 @@ from bms_node.service.logs import RateLimitedLog
 from bms_node.service.node import Diagnostics
 from bms_node.service.rx import InputValidator
 from bms_node.service.status import StatusLogic
+from bms_node.service.watchdog import InputWatch
 
 log = logging.getLogger(__name__)
 
@@ -92,11 +93,7 @@ class PackEstimatorNode:
         #: the last stepped sample: its alive counter and sample periods (for offline use)
         self.last_counter = -1
         self.last_periods = 0
-        self._last_valid_s = start_s
-        self._last_publish_s = start_s
-        self._rejected_since_valid = False
-        self._stale = False
-        self._tick_publishing = True
+        self._watch = InputWatch(cfg.timing, start_s, log)
         self._log = RateLimitedLog(log)
 
     # --- events -----------------------------------------------------------------------
@@ -114,43 +111,32 @@ class PackEstimatorNode:
             sample, periods = self.validator.accept(frame)
         except FrameError as exc:
             self.diag.rejected[exc.reason] += 1
-            self._rejected_since_valid = True
+            self._watch.rejected_since_valid = True
             self._log.warning(exc.reason, f"rejected input frame ({exc.reason}): {exc}", now_s)
             return []
         out = self._close(now_s)  # a measurement opens the next sample
         pending = self._pending = _Sample(sample.counter, np.full(self.cells, np.nan), set())
         pending.measurement, pending.periods = sample, periods
-        if self._stale:
-            log.info("input back after %.1f s", now_s - self._last_valid_s)
-            self._stale = False
-        self._last_valid_s = now_s
-        self._rejected_since_valid = False
+        self._watch.valid(now_s)
         return out + self._close_if_complete(now_s)
 
     def on_tick(self, now_s: float, publish: bool = True) -> list[can.Message]:
         """Watchdog: publish if samples lapsed (input stale after ``stale_timeout_s``)."""
-        timing = self.cfg.timing
-        lapse = (0.75 if self._tick_publishing else 1.5) * timing.watchdog_period_s
-        if now_s - self._last_publish_s < lapse:
+        stale = self._watch.tick(now_s)
+        if stale is None:
             return []
-        stale = now_s - self._last_valid_s > timing.stale_timeout_s
         if stale:  # a pending sample stays open: its frames may wait in the socket
-            if not self._stale:
-                log.warning("no valid input sample for %.2f s: status input %s",
-                            now_s - self._last_valid_s,
-                            "invalid" if self._rejected_since_valid else "stale")
-            self._stale = True
             if self.initialized:
                 self.diag.missed_cycles += 1
             self.validator.resync()
         if not publish:
             return []
-        self._tick_publishing = True
+        self._watch.tick_publishing = True
         return self._publish(now_s, stale=stale)
 
     def publish_now(self, now_s: float) -> list[can.Message]:
         """This cycle's frames with the current estimate (none yet: initializing)."""
-        return self._publish(now_s, stale=self._stale)
+        return self._publish(now_s, stale=self._watch.stale)
 
     def summary(self) -> str:
         """One line of the counters, for the log at exit."""
@@ -220,7 +206,7 @@ class PackEstimatorNode:
             self.fault = True
         self.diag.step_time_s = time.perf_counter() - began
         self.initialized = self._estimate is not None
-        self._tick_publishing = False
+        self._watch.tick_publishing = False
         return self._publish(now_s, stale=False)
 
     @property
@@ -248,9 +234,9 @@ class PackEstimatorNode:
             cell_soc, cell_std = e.soc, e.soc_std
             mismatch = bool(np.any(e.model_mismatch_v > 0.0))
         self.status = self.status_logic.update(
-            fault=self.fault, stale=stale, rejected_while_stale=self._rejected_since_valid,
+            fault=self.fault, stale=stale, rejected_while_stale=self._watch.rejected_since_valid,
             initialized=self.initialized, soc_std=pack_std if math.isfinite(pack_std) else 1.0,
             mismatch=mismatch)
-        self._last_publish_s = now_s
+        self._watch.last_publish_s = now_s
         out = PackOut(self.status, pack_soc_, pack_std, low, high, cell_soc, cell_std)
         return self.codec.encode_pack_outputs(out, self.diag.snapshot())

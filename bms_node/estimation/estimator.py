@@ -298,22 +298,9 @@ class Estimator:
         prior_w = self._w
         if self._count > 1 and self._particles is not None and self._particles.shared_impedance:
             self._tables.impedance_soc = float(prior_w.dot(state[SOC]))
-        substeps = max(1, math.ceil(dt_s / MAX_SUBSTEP_S - 1e-9))
-        h = dt_s / substeps
-        q_soc = (cfg.soc_var_per_s + cfg.soc_var_per_as * abs(current_a)) * h
-        q_up = cfg.up_var_v2_per_s * h
-        throughput = (self.cell.coulombic_efficiency * 0.5 * abs(previous + current_a) * h
-                      / self.cell.capacity_c)
-        beta = math.exp(-h / cfg.bias_tau_s - throughput / cfg.bias_soc_length)
-        q_bias = cfg.bias_std_v**2 * (1.0 - beta * beta)
-        if cfg.bias_adapt_tau_s > 0.0:  # covariance matching: persistent excess → bias
-            q_bias += max(0.0, self._excess[0] - self._excess[1]) * h / cfg.bias_adapt_tau_s
-        step_var = (cfg.bias_step_ohm * (current_a - previous)) ** 2 / substeps
-        for n in range(substeps):
-            i0 = previous + (current_a - previous) * n / substeps
-            i1 = previous + (current_a - previous) * (n + 1) / substeps
-            rp = gaussian.time_update(state, self._tables, i0, i1, h, wp, q_soc, q_up,
-                                      beta, q_bias + step_var, 4.0 * cfg.bias_std_v**2)
+        rp = time_update_over(state, self._tables, cfg, previous, current_a, dt_s, wp,
+                              self.cell.capacity_c,
+                              max(0.0, self._excess[0] - self._excess[1]))
         transient = (self._transient_a * math.exp(-dt_s / cfg.transient_tau_s)
                      + abs(current_a - previous))
         log_w, weights, excess = self._log_w, self._w, self._excess
@@ -466,6 +453,37 @@ def cell_fingerprint(cell: CellParams) -> str:
 def uniform_count(particles: ParticleConfig) -> int:
     """How many particles :meth:`Estimator._draw` places evenly over SOC [0, 1]."""
     return round(particles.initial_uniform * particles.count)
+
+
+def time_update_over(state: np.ndarray, tables: ModelTables, cfg: EstimatorConfig,
+                     previous_a: float, current_a: float, dt_s: float, wp: float,
+                     capacity_c: float | np.ndarray, bias_excess_v2: float = 0.0
+                     ) -> float | np.ndarray:
+    """:func:`gaussian.time_update` over ``dt_s`` (s) in sub-steps of at most
+    ``MAX_SUBSTEP_S``, the current (A) ramping from ``previous_a`` to ``current_a``, with
+    this configuration's process noise: the bias decorrelates with time and with charge
+    throughput over ``capacity_c`` (C; one per row for a pack), grows by ``bias_step_ohm``
+    × the current step and, with ``bias_adapt_tau_s``, by the persistent innovation excess
+    ``bias_excess_v2`` (V²) per ``bias_adapt_tau_s``. Returns the last sub-step's Rp (Ω)."""
+    substeps = max(1, math.ceil(dt_s / MAX_SUBSTEP_S - 1e-9))
+    h = dt_s / substeps
+    q_soc = (cfg.soc_var_per_s + cfg.soc_var_per_as * abs(current_a)) * h
+    q_up = cfg.up_var_v2_per_s * h
+    throughput = (tables.cell.coulombic_efficiency * 0.5 * abs(previous_a + current_a) * h
+                  / capacity_c)
+    decay = -h / cfg.bias_tau_s - throughput / cfg.bias_soc_length
+    beta = math.exp(decay) if isinstance(decay, float) else np.exp(decay)
+    q_bias = cfg.bias_std_v**2 * (1.0 - beta * beta)
+    if cfg.bias_adapt_tau_s > 0.0:  # covariance matching: persistent excess → bias
+        q_bias += bias_excess_v2 * h / cfg.bias_adapt_tau_s
+    step_var = (cfg.bias_step_ohm * (current_a - previous_a)) ** 2 / substeps
+    rp: float | np.ndarray = 0.0
+    for n in range(substeps):
+        i0 = previous_a + (current_a - previous_a) * n / substeps
+        i1 = previous_a + (current_a - previous_a) * (n + 1) / substeps
+        rp = gaussian.time_update(state, tables, i0, i1, h, wp, q_soc, q_up, beta,
+                                  q_bias + step_var, 4.0 * cfg.bias_std_v**2)
+    return rp
 
 
 def measurement_variance(cfg: EstimatorConfig, current_a: float, transient_a: float,

@@ -30,9 +30,9 @@ from bms_node.estimation import gaussian
 from bms_node.estimation.config import SPLIT_PASSES, EstimatorConfig
 from bms_node.estimation.estimator import (
     MAX_DT_S,
-    MAX_SUBSTEP_S,
     UNIFORM_SOC_VAR,
     measurement_variance,
+    time_update_over,
     uniform_count,
 )
 from bms_node.estimation.gaussian import BIAS, P00, P11, P22, ROWS, SOC, UP, ModelTables
@@ -142,6 +142,7 @@ class PackEstimator:
         self._tables = ModelTables(cell, config.model)
         self._tables.capacity_factor = np.repeat(capacity, self._m)
         self._tables.resistance_factor = np.repeat(resistance, self._m)
+        self._row_capacity_c = cell.capacity_c * self._tables.capacity_factor  # C, per row
         self._rng = np.random.default_rng(config.seed if seed is None else seed)
         self._tracker = (WpTracker(cell.wp_law, cell.capacity_ah)
                          if config.model == "dpr" else None)
@@ -214,20 +215,8 @@ class PackEstimator:
             tables.impedance_soc = np.repeat(self._cell_mean(prior_w, state[SOC]), m)
         else:
             tables.impedance_soc = None
-        substeps = max(1, math.ceil(dt_s / MAX_SUBSTEP_S - 1e-9))
-        h = dt_s / substeps
-        q_soc = (cfg.soc_var_per_s + cfg.soc_var_per_as * abs(current_a)) * h
-        q_up = cfg.up_var_v2_per_s * h
-        throughput = (self.cell.coulombic_efficiency * 0.5 * abs(previous + current_a) * h
-                      / tables.capacity_factor / self.cell.capacity_c)  # per row, fraction
-        beta = np.exp(-h / cfg.bias_tau_s - throughput / cfg.bias_soc_length)
-        q_bias = cfg.bias_std_v**2 * (1.0 - beta * beta)
-        step_var = (cfg.bias_step_ohm * (current_a - previous)) ** 2 / substeps
-        for n in range(substeps):
-            i0 = previous + (current_a - previous) * n / substeps
-            i1 = previous + (current_a - previous) * (n + 1) / substeps
-            gaussian.time_update(state, tables, i0, i1, h, wp, q_soc, q_up, beta,
-                                 q_bias + step_var, 4.0 * cfg.bias_std_v**2)
+        time_update_over(state, tables, cfg, previous, current_a, dt_s, wp,
+                         self._row_capacity_c)
         transient = (self._transient_a * math.exp(-dt_s / cfg.transient_tau_s)
                      + abs(current_a - previous))
         r_v2 = measurement_variance(cfg, current_a, transient, dt_s)

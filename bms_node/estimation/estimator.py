@@ -425,12 +425,8 @@ class Estimator:
         if cfg.mismatch_bias_sigma > 0.0 and cfg.bias_std_v > 0.0:
             mismatch = max(mismatch, abs(float(w.dot(s[BIAS])))
                            - cfg.mismatch_bias_sigma * cfg.bias_std_v)
-        if mismatch > 0.0:  # the farthest SOC whose OCV lies within the excess bias
-            t = self._tables
-            ocv = float(np.interp(soc, t.soc_axis, t.ocv))
-            low, high = np.interp((ocv - mismatch, ocv + mismatch), t.ocv, t.soc_axis)
-            shift = max(soc - float(low), float(high) - soc)
-            var = min(var + shift * shift, max(var, UNIFORM_SOC_VAR))
+        if mismatch > 0.0:
+            var = float(widened_soc_var(self._tables, soc, var, mismatch))
         return Estimate(
             soc=soc, soc_std=math.sqrt(var), up_v=float(w.dot(s[UP])),
             wp=0.0 if self._tracker is None else self._tracker.wp,
@@ -484,6 +480,18 @@ def time_update_over(state: np.ndarray, tables: ModelTables, cfg: EstimatorConfi
         rp = gaussian.time_update(state, tables, i0, i1, h, wp, q_soc, q_up, beta,
                                   q_bias + step_var, 4.0 * cfg.bias_std_v**2)
     return rp
+
+
+def widened_soc_var(tables: ModelTables, soc: float | np.ndarray, var: float | np.ndarray,
+                    mismatch_v: float | np.ndarray) -> np.ndarray:
+    """SOC variance (fraction²) widened where the bias exceeds what the model allows by
+    ``mismatch_v`` (V, > 0): plus the square of the farthest SOC shift whose OCV change
+    stays within it, capped at knowing nothing (uniform SOC) unless already wider."""
+    ocv = np.interp(soc, tables.soc_axis, tables.ocv)
+    low = np.interp(ocv - mismatch_v, tables.ocv, tables.soc_axis)
+    high = np.interp(ocv + mismatch_v, tables.ocv, tables.soc_axis)
+    shift = np.maximum(soc - low, high - soc)
+    return np.minimum(var + shift * shift, np.maximum(var, UNIFORM_SOC_VAR))
 
 
 def measurement_variance(cfg: EstimatorConfig, current_a: float, transient_a: float,

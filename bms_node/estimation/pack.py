@@ -30,10 +30,10 @@ from bms_node.estimation import gaussian
 from bms_node.estimation.config import SPLIT_PASSES, EstimatorConfig
 from bms_node.estimation.estimator import (
     MAX_DT_S,
-    UNIFORM_SOC_VAR,
     measurement_variance,
     time_update_over,
     uniform_count,
+    widened_soc_var,
 )
 from bms_node.estimation.gaussian import BIAS, P00, P11, P22, ROWS, SOC, UP, ModelTables
 from bms_node.model.params import CellParams
@@ -298,12 +298,7 @@ class PackEstimator:
             mismatch = np.maximum(np.abs(self._cell_mean(w, s[BIAS]))
                                   - cfg.mismatch_bias_sigma * cfg.bias_std_v, 0.0)
             if np.any(mismatch > 0.0):
-                ocv = np.interp(soc, t.soc_axis, t.ocv)
-                low = np.interp(ocv - mismatch, t.ocv, t.soc_axis)
-                high = np.interp(ocv + mismatch, t.ocv, t.soc_axis)
-                shift = np.maximum(soc - low, high - soc)
-                wide = np.minimum(var + shift * shift, np.maximum(var, UNIFORM_SOC_VAR))
-                var = np.where(mismatch > 0.0, wide, var)
+                var = np.where(mismatch > 0.0, widened_soc_var(t, soc, var, mismatch), var)
         return PackEstimate(
             soc=soc, soc_std=np.sqrt(var), up_v=self._cell_mean(w, s[UP]),
             innovation_v=innovation_v, model_mismatch_v=mismatch,

@@ -23,7 +23,7 @@ from bms_node.can.pack_codec import CELL_TRUTH, CELL_VOLTAGE, PackCodec
 from bms_node.estimation.config import EstimatorConfig
 from bms_node.estimation.pack import PackEstimator
 from bms_node.evaluation import metrics
-from bms_node.io.canlog import _frames
+from bms_node.io.canlog import log_frames
 from bms_node.model.params import CellParams
 from bms_node.recording import RecordingError
 from bms_node.service.config import NodeConfig, PackConfig
@@ -91,7 +91,7 @@ def evaluate_pack_log(path: Path, config: EstimatorConfig, cell: CellParams, cel
     rows: list[list] = []
     measured = np.zeros(cells, dtype=bool)  # cells that had a voltage in some sample
     index = -1
-    for frame in _frames(path):
+    for frame in log_frames(path):
         if frame.arbitration_id in inputs:
             stepped_before = node.diag.rx_accepted
             if node.on_frame(frame, frame.timestamp) and node.diag.rx_accepted > stepped_before:

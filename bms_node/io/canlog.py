@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import can
@@ -71,7 +71,7 @@ def timestamp_index(stamps: Sequence[float], period_s: float, source: str) -> np
     return index
 
 
-def _frames(path: Path):
+def log_frames(path: Path) -> Iterator[can.Message]:
     """The log's frames, with python-can's reader errors as :class:`RecordingError`."""
     try:
         reader = can.LogReader(path)
@@ -124,7 +124,7 @@ def read_log(path: str | Path, codec: BmsCodec | None = None,
     rejected: Counter = Counter()
     first_rejection = ""
     last_counter = None
-    for frame in _frames(path):
+    for frame in log_frames(path):
         if frame.is_error_frame or frame.is_extended_id != extended:
             continue
         if frame.arbitration_id == meas_id:

@@ -156,14 +156,16 @@ class BmsCodec:
     """Encode and decode the frames of ``dbc/bms.dbc`` with E2E Profile 1 protection.
 
     :param dbc_path: the DBC file (default :func:`default_dbc_path`).
+    :param messages: further messages of :data:`E2E_SIGNALS` to check and encode (a pack's).
     """
 
-    def __init__(self, dbc_path: str | Path | None = None) -> None:
+    def __init__(self, dbc_path: str | Path | None = None,
+                 messages: tuple[str, ...] = ()) -> None:
         path = Path(dbc_path) if dbc_path is not None else default_dbc_path()
         self.path = path
         self.db = load_dbc(path)
         self._messages = {name: _checked_message(self.db, path, name)
-                          for name in (MEASUREMENT, TRUTH, *OUTPUTS)}
+                          for name in (MEASUREMENT, TRUTH, *OUTPUTS, *messages)}
         self._by_id = {m.frame_id: m for m in self.db.messages}
         self._counters = {name: e2e.CounterSequence() for name in self._messages}
         self._signals = {name: {sig.name: sig for sig in msg.signals}

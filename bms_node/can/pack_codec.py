@@ -22,10 +22,8 @@ from bms_node.can.codec import (
     DiagnosticsOut,
     FrameError,
     Status,
-    _checked_message,
     counter_signal,
 )
-from bms_node.can.e2e import CounterSequence
 
 CELL_VOLTAGE = "PACK_CellVoltage"
 CELL_TRUTH = "SIM_CellTruth"
@@ -72,15 +70,10 @@ class PackCodec(BmsCodec):
     """
 
     def __init__(self, cells: int, dbc_path: str | Path | None = None) -> None:
-        super().__init__(dbc_path)
+        super().__init__(dbc_path, (CELL_VOLTAGE, CELL_TRUTH, PACK_SOC, PACK_LIMITS, CELL_SOC))
         if cells < 1:
             raise DbcError(f"a pack needs at least 1 cell, got {cells}")
         self.cells = cells
-        for name in (CELL_VOLTAGE, CELL_TRUTH, PACK_SOC, PACK_LIMITS, CELL_SOC):
-            msg = _checked_message(self.db, self.path, name)
-            self._messages[name] = msg
-            self._counters[name] = CounterSequence()
-            self._signals[name] = {sig.name: sig for sig in msg.signals}
         for name, suffixes in ((CELL_VOLTAGE, ("V",)), (CELL_TRUTH, ("SOC_True",)),
                                (CELL_SOC, ("SOC", "SOC_Std"))):
             for suffix in suffixes:

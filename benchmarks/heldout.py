@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -51,6 +50,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path[:1]:
     sys.path.insert(0, str(ROOT))  # benchmark the tree this file is in
 
+from benchmarks.common import code_version  # noqa: E402
 from bms_node.estimation import EstimatorConfigError  # noqa: E402
 from bms_node.evaluation import metrics  # noqa: E402
 from bms_node.evaluation.evaluate import DEFAULT_CONFIGS, evaluate  # noqa: E402
@@ -325,15 +325,6 @@ def format_report(report: dict) -> str:
     return "\n".join(lines)
 
 
-def _code_version() -> str:
-    try:
-        out = subprocess.run(["git", "-C", str(ROOT), "describe", "--always", "--dirty"],
-                             capture_output=True, text=True, timeout=10, check=True)
-        return out.stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown (not a git checkout)"
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark; returns the exit code (2 on bad arguments or input files)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -384,7 +375,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"heldout: {exc}", file=sys.stderr)
         return 2
     report = {
-        "code": _code_version(),
+        "code": code_version(ROOT),
         "cell": IDENTIFIED if args.identify else str(args.cell), "seed": args.seed,
         "band_pct": metrics.BAND_PCT, "hold_s": metrics.HOLD_S, "jobs": args.jobs,
         "variants": [{"name": v.name, "stresses": v.stresses, "path": str(v.path)}

@@ -45,6 +45,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path[:1]:
     sys.path.insert(0, str(ROOT))  # benchmark the tree this file is in
 
+from benchmarks.common import code_version  # noqa: E402
 from bms_node.estimation import EstimatorConfigError  # noqa: E402
 from bms_node.evaluation import metrics  # noqa: E402
 from bms_node.evaluation.evaluate import DEFAULT_CONFIGS, evaluate  # noqa: E402
@@ -459,15 +460,6 @@ def format_report(report: dict) -> str:
     return "\n".join(lines)
 
 
-def _code_version() -> str:
-    try:
-        out = subprocess.run(["git", "-C", str(ROOT), "describe", "--always", "--dirty"],
-                             capture_output=True, text=True, timeout=10, check=True)
-        return out.stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown (not a git checkout)"
-
-
 def build_report(args: argparse.Namespace, scratch: Path) -> dict:
     """Identify (or load) the cells, run every case × config, score; the ``--json`` dict."""
     start = time.perf_counter()
@@ -487,7 +479,7 @@ def build_report(args: argparse.Namespace, scratch: Path) -> dict:
         cases.append(Case(DFN, "udds-95", udds, DFN_EST_START))
     rows = run_benchmark(cases, args.config, cells, args.jobs)
     return {
-        "code": _code_version(), "data": str(data), "jobs": args.jobs,
+        "code": code_version(ROOT), "data": str(data), "jobs": args.jobs,
         "band_pct": metrics.BAND_PCT, "hold_s": metrics.HOLD_S, "cutoff_v": CUTOFF_V,
         "cutoff_tol_v": CUTOFF_TOL_V,
         "cells": [{"name": c.name, "path": c.path, "command": c.command,

@@ -5,7 +5,6 @@ Short profiles only (seconds); no accuracy thresholds (those are the benchmark's
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -14,20 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from benchmark_scripts import load_script
+
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "benchmarks" / "heldout.py"
 HELDOUT = ("aged", "flat-hysteresis", "sensor-offset-gain", "shifted-ocv", "slow-diffusion")
 
 
-def _load_module():
-    spec = importlib.util.spec_from_file_location("heldout_benchmark", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
-heldout = _load_module()
+heldout = load_script(SCRIPT, "heldout_benchmark")
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:

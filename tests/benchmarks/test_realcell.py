@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import gzip
-import importlib.util
 import json
 import re
 import subprocess
@@ -24,20 +23,14 @@ from bms_node.recording import Recording, RecordingError, write_csv
 from sim import profiles
 from sim.scenario import make_recording
 
+from benchmark_scripts import load_script
+
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "benchmarks" / "realcell.py"
 CELL = ROOT / "config" / "cells" / "lfp-8ah.yaml"
 
 
-def _load_module():
-    spec = importlib.util.spec_from_file_location("realcell_benchmark", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
-realcell = _load_module()
+realcell = load_script(SCRIPT, "realcell_benchmark")
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from bms_node.estimation import ohmic
+from bms_node.identification.observability import format_resolution, soc_resolution
 from bms_node.identification.pipeline import Identification
 from bms_node.identification.wp_fit import at_bound
 
@@ -118,4 +119,5 @@ def _tail(result: Identification, out: list[str]) -> str:
                        f"{e.max_thevenin_v * 1e3:7.2f} {e.rmse_dpr_midline_v * 1e3:16.2f} "
                        f"{e.rmse_dpr_inner_v * 1e3:18.2f} / {e.rmse_thevenin_inner_v * 1e3:6.2f}"
                        f"  {e.source}")
+    out += format_resolution(soc_resolution(cell))
     return "\n".join(out)

@@ -94,3 +94,12 @@ def test_pulse_tests_without_a_sharp_step_leave_the_step_ratio_at_one(model_data
                       [model_data["ident-ocv"]], Options(soc0=1.0), report=False)
     assert ramped.step_count == 0 and ramped.cell.rb_step_ratio == 1.0
     assert "rb_step_ratio 1 (online ohmic tracking" in format_report(ramped)
+
+
+def test_the_report_ends_with_where_the_voltage_can_place_soc(result):
+    """The identified cell's OCV per 5 % band, with the SOC 2 / 5 / 20 mV hide there."""
+    lines = format_report(result).splitlines()
+    start = next(k for k, line in enumerate(lines)
+                 if line.startswith("where the voltage can place SOC"))
+    assert len(lines) == start + 22  # the heading, the column names, twenty bands
+    assert lines[start + 2].split()[0] == "0–5" and lines[-1].split()[0] == "95–100"

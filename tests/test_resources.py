@@ -29,6 +29,7 @@ def shipped_files() -> set[Path]:
 def named_resources() -> list[Path]:
     """Every file bms_node.resources can name, and py.typed."""
     return [resources.dbc_path(), resources.node_yaml_path(), resources.sandbox_path(),
+            resources.sandbox_path().with_name("vcan_setup.py"),
             resources.unit_file_path(), resources.sim_cell_path(),
             *map(resources.dbc_path, resources.dbc_names()),
             *map(resources.cell_path, resources.cell_names()),

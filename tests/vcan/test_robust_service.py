@@ -1,7 +1,7 @@
 """Robustness of the bms-node daemon on real vcan0: bad frames, stale input, the link going
 down and up, kill -9 with a state file, foreign traffic. Real subprocesses (bms-node,
-bms-sim, canplayer, ip; foreign traffic from the kernel's broadcast manager); the test
-listens with python-can.
+bms-sim, canplayer, tools/vcan_setup.py for the link; foreign traffic from the kernel's
+broadcast manager); the test listens with python-can.
 
 Each module-scoped scenario launches the daemon as few times as it can (a Python start
 with numpy and cantools costs 2-3 s under UML); the tests assert on what it recorded.
@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 import yaml
 
-from bms_node import persistence
+from bms_node import persistence, resources
 from bms_node.can import e2e
 from bms_node.can.codec import MEASUREMENT, OUTPUTS, SOC, BmsCodec, Measurement, Status
 from bms_node.can.cycles import Cycle, CycleAssembler
@@ -38,6 +38,8 @@ pytestmark = pytest.mark.vcan
 
 BIN = Path(sys.executable).parent
 NODE_YAML = Path(__file__).resolve().parents[2] / "config" / "node.yaml"
+# `ip link set dev vcan0 up|down` without iproute2 (the sandbox's own link tool)
+LINK = [sys.executable, str(resources.sandbox_path().with_name("vcan_setup.py"))]
 CODEC = BmsCodec()
 MEAS_ID = CODEC.frame_id(MEASUREMENT)
 SOC_ID = CODEC.frame_id(SOC)
@@ -462,11 +464,11 @@ def test_link_down_and_up(tmp_path, run_process):
         for classes, state in ((0x040, 0), (0x004, 0x30)):
             bench.bus.send(can.Message(arbitration_id=classes, is_error_frame=True, dlc=8,
                                        data=bytes([0, state, 0, 0, 0, 0, 0, 0])))
-        run_process(["ip", "link", "set", "vcan0", "down"])
+        run_process([*LINK, "down", "vcan0"])
         cpu0, wall0 = cpu_s(daemon.pid), time.monotonic()
         time.sleep(3.0)
         cpu_pct = 100 * (cpu_s(daemon.pid) - cpu0) / (time.monotonic() - wall0)
-        run_process(["ip", "link", "set", "vcan0", "up"])
+        run_process([*LINK, "up", "vcan0"])
         up_at = time.time()
         back = wait_for(lambda: first(cap.cycles(up_at), lambda c: True), 5,
                         "a cycle after link up", [daemon])

@@ -255,7 +255,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             add_vcan(args.name, args.txqueuelen)
         else:
             set_up(args.name, args.command == "up")
-    except SetupError as exc:
+    except (SetupError, OSError, ValueError) as exc:  # OSError: no netlink, a timeout, ...
         print(f"vcan_setup: error: {exc}", file=sys.stderr)
         return 1
     return 0

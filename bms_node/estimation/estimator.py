@@ -176,6 +176,25 @@ class Estimator:
             s[SOC] = np.clip(s[SOC] + shift, 0.0, 1.0)
         s[P00] += (1.0 - spread) * extra_std * extra_std
 
+    def restrict_soc(self, soc_low: float, soc_high: float) -> None:
+        """Only SOC in [``soc_low``, ``soc_high``] (fractions) is possible now (e.g. a rested
+        voltage said so): the SOC is restarted uniform on that band — particles evenly over
+        it with equal weights, each with the variance of its share (one Gaussian: the band's
+        mean and variance) and no SOC correlations; Up is kept, the bias restarts at 0 with
+        σ ``initial.bias_std_v`` (what it held explained the old SOC)."""
+        soc_low, soc_high = float(soc_low), float(soc_high)
+        if not (0.0 <= soc_low <= soc_high <= 1.0):
+            raise ValueError(f"SOC band [{soc_low!r}, {soc_high!r}] is not inside [0, 1]")
+        s, n = self._state, self._count
+        width = max(soc_high - soc_low, 1e-6)
+        s[SOC] = soc_low + width * (np.arange(n) + 0.5) / n
+        s[P00] = (width / n) ** 2 / 12.0
+        s[BIAS] = 0.0
+        s[P22] = self.config.bias0_std_v**2
+        s[P01] = s[P02] = s[P12] = 0.0
+        self._log_w = np.full(n, -math.log(n))
+        self._w = np.full(n, 1.0 / n)
+
     def snapshot(self) -> dict[str, Any]:
         """JSON-serializable state that :meth:`restore` resumes exactly."""
         return {

@@ -134,13 +134,18 @@ class RestCheckConfig:
     """The first rest after a start: when the cell has rested (|I| ≤ ``current_c`` ×
     capacity, i.e. C-rate, for ``duration_s`` of measurement time), its voltage is taken
     as an OCV to within the cell's hysteresis half-gap (``ocv_hysteresis_v``) +
-    ``voltage_tolerance_v`` (V: relaxation left after that rest, sensor, OCV table). A SOC
-    (resumed, or from the first voltage) whose ± ``sigmas`` σ lies wholly outside the SOC
-    range this band allows contradicts the voltage: the estimator restarts from it."""
+    ``voltage_tolerance_v`` (V: sensor, OCV table) + the relaxation still to come, bounded
+    by ``relaxation_tau_s`` × the voltage's rate of change over the rest (+ 2 standard
+    errors of that rate): a relaxation made of exponentials of one sign and time constants
+    up to ``relaxation_tau_s`` (s) has at most that much left. A SOC (resumed, or from the
+    first voltage) whose ± ``sigmas`` σ lies wholly outside the SOC range this band allows
+    contradicts the voltage: the SOC restarts uniform on that range; where the range is
+    narrower than ± ``sigmas`` σ, the SOC is restricted to where both agree."""
 
     current_c: float = 0.05
-    duration_s: float = 30.0
-    voltage_tolerance_v: float = 0.05
+    duration_s: float = 120.0
+    voltage_tolerance_v: float = 0.005
+    relaxation_tau_s: float = 1800.0
     sigmas: float = 3.0
 
 
@@ -174,9 +179,11 @@ LOG_LEVELS = ("debug", "info", "warning", "error")
 #: 94 % CPU measured); above the upper bounds the daemon would never report stale input.
 TIMING_BOUNDS_S = {"sample_period_s": (0.001, 60.0), "stale_timeout_s": (0.002, 600.0),
                    "watchdog_period_s": (0.01, 10.0)}
-#: Accepted ranges of the rest_check keys (C-rate, s, V, σ).
-REST_CHECK_BOUNDS = {"current_c": (0.001, 1.0), "duration_s": (1.0, 3600.0),
-                     "voltage_tolerance_v": (0.0, 0.5), "sigmas": (1.0, 10.0)}
+#: Accepted ranges of the rest_check keys (C-rate, s, V, s, σ); a rest shorter than 10 s
+#: cannot tell a rate of relaxation from the sensor's noise.
+REST_CHECK_BOUNDS = {"current_c": (0.001, 1.0), "duration_s": (10.0, 3600.0),
+                     "voltage_tolerance_v": (0.0, 0.5), "relaxation_tau_s": (1.0, 86400.0),
+                     "sigmas": (1.0, 10.0)}
 MAX_RECEIVE_BUFFER_BYTES = 1 << 27  # 128 MiB; the kernel caps it at net.core.rmem_max
 #: Keys that may name a shipped file: the suffixes that make a value a path instead, the
 #: lookup by name, and the shipped names.

@@ -21,8 +21,11 @@ Starts: a resumed state's SOC σ is widened by what the time off could have done
 largest current over that time: a pack can be charged or driven while the daemon is off); a
 state so old that this reaches knowing nothing is not resumed. At the first rest after a
 start (``rest_check``) the SOC (a resumed one, or one from the first voltage) is checked
-against the rested voltage; if they contradict each other, the estimator restarts from the
-voltage (:meth:`Estimator.init_from_voltage`). Either outcome is logged.
+against the rested voltage, taken as the OCV within the hysteresis half-gap, a tolerance
+and the relaxation still to come (bounded from the rest's own rate of change,
+:mod:`.rest`): if they contradict each other, the SOC restarts on the range that voltage
+allows; where that range is narrower than the estimate, the SOC is restricted to it
+(:meth:`Estimator.restrict_soc`). Every outcome is logged.
 """
 
 from __future__ import annotations
@@ -51,6 +54,7 @@ from bms_node.can.codec import (
 from bms_node.model.params import CellParams
 from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog
+from bms_node.service.rest import RelaxationFit
 from bms_node.service.rx import InputValidator
 from bms_node.service.status import StatusLogic
 from bms_node.service.watchdog import InputWatch
@@ -59,6 +63,9 @@ log = logging.getLogger(__name__)
 
 #: a conflict (second sender, shedding) keeps the status input conflict this long (s)
 CONFLICT_HOLD_S = 2.0
+#: From this long into the first rest (s) the rested voltage may already contradict the SOC
+#: (then it restarts at once); the full check waits for ``rest_check.duration_s``.
+REST_EARLY_S = 30.0
 #: this many frames that look like a second sender's within SECOND_SENDER_WINDOW_S (wall
 #: time) are reported as one (a single replayed frame or counter glitch is not)
 SECOND_SENDER_FRAMES = 3
@@ -103,6 +110,8 @@ class Estimator(Protocol):
     def init_from_voltage(self, voltage_v: float) -> object: ...
 
     def widen_soc(self, extra_std: float) -> None: ...
+
+    def restrict_soc(self, soc_low: float, soc_high: float) -> None: ...
 
     def snapshot(self) -> dict: ...
 
@@ -159,6 +168,8 @@ class EstimatorNode:
         self._rest_check: str | None = ("estimate from the first voltage"
                                         if cfg.initial_soc is None else None)
         self._rested_s = 0.0  # measurement time of the current run of rest samples
+        self._rest_fit = RelaxationFit()  # its voltages
+        self._rest_restarted = False  # the check has restarted the SOC already
         self._sample_index = -1  # of the last accepted sample, counted in sample periods
         self._watch = InputWatch(cfg.timing, start_s, log)
         self._credit_s = cfg.timing.pace_burst_s  # measurement time the pace still allows
@@ -343,11 +354,12 @@ class EstimatorNode:
         current_a = self.cfg.current_sensor.true_current_a(sample.current_a)
         start = time.perf_counter()
         try:
-            rested = self._rest_check is not None and self._rested(current_a, dt_s)
+            rested = (self._rest_check is not None
+                      and self._rested(current_a, sample.voltage_v, dt_s))
             if not self.initialized and self._needs_voltage_init:
                 est.init_from_voltage(sample.voltage_v)
             elif rested:
-                self._check_at_rest(sample.voltage_v)
+                self._check_at_rest()
             out = est.step(current_a, sample.voltage_v, dt_s)
             values = (out.soc, out.soc_std, out.wp, out.up_v, out.rp_ohm, out.innovation_v)
             if not all(math.isfinite(v) for v in values):
@@ -375,35 +387,58 @@ class EstimatorNode:
         self.initialized = True
         self.estimate = EstimateOut(Status.TRACKING, *values)
 
-    def _rested(self, current_a: float, dt_s: float) -> bool:
-        """Count this sample into the current run of rest; True once it lasts long enough."""
+    def _rested(self, current_a: float, voltage_v: float, dt_s: float) -> bool:
+        """Count this sample into the current run of rest; True once it lasts long enough
+        for a check (:data:`REST_EARLY_S`, the full check at ``rest_check.duration_s``)."""
         rest = self.cfg.rest_check
         if abs(current_a) > rest.current_c * self.estimator.cell.capacity_ah:
             self._rested_s = 0.0
+            if self._rest_fit.samples:
+                self._rest_fit.reset()
             return False
         self._rested_s += dt_s
-        return self._rested_s >= rest.duration_s - 1e-9
+        self._rest_fit.add(self._rested_s, voltage_v)
+        return (self._rested_s >= min(REST_EARLY_S, rest.duration_s) - 1e-9
+                and self._rest_fit.samples >= 3)
 
-    def _check_at_rest(self, voltage_v: float) -> None:
-        """The first rest: compare the SOC with what the rested voltage (V) allows and say
-        which is trusted; if the voltage wins, restart the estimator from it."""
+    def _check_at_rest(self) -> None:
+        """The first rest: compare the SOC with what the rested voltage allows. From
+        :data:`REST_EARLY_S` on, a contradiction restarts the SOC on the voltage's range at
+        once (once before the full check); at ``duration_s`` the check ends: restart,
+        restrict where the voltage says more, or agree. Each outcome is logged."""
         cell, rest, e = self.estimator.cell, self.cfg.rest_check, self.estimate
-        what, self._rest_check = self._rest_check, None
+        final = self._rested_s >= rest.duration_s - 1e-9
+        fit = self._rest_fit.relaxation(rest.relaxation_tau_s)
+        voltage_v = fit.voltage_v
         hysteresis_v = float(np.interp(voltage_v, cell.ocv_v, cell.ocv_hysteresis_v)
                              if np.ndim(cell.ocv_hysteresis_v) else cell.ocv_hysteresis_v)
-        band_v = hysteresis_v + rest.voltage_tolerance_v
+        band_v = hysteresis_v + rest.voltage_tolerance_v + fit.remaining_v
         low, high = (float(np.interp(v, cell.ocv_v, cell.soc_axis))
                      for v in (voltage_v - band_v, voltage_v + band_v))
         spread = rest.sigmas * e.soc_std
-        detail = (f"{voltage_v:.3f} V after {self._rested_s:.0f} s at rest says SOC "
-                  f"{100 * low:.1f}-{100 * high:.1f} % (OCV ± {1000 * band_v:.0f} mV), the "
-                  f"estimate {100 * e.soc:.1f} % ± {100 * spread:.1f} % ({rest.sigmas:g} σ)")
-        if low <= e.soc + spread and e.soc - spread <= high:
-            log.info("%s agrees with the rested voltage: %s", what, detail)
+        contradicts = e.soc + spread < low or high < e.soc - spread
+        if not final and (self._rest_restarted or not contradicts):
             return
-        log.warning("%s contradicts the rested voltage: %s; restarting from the voltage",
-                    what, detail)
-        self.estimator.init_from_voltage(voltage_v)
+        what = self._rest_check
+        detail = (f"{voltage_v:.4f} V after {self._rested_s:.0f} s at rest, moving "
+                  f"{1e6 * fit.rate_v_per_s:+.1f} ± {1e6 * fit.rate_se_v_per_s:.1f} µV/s "
+                  f"(relaxation left ≤ {1000 * fit.remaining_v:.1f} mV), says SOC "
+                  f"{100 * low:.1f}-{100 * high:.1f} % (OCV ± {1000 * band_v:.1f} mV), the "
+                  f"estimate {100 * e.soc:.1f} % ± {100 * spread:.1f} % ({rest.sigmas:g} σ)")
+        if contradicts:
+            log.warning("%s contradicts the rested voltage: %s; restarting the SOC on "
+                        "that range", what, detail)
+            self.estimator.restrict_soc(low, high)
+            self._rest_restarted = True
+        elif high - low < 2.0 * spread:
+            low, high = max(low, e.soc - spread), min(high, e.soc + spread)
+            log.info("%s agrees with the rested voltage, which narrows it: %s; SOC now "
+                     "%.1f-%.1f %%", what, detail, 100 * low, 100 * high)
+            self.estimator.restrict_soc(low, high)
+        else:
+            log.info("%s agrees with the rested voltage: %s", what, detail)
+        if final:
+            self._rest_check = None
 
     def _publish(self, now_s: float, stale: bool) -> list[can.Message]:
         self.status = self.status_logic.update(

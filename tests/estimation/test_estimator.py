@@ -223,3 +223,23 @@ def test_widen_soc_grows_the_soc_variance_and_keeps_the_rest(cell, name):
     for bad in (-0.01, float("nan")):
         with pytest.raises(ValueError, match="extra_std"):
             est.widen_soc(bad)
+
+
+@pytest.mark.parametrize("name", ["ekf-dpr", "ekpf-dpr"])
+def test_restrict_soc_makes_the_soc_uniform_on_the_band(cell, name):
+    """restrict_soc(0.82, 0.94) after a wide start: the SOC is the band's mean with the
+    band's uniform σ (width/√12; the EKPF's particles evenly over it), Up kept, the bias
+    restarted at 0; the next step starts from there; a band outside [0, 1] is refused."""
+    est = make_estimator(name, cell, soc0=0.3, seed=1)
+    est.step(-8.0, 3.2, 0.1)
+    up_before = np.array(est.snapshot()["state"])[1]
+    est.restrict_soc(0.82, 0.94)
+    state = np.array(est.snapshot()["state"])
+    assert np.array_equal(state[1], up_before) and not state[2].any()  # Up kept, bias 0
+    assert state[0].min() >= 0.82 and state[0].max() <= 0.94
+    out = est.predict_only(0.0, 1e-9)
+    assert out.soc == pytest.approx(0.88, abs=1e-6)
+    assert out.soc_std == pytest.approx(0.12 / np.sqrt(12.0), rel=1e-3)
+    for low, high in ((-0.1, 0.5), (0.6, 0.5), (0.5, 1.2), (float("nan"), 0.5)):
+        with pytest.raises(ValueError, match="SOC band"):
+            est.restrict_soc(low, high)

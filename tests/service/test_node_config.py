@@ -97,6 +97,12 @@ def test_state_file_resolves_against_the_file_then_the_command_line(monkeypatch,
     (lambda d: d["rest_check"].update(voltage_tolerance_v=-0.01),
      "rest_check.voltage_tolerance_v", "must be in [0, 0.5]"),
     (lambda d: d["rest_check"].update(sigmas=0.5), "rest_check.sigmas", "[1, 10]"),
+    (lambda d: d["rest_check"].update(duration_s=5.0), "rest_check.duration_s",
+     "must be in [10, 3600], got 5.0"),
+    (lambda d: d["rest_check"].update(relaxation_tau_s=0.0), "rest_check.relaxation_tau_s",
+     "must be in [1, 86400], got 0.0"),
+    (lambda d: d["rest_check"].update(relaxation_tau_s=float("inf")),
+     "rest_check.relaxation_tau_s", "got inf"),
     (lambda d: d["rest_check"].update(seconds=30), "rest_check.seconds", "unknown key"),
 ])
 def test_bad_values_name_file_and_key(edit, key, words):

@@ -74,9 +74,11 @@ def test_a_state_from_before_an_offline_charge_is_not_resumed(charged_offline, c
     """Saved at 20 %, the pack charged to 90 % in the 6120 s the daemon was off: 32 A for
     that long could have moved the SOC anywhere, so the state is refused (it resumed at
     20 % ± 1 %: TRACKING with |e| > 2σ on 8738 of these 12 000 samples, -69.6 % after the
-    rest), and the start from the voltage never reports
-    TRACKING with |e| > 2σ (measured after the 10 min at rest: -19.6 % ± 16.9 %; the
-    estimator does not take a 30 s rest's voltage on the plateau for an OCV)."""
+    rest). The start from the voltage never reports TRACKING with |e| > 2σ; the pack has
+    rested an hour, so 120 s into the rest its voltage moves < 1 µV/s (relaxation left
+    ≤ 4.4 mV) and narrows the SOC to 82.7-94.7 %: measured after the 10 min at rest
+    -1.3 % ± 3.5 %, after 10 min of UDDS -1.3 % ± 3.5 % (with a fixed 50 mV allowance for
+    relaxation instead: -19.6 % ± 16.9 %)."""
     rec = charged_offline
     node = fresh_node()
     with pytest.raises(ValueError, match=r"saved 6120 s ago; at up to 32 A .* 100 % since"):
@@ -88,15 +90,18 @@ def test_a_state_from_before_an_offline_charge_is_not_resumed(charged_offline, c
     print(f"after 10 min at rest: error {100 * e[6000]:+.1f} % ± {100 * std[6000]:.1f} %; "
           f"after 10 min of UDDS {100 * e[-1]:+.1f} % ± {100 * std[-1]:.1f} %")
     assert not untrue_tracking(soc, std, status, truth)[1:].any()
-    assert "estimate from the first voltage agrees with the rested voltage" in caplog.text
+    assert ("estimate from the first voltage agrees with the rested voltage, which narrows "
+            "it") in caplog.text
+    assert abs(e[6000]) < 0.03 and abs(e[-1]) < 0.03 and std[6000] < 0.05
 
 
 def test_a_wrong_clock_is_caught_by_the_first_rest(charged_offline, caplog):
     """The same state stamped 5 s ago (a clock that went back, a copied state file): the
     widening is 0.3 %, so it resumes at 20 % ± 1 % and is TRACKING and wrong until the
-    first 30 s at rest; there the rested voltage contradicts it and the estimator restarts
-    from the voltage: no TRACKING with |e| > 2σ from then on (after the 10 min at rest:
-    -17.9 % ± 15.7 %)."""
+    first 30 s at rest; there the rested voltage contradicts it and the SOC restarts on the
+    range it allows (49.2-96.8 %), narrowed at 120 s to 82.7-94.7 %: no TRACKING with
+    |e| > 2σ from then on; after the 10 min at rest -1.2 % ± 3.5 % (restarted from the
+    voltage with a fixed 50 mV allowance instead: -17.9 % ± 15.7 %)."""
     rec = charged_offline
     node = fresh_node()
     extra = node.restore(saved_state(0.2), off_s=5.0)
@@ -109,24 +114,29 @@ def test_a_wrong_clock_is_caught_by_the_first_rest(charged_offline, caplog):
           f"after 10 min at rest: error {100 * (soc - truth)[6000]:+.1f} % ± "
           f"{100 * std[6000]:.1f} %")
     assert bad[1:300].all() and not bad[301:].any()
-    assert "resumed state contradicts the rested voltage: 3.355 V after 30 s" in caplog.text
+    assert "resumed state contradicts the rested voltage: 3.3555 V after 30 s" in caplog.text
+    assert "resumed state agrees with the rested voltage, which narrows it" in caplog.text
+    assert abs(soc - truth)[6000] < 0.03
 
 
 def test_a_fresh_state_resumes_with_its_sigma(caplog):
     """Saved at 90 % 5 s ago and the pack still there: resumed with σ widened by 0.3 %, the
-    first rest agrees (no restart), and the estimate stays within 0.2 % for 1 min."""
-    rec = make_recording(profiles.concatenate([profiles.rest(60.0)]), soc0=0.9, seed=1)
+    first rest agrees at 120 s (no restart, no restriction: on the plateau its range is
+    wider than the estimate), and the estimate stays within 0.2 % for 150 s."""
+    rec = make_recording(profiles.concatenate([profiles.rest(150.0)]), soc0=0.9, seed=1)
     node = fresh_node()
     payload = saved_state(0.9)
     node.restore(payload, off_s=5.0)
     saved_std = payload["estimate"]["soc_std"]
     assert node.estimate.soc_std == pytest.approx(np.hypot(saved_std, 0.0032), rel=0.01)
-    calls = []
+    calls: list = []
     node.estimator.init_from_voltage = calls.append
+    node.estimator.restrict_soc = lambda *band: calls.append(band)
     with caplog.at_level(logging.INFO):
         soc, std, status = feed(node, rec)
     assert calls == []  # not restarted
-    assert "resumed state agrees with the rested voltage: 3.348 V after 30 s" in caplog.text
+    assert "resumed state agrees with the rested voltage: 3.350" in caplog.text
+    assert "after 120 s at rest" in caplog.text and "narrows" not in caplog.text
     assert np.max(np.abs(soc - 0.9)) < 0.002 and std[-1] < 0.015
     assert status[-1] == Status.TRACKING
 

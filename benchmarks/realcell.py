@@ -277,6 +277,19 @@ def run_benchmark(cases: Sequence[Case], configs: Sequence[str], cells: dict[str
         return [futures[i].result() for i in range(len(tasks))]
 
 
+def voltage_information(case: Case, cell: Cell, window_s: float = 1800.0) -> dict:
+    """What the voltage can tell in the case's first ``window_s`` (s): the true SOC's start
+    and end there (fractions) and the span of the cell file's OCV along it (V), i.e. how far
+    apart the rested voltages of the SOCs it passes lie."""
+    rec = case.recording
+    inside = rec.time_s - rec.time_s[0] <= window_s
+    soc = rec.soc_true[inside]
+    ocv = np.interp(soc, cell.params.soc_axis, cell.params.ocv_v)
+    return {"cell": case.cell, "case": case.name, "window_s": window_s,
+            "soc_start": float(soc[0]), "soc_end": float(soc[-1]),
+            "ocv_span_v": float(ocv.max() - ocv.min())}
+
+
 def key_parameters(cell: Cell) -> dict[str, float]:
     """Capacity (Ah), Rb, Rp,t (Ω), Cp (F), τ = Rp,t·Cp (s) at 50 % SOC, rb_step_ratio, and
     any hysteresis half-gap (V) the cell file has (a top-level key naming ``half_gap`` or
@@ -450,6 +463,13 @@ def format_report(report: dict) -> str:
                   f"|e|≤2σ {100 * d['within_2sigma']:.0f} vs {100 * t['within_2sigma']:.0f} %, "
                   f"|e| at cut-off {d['abs_cutoff_error_pct']:.2f} vs "
                   f"{t['abs_cutoff_error_pct']:.2f} % (ekf-dpr vs ekf-thevenin)"]
+    info = report.get("voltage_information", [])
+    if info:
+        lines += ["", "voltage information (the cell file's OCV along the true SOC in each run's "
+                  "first 1800 s: how far apart the rested voltages of the SOCs it passes lie):"]
+        lines += [f"  {v['cell']:5s} {v['case']:9s} true SOC {100 * v['soc_start']:5.1f} → "
+                  f"{100 * v['soc_end']:5.1f} %, OCV span {1000 * v['ocv_span_v']:6.1f} mV"
+                  for v in info]
     if report["targets"]:
         lines += ["", "targets:"]
         lines += [f"  {'PASS' if t['passed'] else 'FAIL'}  {t['config']:<13} {t['target']}: "
@@ -489,6 +509,8 @@ def build_report(args: argparse.Namespace, scratch: Path) -> dict:
         "rows": [{**asdict(r), "metrics": r.metrics.to_dict(),
                   "whole_run": r.whole_run.to_dict()} for r in rows],
         "dpr_vs_thevenin": dpr_vs_thevenin(rows),
+        "voltage_information": [voltage_information(c, cells[c.cell]) for c in
+                                {(c.cell, c.name): c for c in cases}.values()],
         "targets": [asdict(t) for t in check_targets(rows)],
         "wall_s": time.perf_counter() - start,
     }

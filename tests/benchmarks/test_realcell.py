@@ -128,11 +128,19 @@ def test_cli_table_and_json(drive, tmp_path):
     assert cell["parameters"]["capacity_ah"] == pytest.approx(8.0, rel=0.02)
     assert set(report["dpr_vs_thevenin"]) == {"ekf-dpr", "ekf-thevenin"}
     assert {t["config"] for t in report["targets"]} == {"ekf-dpr", "ekf-thevenin"}
+    info = report["voltage_information"]  # one per recording, not per estimator start
+    assert [v["case"] for v in info] == ["dst-full", "dst-80", "dst-50"]
+    full = info[0]
+    assert full["soc_start"] == pytest.approx(1.0) and full["soc_end"] < 0.95
+    inside = drive.time_s - drive.time_s[0] <= 1800.0
+    ocv = np.interp(drive.soc_true[inside], load_cell(CELL).soc_axis, load_cell(CELL).ocv_v)
+    assert full["ocv_span_v"] == pytest.approx(ocv.max() - ocv.min())
 
     out = _run(*common, "--jobs", "2")
     assert out.returncode == 0, out.stderr
     text = out.stdout
     assert "DPR vs Thevenin" in text and "targets:" in text
+    assert "voltage information" in text and "OCV span" in text
     assert text.splitlines()[-1].startswith("total wall time")
 
 

@@ -33,10 +33,10 @@ from typing import Any, cast
 
 import can
 import cantools
-import yaml
 
 from bms_node.can import e2e
 from bms_node.can.codec import DbcError, FrameError, Measurement, load_dbc
+from bms_node.yamlfile import YamlFileError, read_yaml
 
 SIGNS = {"charge-positive": 1.0, "discharge-positive": -1.0}
 CURRENT_UNITS = {"A": 1.0, "mA": 1e-3}
@@ -150,17 +150,11 @@ def load_signal_map(path: str | Path) -> SignalMap:
         if not path.is_file():
             raise SignalMapError(f"{path}: no such file" if not path.exists()
                                  else f"{path}: not a regular file")
-        with path.open("rb") as fh:
-            raw = fh.read(MAX_MAP_BYTES + 1)
-        if len(raw) > MAX_MAP_BYTES:
-            raise SignalMapError(f"{path}: larger than {MAX_MAP_BYTES} bytes, not a signal map")
-        data = yaml.safe_load(raw.decode("utf-8"))
-    except OSError as exc:
+        data = read_yaml(path, MAX_MAP_BYTES, "signal map")
+    except YamlFileError as exc:
+        raise SignalMapError(str(exc)) from None
+    except OSError as exc:  # stat of the path itself (e.g. a directory we may not search)
         raise SignalMapError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    except UnicodeDecodeError as exc:
-        raise SignalMapError(f"{path}: not UTF-8 text (byte {exc.start})") from None
-    except yaml.YAMLError as exc:
-        raise SignalMapError(f"{path}: not valid YAML: {' '.join(str(exc).split())}") from None
     return from_dict(data, str(path), path.resolve().parent)
 
 

@@ -15,10 +15,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from bms_node import persistence, resources
 from bms_node.calibration import GAIN_MAX, GAIN_MIN, CurrentSensor
+from bms_node.yamlfile import YamlFileError, read_yaml
 
 
 class ConfigError(ValueError):
@@ -418,19 +417,11 @@ def load_config(path: str | Path) -> NodeConfig:
             raise ConfigError(f"{path}: is a directory, not a YAML file")
         if path.exists() and not path.is_file():  # a FIFO would block the open
             raise ConfigError(f"{path}: not a regular file")
-        with path.open("rb") as fh:
-            raw = fh.read(MAX_CONFIG_BYTES + 1)
-        if len(raw) > MAX_CONFIG_BYTES:
-            raise ConfigError(f"{path}: larger than {MAX_CONFIG_BYTES} bytes, not a node file")
-        data = yaml.safe_load(raw.decode("utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except OSError as exc:
+        data = read_yaml(path, MAX_CONFIG_BYTES, "node file")
+    except YamlFileError as exc:
+        raise ConfigError(str(exc)) from None
+    except OSError as exc:  # stat of the path itself (e.g. a directory we may not search)
         raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start})") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {' '.join(str(exc).split())}") from None
     return from_dict(data, str(path), path.resolve().parent)
 
 

@@ -28,6 +28,16 @@ def output_problem(path: str | os.PathLike[str]) -> str | None:
     return None
 
 
+def add_can_log_arguments(p: argparse.ArgumentParser) -> None:
+    """``--dbc`` and ``--signal-map``: how ``evaluate`` and ``identify`` decode a CAN log."""
+    p.add_argument("--dbc", type=Path, metavar="DBC",
+                   help="DBC to decode a CAN log with (default: the shipped bms.dbc; with "
+                        "--signal-map: the vehicle's DBC, instead of the map's dbc key)")
+    p.add_argument("--signal-map", type=Path, metavar="YAML",
+                   help="which message/signals of the DBC are pack current and voltage, "
+                        "sign, series/parallel count, E2E (README: Signal map)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Return the top-level parser with every subcommand module registered."""
     parser = argparse.ArgumentParser(

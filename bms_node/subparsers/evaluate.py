@@ -14,7 +14,7 @@ from bms_node import resources
 from bms_node.calibration import GAIN_MAX, GAIN_MIN, CurrentSensor
 from bms_node.can.codec import DbcError
 from bms_node.can.signal_map import SignalMapError, load_signal_map
-from bms_node.cli import output_problem
+from bms_node.cli import add_can_log_arguments, output_problem
 from bms_node.estimation import EstimatorConfigError, available_configs
 from bms_node.evaluation import metrics
 from bms_node.evaluation.evaluate import DEFAULT_CONFIGS, evaluate, format_table, to_json
@@ -50,12 +50,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                         help="recorded input instead of a profile (same as LOG)")
     source.add_argument("log", nargs="?", type=Path, metavar="LOG",
                         help="recorded input: a recording CSV or a CAN log")
-    p.add_argument("--dbc", type=Path, metavar="DBC",
-                   help="DBC to decode a CAN log with (default: the shipped bms.dbc; with "
-                        "--signal-map: the vehicle's DBC, instead of the map's dbc key)")
-    p.add_argument("--signal-map", type=Path, metavar="YAML",
-                   help="which message/signals of the DBC are pack current and voltage, "
-                        "sign, series/parallel count, E2E (README: Signal map)")
+    add_can_log_arguments(p)
     p.add_argument("--cell", type=Path, default=resources.cell_path(),
                    help="cell parameter file (default: the shipped lfp-8ah)")
     p.add_argument("--soc0-est", type=float, default=0.5,

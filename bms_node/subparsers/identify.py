@@ -12,7 +12,7 @@ import numpy as np
 
 from bms_node.can.codec import DbcError
 from bms_node.can.signal_map import SignalMap, SignalMapError, load_signal_map
-from bms_node.cli import output_problem
+from bms_node.cli import add_can_log_arguments, output_problem
 from bms_node.evaluation.inputs import is_python_can_csv, load_recording
 from bms_node.identification.pipeline import Options, identify
 from bms_node.identification.report import format_report
@@ -73,12 +73,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                         "(default: each file's soc_true column)")
     p.add_argument("--column", action="append", default=[], metavar="OURS=THEIRS",
                    help="column name mapping, e.g. --column current_a=I_A (repeatable)")
-    p.add_argument("--dbc", type=Path, metavar="DBC",
-                   help="DBC to decode CAN logs with (default dbc/bms.dbc; with --signal-map: "
-                        "the vehicle's DBC, instead of the map's dbc key)")
-    p.add_argument("--signal-map", type=Path, metavar="YAML",
-                   help="which signals of the DBC are pack current and voltage, sign, "
-                        "series/parallel count (README: Signal map)")
+    add_can_log_arguments(p)
     p.add_argument("--soc-step", type=float, default=0.025,
                    help="spacing of the cell file's SOC axis (default 0.025)")
     p.add_argument("--relax-s", type=float, default=Options.relax_s,

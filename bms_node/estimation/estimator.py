@@ -86,8 +86,7 @@ class Estimator:
         self._count = config.particles.count if config.particles else 1
         self._rng = np.random.default_rng(config.seed if seed is None else seed)
         self._state = np.zeros((ROWS, self._count))
-        self._log_w = np.full(self._count, -math.log(self._count))
-        self._w = np.full(self._count, 1.0 / self._count)
+        self._log_w, self._w = equal_weights(self._count)
         self._tracker = (WpTracker(cell.wp_law, cell.capacity_ah)
                          if config.model == "dpr" else None)
         self._ohmic = (OhmicTracker(config.ohmic, cell.rb_step_ratio)
@@ -150,8 +149,7 @@ class Estimator:
             std = cfg.rest_voltage_std_v / max(float(slope[0]), 1e-9)
             std, up_v = min(max(std, 1e-3), cfg.soc0_std), 0.0
         self._draw(soc, std, up_v)
-        self._log_w = np.full(self._count, -math.log(self._count))
-        self._w = np.full(self._count, 1.0 / self._count)
+        self._log_w, self._w = equal_weights(self._count)
         self._transient_a = 0.0
         self._excess = [0.0, 0.0]
         if self._ohmic is not None:
@@ -192,8 +190,7 @@ class Estimator:
         s[BIAS] = 0.0
         s[P22] = self.config.bias0_std_v**2
         s[P01] = s[P02] = s[P12] = 0.0
-        self._log_w = np.full(n, -math.log(n))
-        self._w = np.full(n, 1.0 / n)
+        self._log_w, self._w = equal_weights(n)
 
     def snapshot(self) -> dict[str, Any]:
         """JSON-serializable state that :meth:`restore` resumes exactly."""
@@ -420,8 +417,7 @@ class Estimator:
         if resampling.effective_sample_size(weights) < part.resample_threshold * self._count:
             index = resampling.systematic_resample(weights, float(self._rng.random()))
             post = post[:, index]
-            log_w = np.full(self._count, -math.log(self._count))
-            weights = np.full(self._count, 1.0 / self._count)
+            log_w, weights = equal_weights(self._count)
             self._resamples += 1
         return post, log_w, weights
 
@@ -463,6 +459,11 @@ def cell_fingerprint(cell: CellParams) -> str:
         digest.update(np.asarray(value, dtype=float).tobytes())
     digest.update(repr(cell.wp_law).encode())
     return digest.hexdigest()[:16]
+
+
+def equal_weights(count: int) -> tuple[np.ndarray, np.ndarray]:
+    """(log weights, weights) of ``count`` particles weighted equally."""
+    return np.full(count, -math.log(count)), np.full(count, 1.0 / count)
 
 
 def uniform_count(particles: ParticleConfig) -> int:

@@ -36,15 +36,13 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path[:1]:
     sys.path.insert(0, str(ROOT))  # benchmark the tree this file is in
 
 from benchmarks.common import code_version  # noqa: E402
-from bms_node.estimation import Estimator  # noqa: E402
-from bms_node.estimation.config import config_from_dict, resolve_config_path  # noqa: E402
+from bms_node.estimation import Estimator, load_config  # noqa: E402
 from bms_node.evaluation import metrics  # noqa: E402
 from bms_node.evaluation.run import run  # noqa: E402
 from bms_node.model import load_cell  # noqa: E402
@@ -105,9 +103,7 @@ def recording(scenario: str, cell: SimCellParams) -> Recording:
 def run_case(cell_name: str, scenario: str, bias_mv: float) -> Row:
     """Run ``ekpf-dpr`` with ``bias_std_v`` = ``bias_mv`` on one scenario."""
     started = time.perf_counter()
-    data = yaml.safe_load(resolve_config_path(CONFIG).read_text(encoding="utf-8"))
-    data["process_noise"]["bias_std_v"] = bias_mv / 1000.0
-    config = config_from_dict(data)
+    config = dataclasses.replace(load_config(CONFIG), bias_std_v=bias_mv / 1000.0)
     rec = recording(scenario, sim_cell(cell_name))
     estimator = Estimator(config, load_cell(cell_path("lfp-8ah")), soc0=0.5)
     if scenario != "table6":  # the daemon's start without state: the first voltage

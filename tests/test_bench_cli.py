@@ -5,6 +5,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from bms_node import resources
 from bms_node.bench import bench_pack, format_report
 from bms_node.cli import main
@@ -23,8 +25,9 @@ def test_quick_runs_every_measurement_but_the_full_run(capsys):
 def test_pack_bench_times_each_size_and_reports_it():
     rows = bench_pack(load_cell(resources.cell_path()), [1, 3], steps=5, particles=20)
     assert [r["cells"] for r in rows] == [1, 3]
+    # per cell = per step / cells (compared to rounding: x / 3 * 3 need not be x exactly)
     assert all(r["us_per_step"] > 0 and r["us_per_cell_step"] * r["cells"]
-               == r["us_per_step"] for r in rows)
+               == pytest.approx(r["us_per_step"], rel=1e-12) for r in rows)
     report = format_report({"numpy_add_200_us": 0.3, "repeats": 1, "steps": 1,
                             "ekf_us_per_step": 1.0, "ekpf_us_per_step": 1.0, "particles": 20,
                             "loop_ekpf_us_per_step": 1.0, "reference_steps": 1,

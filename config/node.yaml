@@ -37,9 +37,3 @@ current_sensor:                # calibration: the estimator gets (reading - offs
   gain: 1.0                    # reading / true current
 status:
   tracking_soc_std: 0.02       # SOC 1σ (fraction) at or below which status is tracking
-rest_check:                    # the first rest after a start checks the SOC against the voltage
-  current_c: 0.05              # |I| <= this x capacity (C-rate) ...
-  duration_s: 120.0            # ... for this long (measurement time) is a rest
-  voltage_tolerance_v: 0.005   # the rested voltage is the OCV within hysteresis + this (V) ...
-  relaxation_tau_s: 1800.0     # ... + this x its rate of change (the slowest relaxation, s)
-  sigmas: 3.0                  # a SOC whose ± this many σ lies outside that: restart from the voltage

@@ -15,6 +15,7 @@ import yaml
 
 from bms_node import resources
 from bms_node.estimation.ohmic import OhmicSettings
+from bms_node.estimation.rest import RestSettings
 
 FORMAT_VERSION = 1
 FILTERS = ("ekf", "ekpf")
@@ -100,6 +101,9 @@ class EstimatorConfig:
     ``ohmic`` (section ``ohmic_tracking``, optional) scales Rb online by the measured
     voltage steps at current steps (:mod:`bms_node.estimation.ohmic`); None: the cell
     file's Rb as it is (the paper).
+    ``rest`` (section ``rest_check``, optional) checks the estimate against the rested
+    voltage at every rest (:mod:`bms_node.estimation.rest`) and restarts or narrows the
+    SOC where that voltage says so; None: no rest checks (the paper).
     """
 
     name: str
@@ -133,6 +137,7 @@ class EstimatorConfig:
     correlation_time_s: float = 0.0
     particles: ParticleConfig | None = None
     ohmic: OhmicSettings | None = None
+    rest: RestSettings | None = None
 
 
 SCHEMA: dict[str, tuple[str, ...]] = {
@@ -148,7 +153,14 @@ SCHEMA: dict[str, tuple[str, ...]] = {
                   "resample_threshold", "initial_spread", "likelihood_tau_s"),
     "ohmic_tracking": ("min_step_v", "window_steps", "prior_steps", "scale_min", "scale_max",
                        "deadband", "max_gap_s"),
+    "rest_check": ("current_c", "check_s", "voltage_tolerance_v", "relaxation_tau_s",
+                   "sigmas"),
 }
+#: Accepted ranges of the rest_check keys (C-rate, s, V, s, σ); a rest shorter than 10 s
+#: cannot tell a rate of relaxation from the sensor's noise.
+REST_CHECK_BOUNDS = {"current_c": (0.001, 1.0), "check_s": (10.0, 3600.0),
+                     "voltage_tolerance_v": (0.0, 0.5), "relaxation_tau_s": (1.0, 86400.0),
+                     "sigmas": (1.0, 10.0)}
 
 
 class _Checker:
@@ -200,7 +212,8 @@ class _Checker:
 def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
     """Validate a parsed configuration; ``source`` names the file in errors."""
     c = _Checker(source)
-    top = c.mapping(data, "", optional=("particles", "description", "ohmic_tracking"))
+    top = c.mapping(data, "", optional=("particles", "description", "ohmic_tracking",
+                                        "rest_check"))
     if top["format_version"] != FORMAT_VERSION or isinstance(top["format_version"], bool):
         raise c.fail("format_version", f"expected {FORMAT_VERSION}, got {top['format_version']!r}")
     if not isinstance(top["name"], str):
@@ -247,6 +260,11 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
             deadband=c.number(sec, key, "deadband", high=0.5),
             max_gap_s=c.number(sec, key, "max_gap_s", low_open=True),
         )
+    rest = None
+    if top.get("rest_check") is not None:
+        sec = c.mapping(top["rest_check"], "rest_check")
+        rest = RestSettings(**{key: c.number(sec, "rest_check", key, low=lo, high=hi)
+                               for key, (lo, hi) in REST_CHECK_BOUNDS.items()})
     return EstimatorConfig(
         name=top["name"], source=source, filter=kind, model=model,
         soc0=c.number(init, "initial", "soc", high=1.0),
@@ -281,6 +299,7 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
                             if "correlation_time_s" in meas else 0.0),
         particles=particles,
         ohmic=ohmic,
+        rest=rest,
     )
 
 

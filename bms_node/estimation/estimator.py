@@ -3,14 +3,17 @@
 :class:`Estimator` is fed one measurement at a time (current in A, charge > 0; voltage in V;
 ``dt_s`` from the measurement's own time base) and returns an :class:`Estimate`. It keeps
 the previous sample's current for the improved-Euler step (Eqs. 8–10) and the wp tracker
-(Eq. 6) for the DPR model. No clocks, no I/O. State layout: :mod:`.gaussian`.
+(Eq. 6) for the DPR model. With ``rest_check`` configured it also checks the estimate at
+every rest against the rested voltage (:mod:`.rest`) and restarts or narrows the SOC where
+that voltage says so; the step's :class:`Estimate` carries the verdict. No clocks, no I/O.
+State layout: :mod:`.gaussian`.
 """
 
 from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -31,6 +34,7 @@ from bms_node.estimation.gaussian import (
     ModelTables,
 )
 from bms_node.estimation.ohmic import OhmicTracker
+from bms_node.estimation.rest import RestCheck, RestVerdict
 from bms_node.model.params import CellParams
 from bms_node.model.wp import WpTracker
 
@@ -60,6 +64,8 @@ class Estimate:
         may have). When > 0, ``soc_std`` includes the farthest SOC shift whose OCV change
         stays within it (capped at the σ of a uniform SOC, 1/√12).
     :param rb_scale: factor on the cell file's Rb from online ohmic tracking (1 without).
+    :param rest: the rest check made before this sample's update (None: none was due);
+        its outcome ``restart`` or ``narrow`` has set the SOC to its ``soc_band``.
     """
 
     soc: float
@@ -71,6 +77,7 @@ class Estimate:
     innovation_v: float
     model_mismatch_v: float = 0.0
     rb_scale: float = 1.0
+    rest: RestVerdict | None = None
 
 
 class Estimator:
@@ -95,6 +102,7 @@ class Estimator:
         self._transient_a = 0.0
         self._excess = [0.0, 0.0]  # smoothed innovation² and innovation variance S (V²)
         self._resamples = 0
+        self._rest = RestCheck(config.rest, cell) if config.rest is not None else None
         start = config.soc0 if soc0 is None else soc0
         if not 0.0 <= start <= 1.0:
             raise ValueError(f"initial SOC {start!r} outside [0, 1]")
@@ -114,12 +122,22 @@ class Estimator:
         return self._resamples
 
     def step(self, current_a: float, voltage_v: float, dt_s: float) -> Estimate:
-        """Time update over ``dt_s`` to this sample, then correct with its voltage."""
+        """Time update over ``dt_s`` to this sample, then correct with its voltage (after
+        the rest check, if one is due)."""
         current_a, dt_s = self._check_inputs(current_a, dt_s)
         voltage_v = float(voltage_v)
         if not math.isfinite(voltage_v):
             raise ValueError(f"voltage_v must be finite, got {voltage_v!r}")
-        return self._advance(current_a, dt_s, voltage_v)
+        verdict = None
+        if (self._rest is not None and self._rest.observe(current_a, voltage_v, dt_s)
+                and self.last is not None):
+            verdict = self._rest.judge(self.last.soc, self.last.soc_std)
+            if verdict is not None and verdict.outcome != "agree":
+                self.restrict_soc(*verdict.soc_band)
+        out = self._advance(current_a, dt_s, voltage_v)
+        if verdict is not None:
+            self.last = out = replace(out, rest=verdict)
+        return out
 
     def predict_only(self, current_a: float, dt_s: float) -> Estimate:
         """Time update without a measurement (stale or invalid voltage): σ grows."""
@@ -154,6 +172,8 @@ class Estimator:
         self._excess = [0.0, 0.0]
         if self._ohmic is not None:
             self._ohmic.gap()
+        if self._rest is not None:
+            self._rest.reset()
         rp_ohm = float(np.interp(soc, t.soc_axis, t.rpt))
         self.last = self._estimate(rp_ohm, voltage_v, np.nan)
         return self.last
@@ -163,7 +183,8 @@ class Estimator:
         unobserved (e.g. while the daemon was off). Split as :meth:`_draw` splits the start
         σ: ``initial_spread`` of the variance moves the particles (random shifts, clipped
         to [0, 1]), the rest is added to each particle's SOC variance; Up and bias are
-        kept. Unclipped, the mixture's SOC variance grows by ``extra_std``²."""
+        kept. Unclipped, the mixture's SOC variance grows by ``extra_std``². A rest in
+        progress is broken (the time in between was not observed)."""
         extra_std = float(extra_std)
         if not (math.isfinite(extra_std) and extra_std >= 0.0):
             raise ValueError(f"extra_std must be finite and >= 0, got {extra_std!r}")
@@ -173,6 +194,8 @@ class Estimator:
             shift = math.sqrt(spread) * extra_std * self._rng.standard_normal(self._count)
             s[SOC] = np.clip(s[SOC] + shift, 0.0, 1.0)
         s[P00] += (1.0 - spread) * extra_std * extra_std
+        if self._rest is not None:
+            self._rest.reset()
 
     def restrict_soc(self, soc_low: float, soc_high: float) -> None:
         """Only SOC in [``soc_low``, ``soc_high``] (fractions) is possible now (e.g. a rested
@@ -209,6 +232,7 @@ class Estimator:
             "resamples": self._resamples,
             "wp_tracker": None if self._tracker is None else self._tracker.state(),
             "ohmic_tracker": None if self._ohmic is None else self._ohmic.state(),
+            "rest_check": None if self._rest is None else self._rest.state(),
             "rng": self._rng.bit_generator.state,
         }
 
@@ -268,12 +292,21 @@ class Estimator:
                 ohmic.set_state(ohmic_state)
             except ValueError as exc:
                 raise bad(str(exc)) from None
+        rest = self._rest
+        if rest is not None:
+            rest = RestCheck(rest.settings, self.cell)
+            if snapshot.get("rest_check") is not None:  # absent in older state files
+                try:
+                    rest.set_state(snapshot["rest_check"])
+                except ValueError as exc:
+                    raise bad(str(exc)) from None
         self._state, self._log_w, self._rng = state, log_w, rng
         self._w = resampling.normalize_log_weights(log_w)
         self._previous_current_a, self._transient_a = prev, transient
         self._excess = excess
         self._resamples, self._tracker = resamples, tracker
         self._ohmic = ohmic
+        self._rest = rest
         self._tables.rb_scale = 1.0 if ohmic is None else ohmic.scale
 
     # -- internals ------------------------------------------------------------------------

@@ -129,26 +129,6 @@ MAX_PACK_CELLS = 200  # the DBC's cell signals (tools/pack-dbc)
 
 
 @dataclass(frozen=True)
-class RestCheckConfig:
-    """The first rest after a start: when the cell has rested (|I| ≤ ``current_c`` ×
-    capacity, i.e. C-rate, for ``duration_s`` of measurement time), its voltage is taken
-    as an OCV to within the cell's hysteresis half-gap (``ocv_hysteresis_v``) +
-    ``voltage_tolerance_v`` (V: sensor, OCV table) + the relaxation still to come, bounded
-    by ``relaxation_tau_s`` × the voltage's rate of change over the rest (+ 2 standard
-    errors of that rate): a relaxation made of exponentials of one sign and time constants
-    up to ``relaxation_tau_s`` (s) has at most that much left. A SOC (resumed, or from the
-    first voltage) whose ± ``sigmas`` σ lies wholly outside the SOC range this band allows
-    contradicts the voltage: the SOC restarts uniform on that range; where the range is
-    narrower than ± ``sigmas`` σ, the SOC is restricted to where both agree."""
-
-    current_c: float = 0.05
-    duration_s: float = 120.0
-    voltage_tolerance_v: float = 0.005
-    relaxation_tau_s: float = 1800.0
-    sigmas: float = 3.0
-
-
-@dataclass(frozen=True)
 class NodeConfig:
     """Everything ``bms-node run`` needs."""
 
@@ -163,7 +143,6 @@ class NodeConfig:
     input_limits: InputLimits = field(default_factory=InputLimits)
     current_sensor: CurrentSensor = field(default_factory=CurrentSensor)  # on the reading
     status: StatusConfig = field(default_factory=StatusConfig)
-    rest_check: RestCheckConfig = field(default_factory=RestCheckConfig)
     state_file: Path | None = None
     state_save_interval_s: float = 0.5
     #: input from the vehicle's own DBC (bms_node.can.signal_map); None: PACK_Measurement
@@ -178,19 +157,13 @@ LOG_LEVELS = ("debug", "info", "warning", "error")
 #: 94 % CPU measured); above the upper bounds the daemon would never report stale input.
 TIMING_BOUNDS_S = {"sample_period_s": (0.001, 60.0), "stale_timeout_s": (0.002, 600.0),
                    "watchdog_period_s": (0.01, 10.0)}
-#: Accepted ranges of the rest_check keys (C-rate, s, V, s, σ); a rest shorter than 10 s
-#: cannot tell a rate of relaxation from the sensor's noise.
-REST_CHECK_BOUNDS = {"current_c": (0.001, 1.0), "duration_s": (10.0, 3600.0),
-                     "voltage_tolerance_v": (0.0, 0.5), "relaxation_tau_s": (1.0, 86400.0),
-                     "sigmas": (1.0, 10.0)}
 MAX_RECEIVE_BUFFER_BYTES = 1 << 27  # 128 MiB; the kernel caps it at net.core.rmem_max
 #: Keys that may name a shipped file: the suffixes that make a value a path instead, the
 #: lookup by name, and the shipped names.
 _SHIPPED = {"cell": ((".yaml", ".yml"), resources.cell_path, resources.cell_names),
             "dbc": ((".dbc",), resources.dbc_path, resources.dbc_names)}
 _SECTIONS = {"bus": BusConfig, "timing": TimingConfig, "input_limits": InputLimits,
-             "current_sensor": CurrentSensor, "status": StatusConfig,
-             "rest_check": RestCheckConfig}
+             "current_sensor": CurrentSensor, "status": StatusConfig}
 
 
 def _absolute(p: Path) -> Path:
@@ -248,6 +221,10 @@ def from_dict(data: Any, source: str = "<memory>", base: Path | None = None) -> 
         raise _fail(source, "<top level>", f"expected a mapping, got {type(data).__name__}")
     allowed = {f.name for f in dataclasses.fields(NodeConfig)} - {"source"}
     for key in data:
+        if key == "rest_check":
+            raise _fail(source, key, "moved to the estimator configuration (the rest check "
+                        "runs in the estimator at every rest: config/estimators/*.yaml, "
+                        "section rest_check, with duration_s now check_s)")
         if key not in allowed:
             raise _fail(source, str(key), f"unknown key (allowed: {', '.join(sorted(allowed))})")
     for key in ("cell", "estimator", "dbc"):
@@ -395,11 +372,6 @@ def validate(cfg: NodeConfig) -> NodeConfig:
     if not GAIN_MIN <= sensor.gain <= GAIN_MAX:
         raise _fail(src, "current_sensor.gain",
                     f"must be in [{GAIN_MIN}, {GAIN_MAX}], got {sensor.gain}")
-    rest = cfg.rest_check
-    for key, (lo, hi) in REST_CHECK_BOUNDS.items():
-        value = getattr(rest, key)
-        if not lo <= value <= hi:  # also refuses NaN and infinities
-            raise _fail(src, f"rest_check.{key}", f"must be in [{lo:g}, {hi:g}], got {value}")
     if not 0 < cfg.status.tracking_soc_std < 1:
         raise _fail(src, "status.tracking_soc_std",
                     f"must be in (0, 1), got {cfg.status.tracking_soc_std}")

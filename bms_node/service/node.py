@@ -19,13 +19,11 @@ repeated alive counters, see :mod:`bms_node.service.rx`) set the status input co
 
 Starts: a resumed state's SOC σ is widened by what the time off could have done (the cell's
 largest current over that time: a pack can be charged or driven while the daemon is off); a
-state so old that this reaches knowing nothing is not resumed. At the first rest after a
-start (``rest_check``) the SOC (a resumed one, or one from the first voltage) is checked
-against the rested voltage, taken as the OCV within the hysteresis half-gap, a tolerance
-and the relaxation still to come (bounded from the rest's own rate of change,
-:mod:`.rest`): if they contradict each other, the SOC restarts on the range that voltage
-allows; where that range is narrower than the estimate, the SOC is restricted to it
-(:meth:`Estimator.restrict_soc`). Every outcome is logged.
+state so old that this reaches knowing nothing is not resumed. The estimator checks its SOC
+against the rested voltage at every rest (its ``rest_check``,
+:mod:`bms_node.estimation.rest`) and restarts or narrows it where that voltage says so;
+the node logs each outcome that changes the SOC, and the first full check after a start
+(of a resumed state, an estimate from the first voltage, a configured SOC) in any case.
 """
 
 from __future__ import annotations
@@ -38,7 +36,6 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import can
-import numpy as np
 
 from bms_node.can.bus import describe_error_frame
 from bms_node.can.codec import (
@@ -51,10 +48,10 @@ from bms_node.can.codec import (
     MeasurementDecoder,
     Status,
 )
+from bms_node.estimation.rest import RestVerdict
 from bms_node.model.params import CellParams
 from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog
-from bms_node.service.rest import RelaxationFit
 from bms_node.service.rx import InputValidator
 from bms_node.service.status import StatusLogic
 from bms_node.service.watchdog import InputWatch
@@ -63,9 +60,6 @@ log = logging.getLogger(__name__)
 
 #: a conflict (second sender, shedding) keeps the status input conflict this long (s)
 CONFLICT_HOLD_S = 2.0
-#: From this long into the first rest (s) the rested voltage may already contradict the SOC
-#: (then it restarts at once); the full check waits for ``rest_check.duration_s``.
-REST_EARLY_S = 30.0
 #: this many frames that look like a second sender's within SECOND_SENDER_WINDOW_S (wall
 #: time) are reported as one (a single replayed frame or counter glitch is not)
 SECOND_SENDER_FRAMES = 3
@@ -98,6 +92,10 @@ class Estimate(Protocol):
     def rb_scale(self) -> float:
         """Factor on the cell file's Rb from online ohmic tracking (1: none)."""
         ...
+    @property
+    def rest(self) -> RestVerdict | None:
+        """The rest check made before this step's update (None: none was due)."""
+        ...
 
 
 class Estimator(Protocol):
@@ -110,8 +108,6 @@ class Estimator(Protocol):
     def init_from_voltage(self, voltage_v: float) -> object: ...
 
     def widen_soc(self, extra_std: float) -> None: ...
-
-    def restrict_soc(self, soc_low: float, soc_high: float) -> None: ...
 
     def snapshot(self) -> dict: ...
 
@@ -163,13 +159,10 @@ class EstimatorNode:
                                     cfg.initial_soc if cfg.initial_soc is not None else 0.0,
                                     1.0, 0.0, 0.0, 0.0, 0.0)
         self._needs_voltage_init = cfg.initial_soc is None
-        # the first rest checks the SOC against the voltage: what is checked ("estimate
-        # from the first voltage", "resumed state"), or None (done, or a configured SOC)
+        # what the first full rest check after the start checks (for its log line), or
+        # None once it is done
         self._rest_check: str | None = ("estimate from the first voltage"
-                                        if cfg.initial_soc is None else None)
-        self._rested_s = 0.0  # measurement time of the current run of rest samples
-        self._rest_fit = RelaxationFit()  # its voltages
-        self._rest_restarted = False  # the check has restarted the SOC already
+                                        if cfg.initial_soc is None else "configured SOC")
         self._sample_index = -1  # of the last accepted sample, counted in sample periods
         self._watch = InputWatch(cfg.timing, start_s, log)
         self._credit_s = cfg.timing.pace_burst_s  # measurement time the pace still allows
@@ -354,12 +347,8 @@ class EstimatorNode:
         current_a = self.cfg.current_sensor.true_current_a(sample.current_a)
         start = time.perf_counter()
         try:
-            rested = (self._rest_check is not None
-                      and self._rested(current_a, sample.voltage_v, dt_s))
             if not self.initialized and self._needs_voltage_init:
                 est.init_from_voltage(sample.voltage_v)
-            elif rested:
-                self._check_at_rest()
             out = est.step(current_a, sample.voltage_v, dt_s)
             values = (out.soc, out.soc_std, out.wp, out.up_v, out.rp_ohm, out.innovation_v)
             if not all(math.isfinite(v) for v in values):
@@ -375,6 +364,8 @@ class EstimatorNode:
         if self.fault:
             log.info("estimator re-initialized from voltage %.3f V", sample.voltage_v)
         self.fault = False
+        if out.rest is not None:
+            self._log_rest(out.rest)
         mismatch = out.model_mismatch_v > 0.0
         if mismatch and not self.mismatch:
             self._log.warning(
@@ -387,57 +378,22 @@ class EstimatorNode:
         self.initialized = True
         self.estimate = EstimateOut(Status.TRACKING, *values)
 
-    def _rested(self, current_a: float, voltage_v: float, dt_s: float) -> bool:
-        """Count this sample into the current run of rest; True once it lasts long enough
-        for a check (:data:`REST_EARLY_S`, the full check at ``rest_check.duration_s``)."""
-        rest = self.cfg.rest_check
-        if abs(current_a) > rest.current_c * self.estimator.cell.capacity_ah:
-            self._rested_s = 0.0
-            if self._rest_fit.samples:
-                self._rest_fit.reset()
-            return False
-        self._rested_s += dt_s
-        self._rest_fit.add(self._rested_s, voltage_v)
-        return (self._rested_s >= min(REST_EARLY_S, rest.duration_s) - 1e-9
-                and self._rest_fit.samples >= 3)
-
-    def _check_at_rest(self) -> None:
-        """The first rest: compare the SOC with what the rested voltage allows. From
-        :data:`REST_EARLY_S` on, a contradiction restarts the SOC on the voltage's range at
-        once (once before the full check); at ``duration_s`` the check ends: restart,
-        restrict where the voltage says more, or agree. Each outcome is logged."""
-        cell, rest, e = self.estimator.cell, self.cfg.rest_check, self.estimate
-        final = self._rested_s >= rest.duration_s - 1e-9
-        fit = self._rest_fit.relaxation(rest.relaxation_tau_s)
-        voltage_v = fit.voltage_v
-        hysteresis_v = float(np.interp(voltage_v, cell.ocv_v, cell.ocv_hysteresis_v)
-                             if np.ndim(cell.ocv_hysteresis_v) else cell.ocv_hysteresis_v)
-        band_v = hysteresis_v + rest.voltage_tolerance_v + fit.remaining_v
-        low, high = (float(np.interp(v, cell.ocv_v, cell.soc_axis))
-                     for v in (voltage_v - band_v, voltage_v + band_v))
-        spread = rest.sigmas * e.soc_std
-        contradicts = e.soc + spread < low or high < e.soc - spread
-        if not final and (self._rest_restarted or not contradicts):
-            return
-        what = self._rest_check
-        detail = (f"{voltage_v:.4f} V after {self._rested_s:.0f} s at rest, moving "
-                  f"{1e6 * fit.rate_v_per_s:+.1f} ± {1e6 * fit.rate_se_v_per_s:.1f} µV/s "
-                  f"(relaxation left ≤ {1000 * fit.remaining_v:.1f} mV), says SOC "
-                  f"{100 * low:.1f}-{100 * high:.1f} % (OCV ± {1000 * band_v:.1f} mV), the "
-                  f"estimate {100 * e.soc:.1f} % ± {100 * spread:.1f} % ({rest.sigmas:g} σ)")
-        if contradicts:
-            log.warning("%s contradicts the rested voltage: %s; restarting the SOC on "
-                        "that range", what, detail)
-            self.estimator.restrict_soc(low, high)
-            self._rest_restarted = True
-        elif high - low < 2.0 * spread:
-            low, high = max(low, e.soc - spread), min(high, e.soc + spread)
+    def _log_rest(self, verdict: RestVerdict) -> None:
+        """Log a rest check: a restart as a warning, a narrowing, and the first full check
+        after a start, as info (later agreements at debug level)."""
+        what = self._rest_check or "the estimate"
+        detail = verdict.describe()
+        if verdict.outcome == "restart":
+            log.warning("%s contradicts the rested voltage: %s; restarting the SOC on that "
+                        "range", what, detail)
+        elif verdict.outcome == "narrow":
             log.info("%s agrees with the rested voltage, which narrows it: %s; SOC now "
-                     "%.1f-%.1f %%", what, detail, 100 * low, 100 * high)
-            self.estimator.restrict_soc(low, high)
+                     "%.1f-%.1f %%", what, detail, 100 * verdict.soc_band[0],
+                     100 * verdict.soc_band[1])
         else:
-            log.info("%s agrees with the rested voltage: %s", what, detail)
-        if final:
+            (log.info if self._rest_check else log.debug)(
+                "%s agrees with the rested voltage: %s", what, detail)
+        if verdict.final:
             self._rest_check = None
 
     def _publish(self, now_s: float, stale: bool) -> list[can.Message]:

@@ -38,3 +38,9 @@ ohmic_tracking:               # Rb scaled online by measured/predicted voltage s
   scale_max: 3.0
   deadband: 0.08              # |k/ref - 1| <= 8 %: Rb as in the file; full k/ref from 16 % on
   max_gap_s: 1.0              # samples further apart are no step
+rest_check:                   # at every rest the rested voltage checks the SOC (not in the paper)
+  current_c: 0.05             # |I| <= this x capacity (C-rate) is rest
+  check_s: 120.0              # full checks this long into a rest, then at 2x, 4x, ... (a contradiction from 30 s)
+  voltage_tolerance_v: 0.005  # the rested voltage is the OCV within hysteresis + this (V) ...
+  relaxation_tau_s: 1800.0    # ... + this x its rate of change (the slowest relaxation, s)
+  sigmas: 3.0                 # an estimate's range: +- this many sigma

@@ -44,3 +44,9 @@ particles:
   initial_uniform: 0.2        # 20 % of the particles start evenly over [0, 1]: a start SOC can be wrong by anything
 # no ohmic_tracking: with a wide cloud the file's Rb at the cell's SOC is not known (DFN cell:
 # the tracker's scale went to 1.44 and the UDDS end error -5.0 -> -22.1 %; see the README)
+rest_check:                   # at every rest the rested voltage checks the SOC (not in the paper)
+  current_c: 0.05             # |I| <= this x capacity (C-rate) is rest
+  check_s: 120.0              # full checks this long into a rest, then at 2x, 4x, ... (a contradiction from 30 s)
+  voltage_tolerance_v: 0.005  # the rested voltage is the OCV within hysteresis + this (V) ...
+  relaxation_tau_s: 1800.0    # ... + this x its rate of change (the slowest relaxation, s)
+  sigmas: 3.0                 # an estimate's range: +- this many sigma

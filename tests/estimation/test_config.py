@@ -17,6 +17,8 @@ def test_shipped_configurations_load():
     assert ekpf.filter == "ekpf" and ekpf.model == "dpr" and ekpf.particles.count == 200
     assert load_config("ekf-thevenin").model == "thevenin"
     assert load_config("ekf-dpr").particles is None
+    for name in ("ekf-thevenin", "ekf-dpr", "ekpf-dpr"):  # the daemon checks rests with each
+        assert load_config(name).rest is not None
 
 
 def base() -> dict:
@@ -43,6 +45,16 @@ CASES = [
     (lambda d: d.update(filter="ekf"), "'particles': only allowed with filter: ekpf"),
     (lambda d: d.update(seed=-1), "'seed': expected an integer >= 0"),
     (lambda d: d.update(format_version=3), "'format_version': expected 1"),
+    (lambda d: d["rest_check"].update(current_c=0.0), "'rest_check.current_c': 0.0 outside"),
+    (lambda d: d["rest_check"].update(check_s=float("nan")), "'rest_check.check_s': nan"),
+    (lambda d: d["rest_check"].update(check_s=5.0), "'rest_check.check_s': 5.0 outside"),
+    (lambda d: d["rest_check"].update(voltage_tolerance_v=-0.01),
+     "'rest_check.voltage_tolerance_v': -0.01 outside"),
+    (lambda d: d["rest_check"].update(sigmas=0.5), "'rest_check.sigmas': 0.5 outside"),
+    (lambda d: d["rest_check"].update(relaxation_tau_s=float("inf")),
+     "'rest_check.relaxation_tau_s': inf outside"),
+    (lambda d: d["rest_check"].update(seconds=30), "'rest_check.seconds': unknown key"),
+    (lambda d: d["rest_check"].pop("sigmas"), "'rest_check.sigmas': missing"),
 ]
 
 

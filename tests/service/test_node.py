@@ -48,7 +48,7 @@ class RecordingEstimator:
         self.fail_next = None
         return SimpleNamespace(soc=self.soc, soc_std=std, up_v=0.001, wp=0.2, rp_ohm=0.003,
                                innovation_v=0.0005, model_mismatch_v=self.mismatch_v,
-                               rb_scale=1.0)
+                               rb_scale=1.0, rest=None)
 
     def snapshot(self):
         return {"soc": self.soc}
@@ -426,59 +426,3 @@ def test_resume_widens_sigma_by_what_the_time_off_could_have_done(codec):
     assert extra == 0.0 and est.calls == [] and node.estimate.soc_std == 0.01
 
 
-def rest(node, codec, voltage_v, seconds, first=0):
-    for k in range(first, first + round(10 * seconds)):
-        node.on_frame(meas(codec, k % 15, current_a=0.1, voltage_v=voltage_v), 0.1 * k)
-
-
-def test_a_resumed_state_the_rested_voltage_contradicts_restarts_from_it(codec, caplog):
-    """Resumed at 20 % ± 1 %, then 30 s at 0.1 A (<= 0.05C = 0.4 A) at 3.355 V (the OCV
-    of ~90 %; a steady voltage: no relaxation left): the check says so at 30 s, before the
-    full check, and restarts the SOC on the range that voltage allows, once."""
-    node, est, _ = resumed(codec, 0.2, 0.0)
-    with caplog.at_level("INFO"):
-        rest(node, codec, 3.355, 29.9)
-        assert [c for c in est.calls if c[0] in ("init", "restrict")] == []
-        rest(node, codec, 3.355, 30.0, first=299)
-    (restart,) = [c for c in est.calls if c[0] in ("init", "restrict")]
-    low, high = restart[1:]
-    cell = RecordingEstimator.cell
-    band = cell.ocv_hysteresis_v + 0.005  # nothing left to relax, node.yaml's tolerance
-    assert (low, high) == pytest.approx(
-        tuple(np.interp([3.355 - band, 3.355 + band], cell.ocv_v, cell.soc_axis)), abs=1e-6)
-    assert 0.8 < low < 0.9 < high < 0.95
-    assert ("resumed state contradicts the rested voltage: 3.3550 V after 30 s at rest, "
-            "moving +0.0 ± 0.0 µV/s (relaxation left ≤ 0.0 mV)") in caplog.text
-    assert "; restarting the SOC on that range" in caplog.text
-
-
-def test_a_resumed_state_the_rested_voltage_allows_is_kept(codec, caplog):
-    """Resumed at 50 %, rest at 3.311 V (the cell file's OCV at 50 %, on the plateau): the
-    full check at 120 s agrees without a change; a load sample in between starts the rest
-    count again."""
-    node, est, _ = resumed(codec, 0.5, 0.0)
-    with caplog.at_level("INFO"):
-        rest(node, codec, 3.311, 20.0)
-        node.on_frame(meas(codec, 200 % 15, current_a=-8.0, voltage_v=3.2), 20.0)
-        rest(node, codec, 3.311, 119.9, first=201)
-        assert "rested voltage" not in caplog.text
-        rest(node, codec, 3.311, 1.0, first=1400)
-    assert not [c for c in est.calls if c[0] in ("init", "restrict")]
-    assert "resumed state agrees with the rested voltage: 3.3110 V after 120 s" in caplog.text
-
-
-def test_a_rested_voltage_narrower_than_the_estimate_restricts_it(codec, caplog):
-    """Resumed at 10 % ± 1 % where the OCV is steep: after 120 s at its OCV the voltage
-    allows less than ± 3σ, so the SOC is restricted to where both agree."""
-    cell = RecordingEstimator.cell
-    ocv_v = float(np.interp(0.1, cell.soc_axis, cell.ocv_v))
-    node, est, _ = resumed(codec, 0.1, 0.0)
-    with caplog.at_level("INFO"):
-        rest(node, codec, round(ocv_v, 3), 120.0)
-    band = cell.ocv_hysteresis_v + 0.005
-    low, high = np.interp([round(ocv_v, 3) - band, round(ocv_v, 3) + band], cell.ocv_v,
-                          cell.soc_axis)
-    assert high - low < 0.06  # narrower than the estimate's ± 3σ = ± 3 %
-    (restrict,) = [c for c in est.calls if c[0] == "restrict"]
-    assert restrict[1:] == pytest.approx((max(low, 0.07), min(high, 0.13)), abs=2e-3)
-    assert "resumed state agrees with the rested voltage, which narrows it" in caplog.text

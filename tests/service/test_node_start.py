@@ -76,8 +76,9 @@ def test_a_state_from_before_an_offline_charge_is_not_resumed(charged_offline, c
     20 % ± 1 %: TRACKING with |e| > 2σ on 8738 of these 12 000 samples, -69.6 % after the
     rest). The start from the voltage never reports TRACKING with |e| > 2σ; the pack has
     rested an hour, so 120 s into the rest its voltage moves < 1 µV/s (relaxation left
-    ≤ 4.4 mV) and narrows the SOC to 82.7-94.7 %: measured after the 10 min at rest
-    -1.3 % ± 3.5 %, after 10 min of UDDS -1.3 % ± 3.5 % (with a fixed 50 mV allowance for
+    ≤ 4.4 mV) and narrows the SOC to 82.7-94.7 %, and again at 240 s and 480 s of the same
+    rest: measured after the 10 min at rest -0.3 % ± 2.5 %, after 10 min of UDDS -0.3 % ±
+    2.5 % (checked at 120 s only: -1.3 % ± 3.5 %; with a fixed 50 mV allowance for
     relaxation instead: -19.6 % ± 16.9 %)."""
     rec = charged_offline
     node = fresh_node()
@@ -92,7 +93,8 @@ def test_a_state_from_before_an_offline_charge_is_not_resumed(charged_offline, c
     assert not untrue_tracking(soc, std, status, truth)[1:].any()
     assert ("estimate from the first voltage agrees with the rested voltage, which narrows "
             "it") in caplog.text
-    assert abs(e[6000]) < 0.03 and abs(e[-1]) < 0.03 and std[6000] < 0.05
+    assert "the estimate agrees with the rested voltage, which narrows it" in caplog.text
+    assert abs(e[6000]) < 0.02 and abs(e[-1]) < 0.02 and std[6000] < 0.03
 
 
 def test_a_wrong_clock_is_caught_by_the_first_rest(charged_offline, caplog):
@@ -100,7 +102,7 @@ def test_a_wrong_clock_is_caught_by_the_first_rest(charged_offline, caplog):
     widening is 0.3 %, so it resumes at 20 % ± 1 % and is TRACKING and wrong until the
     first 30 s at rest; there the rested voltage contradicts it and the SOC restarts on the
     range it allows (49.2-96.8 %), narrowed at 120 s to 82.7-94.7 %: no TRACKING with
-    |e| > 2σ from then on; after the 10 min at rest -1.2 % ± 3.5 % (restarted from the
+    |e| > 2σ from then on; after the 10 min at rest -0.3 % ± 2.5 % (restarted from the
     voltage with a fixed 50 mV allowance instead: -17.9 % ± 15.7 %)."""
     rec = charged_offline
     node = fresh_node()
@@ -116,7 +118,7 @@ def test_a_wrong_clock_is_caught_by_the_first_rest(charged_offline, caplog):
     assert bad[1:300].all() and not bad[301:].any()
     assert "resumed state contradicts the rested voltage: 3.3555 V after 30 s" in caplog.text
     assert "resumed state agrees with the rested voltage, which narrows it" in caplog.text
-    assert abs(soc - truth)[6000] < 0.03
+    assert abs(soc - truth)[6000] < 0.02
 
 
 def test_a_fresh_state_resumes_with_its_sigma(caplog):
@@ -144,7 +146,7 @@ def test_a_fresh_state_resumes_with_its_sigma(caplog):
 def test_a_start_under_30_a_without_state_is_honest():
     """No state, no initial SOC, the first sample under -30 A (true 90 %): the estimate
     starts from knowing nothing and is never TRACKING with |e| > 2σ through 60 s at -30 A,
-    10 min of UDDS and 10 min at rest (measured at the rest's end: -24.5 % ± 15.6 %; the rested
+    10 min of UDDS and 10 min at rest (measured at the rest's end: -13.8 % ± 17.8 %; the rested
     voltage on the plateau, 18-47 mV from the OCV after a drive, cannot say 3 %)."""
     udds = profiles.drive_cycle("udds")
     segments = [profiles.constant(-30.0, 60.0, "d30"),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bms_node.service.rest import RelaxationFit
+from bms_node.estimation.rest import RelaxationFit
 
 
 def fit_of(time_s, voltage_v) -> RelaxationFit:

@@ -16,6 +16,7 @@ import yaml
 from bms_node import resources
 from bms_node.estimation.ohmic import OhmicSettings
 from bms_node.estimation.rest import RestSettings
+from bms_node.yamlfile import KeyChecker
 
 FORMAT_VERSION = 1
 FILTERS = ("ekf", "ekpf")
@@ -163,26 +164,13 @@ REST_CHECK_BOUNDS = {"current_c": (0.001, 1.0), "check_s": (10.0, 3600.0),
                      "sigmas": (1.0, 10.0)}
 
 
-class _Checker:
+class _Checker(KeyChecker):
     def __init__(self, source: str) -> None:
-        self.source = source
+        super().__init__(source, EstimatorConfigError)
 
-    def fail(self, key: str, message: str) -> EstimatorConfigError:
-        return EstimatorConfigError(f"{self.source}: key {key!r}: {message}")
-
-    def mapping(self, data: Any, key: str, optional: tuple[str, ...] = ()) -> Mapping:
-        keys = SCHEMA[key]
-        if not isinstance(data, Mapping):
-            raise self.fail(key or "<top level>", f"expected a mapping, got {type(data).__name__}")
-        prefix = f"{key}." if key else ""
-        for name in keys:
-            if name not in data:
-                raise self.fail(prefix + name, "missing")
-        for name in data:
-            if name not in keys and name not in optional:
-                allowed = ", ".join((*keys, *optional))
-                raise self.fail(prefix + str(name), f"unknown key (allowed: {allowed})")
-        return data
+    def section(self, data: Any, key: str, optional: tuple[str, ...] = ()) -> Mapping:
+        """The section ``key`` with the keys :data:`SCHEMA` lists for it."""
+        return self.mapping(data, key, SCHEMA[key], optional)
 
     def number(self, data: Mapping, section: str, name: str, low: float = 0.0,
                high: float = float("inf"), low_open: bool = False) -> float:
@@ -212,7 +200,7 @@ class _Checker:
 def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
     """Validate a parsed configuration; ``source`` names the file in errors."""
     c = _Checker(source)
-    top = c.mapping(data, "", optional=("particles", "description", "ohmic_tracking",
+    top = c.section(data, "", optional=("particles", "description", "ohmic_tracking",
                                         "rest_check"))
     if top["format_version"] != FORMAT_VERSION or isinstance(top["format_version"], bool):
         raise c.fail("format_version", f"expected {FORMAT_VERSION}, got {top['format_version']!r}")
@@ -220,15 +208,15 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         raise c.fail("name", "expected a string")
     kind = c.choice(top, "filter", FILTERS, "filter")
     model = c.choice(top, "model", MODELS, "model")
-    init = c.mapping(top["initial"], "initial")
-    proc = c.mapping(top["process_noise"], "process_noise")
-    meas = c.mapping(top["measurement_noise"], "measurement_noise",
+    init = c.section(top["initial"], "initial")
+    proc = c.section(top["process_noise"], "process_noise")
+    meas = c.section(top["measurement_noise"], "measurement_noise",
                      optional=("quadrature_soc_std", "correlation_time_s"))
     particles = None
     if kind == "ekpf":
         if "particles" not in top:
             raise c.fail("particles", "missing (required for filter: ekpf)")
-        part = c.mapping(top["particles"], "particles",
+        part = c.section(top["particles"], "particles",
                          optional=("shared_impedance", "initial_uniform"))
         shared = part.get("shared_impedance", False)
         if not isinstance(shared, bool):
@@ -249,7 +237,7 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         raise c.fail("particles", "only allowed with filter: ekpf")
     ohmic = None
     if top.get("ohmic_tracking") is not None:
-        sec = c.mapping(top["ohmic_tracking"], "ohmic_tracking")
+        sec = c.section(top["ohmic_tracking"], "ohmic_tracking")
         key = "ohmic_tracking"
         ohmic = OhmicSettings(
             min_step_v=c.number(sec, key, "min_step_v", low_open=True, high=1.0),
@@ -262,7 +250,7 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         )
     rest = None
     if top.get("rest_check") is not None:
-        sec = c.mapping(top["rest_check"], "rest_check")
+        sec = c.section(top["rest_check"], "rest_check")
         rest = RestSettings(**{key: c.number(sec, "rest_check", key, low=lo, high=hi)
                                for key, (lo, hi) in REST_CHECK_BOUNDS.items()})
     return EstimatorConfig(

@@ -12,6 +12,9 @@ calls of one step are paid once for the whole pack.
 Supported: the configurations ``Estimator`` runs, without online ohmic tracking,
 proposal sampling, Eq. 21 weighting or innovation-fed bias (each would need per-cell
 bookkeeping this module does not keep); :class:`PackEstimator` refuses them by name.
+The configuration's rest checks (``rest_check``, :mod:`.rest`) are not run for a pack: the
+cells' SOC after a rest is the filter's own (a configuration with them is accepted, so one
+file serves the single cell and the pack).
 
 :func:`pack_soc` is the pack's usable SOC: charge the pack can still deliver over the
 charge it can deliver plus take, both limited by the weakest cell in that direction.

@@ -6,7 +6,6 @@ the key. :func:`dump_cell` writes the same schema (``to_dict`` is its inverse of
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +13,7 @@ import numpy as np
 import yaml
 
 from bms_node.model.params import CellParams, Limits, WpLaw
+from bms_node.yamlfile import KeyChecker
 
 __all__ = ["CellFileError", "CellParams", "Limits", "WpLaw", "dump_cell", "from_dict",
            "load_cell", "to_dict"]
@@ -32,27 +32,9 @@ class CellFileError(ValueError):
     """A cell file is malformed; the message names the file and the key."""
 
 
-class _Checker:
+class _Checker(KeyChecker):
     def __init__(self, source: str) -> None:
-        self.source = source
-
-    def fail(self, key: str, message: str) -> CellFileError:
-        return CellFileError(f"{self.source}: key {key!r}: {message}")
-
-    def mapping(self, data: Any, key: str, keys: tuple[str, ...],
-                optional: tuple[str, ...] = ()) -> Mapping[str, Any]:
-        where = key or "<top level>"
-        if not isinstance(data, Mapping):
-            raise self.fail(where, f"expected a mapping, got {type(data).__name__}")
-        prefix = f"{key}." if key else ""
-        for name in keys:
-            if name not in data:
-                raise self.fail(prefix + name, "missing")
-        for name in data:
-            if name not in keys and name not in optional:
-                allowed = ", ".join((*keys, *optional))
-                raise self.fail(prefix + str(name), f"unknown key (allowed: {allowed})")
-        return data
+        super().__init__(source, CellFileError)
 
     def number(self, value: Any, key: str) -> float:
         if isinstance(value, bool) or not isinstance(value, int | float):

@@ -131,7 +131,8 @@ class Estimator:
         verdict = None
         if (self._rest is not None and self._rest.observe(current_a, voltage_v, dt_s)
                 and self.last is not None):
-            verdict = self._rest.judge(self.last.soc, self.last.soc_std)
+            verdicts = self._rest.judge(self.last.soc, self.last.soc_std)
+            verdict = None if verdicts is None else verdicts.cell(0)
             if verdict is not None and verdict.outcome != "agree":
                 self.restrict_soc(*verdict.soc_band)
         out = self._advance(current_a, dt_s, voltage_v)
@@ -206,14 +207,10 @@ class Estimator:
         soc_low, soc_high = float(soc_low), float(soc_high)
         if not (0.0 <= soc_low <= soc_high <= 1.0):
             raise ValueError(f"SOC band [{soc_low!r}, {soc_high!r}] is not inside [0, 1]")
-        s, n = self._state, self._count
-        width = max(soc_high - soc_low, 1e-6)
-        s[SOC] = soc_low + width * (np.arange(n) + 0.5) / n
-        s[P00] = (width / n) ** 2 / 12.0
-        s[BIAS] = 0.0
-        s[P22] = self.config.bias0_std_v**2
-        s[P01] = s[P02] = s[P12] = 0.0
-        self._log_w, self._w = equal_weights(n)
+        self._state = uniform_on_band(
+            self._state.reshape(ROWS, 1, self._count), np.array([0]), np.array([soc_low]),
+            np.array([soc_high]), self.config.bias0_std_v).reshape(ROWS, self._count)
+        self._log_w, self._w = equal_weights(self._count)
 
     def snapshot(self) -> dict[str, Any]:
         """JSON-serializable state that :meth:`restore` resumes exactly."""
@@ -497,6 +494,23 @@ def cell_fingerprint(cell: CellParams) -> str:
 def equal_weights(count: int) -> tuple[np.ndarray, np.ndarray]:
     """(log weights, weights) of ``count`` particles weighted equally."""
     return np.full(count, -math.log(count)), np.full(count, 1.0 / count)
+
+
+def uniform_on_band(state: np.ndarray, cells: np.ndarray, soc_low: np.ndarray,
+                    soc_high: np.ndarray, bias0_std_v: float) -> np.ndarray:
+    """Restart the SOC of ``cells`` uniform on their bands, in place: ``state`` is
+    (ROWS, C, M), each listed cell's M particles evenly over [``soc_low``, ``soc_high``]
+    (fractions, one per listed cell), each with the variance of its share and no SOC
+    correlations; Up kept, the bias at 0 with σ ``bias0_std_v`` (V). (The caller sets
+    those cells' weights equal.) Returns ``state``."""
+    m = state.shape[2]
+    width = np.maximum(soc_high - soc_low, 1e-6)[:, None]
+    state[SOC, cells] = soc_low[:, None] + width * (np.arange(m) + 0.5) / m
+    state[P00, cells] = (width / m) ** 2 / 12.0
+    state[BIAS, cells] = 0.0
+    state[P22, cells] = bias0_std_v**2
+    state[P01, cells] = state[P02, cells] = state[P12, cells] = 0.0
+    return state
 
 
 def uniform_count(particles: ParticleConfig) -> int:

@@ -12,9 +12,9 @@ calls of one step are paid once for the whole pack.
 Supported: the configurations ``Estimator`` runs, without online ohmic tracking,
 proposal sampling, Eq. 21 weighting or innovation-fed bias (each would need per-cell
 bookkeeping this module does not keep); :class:`PackEstimator` refuses them by name.
-The configuration's rest checks (``rest_check``, :mod:`.rest`) are not run for a pack: the
-cells' SOC after a rest is the filter's own (a configuration with them is accepted, so one
-file serves the single cell and the pack).
+With ``rest_check`` configured, every cell is checked at every rest of the pack against
+its own rested voltage (:mod:`.rest`, one check for all cells) and restarted or narrowed
+as :class:`.Estimator` does; the step's :class:`PackEstimate` carries the verdicts.
 
 :func:`pack_soc` is the pack's usable SOC: charge the pack can still deliver over the
 charge it can deliver plus take, both limited by the weakest cell in that direction.
@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -36,9 +36,11 @@ from bms_node.estimation.estimator import (
     measurement_variance,
     time_update_over,
     uniform_count,
+    uniform_on_band,
     widened_soc_var,
 )
 from bms_node.estimation.gaussian import BIAS, P00, P11, P22, ROWS, SOC, UP, ModelTables
+from bms_node.estimation.rest import NARROW, RESTART, RestCheck, RestVerdicts
 from bms_node.model.params import CellParams
 from bms_node.model.wp import WpTracker
 
@@ -54,6 +56,8 @@ class PackEstimate:
     :param model_mismatch_v: bias beyond what the model allows for, V (see
         :class:`.Estimate`), 0 where it is within.
     :param wp: DPR polarization weight of the pack current (one for all cells).
+    :param rest: the rest check made before this sample's update (None: none was due);
+        cells with outcome restart or narrow were restarted on their band.
     """
 
     soc: np.ndarray
@@ -62,6 +66,7 @@ class PackEstimate:
     innovation_v: np.ndarray
     model_mismatch_v: np.ndarray
     wp: float
+    rest: RestVerdicts | None = None
 
 
 @dataclass(frozen=True)
@@ -158,6 +163,7 @@ class PackEstimator:
         self._w = np.full((cells, self._m), 1.0 / self._m)
         self._log_w = np.log(self._w)
         self._draw(start)
+        self._rest = RestCheck(config.rest, cell, cells) if config.rest is not None else None
         self.last: PackEstimate | None = None
 
     @property
@@ -179,7 +185,16 @@ class PackEstimator:
         if voltages.shape != (self.cells,) or np.any(np.isinf(voltages)):
             raise ValueError(f"voltages_v: expected {self.cells} finite values or NaN, got "
                              f"{voltages.tolist() if voltages.size <= 8 else voltages.shape}")
-        return self._advance(current_a, dt_s, voltages)
+        verdicts = None
+        if (self._rest is not None and self._rest.observe(current_a, voltages, dt_s)
+                and self.last is not None):
+            verdicts = self._rest.judge(self.last.soc, self.last.soc_std)
+            if verdicts is not None:
+                self._restart(verdicts)
+        out = self._advance(current_a, dt_s, voltages)
+        if verdicts is not None:
+            self.last = out = replace(out, rest=verdicts)
+        return out
 
     # -- internals ------------------------------------------------------------------------
 
@@ -202,6 +217,18 @@ class PackEstimator:
         s[P00] = (1.0 - spread) * cfg.soc0_std**2
         s[P11] = (1.0 - spread) * cfg.up0_std_v**2
         s[P22] = cfg.bias0_std_v**2
+
+    def _restart(self, verdicts: RestVerdicts) -> None:
+        """Cells whose rest check restarts or narrows them: uniform on their band, equal
+        weights (as :meth:`.Estimator.restrict_soc`)."""
+        cells = np.flatnonzero((verdicts.outcome == RESTART) | (verdicts.outcome == NARROW))
+        if cells.size:
+            self._state = uniform_on_band(
+                self._state.reshape(ROWS, self.cells, self._m), cells,
+                verdicts.band_low[cells], verdicts.band_high[cells],
+                self.config.bias0_std_v).reshape(ROWS, self.cells * self._m)
+            self._w[cells] = 1.0 / self._m
+            self._log_w[cells] = -math.log(self._m)
 
     def _cell_mean(self, weights: np.ndarray, row: np.ndarray) -> np.ndarray:
         """Weighted mean per cell (C) of one state row (C·M)."""

@@ -8,7 +8,9 @@ From :data:`EARLY_S` into a rest an estimate whose ± ``sigmas`` σ lies wholly 
 range contradicts it (checked every sample, acted on once per rest before the first full
 check); at ``check_s``, 2×, 4×, 8× ... that long into the rest the full check also narrows
 the estimate where the range is narrower than ± ``sigmas`` σ. Nothing here changes the
-estimate: the estimator acts on the :class:`RestVerdict`. Pure arithmetic: no clock, no I/O.
+estimate: the estimator acts on the verdicts. One check follows the C cells of a series pack
+at once (one current, a voltage each: arrays of C); a single cell is C = 1. Pure
+arithmetic: no clock, no I/O.
 
 How far a resting cell's voltage still is from its OCV, from the rest's own samples: after
 a load the terminal voltage relaxes toward the OCV as a sum of exponentials. While
@@ -31,9 +33,11 @@ from bms_node.model.params import CellParams
 
 #: From this long into a rest (s) the rested voltage may contradict the estimate.
 EARLY_S = 30.0
-#: Outcomes of a check: the SOC restarts on the voltage's range, is narrowed to where both
-#: agree, or stays as it is.
-OUTCOMES = ("restart", "narrow", "agree")
+#: Outcomes of a check, by code: nothing to say (an early check that found no
+#: contradiction), the SOC restarts on the voltage's range, is narrowed to where both agree,
+#: or stays as it is.
+NONE, RESTART, NARROW, AGREE = range(4)
+OUTCOMES = ("none", "restart", "narrow", "agree")
 
 
 @dataclass(frozen=True)
@@ -59,9 +63,10 @@ class RestSettings:
 
 @dataclass(frozen=True)
 class RestVerdict:
-    """One check: the rest so far, the SOC range its voltage allows, the estimate's, and
-    the outcome (:data:`OUTCOMES`) with the SOC band it leaves (fractions; for ``agree``,
-    the estimate's own ± ``sigmas`` σ). ``final``: a full check (not an early one)."""
+    """One cell's check: the rest so far, the SOC range its voltage allows, the estimate's,
+    and the outcome (:data:`OUTCOMES`, not "none") with the SOC band it leaves (fractions;
+    for ``agree``, the estimate's own ± ``sigmas`` σ). ``final``: a full check (not an
+    early one)."""
 
     outcome: str
     final: bool
@@ -90,104 +95,152 @@ class RestVerdict:
 
 @dataclass(frozen=True)
 class Relaxation:
-    """The rest's fitted voltage at its last sample (V), the fitted rate (V/s, + = rising),
-    its standard error (V/s) and the bound on the relaxation still to come (V, >= 0)."""
+    """Per cell (arrays of C): the rest's fitted voltage at its last sample (V), the fitted
+    rate (V/s, + = rising), its standard error (V/s) and the bound on the relaxation still
+    to come (V, >= 0)."""
 
-    voltage_v: float
-    rate_v_per_s: float
-    rate_se_v_per_s: float
-    remaining_v: float
+    voltage_v: np.ndarray
+    rate_v_per_s: np.ndarray
+    rate_se_v_per_s: np.ndarray
+    remaining_v: np.ndarray
+
+
+@dataclass(frozen=True)
+class RestVerdicts:
+    """A check of C cells (arrays of C; see :class:`RestVerdict` for the fields): the
+    outcome code of each (:data:`OUTCOMES`), the voltage's SOC range, the estimate and its
+    ± ``sigmas`` σ, and the band each outcome leaves."""
+
+    final: bool
+    rested_s: float
+    sigmas: float
+    outcome: np.ndarray
+    fit: Relaxation
+    band_v: np.ndarray
+    voltage_low: np.ndarray
+    voltage_high: np.ndarray
+    estimate_soc: np.ndarray
+    estimate_spread: np.ndarray
+    band_low: np.ndarray
+    band_high: np.ndarray
+
+    def cell(self, index: int) -> RestVerdict | None:
+        """Cell ``index``'s verdict (None: nothing to say)."""
+        code = int(self.outcome[index])
+        if code == NONE:
+            return None
+        f = self.fit
+        return RestVerdict(
+            OUTCOMES[code], self.final, self.rested_s, float(f.voltage_v[index]),
+            float(f.rate_v_per_s[index]), float(f.rate_se_v_per_s[index]),
+            float(f.remaining_v[index]), float(self.band_v[index]),
+            (float(self.voltage_low[index]), float(self.voltage_high[index])),
+            float(self.estimate_soc[index]), float(self.estimate_spread[index]),
+            self.sigmas, (float(self.band_low[index]), float(self.band_high[index])))
 
 
 class RelaxationFit:
-    """Least-squares line through a rest's samples, fed one at a time."""
+    """Least-squares line through a rest's samples of C voltages, fed one sample at a time
+    (one time, C voltages)."""
 
-    def __init__(self) -> None:
+    def __init__(self, cells: int = 1) -> None:
+        self.cells = cells
         self.reset()
 
     def reset(self) -> None:
         """Forget the samples (the rest was broken by a load)."""
         self._n = 0
-        self._t0_s = self._v0_v = 0.0
-        self._sums = [0.0] * 5  # Σt, Σv, Σt², Σt·v, Σv² (t, v relative to the first sample)
-        self._last_t_s = 0.0
+        self._t0_s = self._last_t_s = self._st = self._stt = 0.0
+        zeros = np.zeros(self.cells)
+        # Σv, Σt·v, Σv² per cell (t, v relative to the first sample)
+        self._v0_v, self._sv, self._stv, self._svv = (zeros.copy() for _ in range(4))
 
     @property
     def samples(self) -> int:
         """Samples since the last :meth:`reset`."""
         return self._n
 
-    def add(self, time_s: float, voltage_v: float) -> None:
-        """One sample at ``time_s`` (s, any origin, increasing) with ``voltage_v`` (V)."""
+    def add(self, time_s: float, voltage_v: float | np.ndarray) -> None:
+        """One sample at ``time_s`` (s, any origin, increasing) with each cell's voltage
+        (V, C values or one number for one cell)."""
+        voltage = np.broadcast_to(np.asarray(voltage_v, dtype=float), (self.cells,))
         if self._n == 0:
-            self._t0_s, self._v0_v = time_s, voltage_v
-        t, v = time_s - self._t0_s, voltage_v - self._v0_v
-        s = self._sums
-        s[0] += t
-        s[1] += v
-        s[2] += t * t
-        s[3] += t * v
-        s[4] += v * v
+            self._t0_s = time_s
+            self._v0_v = voltage.copy()
+        t = time_s - self._t0_s
+        v = voltage - self._v0_v
+        self._st += t
+        self._stt += t * t
+        self._sv += v
+        self._stv += t * v
+        self._svv += v * v
         self._n += 1
         self._last_t_s = t
 
     def state(self) -> dict[str, Any]:
         """JSON-able state for :meth:`set_state`."""
-        return {"n": self._n, "t0_s": self._t0_s, "v0_v": self._v0_v, "sums": list(self._sums),
-                "last_t_s": self._last_t_s}
+        return {"n": self._n, "t0_s": self._t0_s, "last_t_s": self._last_t_s, "st": self._st,
+                "stt": self._stt, "v0_v": self._v0_v.tolist(), "sv": self._sv.tolist(),
+                "stv": self._stv.tolist(), "svv": self._svv.tolist()}
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Resume from :meth:`state`; raises ValueError (unchanged) if malformed."""
         try:
             n = state["n"]
-            values = [float(state[k]) for k in ("t0_s", "v0_v", "last_t_s")]
-            sums = [float(v) for v in state["sums"]]
+            times = [float(state[k]) for k in ("t0_s", "last_t_s", "st", "stt")]
+            arrays = [np.array(state[k], dtype=float) for k in ("v0_v", "sv", "stv", "svv")]
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"relaxation fit state malformed ({exc!r})") from None
-        if (isinstance(n, bool) or not isinstance(n, int) or n < 0 or len(sums) != 5
-                or not all(math.isfinite(v) for v in (*values, *sums))):
+        if (isinstance(n, bool) or not isinstance(n, int) or n < 0
+                or any(a.shape != (self.cells,) for a in arrays)
+                or not all(math.isfinite(v) for v in times)
+                or not all(np.all(np.isfinite(a)) for a in arrays)):
             raise ValueError(f"relaxation fit state implausible: {state!r}")
-        self._n, self._sums = n, sums
-        self._t0_s, self._v0_v, self._last_t_s = values
+        self._n = n
+        self._t0_s, self._last_t_s, self._st, self._stt = times
+        self._v0_v, self._sv, self._stv, self._svv = arrays
 
     def relaxation(self, tau_s: float) -> Relaxation:
         """The fit so far and the relaxation left for time constants up to ``tau_s`` (s).
 
         :raises ValueError: fewer than 3 samples, or all at one time."""
         n = self._n
-        st, sv, stt, stv, svv = self._sums
         if n < 3:
             raise ValueError(f"a rest fit needs at least 3 samples, has {n}")
-        t_mean, v_mean = st / n, sv / n
-        s_tt = stt - n * t_mean * t_mean
+        t_mean = self._st / n
+        s_tt = self._stt - n * t_mean * t_mean
         if not s_tt > 0.0:
             raise ValueError("a rest fit needs samples at different times")
-        s_tv = stv - n * t_mean * v_mean
-        s_vv = svv - n * v_mean * v_mean
+        v_mean = self._sv / n
+        s_tv = self._stv - n * t_mean * v_mean
+        s_vv = self._svv - n * v_mean * v_mean
         rate = s_tv / s_tt
-        scatter = max(s_vv - rate * s_tv, 0.0) / (n - 2)
-        se = math.sqrt(scatter / s_tt)
+        scatter = np.maximum(s_vv - rate * s_tv, 0.0) / (n - 2)
+        se = np.sqrt(scatter / s_tt)
         end = self._v0_v + v_mean + rate * (self._last_t_s - t_mean)
-        return Relaxation(end, rate, se, tau_s * (abs(rate) + 2.0 * se))
+        return Relaxation(end, rate, se, tau_s * (np.abs(rate) + 2.0 * se))
 
 
 class RestCheck:
-    """Follows the samples of one cell and judges its estimate at rest (module docstring).
+    """Follows the samples of C cells and judges their estimates at rest (module
+    docstring).
 
-    :meth:`observe` every sample with a voltage; when it returns True, :meth:`judge` the
-    estimate before the sample's own update."""
+    :meth:`observe` every sample; when it returns True, :meth:`judge` the estimates before
+    the sample's own update."""
 
-    def __init__(self, settings: RestSettings, cell: CellParams) -> None:
+    def __init__(self, settings: RestSettings, cell: CellParams, cells: int = 1) -> None:
         self.settings = settings
+        self.cells = cells
         self._cell = cell
-        self._fit = RelaxationFit()
+        self._fit = RelaxationFit(cells)
         self.reset()
 
     def reset(self) -> None:
         """The rest (if any) is broken: by a load, or by time that passed unobserved."""
         self._rested_s = 0.0
         self._next_check_s = self.settings.check_s
-        self._restarted = False  # an early contradiction has restarted the SOC in this rest
+        # cells an early contradiction has restarted in this rest
+        self._restarted = np.zeros(self.cells, dtype=bool)
         if self._fit.samples:
             self._fit.reset()
 
@@ -196,63 +249,74 @@ class RestCheck:
         """Measurement time (s) of the current rest; 0 under load."""
         return self._rested_s
 
-    def observe(self, current_a: float, voltage_v: float, dt_s: float) -> bool:
-        """Count one sample (A, charge > 0; V; s since the last); True if a check is due."""
+    def observe(self, current_a: float, voltage_v: float | np.ndarray, dt_s: float) -> bool:
+        """Count one sample (A, charge > 0; each cell's V, NaN where missing: the sample
+        then counts as rest time but is not fitted; s since the last); True if a check is
+        due."""
         if abs(current_a) > self.settings.current_c * self._cell.capacity_ah:
             if self._rested_s > 0.0:
                 self.reset()
             return False
         self._rested_s += dt_s
-        self._fit.add(self._rested_s, voltage_v)
+        voltage = np.asarray(voltage_v, dtype=float)
+        if np.all(np.isfinite(voltage)):
+            self._fit.add(self._rested_s, voltage)
         if self._fit.samples < 3 or self._rested_s < EARLY_S - 1e-9:
             return False
-        return self._rested_s >= self._next_check_s - 1e-9 or not self._restarted
+        return self._rested_s >= self._next_check_s - 1e-9 or not self._restarted.all()
 
-    def judge(self, soc: float, soc_std: float) -> RestVerdict | None:
-        """The check that :meth:`observe` said is due, for an estimate ``soc`` ± ``soc_std``
-        (fractions); None for an early check that found no contradiction."""
+    def judge(self, soc: float | np.ndarray, soc_std: float | np.ndarray) -> RestVerdicts | None:
+        """The check that :meth:`observe` said is due, for estimates ``soc`` ± ``soc_std``
+        (fractions, C values); None for an early check that found no contradiction."""
         rest, cell = self.settings, self._cell
+        soc = np.broadcast_to(np.asarray(soc, dtype=float), (self.cells,))
+        soc_std = np.broadcast_to(np.asarray(soc_std, dtype=float), (self.cells,))
         final = self._rested_s >= self._next_check_s - 1e-9
         fit = self._fit.relaxation(rest.relaxation_tau_s)
-        hysteresis_v = float(np.interp(fit.voltage_v, cell.ocv_v, cell.ocv_hysteresis_v)
-                             if np.ndim(cell.ocv_hysteresis_v) else cell.ocv_hysteresis_v)
+        hysteresis_v = (np.interp(fit.voltage_v, cell.ocv_v, cell.ocv_hysteresis_v)
+                        if np.ndim(cell.ocv_hysteresis_v) else float(cell.ocv_hysteresis_v))
         band_v = hysteresis_v + rest.voltage_tolerance_v + fit.remaining_v
-        low, high = (float(np.interp(v, cell.ocv_v, cell.soc_axis))
-                     for v in (fit.voltage_v - band_v, fit.voltage_v + band_v))
+        low = np.interp(fit.voltage_v - band_v, cell.ocv_v, cell.soc_axis)
+        high = np.interp(fit.voltage_v + band_v, cell.ocv_v, cell.soc_axis)
         spread = rest.sigmas * soc_std
-        contradicts = soc + spread < low or high < soc - spread
+        contradicts = (soc + spread < low) | (high < soc - spread)
         if final:
             while self._next_check_s <= self._rested_s + 1e-9:
                 self._next_check_s *= 2.0
-        elif not contradicts or self._restarted:
-            return None
-        if contradicts:
-            outcome, band = "restart", (low, high)
-            self._restarted = True
-        elif high - low < 2.0 * spread:
-            outcome, band = "narrow", (max(low, soc - spread), min(high, soc + spread))
+            narrows = ~contradicts & (high - low < 2.0 * spread)
+            outcome = np.where(contradicts, RESTART, np.where(narrows, NARROW, AGREE))
         else:
-            outcome, band = "agree", (max(0.0, soc - spread), min(1.0, soc + spread))
-        return RestVerdict(outcome, final, self._rested_s, fit.voltage_v, fit.rate_v_per_s,
-                           fit.rate_se_v_per_s, fit.remaining_v, band_v, (low, high), soc,
-                           spread, rest.sigmas, band)
+            contradicts &= ~self._restarted
+            if not contradicts.any():
+                return None
+            outcome = np.where(contradicts, RESTART, NONE)
+        self._restarted |= contradicts
+        chosen = [outcome == RESTART, outcome == NARROW]  # else: the estimate's own range
+        band_low = np.select(chosen, [low, np.maximum(low, soc - spread)],
+                             np.maximum(soc - spread, 0.0))
+        band_high = np.select(chosen, [high, np.minimum(high, soc + spread)],
+                              np.minimum(soc + spread, 1.0))
+        return RestVerdicts(final, self._rested_s, rest.sigmas, outcome, fit, band_v, low, high,
+                            soc, spread, band_low, band_high)
 
     def state(self) -> dict[str, Any]:
         """JSON-able state for :meth:`set_state`."""
         return {"rested_s": self._rested_s, "next_check_s": self._next_check_s,
-                "restarted": self._restarted, "fit": self._fit.state()}
+                "restarted": self._restarted.tolist(), "fit": self._fit.state()}
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Resume from :meth:`state`; raises ValueError (unchanged) if malformed."""
         try:
             rested, nxt = float(state["rested_s"]), float(state["next_check_s"])
             restarted = state["restarted"]
-            fit = RelaxationFit()
+            fit = RelaxationFit(self.cells)
             fit.set_state(state["fit"])
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"rest check state malformed ({exc!r})") from None
         if not (math.isfinite(rested) and rested >= 0.0 and math.isfinite(nxt) and nxt > 0.0
-                and isinstance(restarted, bool)):
+                and isinstance(restarted, list) and len(restarted) == self.cells
+                and all(isinstance(r, bool) for r in restarted)):
             raise ValueError(f"rest check state implausible: {state!r}")
-        self._rested_s, self._next_check_s, self._restarted = rested, nxt, restarted
+        self._rested_s, self._next_check_s = rested, nxt
+        self._restarted = np.array(restarted, dtype=bool)
         self._fit = fit

@@ -16,7 +16,7 @@ PACK_Measurement are dropped.
 Each step publishes BMS_PackSOC, BMS_PackLimits, the BMS_CellSOC frames, BMS_Diag and
 BMS_DiagRx; the watchdog tick publishes the last estimate while samples lapse (input stale
 after ``timing.stale_timeout_s``). Status as for one cell, from the pack SOC σ; model
-mismatch when any cell reports it.
+mismatch when any cell reports it. The cells a rest check restarts or narrows are logged.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ import numpy as np
 from bms_node.can.codec import FrameError, Measurement, Status
 from bms_node.can.pack_codec import CELL_VOLTAGE, VOLTAGE_CELLS, PackCodec, PackOut, groups
 from bms_node.estimation.pack import PackEstimate, PackEstimator, PackSoc, pack_soc
+from bms_node.estimation.rest import NARROW, RESTART, RestVerdicts
 from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog
 from bms_node.service.node import Diagnostics
@@ -41,6 +42,7 @@ from bms_node.service.watchdog import InputWatch
 
 log = logging.getLogger(__name__)
 
+MAX_LISTED_CELLS = 20  # a rest-check log line names at most this many cells
 PACK_SUM_TOLERANCE_V = 0.05  # |pack voltage − Σ cells| allowed besides 1 % of the pack's
 
 
@@ -201,6 +203,8 @@ class PackEstimatorNode:
         try:
             self._estimate = self.estimator.step(current_a, cells, dt_s)
             self.fault = not np.all(np.isfinite(self._estimate.soc))
+            if self._estimate.rest is not None:
+                _log_rest(self._estimate.rest)
         except (ValueError, FloatingPointError) as exc:
             log.error("pack estimator step failed on sample %s: %s", m, exc)
             self.fault = True
@@ -240,3 +244,18 @@ class PackEstimatorNode:
         self._watch.last_publish_s = now_s
         out = PackOut(self.status, pack_soc_, pack_std, low, high, cell_soc, cell_std)
         return self.codec.encode_pack_outputs(out, self.diag.snapshot())
+
+
+def _log_rest(verdicts: RestVerdicts) -> None:
+    """Log the cells a rest check restarted (warning) or narrowed (info), 1-based."""
+    for code, level, what in (
+            (RESTART, logging.WARNING, "contradict the rested voltage: SOC restarted on the "
+                                       "range it allows"),
+            (NARROW, logging.INFO, "narrowed by the rested voltage")):
+        cells = np.flatnonzero(verdicts.outcome == code)
+        if cells.size:
+            listed = ", ".join(str(c + 1) for c in cells[:MAX_LISTED_CELLS])
+            extra = cells.size - MAX_LISTED_CELLS
+            more = f" and {extra} more" if extra > 0 else ""
+            log.log(level, "rest check after %.0f s at rest: cells %s%s %s", verdicts.rested_s,
+                    listed, more, what)

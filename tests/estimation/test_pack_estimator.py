@@ -183,3 +183,65 @@ def test_the_quadrature_in_blocks_is_the_quadrature(monkeypatch):
     monkeypatch.setattr(gaussian, "QUADRATURE_ROWS", 150)
     np.testing.assert_array_equal(trace(), whole)
     assert set(blocks) == {150}
+
+
+def rest_voltages(cell, socs, seconds: float, noise_v: float = 0.0005, seed: int = 3):
+    """``seconds`` of 10 Hz rest at each cell's OCV (a voltage per cell per sample)."""
+    ocv = np.interp(socs, cell.soc_axis, cell.ocv_v)
+    rng = np.random.default_rng(seed)
+    return ocv + noise_v * rng.standard_normal((round(10 * seconds), len(socs)))
+
+
+def test_a_pack_of_one_checks_its_rests_as_the_single_cell_filter_does():
+    """Started at 20 %, then 5 min at the OCV of 90 % (0.05 A): the same checks with the
+    same outcomes at the same samples, the same SOC."""
+    cell = make_cell()
+    config = load_config("ekpf-dpr")
+    voltages = rest_voltages(cell, [0.9], 300.0)
+    single = Estimator(config, cell, soc0=0.2, seed=5)
+    pack = PackEstimator(config, cell, 1, soc0=0.2, seed=5)
+    outcomes = []
+    for v in voltages:
+        e, p = single.step(0.05, float(v[0]), 0.1), pack.step(0.05, v, 0.1)
+        assert p.soc[0] == pytest.approx(e.soc, rel=1e-9, abs=1e-12)
+        assert (e.rest is None) == (p.rest is None or p.rest.cell(0) is None)
+        if e.rest is not None:
+            got = p.rest.cell(0)
+            assert (got.outcome, got.rested_s) == (e.rest.outcome, e.rest.rested_s)
+            assert got.soc_band == pytest.approx(e.rest.soc_band, rel=1e-9)
+            outcomes.append(e.rest.outcome)
+    assert outcomes and set(outcomes) <= {"restart", "narrow", "agree"}
+
+
+def test_each_cell_of_a_resting_pack_is_checked_against_its_own_voltage():
+    """Three cells started at 50 %, truly at 90 %, 50 % and 8 %, then 5 min at rest (one
+    cell's voltage missing now and then): the 90 % cell is contradicted and restarted on
+    its voltage's range, the 8 % one (steep OCV) narrowed, the 50 % one agrees; each ends
+    inside its rested voltage's range; without rest checks the 90 % cell stays further
+    off."""
+    cell = make_cell()
+    truth = np.array([0.9, 0.5, 0.08])
+    voltages = rest_voltages(cell, truth, 300.0)
+    voltages[::7, 1] = np.nan
+    ends = {}
+    for rest in (True, False):
+        config = load_config("ekpf-dpr")
+        if not rest:
+            config = dataclasses.replace(config, rest=None)
+        pack = PackEstimator(config, cell, 3, soc0=[0.5, 0.5, 0.5], seed=2)
+        first: dict[int, str] = {}
+        last = None
+        for v in voltages:
+            out = pack.step(0.0, v, 0.1)
+            if out.rest is not None and out.rest.final:
+                last = out.rest
+                for c in range(3):
+                    first.setdefault(c, out.rest.cell(c).outcome)
+        ends[rest] = (out.soc, first, last)
+    soc, first, last = ends[True]
+    assert first[2] == "narrow" and first[1] in ("agree", "narrow")
+    assert last is not None
+    band = (last.voltage_low, last.voltage_high)
+    assert np.all((band[0] - 1e-9 <= soc) & (soc <= band[1] + 1e-9)), (soc, band)
+    assert abs(soc[0] - truth[0]) < abs(ends[False][0][0] - truth[0])
+    assert ends[False][1] == {}

@@ -35,13 +35,19 @@ def rest_for(check: RestCheck, voltage_v: float, seconds: float, current_a: floa
     return due
 
 
+def judge(check: RestCheck, soc: float, soc_std: float):
+    """The one cell's verdict (None: nothing to say)."""
+    verdicts = check.judge(soc, soc_std)
+    return None if verdicts is None else verdicts.cell(0)
+
+
 def test_a_contradiction_shows_from_30_s_and_restarts_once_before_the_full_check():
     """SOC 20 % ± 1 %, rest at 3.355 V (the OCV of ~90 %): due every sample from 30 s; the
     first judgement restarts on the voltage's range, later early ones say nothing."""
     check = RestCheck(SETTINGS, CELL)
     assert rest_for(check, 3.355, EARLY_S - 0.1) == []
     assert check.observe(0.1, 3.355, 0.1)
-    verdict = check.judge(0.2, 0.01)
+    verdict = judge(check, 0.2, 0.01)
     assert verdict.outcome == "restart" and not verdict.final
     assert verdict.soc_band == pytest.approx(band_of(3.355), abs=1e-9)
     assert 0.8 < verdict.soc_band[0] < 0.9 < verdict.soc_band[1] < 0.95
@@ -50,7 +56,7 @@ def test_a_contradiction_shows_from_30_s_and_restarts_once_before_the_full_check
     assert rest_for(check, 3.355, 89.8) == []  # restarted once: no early checks left
     (due,) = rest_for(check, 3.355, 0.2)
     assert due == pytest.approx(120.0)
-    assert check.judge(0.2, 0.01).outcome == "restart"  # the full check still acts
+    assert judge(check, 0.2, 0.01).outcome == "restart"  # the full check still acts
 
 
 def test_an_agreeing_estimate_is_judged_at_120_240_480_s_and_a_load_restarts_the_count():
@@ -64,7 +70,7 @@ def test_an_agreeing_estimate_is_judged_at_120_240_480_s_and_a_load_restarts_the
     outcomes = []
     for _ in range(5000):
         if check.observe(0.0, ocv, 0.1):
-            verdict = check.judge(0.5, 0.02)
+            verdict = judge(check, 0.5, 0.02)
             if verdict is not None:
                 outcomes.append((round(verdict.rested_s, 1), verdict.outcome, verdict.final))
     assert outcomes == [(120.0, "agree", True), (240.0, "agree", True),
@@ -76,7 +82,7 @@ def test_a_voltage_narrower_than_the_estimate_narrows_it_to_where_both_agree():
     check = RestCheck(SETTINGS, CELL)
     ocv = round(float(np.interp(0.1, CELL.soc_axis, CELL.ocv_v)), 3)
     assert rest_for(check, ocv, 120.0)[-1] == pytest.approx(120.0)
-    verdict = check.judge(0.1, 0.01)
+    verdict = judge(check, 0.1, 0.01)
     low, high = band_of(ocv)
     assert high - low < 0.06 and verdict.outcome == "narrow" and verdict.final
     assert verdict.soc_band == pytest.approx((max(low, 0.07), min(high, 0.13)), abs=1e-9)
@@ -88,7 +94,7 @@ def test_a_voltage_still_relaxing_widens_the_range_by_tau_times_its_rate():
     t = np.arange(1, 1201) * 0.1
     for v in 3.30 + 20e-6 * t:
         check.observe(0.0, float(v), 0.1)
-    verdict = check.judge(0.5, 0.05)
+    verdict = judge(check, 0.5, 0.05)
     assert verdict.remaining_v == pytest.approx(1800.0 * 20e-6, rel=1e-3)
     assert verdict.band_v == pytest.approx(float(CELL.ocv_hysteresis_v) + 0.005
                                            + verdict.remaining_v, rel=1e-9)
@@ -101,7 +107,7 @@ def test_the_state_resumes_the_rest_exactly_and_refuses_garbage():
         a.observe(0.0, float(v), 0.1)
     b.set_state(a.state())
     assert rest_for(a, 3.3, 60.0) == rest_for(b, 3.3, 60.0)
-    assert a.judge(0.5, 0.02) == b.judge(0.5, 0.02)
+    assert judge(a, 0.5, 0.02) == judge(b, 0.5, 0.02)
     for bad in ({}, {**a.state(), "rested_s": -1.0}, {**a.state(), "fit": {"n": "x"}}):
         with pytest.raises(ValueError, match=r"(rest check|relaxation fit) state"):
             b.set_state(bad)

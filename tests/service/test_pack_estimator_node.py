@@ -15,10 +15,12 @@ from bms_node.can.codec import Measurement, Status
 from bms_node.can.pack_codec import CELL_SOC, CELL_VOLTAGE, PACK_LIMITS, PACK_SOC, PackCodec
 from bms_node.estimation import load_config as load_estimator
 from bms_node.estimation.pack import PackEstimator
+from bms_node.estimation.rest import NARROW, RESTART
 from bms_node.model.cell import load_cell
 from bms_node.service.config import ConfigError, from_dict, load_config
 from bms_node.service.pack_node import PackEstimatorNode
 from sim import pack as sim_pack
+from sim import profiles
 from sim.cell import load_params
 from sim.node import SeriesPackNode
 
@@ -153,3 +155,29 @@ def test_pack_section_and_what_it_does_not_support_yet(tmp_path):
     with pytest.raises(ConfigError, match="'state_file': not supported with a pack"):
         from_dict({**base(), "pack": {"cells": 3}, "state_file": str(tmp_path / "s.json")},
                   "node.yaml")
+
+
+def test_a_parked_pack_is_rest_checked_cell_by_cell_and_logged(caplog):
+    """7 cells from 60 % (weak cell 4), 60 s of 1C discharge, then 10 min parked: the rest
+    checks act on the cells (logged naming them, 1-based) and leave every cell's estimate
+    within 2σ of its truth."""
+    cells = sim_pack.draw_cells(CELLS, 0.6, seed=2, spread=sim_pack.PackSpread(weak_cell=3))
+    profile = profiles.concatenate([profiles.constant(-8.0, 60.0, "d8"),
+                                    profiles.rest(600.0)])
+    parked = (cells, sim_pack.simulate_pack(profile, cells, seed=2))
+    node, codec = make_node()
+    frames_of = sender(parked, codec)
+    acted = 0
+    with caplog.at_level("INFO"):
+        for k in range(len(parked[1].soc_true)):
+            for frame in frames_of(k):
+                node.on_frame(frame, 0.1 * k)
+            rest = node.last_estimate.rest
+            if rest is not None:
+                acted += int(np.count_nonzero(np.isin(rest.outcome, (RESTART, NARROW))))
+    print(f"{acted} cell restarts/narrowings; end |e| "
+          f"{np.round(100 * np.abs(node.last_estimate.soc - parked[1].soc_true[-1]), 1)} %")
+    assert acted > 0
+    assert "rest check after" in caplog.text and "s at rest: cells " in caplog.text
+    est, truth = node.last_estimate, parked[1].soc_true[-1]
+    assert np.all(np.abs(est.soc - truth) <= 2.0 * est.soc_std)

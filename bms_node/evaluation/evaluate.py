@@ -79,6 +79,12 @@ def format_table(results: Sequence[Result], band_pct: float = metrics.BAND_PCT,
     if flagged:
         lines.append("Model mismatch (the voltage disagrees with the cell model by more than it "
                      f"allows for) flagged on: {', '.join(flagged)} of the samples.")
+    rested = [f"{r.config.name} {r.trace.rest_count('restart')} / "
+              f"{r.trace.rest_count('narrow')}" for r in results
+              if r.trace.rest_count("restart") or r.trace.rest_count("narrow")]
+    if rested:
+        lines.append("Rest checks (the rested voltage against the SOC) restarted / narrowed the "
+                     f"SOC: {', '.join(rested)} times.")
     return "\n".join(lines)
 
 
@@ -91,5 +97,6 @@ def to_json(results: Sequence[Result]) -> list[dict]:
         "elapsed_s": r.elapsed_s,
         "final_soc": float(r.trace.soc[-1]), "final_soc_std": float(r.trace.soc_std[-1]),
         "model_mismatch_share": r.trace.mismatch_share,
+        "rest_checks": {o: r.trace.rest_count(o) for o in ("restart", "narrow", "agree")},
         "metrics": None if r.metrics is None else r.metrics.to_dict(),
     } for r in results]

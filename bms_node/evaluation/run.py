@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bms_node.estimation import Estimator
+from bms_node.estimation.rest import OUTCOMES
 from bms_node.recording import Recording
 
 
@@ -14,7 +15,8 @@ from bms_node.recording import Recording
 class Trace:
     """Per-sample estimator outputs (SOC fractions, σ, Up in V, wp, innovation in V, model
     mismatch in V: 0 where the voltage is consistent with the model; the Rb scale of online
-    ohmic tracking, 1 without)."""
+    ohmic tracking, 1 without; the outcome code of a rest check made at the sample,
+    :data:`bms_node.estimation.rest.OUTCOMES`, 0 where none said anything)."""
 
     time_s: np.ndarray
     soc: np.ndarray
@@ -24,11 +26,16 @@ class Trace:
     innovation_v: np.ndarray
     model_mismatch_v: np.ndarray
     rb_scale: np.ndarray
+    rest_outcome: np.ndarray
 
     @property
     def mismatch_share(self) -> float:
         """Share of samples the estimator flagged as model mismatch (0..1)."""
         return float(np.mean(self.model_mismatch_v > 0.0)) if len(self.time_s) else 0.0
+
+    def rest_count(self, outcome: str) -> int:
+        """How many rest checks had ``outcome`` ("restart", "narrow", "agree")."""
+        return int(np.count_nonzero(self.rest_outcome == OUTCOMES.index(outcome)))
 
 
 def step_lengths(t: np.ndarray) -> np.ndarray:
@@ -44,10 +51,14 @@ def run(estimator: Estimator, recording: Recording) -> Trace:
     dt = step_lengths(t)
     n = len(t)
     out = np.empty((7, n))
+    rest = np.zeros(n, dtype=np.int8)
     step = estimator.step
     for k, (i, v, d) in enumerate(zip(recording.current_a.tolist(),
                                       recording.voltage_v.tolist(), dt.tolist(), strict=True)):
         e = step(i, v, d)
         out[:, k] = (e.soc, e.soc_std, e.up_v, e.wp, e.innovation_v, e.model_mismatch_v,
                      e.rb_scale)
-    return Trace(t, *out)
+        if e.rest is not None:
+            rest[k] = OUTCOMES.index(e.rest.outcome)
+    soc, soc_std, up_v, wp, innovation_v, mismatch_v, rb_scale = out
+    return Trace(t, soc, soc_std, up_v, wp, innovation_v, mismatch_v, rb_scale, rest)

@@ -62,6 +62,30 @@ def test_json_output_and_scores(files, capsys):
     assert row["model_mismatch_share"] == 0.0  # the data come from the model itself
 
 
+def test_rest_checks_are_counted(files, tmp_path, capsys):
+    """5 min at rest at the OCV of 90 %, the estimator started at 15 %: the JSON counts
+    the rest checks by outcome; the table names the ones that changed the SOC."""
+    _, cell_path = files
+    cell = small_cell()
+    t = np.arange(3000) * 0.1
+    ocv = float(np.interp(0.9, cell.soc_axis, cell.ocv_v))
+    rested = Recording(t, np.zeros_like(t), np.full_like(t, ocv), np.full_like(t, 0.9))
+    write_csv(rested, tmp_path / "rested.csv")
+    args = ["evaluate", "--csv", str(tmp_path / "rested.csv"), "--cell", str(cell_path),
+            "--soc0-est", "0.15", "--config", "ekpf-dpr", "--hold", "60"]
+    assert main([*args, "--json"]) == 0
+    [row] = json.loads(capsys.readouterr().out)["results"]
+    counts = row["rest_checks"]
+    # the first voltage already moves the estimate near 90 % (no contradiction); the full
+    # checks at 120 and 240 s narrow it (the test cell's OCV rises 2 mV per % there)
+    assert counts == {"restart": 0, "narrow": 2, "agree": 0}
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    changed = counts["restart"] + counts["narrow"]
+    assert (f"restarted / narrowed the SOC: ekpf-dpr {counts['restart']} / "
+            f"{counts['narrow']} times" in out) == (changed > 0)
+
+
 def test_model_mismatch_is_reported(files, tmp_path, capsys):
     csv, cell = files
     rec = load_recording(str(csv))

@@ -4,9 +4,9 @@
 ``dt_s`` from the measurement's own time base) and returns an :class:`Estimate`. It keeps
 the previous sample's current for the improved-Euler step (Eqs. 8–10) and the wp tracker
 (Eq. 6) for the DPR model. With ``rest_check`` configured it also checks the estimate at
-every rest against the rested voltage (:mod:`.rest`) and restarts or narrows the SOC where
-that voltage says so; the step's :class:`Estimate` carries the verdict. No clocks, no I/O.
-State layout: :mod:`.gaussian`.
+every rest against the rested voltage (:mod:`.rest`): a contradicted SOC restarts on the
+voltage's range, one the voltage says more about is conditioned on it; the step's
+:class:`Estimate` carries the verdict. No clocks, no I/O. State layout: :mod:`.gaussian`.
 """
 
 from __future__ import annotations
@@ -65,7 +65,9 @@ class Estimate:
         stays within it (capped at the σ of a uniform SOC, 1/√12).
     :param rb_scale: factor on the cell file's Rb from online ohmic tracking (1 without).
     :param rest: the rest check made before this sample's update (None: none was due);
-        its outcome ``restart`` or ``narrow`` has set the SOC to its ``soc_band``.
+        its outcome ``restart`` has restarted the SOC on its ``soc_band``
+        (:meth:`Estimator.restrict_soc`), ``narrow`` has conditioned it on that band
+        (:meth:`Estimator.condition_soc`).
     """
 
     soc: float
@@ -133,8 +135,10 @@ class Estimator:
                 and self.last is not None):
             verdicts = self._rest.judge(self.last.soc, self.last.soc_std)
             verdict = None if verdicts is None else verdicts.cell(0)
-            if verdict is not None and verdict.outcome != "agree":
+            if verdict is not None and verdict.outcome == "restart":
                 self.restrict_soc(*verdict.soc_band)
+            elif verdict is not None and verdict.outcome == "narrow":
+                self.condition_soc(*verdict.soc_band)
         out = self._advance(current_a, dt_s, voltage_v)
         if verdict is not None:
             self.last = out = replace(out, rest=verdict)
@@ -211,6 +215,24 @@ class Estimator:
             self._state.reshape(ROWS, 1, self._count), np.array([0]), np.array([soc_low]),
             np.array([soc_high]), self.config.bias0_std_v).reshape(ROWS, self._count)
         self._log_w, self._w = equal_weights(self._count)
+
+    def condition_soc(self, soc_low: float, soc_high: float) -> None:
+        """The SOC is in [``soc_low``, ``soc_high``] (fractions) and what the filter knows
+        still holds within it: the posterior is conditioned on the band
+        (:func:`condition_on_band`: each particle truncated to it, its weight × its mass
+        inside, a share of the cloud made even over the band)."""
+        soc_low, soc_high = float(soc_low), float(soc_high)
+        if not (0.0 <= soc_low <= soc_high <= 1.0):
+            raise ValueError(f"SOC band [{soc_low!r}, {soc_high!r}] is not inside [0, 1]")
+        state = self._state.reshape(ROWS, 1, self._count).copy()
+        weights = condition_on_band(
+            state, self._w.reshape(1, self._count), np.array([0]), np.array([soc_low]),
+            np.array([soc_high]), uniform_count(self._particles) if self._particles else 0,
+            self.config.bias0_std_v)
+        if not math.isfinite(np.add.reduce(state, axis=None)):
+            raise FloatingPointError("conditioning on a SOC band gave a non-finite state")
+        self._state, self._w = state.reshape(ROWS, self._count), weights[0]
+        self._log_w = np.log(np.maximum(self._w, 1e-300))  # finite: snapshots refuse inf
 
     def snapshot(self) -> dict[str, Any]:
         """JSON-serializable state that :meth:`restore` resumes exactly."""
@@ -511,6 +533,47 @@ def uniform_on_band(state: np.ndarray, cells: np.ndarray, soc_low: np.ndarray,
     state[P22, cells] = bias0_std_v**2
     state[P01, cells] = state[P02, cells] = state[P12, cells] = 0.0
     return state
+
+
+def condition_on_band(state: np.ndarray, weights: np.ndarray, cells: np.ndarray,
+                      soc_low: np.ndarray, soc_high: np.ndarray, uniform: int,
+                      bias0_std_v: float) -> np.ndarray:
+    """Condition the SOC of ``cells`` on their bands [``soc_low``, ``soc_high``] (one per
+    listed cell), ``state`` (ROWS, C, M) in place; returns the new normalized weights
+    (C, M; other cells unchanged). Each particle's Gaussian is truncated to its cell's band
+    (:func:`gaussian.truncate_soc`) and its weight multiplied by its mass inside; as at a
+    start, the ``uniform`` lightest particles of each cell are then made even over the band
+    (:func:`uniform_on_band`) with ``uniform``/M of the weight, so the cloud stays open to
+    anything the band allows. A cell whose particles hold no mass in the band restarts
+    uniform on it with equal weights."""
+    weights = weights.copy()
+    if not cells.size:
+        return weights
+    m = state.shape[2]
+    sub = state[:, cells, :].reshape(ROWS, -1)
+    mass = gaussian.truncate_soc(sub, np.repeat(soc_low, m), np.repeat(soc_high, m))
+    state[:, cells, :] = sub.reshape(ROWS, cells.size, m)
+    w = weights[cells] * mass.reshape(cells.size, m)
+    total = w.sum(axis=1)
+    dead = ~(total > 0.0)
+    w[dead] = 1.0 / m
+    w /= w.sum(axis=1, keepdims=True)
+    if dead.any():
+        uniform_on_band(state, cells[dead], soc_low[dead], soc_high[dead], bias0_std_v)
+    k = uniform if 0 < uniform < m else 0
+    open_cells = np.flatnonzero(~dead) if k else np.array([], dtype=int)
+    if open_cells.size:
+        light = np.argsort(w[open_cells], axis=1)[:, :k]  # (L, k) particle indices
+        even = state[:, cells[open_cells][:, None], light]  # (ROWS, L, k)
+        uniform_on_band(even, np.arange(open_cells.size), soc_low[open_cells],
+                        soc_high[open_cells], bias0_std_v)
+        state[:, cells[open_cells][:, None], light] = even
+        kept = 1.0 - np.take_along_axis(w[open_cells], light, axis=1).sum(axis=1)
+        w[open_cells] *= ((1.0 - k / m) / kept)[:, None]
+        rows = np.arange(open_cells.size)[:, None]
+        w[open_cells[rows], light] = 1.0 / m
+    weights[cells] = w
+    return weights
 
 
 def uniform_count(particles: ParticleConfig) -> int:

@@ -498,3 +498,52 @@ def quadrature_block(state: np.ndarray, tables: ModelTables, current_a: float,
                   + (c1_up * c2_b + c2_up * c1_b) * cov_sg + c2_up * c2_b * var_g)
     _guard(state[P00:])
     return predicted, innovation, s_var, r_used
+
+
+def _normal_cdf(x: np.ndarray) -> np.ndarray:
+    """Φ(x), standard normal CDF, vectorized (Abramowitz & Stegun 7.1.26 for erfc, absolute
+    error < 1e-7; good enough for weights and moments that ignore masses below 1e-6)."""
+    z = np.abs(x) / np.sqrt(2.0)
+    t = 1.0 / (1.0 + 0.3275911 * z)
+    poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741
+                                                       + t * (-1.453152027 + t * 1.061405429))))
+    tail = 0.5 * poly * np.exp(-z * z)  # 1 − Φ(|x|)
+    return np.where(x >= 0.0, 1.0 - tail, tail)
+
+
+#: a row whose Gaussian holds less than this of its mass in the band counts as outside it
+MIN_BAND_MASS = 1e-6
+
+
+def truncate_soc(state: np.ndarray, low: np.ndarray | float, high: np.ndarray | float
+                 ) -> np.ndarray:
+    """Condition every row on SOC ∈ [``low``, ``high``] (fractions, per row or one), in
+    place: each row's Gaussian is replaced by the moments of its truncation to the band
+    (SOC mean and variance of the truncated normal; Up and b move and shrink through their
+    covariance with SOC, as a linear regression on SOC gives). Returns each row's
+    probability mass inside the band (the factor on its weight); a row with less than
+    :data:`MIN_BAND_MASS` is only clipped into the band (its weight is ~0 anyway)."""
+    std = np.sqrt(np.maximum(state[P00], VAR_FLOOR))
+    alpha, beta = (low - state[SOC]) / std, (high - state[SOC]) / std
+    mass = _normal_cdf(beta) - _normal_cdf(alpha)
+    inside = mass >= MIN_BAND_MASS
+    z = np.where(inside, mass, 1.0)
+    pdf_a, pdf_b = (np.exp(-0.5 * v * v) / np.sqrt(2.0 * np.pi) for v in (alpha, beta))
+    shift = np.where(inside, std * (pdf_a - pdf_b) / z, 0.0)
+    factor = 1.0 + (alpha * pdf_a - beta * pdf_b) / z - ((pdf_a - pdf_b) / z) ** 2
+    factor = np.where(inside, np.clip(factor, 1e-9, 1.0), 1.0)
+    p00 = np.maximum(state[P00], VAR_FLOOR)
+    gain_up, gain_b = state[P01] / p00, state[P02] / p00
+    shrink = 1.0 - factor
+    state[SOC] += shift
+    state[UP] += gain_up * shift
+    state[BIAS] += gain_b * shift
+    state[P11] -= gain_up * state[P01] * shrink
+    state[P12] -= gain_up * state[P02] * shrink
+    state[P22] -= gain_b * state[P02] * shrink
+    state[P01] *= factor
+    state[P02] *= factor
+    state[P00] *= factor
+    np.clip(state[SOC], low, high, out=state[SOC])
+    np.maximum(state[P11], VAR_FLOOR, out=state[P11])
+    return np.where(inside, mass, 0.0)

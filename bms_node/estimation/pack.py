@@ -33,6 +33,7 @@ from bms_node.estimation import gaussian
 from bms_node.estimation.config import SPLIT_PASSES, EstimatorConfig
 from bms_node.estimation.estimator import (
     MAX_DT_S,
+    condition_on_band,
     measurement_variance,
     time_update_over,
     uniform_count,
@@ -57,7 +58,8 @@ class PackEstimate:
         :class:`.Estimate`), 0 where it is within.
     :param wp: DPR polarization weight of the pack current (one for all cells).
     :param rest: the rest check made before this sample's update (None: none was due);
-        cells with outcome restart or narrow were restarted on their band.
+        cells with outcome restart were restarted on their band, narrow ones conditioned
+        on it.
     """
 
     soc: np.ndarray
@@ -190,7 +192,7 @@ class PackEstimator:
                 and self.last is not None):
             verdicts = self._rest.judge(self.last.soc, self.last.soc_std)
             if verdicts is not None:
-                self._restart(verdicts)
+                self._act_on(verdicts)
         out = self._advance(current_a, dt_s, voltages)
         if verdicts is not None:
             self.last = out = replace(out, rest=verdicts)
@@ -218,17 +220,25 @@ class PackEstimator:
         s[P11] = (1.0 - spread) * cfg.up0_std_v**2
         s[P22] = cfg.bias0_std_v**2
 
-    def _restart(self, verdicts: RestVerdicts) -> None:
-        """Cells whose rest check restarts or narrows them: uniform on their band, equal
-        weights (as :meth:`.Estimator.restrict_soc`)."""
-        cells = np.flatnonzero((verdicts.outcome == RESTART) | (verdicts.outcome == NARROW))
-        if cells.size:
-            self._state = uniform_on_band(
-                self._state.reshape(ROWS, self.cells, self._m), cells,
-                verdicts.band_low[cells], verdicts.band_high[cells],
-                self.config.bias0_std_v).reshape(ROWS, self.cells * self._m)
-            self._w[cells] = 1.0 / self._m
-            self._log_w[cells] = -math.log(self._m)
+    def _act_on(self, verdicts: RestVerdicts) -> None:
+        """As :meth:`.Estimator.step` does for one cell: cells a rest check contradicts
+        restart uniform on their band (equal weights), cells it narrows are conditioned
+        on theirs (:func:`.condition_on_band`)."""
+        c, m, part = self.cells, self._m, self.config.particles
+        state = self._state.reshape(ROWS, c, m)
+        restart = np.flatnonzero(verdicts.outcome == RESTART)
+        if restart.size:
+            uniform_on_band(state, restart, verdicts.band_low[restart],
+                            verdicts.band_high[restart], self.config.bias0_std_v)
+            self._w[restart] = 1.0 / m
+        narrow = np.flatnonzero(verdicts.outcome == NARROW)
+        if narrow.size:
+            self._w = condition_on_band(state, self._w, narrow, verdicts.band_low[narrow],
+                                        verdicts.band_high[narrow],
+                                        uniform_count(part) if part is not None else 0,
+                                        self.config.bias0_std_v)
+        self._state = state.reshape(ROWS, c * m)
+        self._log_w = np.log(np.maximum(self._w, 1e-300))
 
     def _cell_mean(self, weights: np.ndarray, row: np.ndarray) -> np.ndarray:
         """Weighted mean per cell (C) of one state row (C·M)."""

@@ -7,7 +7,13 @@ tolerance (sensor, OCV table) and the relaxation still to come (:class:`Relaxati
 From :data:`EARLY_S` into a rest an estimate whose ± ``sigmas`` σ lies wholly outside that
 range contradicts it (checked every sample, acted on once per rest before the first full
 check); at ``check_s``, 2×, 4×, 8× ... that long into the rest the full check also narrows
-the estimate where the range is narrower than ± ``sigmas`` σ. Nothing here changes the
+the estimate where the range is narrower than ± ``sigmas`` σ. Each full check fits only the
+samples since the one before (the second half of the rest so far; the first check, the
+whole rest), and early checks wait until that window spans :data:`EARLY_S`: over a window
+that ends now, the fitted rate of a sum of decaying exponentials of one sign is at least
+its present rate, so the bound holds, and the fast relaxation right after the load no
+longer inflates it (a 50 mV, 20 s relaxation: 0.16 V of bound at 240 s fitted over the
+whole rest, 1.3 mV over its second half). Nothing here changes the
 estimate: the estimator acts on the verdicts. One check follows the C cells of a series pack
 at once (one current, a voltage each: arrays of C); a single cell is C = 1. Pure
 arithmetic: no clock, no I/O.
@@ -239,6 +245,7 @@ class RestCheck:
         """The rest (if any) is broken: by a load, or by time that passed unobserved."""
         self._rested_s = 0.0
         self._next_check_s = self.settings.check_s
+        self._window_s = 0.0  # rest time at which the fitted samples begin
         # cells an early contradiction has restarted in this rest
         self._restarted = np.zeros(self.cells, dtype=bool)
         if self._fit.samples:
@@ -261,7 +268,7 @@ class RestCheck:
         voltage = np.asarray(voltage_v, dtype=float)
         if np.all(np.isfinite(voltage)):
             self._fit.add(self._rested_s, voltage)
-        if self._fit.samples < 3 or self._rested_s < EARLY_S - 1e-9:
+        if self._fit.samples < 3 or self._rested_s - self._window_s < EARLY_S - 1e-9:
             return False
         return self._rested_s >= self._next_check_s - 1e-9 or not self._restarted.all()
 
@@ -283,6 +290,8 @@ class RestCheck:
         if final:
             while self._next_check_s <= self._rested_s + 1e-9:
                 self._next_check_s *= 2.0
+            self._fit.reset()  # the next checks fit only the samples after this one
+            self._window_s = self._rested_s
             narrows = ~contradicts & (high - low < 2.0 * spread)
             outcome = np.where(contradicts, RESTART, np.where(narrows, NARROW, AGREE))
         else:
@@ -302,21 +311,24 @@ class RestCheck:
     def state(self) -> dict[str, Any]:
         """JSON-able state for :meth:`set_state`."""
         return {"rested_s": self._rested_s, "next_check_s": self._next_check_s,
+                "window_s": self._window_s,
                 "restarted": self._restarted.tolist(), "fit": self._fit.state()}
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Resume from :meth:`state`; raises ValueError (unchanged) if malformed."""
         try:
             rested, nxt = float(state["rested_s"]), float(state["next_check_s"])
+            window = float(state["window_s"])
             restarted = state["restarted"]
             fit = RelaxationFit(self.cells)
             fit.set_state(state["fit"])
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"rest check state malformed ({exc!r})") from None
         if not (math.isfinite(rested) and rested >= 0.0 and math.isfinite(nxt) and nxt > 0.0
-                and isinstance(restarted, list) and len(restarted) == self.cells
+                and 0.0 <= window <= rested and isinstance(restarted, list)
+                and len(restarted) == self.cells
                 and all(isinstance(r, bool) for r in restarted)):
             raise ValueError(f"rest check state implausible: {state!r}")
-        self._rested_s, self._next_check_s = rested, nxt
+        self._rested_s, self._next_check_s, self._window_s = rested, nxt, window
         self._restarted = np.array(restarted, dtype=bool)
         self._fit = fit

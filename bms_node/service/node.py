@@ -387,7 +387,7 @@ class EstimatorNode:
             log.warning("%s contradicts the rested voltage: %s; restarting the SOC on that "
                         "range", what, detail)
         elif verdict.outcome == "narrow":
-            log.info("%s agrees with the rested voltage, which narrows it: %s; SOC now "
+            log.info("%s agrees with the rested voltage, which narrows it: %s; SOC now within "
                      "%.1f-%.1f %%", what, detail, 100 * verdict.soc_band[0],
                      100 * verdict.soc_band[1])
         else:

@@ -156,3 +156,19 @@ def test_an_estimator_snapshot_taken_mid_rest_resumes_the_same_checks():
     widened.restore(a.snapshot())
     widened.widen_soc(0.01)  # time off: the rest is broken, counted again from the resume
     assert widened._rest.rested_s == 0.0
+
+
+def test_each_full_check_fits_only_the_samples_since_the_last_one():
+    """A 50 mV relaxation with τ 20 s, then steady: the check at 120 s still sees its tail
+    in the 0-120 s line (a bound of 0.52 V), the one at 240 s fits 120-240 s only, where
+    0.1 mV is left (bound 1.3 mV; fitted over the whole 0-240 s it would be 0.16 V)."""
+    check = RestCheck(SETTINGS, CELL)
+    remaining = {}
+    for k in range(1, 2401):
+        t = 0.1 * k
+        if check.observe(0.0, 3.30 + 0.05 * np.exp(-t / 20.0), 0.1):
+            verdict = judge(check, 0.5, 0.3)
+            if verdict is not None:
+                remaining[round(verdict.rested_s)] = verdict.remaining_v
+    assert sorted(remaining) == [120, 240]
+    assert remaining[120] > 0.1 and remaining[240] < 2e-3

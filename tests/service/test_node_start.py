@@ -77,8 +77,8 @@ def test_a_state_from_before_an_offline_charge_is_not_resumed(charged_offline, c
     rest). The start from the voltage never reports TRACKING with |e| > 2σ; the pack has
     rested an hour, so 120 s into the rest its voltage moves < 1 µV/s (relaxation left
     ≤ 4.4 mV) and narrows the SOC to 82.7-94.7 %, and again at 240 s and 480 s of the same
-    rest: measured after the 10 min at rest -0.3 % ± 2.5 %, after 10 min of UDDS -0.3 % ±
-    2.5 % (checked at 120 s only: -1.3 % ± 3.5 %; with a fixed 50 mV allowance for
+    rest: measured after the 10 min at rest -0.7 % ± 2.2 %, after 10 min of UDDS -0.7 % ±
+    2.3 % (checked at 120 s only: -1.3 % ± 3.5 %; with a fixed 50 mV allowance for
     relaxation instead: -19.6 % ± 16.9 %)."""
     rec = charged_offline
     node = fresh_node()
@@ -146,7 +146,7 @@ def test_a_fresh_state_resumes_with_its_sigma(caplog):
 def test_a_start_under_30_a_without_state_is_honest():
     """No state, no initial SOC, the first sample under -30 A (true 90 %): the estimate
     starts from knowing nothing and is never TRACKING with |e| > 2σ through 60 s at -30 A,
-    10 min of UDDS and 10 min at rest (measured at the rest's end: -13.8 % ± 17.8 %; the rested
+    10 min of UDDS and 10 min at rest (measured at the rest's end: -22.1 % ± 15.3 %; the rested
     voltage on the plateau, 18-47 mV from the OCV after a drive, cannot say 3 %)."""
     udds = profiles.drive_cycle("udds")
     segments = [profiles.constant(-30.0, 60.0, "d30"),

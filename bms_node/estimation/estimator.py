@@ -34,7 +34,7 @@ from bms_node.estimation.gaussian import (
     ModelTables,
 )
 from bms_node.estimation.ohmic import OhmicTracker
-from bms_node.estimation.rest import RestCheck, RestVerdict
+from bms_node.estimation.rest import NARROW, RESTART, RestCheck, RestVerdict, RestVerdicts
 from bms_node.model.params import CellParams
 from bms_node.model.wp import WpTracker
 
@@ -65,9 +65,8 @@ class Estimate:
         stays within it (capped at the σ of a uniform SOC, 1/√12).
     :param rb_scale: factor on the cell file's Rb from online ohmic tracking (1 without).
     :param rest: the rest check made before this sample's update (None: none was due);
-        its outcome ``restart`` has restarted the SOC on its ``soc_band``
-        (:meth:`Estimator.restrict_soc`), ``narrow`` has conditioned it on that band
-        (:meth:`Estimator.condition_soc`).
+        its outcome ``restart`` has restarted the SOC on its ``soc_band``, ``narrow`` has
+        conditioned it on that band (:func:`act_on_rest`).
     """
 
     soc: float
@@ -134,11 +133,14 @@ class Estimator:
         if (self._rest is not None and self._rest.observe(current_a, voltage_v, dt_s)
                 and self.last is not None):
             verdicts = self._rest.judge(self.last.soc, self.last.soc_std)
-            verdict = None if verdicts is None else verdicts.cell(0)
-            if verdict is not None and verdict.outcome == "restart":
-                self.restrict_soc(*verdict.soc_band)
-            elif verdict is not None and verdict.outcome == "narrow":
-                self.condition_soc(*verdict.soc_band)
+            if verdicts is not None:
+                state, w, log_w = act_on_rest(
+                    self._state.reshape(ROWS, 1, self._count), self._w.reshape(1, -1),
+                    verdicts, uniform_count(self._particles) if self._particles else 0,
+                    self.config.bias0_std_v)
+                self._state, self._w, self._log_w = (state.reshape(ROWS, self._count), w[0],
+                                                     log_w[0])
+                verdict = verdicts.cell(0)
         out = self._advance(current_a, dt_s, voltage_v)
         if verdict is not None:
             self.last = out = replace(out, rest=verdict)
@@ -215,24 +217,6 @@ class Estimator:
             self._state.reshape(ROWS, 1, self._count), np.array([0]), np.array([soc_low]),
             np.array([soc_high]), self.config.bias0_std_v).reshape(ROWS, self._count)
         self._log_w, self._w = equal_weights(self._count)
-
-    def condition_soc(self, soc_low: float, soc_high: float) -> None:
-        """The SOC is in [``soc_low``, ``soc_high``] (fractions) and what the filter knows
-        still holds within it: the posterior is conditioned on the band
-        (:func:`condition_on_band`: each particle truncated to it, its weight × its mass
-        inside, a share of the cloud made even over the band)."""
-        soc_low, soc_high = float(soc_low), float(soc_high)
-        if not (0.0 <= soc_low <= soc_high <= 1.0):
-            raise ValueError(f"SOC band [{soc_low!r}, {soc_high!r}] is not inside [0, 1]")
-        state = self._state.reshape(ROWS, 1, self._count).copy()
-        weights = condition_on_band(
-            state, self._w.reshape(1, self._count), np.array([0]), np.array([soc_low]),
-            np.array([soc_high]), uniform_count(self._particles) if self._particles else 0,
-            self.config.bias0_std_v)
-        if not math.isfinite(np.add.reduce(state, axis=None)):
-            raise FloatingPointError("conditioning on a SOC band gave a non-finite state")
-        self._state, self._w = state.reshape(ROWS, self._count), weights[0]
-        self._log_w = np.log(np.maximum(self._w, 1e-300))  # finite: snapshots refuse inf
 
     def snapshot(self) -> dict[str, Any]:
         """JSON-serializable state that :meth:`restore` resumes exactly."""
@@ -574,6 +558,29 @@ def condition_on_band(state: np.ndarray, weights: np.ndarray, cells: np.ndarray,
         w[open_cells[rows], light] = 1.0 / m
     weights[cells] = w
     return weights
+
+
+def act_on_rest(state: np.ndarray, weights: np.ndarray, verdicts: RestVerdicts,
+                uniform: int, bias0_std_v: float) -> tuple[np.ndarray, ...]:
+    """What a rest check of C cells does to their SOC: ``state`` (ROWS, C, M) and
+    ``weights`` (C, M) are left as they are; returns the new state, weights and log
+    weights. Cells it contradicts restart uniform on their band with equal weights
+    (:func:`uniform_on_band`, as :meth:`Estimator.restrict_soc`), cells it narrows are
+    conditioned on theirs (:func:`condition_on_band`, ``uniform`` particles each made even
+    over it). :raises FloatingPointError: the result is not finite."""
+    state, weights = state.copy(), weights.copy()
+    restart = np.flatnonzero(verdicts.outcome == RESTART)
+    if restart.size:
+        uniform_on_band(state, restart, verdicts.band_low[restart],
+                        verdicts.band_high[restart], bias0_std_v)
+        weights[restart] = 1.0 / state.shape[2]
+    narrow = np.flatnonzero(verdicts.outcome == NARROW)
+    if narrow.size:
+        weights = condition_on_band(state, weights, narrow, verdicts.band_low[narrow],
+                                    verdicts.band_high[narrow], uniform, bias0_std_v)
+    if not math.isfinite(np.add.reduce(state, axis=None)):
+        raise FloatingPointError("acting on a rest check gave a non-finite state")
+    return state, weights, np.log(np.maximum(weights, 1e-300))  # finite: snapshots refuse inf
 
 
 def uniform_count(particles: ParticleConfig) -> int:

@@ -33,15 +33,14 @@ from bms_node.estimation import gaussian
 from bms_node.estimation.config import SPLIT_PASSES, EstimatorConfig
 from bms_node.estimation.estimator import (
     MAX_DT_S,
-    condition_on_band,
+    act_on_rest,
     measurement_variance,
     time_update_over,
     uniform_count,
-    uniform_on_band,
     widened_soc_var,
 )
 from bms_node.estimation.gaussian import BIAS, P00, P11, P22, ROWS, SOC, UP, ModelTables
-from bms_node.estimation.rest import NARROW, RESTART, RestCheck, RestVerdicts
+from bms_node.estimation.rest import RestCheck, RestVerdicts
 from bms_node.model.params import CellParams
 from bms_node.model.wp import WpTracker
 
@@ -192,7 +191,11 @@ class PackEstimator:
                 and self.last is not None):
             verdicts = self._rest.judge(self.last.soc, self.last.soc_std)
             if verdicts is not None:
-                self._act_on(verdicts)
+                part = self.config.particles
+                state, self._w, self._log_w = act_on_rest(
+                    self._state.reshape(ROWS, self.cells, self._m), self._w, verdicts,
+                    uniform_count(part) if part is not None else 0, self.config.bias0_std_v)
+                self._state = state.reshape(ROWS, self.cells * self._m)
         out = self._advance(current_a, dt_s, voltages)
         if verdicts is not None:
             self.last = out = replace(out, rest=verdicts)
@@ -219,26 +222,6 @@ class PackEstimator:
         s[P00] = (1.0 - spread) * cfg.soc0_std**2
         s[P11] = (1.0 - spread) * cfg.up0_std_v**2
         s[P22] = cfg.bias0_std_v**2
-
-    def _act_on(self, verdicts: RestVerdicts) -> None:
-        """As :meth:`.Estimator.step` does for one cell: cells a rest check contradicts
-        restart uniform on their band (equal weights), cells it narrows are conditioned
-        on theirs (:func:`.condition_on_band`)."""
-        c, m, part = self.cells, self._m, self.config.particles
-        state = self._state.reshape(ROWS, c, m)
-        restart = np.flatnonzero(verdicts.outcome == RESTART)
-        if restart.size:
-            uniform_on_band(state, restart, verdicts.band_low[restart],
-                            verdicts.band_high[restart], self.config.bias0_std_v)
-            self._w[restart] = 1.0 / m
-        narrow = np.flatnonzero(verdicts.outcome == NARROW)
-        if narrow.size:
-            self._w = condition_on_band(state, self._w, narrow, verdicts.band_low[narrow],
-                                        verdicts.band_high[narrow],
-                                        uniform_count(part) if part is not None else 0,
-                                        self.config.bias0_std_v)
-        self._state = state.reshape(ROWS, c * m)
-        self._log_w = np.log(np.maximum(self._w, 1e-300))
 
     def _cell_mean(self, weights: np.ndarray, row: np.ndarray) -> np.ndarray:
         """Weighted mean per cell (C) of one state row (C·M)."""

@@ -133,10 +133,10 @@ def test_a_fresh_state_resumes_with_its_sigma(caplog):
     assert node.estimate.soc_std == pytest.approx(np.hypot(saved_std, 0.0032), rel=0.01)
     calls: list = []
     node.estimator.init_from_voltage = calls.append
-    node.estimator.restrict_soc = lambda *band: calls.append(band)
     with caplog.at_level(logging.INFO):
         soc, std, status = feed(node, rec)
-    assert calls == []  # not restarted
+    assert calls == []  # not re-initialized from the voltage
+    assert "contradicts" not in caplog.text  # nor restarted by the estimator's rest check
     assert "resumed state agrees with the rested voltage: 3.350" in caplog.text
     assert "after 120 s at rest" in caplog.text and "narrows" not in caplog.text
     assert np.max(np.abs(soc - 0.9)) < 0.002 and std[-1] < 0.015

@@ -21,10 +21,12 @@ arithmetic: no clock, no I/O.
 How far a resting cell's voltage still is from its OCV, from the rest's own samples: after
 a load the terminal voltage relaxes toward the OCV as a sum of exponentials. While
 they all relax the same way (one sign) with time constants of at most τ, what is left to
-come is at most τ × the present rate of change: Σ aᵢ·e^(−t/τᵢ) ≤ τ·Σ (aᵢ/τᵢ)·e^(−t/τᵢ).
-:class:`RelaxationFit` fits a straight line to the rest's (time, voltage) samples by least
-squares (running sums, no sample kept) and gives that bound with the rate taken 2 standard
-errors high, so sensor noise widens it instead of hiding a relaxation.
+come has the sign of the present rate of change and is at most τ × that rate:
+Σ aᵢ·e^(−t/τᵢ) ≤ τ·Σ (aᵢ/τᵢ)·e^(−t/τᵢ). So a rising voltage says the OCV lies above it (by
+0 to τ × the rate), a falling one below. :class:`RelaxationFit` fits a straight line to the
+rest's (time, voltage) samples by least squares (running sums, no sample kept) and gives
+that range with the rate taken anywhere within 2 standard errors, so sensor noise widens
+it (to both sides while the rate is not clearly non-zero) instead of hiding a relaxation.
 """
 
 from __future__ import annotations
@@ -80,7 +82,8 @@ class RestVerdict:
     voltage_v: float
     rate_v_per_s: float
     rate_se_v_per_s: float
-    remaining_v: float
+    remaining_low_v: float
+    remaining_high_v: float
     band_v: float
     voltage_soc: tuple[float, float]
     estimate_soc: float
@@ -93,8 +96,9 @@ class RestVerdict:
         low, high = self.voltage_soc
         return (f"{self.voltage_v:.4f} V after {self.rested_s:.0f} s at rest, moving "
                 f"{1e6 * self.rate_v_per_s:+.1f} ± {1e6 * self.rate_se_v_per_s:.1f} µV/s "
-                f"(relaxation left ≤ {1000 * self.remaining_v:.1f} mV), says SOC "
-                f"{100 * low:.1f}-{100 * high:.1f} % (OCV ± {1000 * self.band_v:.1f} mV), the "
+                f"(relaxation left {1000 * self.remaining_low_v:+.1f} to "
+                f"{1000 * self.remaining_high_v:+.1f} mV), says SOC {100 * low:.1f}-"
+                f"{100 * high:.1f} % (that OCV ± {1000 * self.band_v:.1f} mV), the "
                 f"estimate {100 * self.estimate_soc:.1f} % ± {100 * self.estimate_spread:.1f} "
                 f"% ({self.sigmas:g} σ)")
 
@@ -102,13 +106,15 @@ class RestVerdict:
 @dataclass(frozen=True)
 class Relaxation:
     """Per cell (arrays of C): the rest's fitted voltage at its last sample (V), the fitted
-    rate (V/s, + = rising), its standard error (V/s) and the bound on the relaxation still
-    to come (V, >= 0)."""
+    rate (V/s, + = rising), its standard error (V/s) and the range of the relaxation still
+    to come (V: the OCV lies between ``voltage_v`` + ``remaining_low_v`` (<= 0) and
+    ``voltage_v`` + ``remaining_high_v`` (>= 0))."""
 
     voltage_v: np.ndarray
     rate_v_per_s: np.ndarray
     rate_se_v_per_s: np.ndarray
-    remaining_v: np.ndarray
+    remaining_low_v: np.ndarray
+    remaining_high_v: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -139,7 +145,8 @@ class RestVerdicts:
         return RestVerdict(
             OUTCOMES[code], self.final, self.rested_s, float(f.voltage_v[index]),
             float(f.rate_v_per_s[index]), float(f.rate_se_v_per_s[index]),
-            float(f.remaining_v[index]), float(self.band_v[index]),
+            float(f.remaining_low_v[index]), float(f.remaining_high_v[index]),
+            float(self.band_v[index]),
             (float(self.voltage_low[index]), float(self.voltage_high[index])),
             float(self.estimate_soc[index]), float(self.estimate_spread[index]),
             self.sigmas, (float(self.band_low[index]), float(self.band_high[index])))
@@ -224,7 +231,8 @@ class RelaxationFit:
         scatter = np.maximum(s_vv - rate * s_tv, 0.0) / (n - 2)
         se = np.sqrt(scatter / s_tt)
         end = self._v0_v + v_mean + rate * (self._last_t_s - t_mean)
-        return Relaxation(end, rate, se, tau_s * (np.abs(rate) + 2.0 * se))
+        return Relaxation(end, rate, se, tau_s * np.minimum(rate - 2.0 * se, 0.0),
+                          tau_s * np.maximum(rate + 2.0 * se, 0.0))
 
 
 class RestCheck:
@@ -282,9 +290,11 @@ class RestCheck:
         fit = self._fit.relaxation(rest.relaxation_tau_s)
         hysteresis_v = (np.interp(fit.voltage_v, cell.ocv_v, cell.ocv_hysteresis_v)
                         if np.ndim(cell.ocv_hysteresis_v) else float(cell.ocv_hysteresis_v))
-        band_v = hysteresis_v + rest.voltage_tolerance_v + fit.remaining_v
-        low = np.interp(fit.voltage_v - band_v, cell.ocv_v, cell.soc_axis)
-        high = np.interp(fit.voltage_v + band_v, cell.ocv_v, cell.soc_axis)
+        band_v = np.broadcast_to(hysteresis_v + rest.voltage_tolerance_v, (self.cells,))
+        low = np.interp(fit.voltage_v + fit.remaining_low_v - band_v, cell.ocv_v,
+                        cell.soc_axis)
+        high = np.interp(fit.voltage_v + fit.remaining_high_v + band_v, cell.ocv_v,
+                         cell.soc_axis)
         spread = rest.sigmas * soc_std
         contradicts = (soc + spread < low) | (high < soc - spread)
         if final:

@@ -52,7 +52,7 @@ def test_a_contradiction_shows_from_30_s_and_restarts_once_before_the_full_check
     assert verdict.soc_band == pytest.approx(band_of(3.355), abs=1e-9)
     assert 0.8 < verdict.soc_band[0] < 0.9 < verdict.soc_band[1] < 0.95
     assert verdict.describe().startswith(
-        "3.3550 V after 30 s at rest, moving +0.0 ± 0.0 µV/s (relaxation left ≤ 0.0 mV)")
+        "3.3550 V after 30 s at rest, moving +0.0 ± 0.0 µV/s (relaxation left +0.0 to +0.0 mV)")
     assert rest_for(check, 3.355, 89.8) == []  # restarted once: no early checks left
     (due,) = rest_for(check, 3.355, 0.2)
     assert due == pytest.approx(120.0)
@@ -88,16 +88,26 @@ def test_a_voltage_narrower_than_the_estimate_narrows_it_to_where_both_agree():
     assert verdict.soc_band == pytest.approx((max(low, 0.07), min(high, 0.13)), abs=1e-9)
 
 
-def test_a_voltage_still_relaxing_widens_the_range_by_tau_times_its_rate():
-    """Rising 20 µV/s at 120 s: up to 1800 s × (20 µV/s + 2 se) is still to come."""
+@pytest.mark.parametrize("rate_v_per_s", [20e-6, -20e-6])
+def test_a_voltage_still_relaxing_moves_the_range_its_way_by_up_to_tau_times_its_rate(
+        rate_v_per_s):
+    """Rising (after a discharge) or falling (after a charge) 20 µV/s at 120 s: the OCV lies
+    that way of the voltage, by up to 1800 s × (20 µV/s + 2 se), and not the other way."""
     check = RestCheck(SETTINGS, CELL)
     t = np.arange(1, 1201) * 0.1
-    for v in 3.30 + 20e-6 * t:
+    for v in 3.30 + rate_v_per_s * t:
         check.observe(0.0, float(v), 0.1)
     verdict = judge(check, 0.5, 0.05)
-    assert verdict.remaining_v == pytest.approx(1800.0 * 20e-6, rel=1e-3)
-    assert verdict.band_v == pytest.approx(float(CELL.ocv_hysteresis_v) + 0.005
-                                           + verdict.remaining_v, rel=1e-9)
+    ahead, behind = verdict.remaining_high_v, verdict.remaining_low_v
+    if rate_v_per_s < 0.0:
+        ahead, behind = -behind, -ahead
+    assert ahead == pytest.approx(1800.0 * 20e-6, rel=1e-3) and behind == 0.0
+    band_v = float(CELL.ocv_hysteresis_v) + 0.005
+    assert verdict.band_v == pytest.approx(band_v, rel=1e-9)
+    edges = (verdict.voltage_v + verdict.remaining_low_v - band_v,
+             verdict.voltage_v + verdict.remaining_high_v + band_v)
+    assert verdict.voltage_soc == pytest.approx(
+        tuple(np.interp(edges, CELL.ocv_v, CELL.soc_axis)), abs=1e-9)
 
 
 def test_the_state_resumes_the_rest_exactly_and_refuses_garbage():
@@ -159,9 +169,10 @@ def test_an_estimator_snapshot_taken_mid_rest_resumes_the_same_checks():
 
 
 def test_each_full_check_fits_only_the_samples_since_the_last_one():
-    """A 50 mV relaxation with τ 20 s, then steady: the check at 120 s still sees its tail
-    in the 0-120 s line (a bound of 0.52 V), the one at 240 s fits 120-240 s only, where
-    0.1 mV is left (bound 1.3 mV; fitted over the whole 0-240 s it would be 0.16 V)."""
+    """A 50 mV relaxation (falling, as after a charge) with τ 20 s, then steady: the check
+    at 120 s still sees its tail in the 0-120 s line (the OCV up to 0.52 V below, none above),
+    the one at 240 s fits 120-240 s only, where 0.1 mV is left (range 1.3 mV; fitted over the
+    whole 0-240 s it would be 0.16 V)."""
     check = RestCheck(SETTINGS, CELL)
     remaining = {}
     for k in range(1, 2401):
@@ -169,6 +180,8 @@ def test_each_full_check_fits_only_the_samples_since_the_last_one():
         if check.observe(0.0, 3.30 + 0.05 * np.exp(-t / 20.0), 0.1):
             verdict = judge(check, 0.5, 0.3)
             if verdict is not None:
-                remaining[round(verdict.rested_s)] = verdict.remaining_v
+                remaining[round(verdict.rested_s)] = (verdict.remaining_low_v,
+                                                      verdict.remaining_high_v)
     assert sorted(remaining) == [120, 240]
-    assert remaining[120] > 0.1 and remaining[240] < 2e-3
+    assert remaining[120][0] < -0.1 and remaining[120][1] == 0.0
+    assert remaining[240][1] - remaining[240][0] < 2e-3

@@ -76,9 +76,9 @@ def test_a_state_from_before_an_offline_charge_is_not_resumed(charged_offline, c
     20 % ± 1 %: TRACKING with |e| > 2σ on 8738 of these 12 000 samples, -69.6 % after the
     rest). The start from the voltage never reports TRACKING with |e| > 2σ; the pack has
     rested an hour, so 120 s into the rest its voltage moves < 1 µV/s (relaxation left
-    ≤ 4.4 mV) and narrows the SOC to 82.7-94.7 %, and again at 240 s and 480 s of the same
-    rest: measured after the 10 min at rest -0.7 % ± 2.2 %, after 10 min of UDDS -0.7 % ±
-    2.3 % (checked at 120 s only: -1.3 % ± 3.5 %; with a fixed 50 mV allowance for
+    -4.4 to +1.8 mV) and narrows the SOC to 82.7-94.1 %, and again at 240 s and 480 s of
+    the same rest: measured after the 10 min at rest -0.8 % ± 2.2 %, after 10 min of UDDS
+    -0.8 % ± 2.3 % (checked at 120 s only: -1.3 % ± 3.5 %; with a fixed 50 mV allowance for
     relaxation instead: -19.6 % ± 16.9 %)."""
     rec = charged_offline
     node = fresh_node()
@@ -101,8 +101,8 @@ def test_a_wrong_clock_is_caught_by_the_first_rest(charged_offline, caplog):
     """The same state stamped 5 s ago (a clock that went back, a copied state file): the
     widening is 0.3 %, so it resumes at 20 % ± 1 % and is TRACKING and wrong until the
     first 30 s at rest; there the rested voltage contradicts it and the SOC restarts on the
-    range it allows (49.2-96.8 %), narrowed at 120 s to 82.7-94.7 %: no TRACKING with
-    |e| > 2σ from then on; after the 10 min at rest -0.3 % ± 2.5 % (restarted from the
+    range it allows (69.6-96.8 %), narrowed at 120 s to 82.7-94.1 %: no TRACKING with
+    |e| > 2σ from then on; after the 10 min at rest -0.5 % ± 2.4 % (restarted from the
     voltage with a fixed 50 mV allowance instead: -17.9 % ± 15.7 %)."""
     rec = charged_offline
     node = fresh_node()
@@ -146,8 +146,9 @@ def test_a_fresh_state_resumes_with_its_sigma(caplog):
 def test_a_start_under_30_a_without_state_is_honest():
     """No state, no initial SOC, the first sample under -30 A (true 90 %): the estimate
     starts from knowing nothing and is never TRACKING with |e| > 2σ through 60 s at -30 A,
-    10 min of UDDS and 10 min at rest (measured at the rest's end: -22.1 % ± 15.3 %; the rested
-    voltage on the plateau, 18-47 mV from the OCV after a drive, cannot say 3 %)."""
+    10 min of UDDS and 10 min at rest (measured at the rest's end: -12.0 % ± 10.1 %; the
+    rested voltage on the plateau, still 20 mV below the OCV and rising after 10 min, cannot
+    say 3 %)."""
     udds = profiles.drive_cycle("udds")
     segments = [profiles.constant(-30.0, 60.0, "d30"),
                 profiles.Segment(udds.current_a[:6000], "udds"), profiles.rest(600.0)]

@@ -176,7 +176,8 @@ def test_a_parked_pack_is_rest_checked_cell_by_cell_and_logged(caplog):
             if rest is not None:
                 acted += int(np.count_nonzero(np.isin(rest.outcome, (RESTART, NARROW))))
     print(f"{acted} cell restarts/narrowings; end |e| "
-          f"{np.round(100 * np.abs(node.last_estimate.soc - parked[1].soc_true[-1]), 1)} %")
+          f"{np.round(100 * np.abs(node.last_estimate.soc - parked[1].soc_true[-1]), 1)} %, "
+          f"σ {np.round(100 * node.last_estimate.soc_std, 1)} %")
     assert acted > 0
     assert "rest check after" in caplog.text and "s at rest: cells " in caplog.text
     est, truth = node.last_estimate, parked[1].soc_true[-1]

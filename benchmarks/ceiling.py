@@ -6,9 +6,10 @@ LFP cell needs it). This script runs three scenarios against two simulated cells
 bias σ to show what the plateau gives back when the model error shrinks:
 
 - cells: ``simulated`` (``sim/cells/lfp-8ah-sim.yaml`` as shipped: 5 mV one-state
-  hysteresis and an 800 s RC branch that the one-RC model lacks) and ``known-slow`` (the
-  same cell without its hysteresis and its 800 s branch: what the estimator would see if it
-  modelled both exactly);
+  hysteresis and an 800 s RC branch, which the cell file's identified slow branch follows)
+  and ``known-slow`` (the same cell without its hysteresis and its 800 s branch, the cell
+  file without its slow branch: what the estimator would see if it modelled both
+  exactly);
 - scenarios: ``table6`` (the validation profile from 10 %, estimator at 50 %; convergence
   and mean/max after it as ``bms-node evaluate``), ``demo-udds`` (one UDDS from 90 %, the
   estimator started from the first, loaded voltage as the demo does; error ± σ at the end,
@@ -17,8 +18,8 @@ bias σ to show what the plateau gives back when the model error shrinks:
 - ``process_noise.bias_std_v``: the shipped 40 mV and smaller values (``--bias-mv``).
 
 Every row also gives |e| ≤ 2σ over the run. The estimator's cell file is the shipped
-``lfp-8ah`` (identified from the full simulated cell) in every row. Run from the repository
-root::
+``lfp-8ah`` (identified from the full simulated cell) in every row, without its slow branch
+on ``known-slow``. Run from the repository root::
 
     nice python benchmarks/ceiling.py --jobs 2 [--bias-mv 40 10 3] [--json]
 """
@@ -105,7 +106,10 @@ def run_case(cell_name: str, scenario: str, bias_mv: float) -> Row:
     started = time.perf_counter()
     config = dataclasses.replace(load_config(CONFIG), bias_std_v=bias_mv / 1000.0)
     rec = recording(scenario, sim_cell(cell_name))
-    estimator = Estimator(config, load_cell(cell_path("lfp-8ah")), soc0=0.5)
+    cell_file = load_cell(cell_path("lfp-8ah"))
+    if cell_name == "known-slow":  # the simulator has no slow branch left to follow
+        cell_file = dataclasses.replace(cell_file, slow_branch=None)
+    estimator = Estimator(config, cell_file, soc0=0.5)
     if scenario != "table6":  # the daemon's start without state: the first voltage
         estimator.init_from_voltage(float(rec.voltage_v[0]))
     trace = run(estimator, rec)

@@ -24,7 +24,7 @@ from bms_node.estimation.config import ParticleConfig
 from bms_node.estimation.estimator import measurement_variance, uniform_count
 from bms_node.estimation.pack import PackEstimator
 from bms_node.evaluation.run import run
-from bms_node.model import load_cell, lookup
+from bms_node.model import load_cell, lookup, slow
 from bms_node.model.params import CellParams
 from bms_node.model.wp import WpTracker
 from bms_node.recording import Recording
@@ -60,6 +60,7 @@ class LoopEKPF:
         self.p = [p0.copy() for _ in range(m)]
         self.log_w = [-math.log(m)] * m
         self.previous: float | None = None
+        self.slow_v = 0.0
         self.transient = 0.0
         self.excess = [0.0, 0.0]
         self.tables = gaussian.ModelTables(cell, config.model)
@@ -102,6 +103,9 @@ class LoopEKPF:
         """One sample; returns (SOC, SOC σ)."""
         cfg, cell = self.cfg, self.cell
         prev = current_a if self.previous is None else self.previous
+        if cell.slow_branch is not None:  # the filter sees the voltage less the slow branch
+            self.slow_v = slow.step(self.slow_v, prev, current_a, dt_s, cell.slow_branch)
+            voltage_v -= self.slow_v
         wp = self.tracker.wp
         q = np.diag([(cfg.soc_var_per_s + cfg.soc_var_per_as * abs(current_a)) * dt_s,
                      cfg.up_var_v2_per_s * dt_s, 0.0])

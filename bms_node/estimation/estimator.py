@@ -35,6 +35,7 @@ from bms_node.estimation.gaussian import (
 )
 from bms_node.estimation.ohmic import OhmicTracker
 from bms_node.estimation.rest import NARROW, RESTART, RestCheck, RestVerdict, RestVerdicts
+from bms_node.model import slow
 from bms_node.model.params import CellParams
 from bms_node.model.wp import WpTracker
 
@@ -101,6 +102,7 @@ class Estimator:
                        if config.ohmic is not None else None)
         self._previous_current_a: float | None = None
         self._transient_a = 0.0
+        self._slow_v = 0.0  # the cell file's slow branch voltage (V), if it has one
         self._excess = [0.0, 0.0]  # smoothed innovation² and innovation variance S (V²)
         self._resamples = 0
         self._rest = RestCheck(config.rest, cell) if config.rest is not None else None
@@ -129,6 +131,8 @@ class Estimator:
         voltage_v = float(voltage_v)
         if not math.isfinite(voltage_v):
             raise ValueError(f"voltage_v must be finite, got {voltage_v!r}")
+        slow_v = self._slow_after(current_a, dt_s)
+        voltage_v -= slow_v  # the rest of the model sees the cell without its slow branch
         verdict = None
         if (self._rest is not None and self._rest.observe(current_a, voltage_v, dt_s)
                 and self.last is not None):
@@ -142,14 +146,27 @@ class Estimator:
                                                      log_w[0])
                 verdict = verdicts.cell(0)
         out = self._advance(current_a, dt_s, voltage_v)
-        if verdict is not None:
-            self.last = out = replace(out, rest=verdict)
+        self._slow_v = slow_v
+        if verdict is not None or slow_v:
+            self.last = out = replace(out, rest=verdict,
+                                      voltage_pred_v=out.voltage_pred_v + slow_v)
         return out
 
     def predict_only(self, current_a: float, dt_s: float) -> Estimate:
         """Time update without a measurement (stale or invalid voltage): σ grows."""
         current_a, dt_s = self._check_inputs(current_a, dt_s)
-        return self._advance(current_a, dt_s, None)
+        slow_v = self._slow_after(current_a, dt_s)
+        out = self._advance(current_a, dt_s, None)
+        self._slow_v = slow_v
+        return out
+
+    def _slow_after(self, current_a: float, dt_s: float) -> float:
+        """The cell file's slow branch voltage (V) after this step (0 without one)."""
+        branch = self.cell.slow_branch
+        if branch is None:
+            return 0.0
+        previous = current_a if self._previous_current_a is None else self._previous_current_a
+        return slow.step(self._slow_v, previous, current_a, dt_s, branch)
 
     def init_from_voltage(self, voltage_v: float) -> Estimate:
         """Restart knowing only that the next :meth:`step` brings this voltage (V).
@@ -177,6 +194,7 @@ class Estimator:
         self._log_w, self._w = equal_weights(self._count)
         self._transient_a = 0.0
         self._excess = [0.0, 0.0]
+        self._slow_v = 0.0  # its history is unknown: the bias state covers what is left
         if self._ohmic is not None:
             self._ohmic.gap()
         if self._rest is not None:
@@ -232,6 +250,7 @@ class Estimator:
             "previous_current_a": self._previous_current_a,
             "transient_a": self._transient_a,
             "excess_v2": list(self._excess),
+            "slow_v": self._slow_v,
             "resamples": self._resamples,
             "wp_tracker": None if self._tracker is None else self._tracker.state(),
             "ohmic_tracker": None if self._ohmic is None else self._ohmic.state(),
@@ -260,6 +279,9 @@ class Estimator:
             excess = [float(v) for v in snapshot["excess_v2"]]
             if len(excess) != 2:
                 raise bad("excess_v2 must hold 2 numbers")
+            slow_v = float(snapshot.get("slow_v", 0.0))  # absent in older state files
+            if not math.isfinite(slow_v):
+                raise bad(f"slow_v not finite: {slow_v!r}")
             resamples = int(snapshot["resamples"])
             rng = np.random.default_rng()
             rng.bit_generator.state = snapshot["rng"]
@@ -307,6 +329,7 @@ class Estimator:
         self._w = resampling.normalize_log_weights(log_w)
         self._previous_current_a, self._transient_a = prev, transient
         self._excess = excess
+        self._slow_v = slow_v
         self._resamples, self._tracker = resamples, tracker
         self._ohmic = ohmic
         self._rest = rest
@@ -494,6 +517,8 @@ def cell_fingerprint(cell: CellParams) -> str:
                   cell.rb_ohm, cell.rpt_ohm, cell.cp_f, cell.rpc_current_axis_a, cell.rpc_ohm):
         digest.update(np.asarray(value, dtype=float).tobytes())
     digest.update(repr(cell.wp_law).encode())
+    if cell.slow_branch is not None:
+        digest.update(repr(cell.slow_branch).encode())
     return digest.hexdigest()[:16]
 
 

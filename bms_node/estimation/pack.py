@@ -41,6 +41,7 @@ from bms_node.estimation.estimator import (
 )
 from bms_node.estimation.gaussian import BIAS, P00, P11, P22, ROWS, SOC, UP, ModelTables
 from bms_node.estimation.rest import RestCheck, RestVerdicts
+from bms_node.model import slow
 from bms_node.model.params import CellParams
 from bms_node.model.wp import WpTracker
 
@@ -156,6 +157,8 @@ class PackEstimator:
         self._tracker = (WpTracker(cell.wp_law, cell.capacity_ah)
                          if config.model == "dpr" else None)
         self._previous_current_a: float | None = None
+        self._resistance = resistance  # per cell (C): also × the slow branch's r
+        self._slow_v = 0.0  # the cell file's slow branch voltage (V) at factor 1
         self._transient_a = 0.0
         start = _per_cell(soc0, cells, config.soc0, "soc0")
         if np.any((start < 0.0) | (start > 1.0)):
@@ -186,6 +189,12 @@ class PackEstimator:
         if voltages.shape != (self.cells,) or np.any(np.isinf(voltages)):
             raise ValueError(f"voltages_v: expected {self.cells} finite values or NaN, got "
                              f"{voltages.tolist() if voltages.size <= 8 else voltages.shape}")
+        slow_v = 0.0
+        if self.cell.slow_branch is not None:
+            previous = (current_a if self._previous_current_a is None
+                        else self._previous_current_a)
+            slow_v = slow.step(self._slow_v, previous, current_a, dt_s, self.cell.slow_branch)
+            voltages = voltages - slow_v * self._resistance
         verdicts = None
         if (self._rest is not None and self._rest.observe(current_a, voltages, dt_s)
                 and self.last is not None):
@@ -197,6 +206,7 @@ class PackEstimator:
                     uniform_count(part) if part is not None else 0, self.config.bias0_std_v)
                 self._state = state.reshape(ROWS, self.cells * self._m)
         out = self._advance(current_a, dt_s, voltages)
+        self._slow_v = slow_v
         if verdicts is not None:
             self.last = out = replace(out, rest=verdicts)
         return out

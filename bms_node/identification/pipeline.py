@@ -28,6 +28,7 @@ from bms_node.identification import hysteresis, wp_fit
 from bms_node.identification import ocv as ocv_mod
 from bms_node.identification import pulse as pulse_mod
 from bms_node.identification import rpc as rpc_mod
+from bms_node.identification import slow as slow_mod
 from bms_node.identification.segments import (
     Detection,
     IdentificationError,
@@ -37,7 +38,7 @@ from bms_node.identification.segments import (
     pulses,
     soc_series,
 )
-from bms_node.model import lookup, simulate_voltage_given_soc, wp_series
+from bms_node.model import lookup, simulate_voltage_given_soc, slow, wp_series
 from bms_node.model.params import CellParams, Limits, WpLaw
 from bms_node.recording import Recording
 
@@ -161,7 +162,8 @@ def _start_tables(drive: list[drive_mod.DriveData], axis: np.ndarray, capacity_a
 def _final_half_gap(cell: CellParams, model: ocv_mod.OcvModel, half_gap: float,
                     provisional_r: np.ndarray) -> tuple[float, ocv_mod.OcvCurve]:
     """The half-gap (V) and OCV curve with each branch's resistance as the model has it at
-    the branch current once Rp,c is known: Rb + Rp,c(I) (on a run of hours wp is 1).
+    the branch current once Rp,c is known: Rb + Rp,c(I) (on a run of hours wp is 1), + the
+    slow branch's r where the cell has one (settled over hours too).
 
     Two branches: half their difference less that drop. One branch: the half-gap found
     with ``provisional_r`` (Rb + Rp,t) is moved so that the OCV on the other side (what was
@@ -169,7 +171,8 @@ def _final_half_gap(cell: CellParams, model: ocv_mod.OcvModel, half_gap: float,
     moves the one-branch midline by |I|·ΔR/2 after Eq. 3 has used it (0.05 A·10 mΩ/2 =
     0.25 mV on the real cell: not iterated)."""
     fine = ocv_mod.FINE_SOC
-    resistance = {s: lookup.rb(cell, fine) + lookup.rpc(cell, fine, b.current_a)
+    slow_r = cell.slow_branch.r_ohm if cell.slow_branch is not None else 0.0
+    resistance = {s: lookup.rb(cell, fine) + lookup.rpc(cell, fine, b.current_a) + slow_r
                   for s, b in model.branches.items()}
     if len(model.branches) == 2:
         return (model.half_gap_from_branches(resistance),
@@ -393,18 +396,36 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
     except ValueError:  # no sharp step (a slew-limited tester): nothing to compare against
         step, step_count = 1.0, 0
 
+    # long rests → the slow branch, then kept out of the CC runs' Rp,c and wp fits
+    provisional = replace(base, ocv_v=curve(axis), rb_ohm=rb_tab, rpt_ohm=rpt_tab, cp_f=cp_tab,
+                          rpc_ohm=np.array([rpt_tab, rpt_tab]), ocv_hysteresis_v=half_gap)
+    slow_fit = slow_mod.fit(provisional, [
+        slow_mod.Series(np.asarray(r.time_s), np.asarray(r.current_a), np.asarray(r.voltage_v),
+                        soc[id(r)]) for r in (*pulse_recs, *cc_recs)], rest_a)
+    notes.append(slow_fit.note)
+    branch = slow_fit.branch
+    cc_fitted = cc_recs
+    if branch is not None:
+        cc_fitted = [replace(r, voltage_v=np.asarray(r.voltage_v)
+                             - slow.voltage(branch, r.time_s, r.current_a)) for r in cc_recs]
+        for new, old in zip(cc_fitted, cc_recs, strict=True):
+            runs[id(new)], soc[id(new)] = runs[id(old)], soc[id(old)]
+
     # CC runs → Rp,c (Eq. 3)
-    rows, cc_list = _rpc_rows(cc_recs, runs, soc, curve, rb_tab, cp_tab, rpt_tab, capacity,
+    rows, cc_list = _rpc_rows(cc_fitted, runs, soc, curve, rb_tab, cp_tab, rpt_tab, capacity,
                               o, bool(drive), notes)
     currents = np.array([r.current_a for r in rows])
 
     cell = CellParams(o.name, o.source, capacity, o.coulombic_efficiency, limits, axis,
                       curve(axis), rb_tab, rpt_tab, cp_tab, currents,
-                      np.array([r.rpc_ohm for r in rows]), WpLaw())
-    if branches:  # the half-gap with the branches' model resistance Rb + Rp,c(I_branch)
+                      np.array([r.rpc_ohm for r in rows]), WpLaw(), slow_branch=branch)
+    if branches:  # the half-gap with the branches' model resistance Rb + Rp,c(I_branch) (+ slow r)
         half_gap, curve = _final_half_gap(cell, model, half_gap, low_rate_r(rb_tab, rpt_tab))
         cell = replace(cell, ocv_v=curve(axis))
         if len(branches) == 2:
+            if branch is not None:
+                half_gap_how = ("half the branch difference less the branches' "
+                                "I·(Rb + Rp,c + the slow branch's r) drop")
             inner = ((ocv_mod.HALF_GAP_SOC[0] <= ocv_mod.FINE_SOC)
                      & (ocv_mod.HALF_GAP_SOC[1] >= ocv_mod.FINE_SOC))
             raw = float(np.median(model.raw_half_gap_v()[inner]))
@@ -415,21 +436,24 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
     # wp law rise polynomial
     rates: list[wp_fit.RunRate] = []
     try:
+        unslowed = replace(cell, slow_branch=None)  # the runs have it taken off already
         for rec, run in cc_list:
-            rates.append(wp_fit.fit_run(cell, np.asarray(rec.time_s),
+            rates.append(wp_fit.fit_run(unslowed, np.asarray(rec.time_s),
                                         np.asarray(rec.current_a), soc[id(rec)],
                                         np.asarray(rec.voltage_v), run, o.wp_pre_s,
                                         o.wp_score_s))
         law = WpLaw(rise_poly=wp_fit.fit_poly(rates, capacity,
                                               (o.current_min_c, o.current_max_c)))
     except IdentificationError as exc:
-        if not drive:
+        if not drive and branch is None:
             raise IdentificationError(f"{_names(cc_recs)}: {exc}") from None
         law = WpLaw()
-        notes.append(f"wp rise law: the paper's ({exc})")
+        held = ("; the slow branch holds the runs' slow polarization, Rp,c what is left"
+                if branch is not None else "")
+        notes.append(f"wp rise law: the paper's ({exc}{held})")
     cell = CellParams(o.name, o.source, capacity, o.coulombic_efficiency, limits, axis,
                       cell.ocv_v, rb_tab, rpt_tab, cp_tab, currents, cell.rpc_ohm,
-                      law, round(step, 4), round(half_gap, 6))
+                      law, round(step, 4), round(half_gap, 6), branch)
 
     # Rp,c and the wp rise rate against the drive, where the drive's wp makes them matter
     drive_wp_max = 0.0

@@ -12,17 +12,21 @@ from typing import Any
 import numpy as np
 import yaml
 
-from bms_node.model.params import CellParams, Limits, WpLaw
+from bms_node.model.params import CellParams, Limits, SlowBranch, WpLaw
 from bms_node.yamlfile import KeyChecker
 
-__all__ = ["CellFileError", "CellParams", "Limits", "WpLaw", "dump_cell", "from_dict",
-           "load_cell", "to_dict"]
+__all__ = ["CellFileError", "CellParams", "Limits", "SlowBranch", "WpLaw", "dump_cell",
+           "from_dict", "load_cell", "to_dict"]
 
 FORMAT_VERSION = 1
 TOP_KEYS = ("format_version", "name", "source", "capacity_ah", "coulombic_efficiency",
             "limits", "soc_axis", "ocv_v", "rb_ohm", "rpt_ohm", "cp_f", "rpc", "wp_law")
 LIMIT_KEYS = ("voltage_min_v", "voltage_max_v", "current_min_a", "current_max_a")
-OPTIONAL_KEYS = ("rb_step_ratio", "ocv_hysteresis_v")
+OPTIONAL_KEYS = ("rb_step_ratio", "ocv_hysteresis_v", "slow_branch")
+SLOW_KEYS = ("r_ohm", "tau_s")
+#: A slow branch's time constant must lie in this range (s): slower than any pulse-fitted
+#: branch, faster than a day.
+SLOW_TAU_RANGE_S = (30.0, 86400.0)
 RPC_KEYS = ("current_axis_a", "rpc_ohm")
 WP_KEYS = ("window_s", "e30_threshold_c", "didt_hold_c_per_s", "didt_fall_c_per_s",
            "rise_poly", "fall_step_per_s", "fall_fluct_per_s")
@@ -136,6 +140,17 @@ def from_dict(data: Any, source: str = "<memory>") -> CellParams:
         if hysteresis < 0:
             raise c.fail("ocv_hysteresis_v", f"must be >= 0, got {hysteresis!r}")
 
+    slow = None
+    if "slow_branch" in top:
+        branch = c.mapping(top["slow_branch"], "slow_branch", SLOW_KEYS)
+        slow = SlowBranch(*(c.number(branch[k], f"slow_branch.{k}") for k in SLOW_KEYS))
+        if slow.r_ohm <= 0:
+            raise c.fail("slow_branch.r_ohm", f"must be > 0, got {slow.r_ohm!r}")
+        low, high = SLOW_TAU_RANGE_S
+        if not low <= slow.tau_s <= high:
+            raise c.fail("slow_branch.tau_s", f"must be in [{low:g}, {high:g}] s, got "
+                                              f"{slow.tau_s!r}")
+
     wp = c.mapping(top["wp_law"], "wp_law", WP_KEYS)
     poly = c.vector(wp["rise_poly"], "wp_law.rise_poly")
     if len(poly) != 3:
@@ -166,7 +181,7 @@ def from_dict(data: Any, source: str = "<memory>") -> CellParams:
         capacity_ah=capacity, coulombic_efficiency=eta, limits=limits,
         soc_axis=soc_axis, ocv_v=ocv_v, rb_ohm=tables["rb_ohm"], rpt_ohm=tables["rpt_ohm"],
         cp_f=tables["cp_f"], rpc_current_axis_a=current_axis, rpc_ohm=rpc_ohm, wp_law=law,
-        rb_step_ratio=step_ratio, ocv_hysteresis_v=hysteresis,
+        rb_step_ratio=step_ratio, ocv_hysteresis_v=hysteresis, slow_branch=slow,
     )
 
 
@@ -190,6 +205,9 @@ def to_dict(cell: CellParams) -> dict[str, Any]:
         return np.asarray(a, dtype=float).tolist()
 
     law = cell.wp_law
+    slow = ({"slow_branch": {"r_ohm": float(cell.slow_branch.r_ohm),
+                             "tau_s": float(cell.slow_branch.tau_s)}}
+            if cell.slow_branch is not None else {})
     return {
         "format_version": FORMAT_VERSION,
         "name": cell.name,
@@ -209,6 +227,7 @@ def to_dict(cell: CellParams) -> dict[str, Any]:
         "rb_step_ratio": float(cell.rb_step_ratio),
         "ocv_hysteresis_v": (float(cell.ocv_hysteresis_v) if np.ndim(cell.ocv_hysteresis_v) == 0
                              else floats(cell.ocv_hysteresis_v)),
+        **slow,
     }
 
 

@@ -35,6 +35,15 @@ class Limits:
 
 
 @dataclass(frozen=True)
+class SlowBranch:
+    """A slow RC branch: resistance ``r_ohm`` (Ω, > 0) and time constant ``tau_s`` (s, > 0);
+    under a steady current I its voltage settles at r·I (charge > 0 raises it)."""
+
+    r_ohm: float
+    tau_s: float
+
+
+@dataclass(frozen=True)
 class CellParams:
     """Parameter tables of one cell type; arrays are read-only.
 
@@ -45,7 +54,8 @@ class CellParams:
     ``ocv_hysteresis_v``: half the gap between the charge and the discharge OCV branch (V,
     >= 0; a number or one value per ``soc_axis`` point); ``ocv_v`` is the midline. The
     estimators do not model hysteresis: it says how far the cell's rested voltage can sit
-    from ``ocv_v``.
+    from ``ocv_v``. ``slow_branch``: an optional slow RC branch (diffusion) in series, driven
+    by the measured current alone (:mod:`bms_node.model.slow`); None: the paper's model.
     """
 
     name: str
@@ -63,6 +73,7 @@ class CellParams:
     wp_law: WpLaw = WpLaw()
     rb_step_ratio: float = 1.0
     ocv_hysteresis_v: float | np.ndarray = 0.0
+    slow_branch: SlowBranch | None = None
 
     def __post_init__(self) -> None:
         if np.ndim(self.ocv_hysteresis_v):

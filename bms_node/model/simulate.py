@@ -6,7 +6,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from bms_node.model import dpr, lookup
+from bms_node.model import dpr, lookup, slow
 from bms_node.model.params import CellParams
 from bms_node.model.wp import WpTracker
 
@@ -97,7 +97,8 @@ def simulate_voltage_given_soc(cell: CellParams, time_s: np.ndarray, current_a: 
     Up follows the improved-Euler step with Rp(SOC_k, I_k, wp_k), Cp(SOC_k), in sub-steps of
     at most :data:`MAX_SUBSTEP_S` (:func:`substeps`: irregular or sparse sampling such as a
     long rest logged as two samples integrates as the estimator does); the voltage at
-    sample k is ``Uocv(SOC_k) + I_k·Rb(SOC_k) + Up_k``. ``model="thevenin"`` sets wp ≡ 0.
+    sample k is ``Uocv(SOC_k) + I_k·Rb(SOC_k) + Up_k`` (+ the cell's slow branch, if it has
+    one, from 0). ``model="thevenin"`` sets wp ≡ 0.
     """
     if model not in MODELS:
         raise ValueError(f"unknown model {model!r} (use one of {', '.join(MODELS)})")
@@ -117,6 +118,8 @@ def simulate_voltage_given_soc(cell: CellParams, time_s: np.ndarray, current_a: 
         path[k] = value
     up = np.concatenate(([float(up0_v)], path[steps.ends]))
     voltage = dpr.output_voltage(cell, soc, up, current_a)
+    if cell.slow_branch is not None:
+        voltage = voltage + slow.voltage(cell.slow_branch, time_s, current_a)
     return Simulation(voltage, up, wp, soc)
 
 

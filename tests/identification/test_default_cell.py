@@ -33,6 +33,12 @@ def test_committed_default_cell_matches_regeneration(regenerated):
     np.testing.assert_allclose(committed.wp_law.rise_poly, regenerated.wp_law.rise_poly,
                                rtol=1e-4, atol=1e-9)
     assert committed.rb_step_ratio == pytest.approx(regenerated.rb_step_ratio, abs=1e-4)
+    assert committed.slow_branch is not None and regenerated.slow_branch is not None
+    assert committed.slow_branch.r_ohm == pytest.approx(regenerated.slow_branch.r_ohm, rel=1e-6)
+    assert committed.slow_branch.tau_s == pytest.approx(regenerated.slow_branch.tau_s, rel=1e-6)
+    # the simulated cell's slowest branch: 4.5 mΩ (× 1.2 on discharge), τ 800 s
+    assert 4.0e-3 < committed.slow_branch.r_ohm < 6.0e-3
+    assert 600.0 < committed.slow_branch.tau_s < 1000.0
     assert committed.ocv_hysteresis_v == pytest.approx(regenerated.ocv_hysteresis_v, abs=2e-6)
     # the simulated cell's hysteresis_v is 5 mV (sim/cells/lfp-8ah-sim.yaml)
     assert committed.ocv_hysteresis_v == pytest.approx(0.005, abs=1e-3)

@@ -11,7 +11,7 @@ import pytest
 import yaml
 from model_cells import make_cell
 
-from bms_node.model import CellFileError, dump_cell, load_cell, to_dict
+from bms_node.model import CellFileError, SlowBranch, dump_cell, load_cell, to_dict
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -82,6 +82,13 @@ CASES = [
     (lambda d: d.update(ocv_hysteresis_v=[0.01, 0.02]), "'ocv_hysteresis_v': expected 5"),
     (lambda d: d.update(ocv_hysteresis_v=[0.01, 0.02, -0.01, 0.0, 0.0]),
      "'ocv_hysteresis_v[2]': negative"),
+    (lambda d: d.update(slow_branch={"r_ohm": 0.0, "tau_s": 800.0}),
+     "'slow_branch.r_ohm': must be > 0"),
+    (lambda d: d.update(slow_branch={"r_ohm": 0.004, "tau_s": 5.0}), "'slow_branch.tau_s'"),
+    (lambda d: d.update(slow_branch={"r_ohm": 0.004, "tau_s": float("inf")}),
+     "'slow_branch.tau_s': not finite"),
+    (lambda d: d.update(slow_branch={"r_ohm": 0.004}), "'slow_branch.tau_s': missing"),
+    (lambda d: d.update(slow_branch=0.004), "'slow_branch': expected a mapping"),
 ]
 
 
@@ -103,6 +110,13 @@ def test_hysteresis_number_or_list_round_trips(tmp_path):
         assert to_dict(cell)["ocv_hysteresis_v"] == value
     assert load_cell(write(tmp_path, edited(lambda d: d.pop("ocv_hysteresis_v")))
                      ).ocv_hysteresis_v == 0.0
+
+
+def test_slow_branch_is_optional_and_round_trips(tmp_path):
+    assert make_cell().slow_branch is None and "slow_branch" not in to_dict(make_cell())
+    cell = dataclasses.replace(make_cell(), slow_branch=SlowBranch(0.0045, 800.0))
+    dump_cell(cell, tmp_path / "c.yaml")
+    assert load_cell(tmp_path / "c.yaml").slow_branch == SlowBranch(0.0045, 800.0)
 
 
 def test_dump_refuses_a_cell_that_would_not_load(tmp_path):

@@ -78,7 +78,7 @@ def test_a_state_from_before_an_offline_charge_is_not_resumed(charged_offline, c
     rested an hour, so 120 s into the rest its voltage moves < 1 µV/s (relaxation left
     -4.4 to +1.8 mV) and narrows the SOC to 82.7-94.1 %, and again at 240 s and 480 s of
     the same rest: measured after the 10 min at rest -0.8 % ± 2.2 %, after 10 min of UDDS
-    -0.8 % ± 2.3 % (checked at 120 s only: -1.3 % ± 3.5 %; with a fixed 50 mV allowance for
+    -0.8 % ± 2.2 % (checked at 120 s only: -1.3 % ± 3.5 %; with a fixed 50 mV allowance for
     relaxation instead: -19.6 % ± 16.9 %)."""
     rec = charged_offline
     node = fresh_node()
@@ -102,7 +102,7 @@ def test_a_wrong_clock_is_caught_by_the_first_rest(charged_offline, caplog):
     widening is 0.3 %, so it resumes at 20 % ± 1 % and is TRACKING and wrong until the
     first 30 s at rest; there the rested voltage contradicts it and the SOC restarts on the
     range it allows (69.6-96.8 %), narrowed at 120 s to 82.7-94.1 %: no TRACKING with
-    |e| > 2σ from then on; after the 10 min at rest -0.5 % ± 2.4 % (restarted from the
+    |e| > 2σ from then on; after the 10 min at rest -0.5 % ± 2.3 % (restarted from the
     voltage with a fixed 50 mV allowance instead: -17.9 % ± 15.7 %)."""
     rec = charged_offline
     node = fresh_node()
@@ -146,9 +146,10 @@ def test_a_fresh_state_resumes_with_its_sigma(caplog):
 def test_a_start_under_30_a_without_state_is_honest():
     """No state, no initial SOC, the first sample under -30 A (true 90 %): the estimate
     starts from knowing nothing and is never TRACKING with |e| > 2σ through 60 s at -30 A,
-    10 min of UDDS and 10 min at rest (measured at the rest's end: -12.0 % ± 10.1 %; the
-    rested voltage on the plateau, still 20 mV below the OCV and rising after 10 min, cannot
-    say 3 %)."""
+    10 min of UDDS and 10 min at rest, and the rest, its voltage less the cell file's slow
+    branch, places it: measured at the rest's end -3.2 % ± 3.9 % (without the slow branch:
+    -12.0 % ± 10.1 %, the rested voltage on the plateau still 20 mV below the OCV and rising;
+    what is left is mostly the 5 mV hysteresis, 1 mV per % here)."""
     udds = profiles.drive_cycle("udds")
     segments = [profiles.constant(-30.0, 60.0, "d30"),
                 profiles.Segment(udds.current_a[:6000], "udds"), profiles.rest(600.0)]
@@ -161,3 +162,4 @@ def test_a_start_under_30_a_without_state_is_honest():
     print(f"first sample: {100 * e[1]:+.1f} % ± {100 * std[1]:.1f} %; end of the rest: "
           f"{100 * e[-1]:+.1f} % ± {100 * std[-1]:.1f} %")
     assert not untrue_tracking(soc, std, status, truth)[1:].any()
+    assert abs(e[-1]) <= 2.0 * std[-1] and abs(e[-1]) < 0.05 and std[-1] < 0.05

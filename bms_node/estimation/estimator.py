@@ -131,7 +131,7 @@ class Estimator:
         voltage_v = float(voltage_v)
         if not math.isfinite(voltage_v):
             raise ValueError(f"voltage_v must be finite, got {voltage_v!r}")
-        slow_v = self._slow_after(current_a, dt_s)
+        slow_v = slow_after(self.cell, self._slow_v, self._previous_current_a, current_a, dt_s)
         voltage_v -= slow_v  # the rest of the model sees the cell without its slow branch
         verdict = None
         if (self._rest is not None and self._rest.observe(current_a, voltage_v, dt_s)
@@ -155,18 +155,10 @@ class Estimator:
     def predict_only(self, current_a: float, dt_s: float) -> Estimate:
         """Time update without a measurement (stale or invalid voltage): σ grows."""
         current_a, dt_s = self._check_inputs(current_a, dt_s)
-        slow_v = self._slow_after(current_a, dt_s)
+        slow_v = slow_after(self.cell, self._slow_v, self._previous_current_a, current_a, dt_s)
         out = self._advance(current_a, dt_s, None)
         self._slow_v = slow_v
         return out
-
-    def _slow_after(self, current_a: float, dt_s: float) -> float:
-        """The cell file's slow branch voltage (V) after this step (0 without one)."""
-        branch = self.cell.slow_branch
-        if branch is None:
-            return 0.0
-        previous = current_a if self._previous_current_a is None else self._previous_current_a
-        return slow.step(self._slow_v, previous, current_a, dt_s, branch)
 
     def init_from_voltage(self, voltage_v: float) -> Estimate:
         """Restart knowing only that the next :meth:`step` brings this voltage (V).
@@ -507,6 +499,17 @@ class Estimator:
             rp_ohm=rp_ohm, voltage_pred_v=voltage_pred_v, innovation_v=innovation_v,
             model_mismatch_v=mismatch, rb_scale=self._tables.rb_scale,
         )
+
+
+def slow_after(cell: CellParams, slow_v: float, previous_a: float | None, current_a: float,
+               dt_s: float) -> float:
+    """The cell file's slow branch voltage (V) after a step of ``dt_s`` (s) from ``slow_v``
+    with the current from ``previous_a`` (None: the first sample, ``current_a`` throughout)
+    to ``current_a`` (A); 0 without a slow branch."""
+    if cell.slow_branch is None:
+        return 0.0
+    previous = current_a if previous_a is None else previous_a
+    return slow.step(slow_v, previous, current_a, dt_s, cell.slow_branch)
 
 
 def cell_fingerprint(cell: CellParams) -> str:

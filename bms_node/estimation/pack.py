@@ -35,13 +35,13 @@ from bms_node.estimation.estimator import (
     MAX_DT_S,
     act_on_rest,
     measurement_variance,
+    slow_after,
     time_update_over,
     uniform_count,
     widened_soc_var,
 )
 from bms_node.estimation.gaussian import BIAS, P00, P11, P22, ROWS, SOC, UP, ModelTables
 from bms_node.estimation.rest import RestCheck, RestVerdicts
-from bms_node.model import slow
 from bms_node.model.params import CellParams
 from bms_node.model.wp import WpTracker
 
@@ -189,12 +189,8 @@ class PackEstimator:
         if voltages.shape != (self.cells,) or np.any(np.isinf(voltages)):
             raise ValueError(f"voltages_v: expected {self.cells} finite values or NaN, got "
                              f"{voltages.tolist() if voltages.size <= 8 else voltages.shape}")
-        slow_v = 0.0
-        if self.cell.slow_branch is not None:
-            previous = (current_a if self._previous_current_a is None
-                        else self._previous_current_a)
-            slow_v = slow.step(self._slow_v, previous, current_a, dt_s, self.cell.slow_branch)
-            voltages = voltages - slow_v * self._resistance
+        slow_v = slow_after(self.cell, self._slow_v, self._previous_current_a, current_a, dt_s)
+        voltages = voltages - slow_v * self._resistance
         verdicts = None
         if (self._rest is not None and self._rest.observe(current_a, voltages, dt_s)
                 and self.last is not None):

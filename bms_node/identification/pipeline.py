@@ -356,8 +356,7 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
 
     # Drive → Rb, Rp,t, Cp (and the half-gap with one branch)
     drive_fit = None
-    half_gap_how = ("half the branch difference less the branches' I·(Rb + Rp,c) drop"
-                    if len(branches) == 2 else "not measured (no low-rate branch): 0")
+    half_gap_how = "not measured (no low-rate branch): 0"  # two branches: set below
     if drive:
         sign = model.one_branch
         fit_gap = bool(sign) and any(np.any(dd.side == -sign) for dd in drive)
@@ -399,9 +398,8 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
     # long rests → the slow branch, then kept out of the CC runs' Rp,c and wp fits
     provisional = replace(base, ocv_v=curve(axis), rb_ohm=rb_tab, rpt_ohm=rpt_tab, cp_f=cp_tab,
                           rpc_ohm=np.array([rpt_tab, rpt_tab]), ocv_hysteresis_v=half_gap)
-    slow_fit = slow_mod.fit(provisional, [
-        slow_mod.Series(np.asarray(r.time_s), np.asarray(r.current_a), np.asarray(r.voltage_v),
-                        soc[id(r)]) for r in (*pulse_recs, *cc_recs)], rest_a)
+    rested = (*pulse_recs, *cc_recs)
+    slow_fit = slow_mod.fit(provisional, rested, [soc[id(r)] for r in rested], rest_a)
     notes.append(slow_fit.note)
     branch = slow_fit.branch
     cc_fitted = cc_recs
@@ -423,9 +421,8 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
         half_gap, curve = _final_half_gap(cell, model, half_gap, low_rate_r(rb_tab, rpt_tab))
         cell = replace(cell, ocv_v=curve(axis))
         if len(branches) == 2:
-            if branch is not None:
-                half_gap_how = ("half the branch difference less the branches' "
-                                "I·(Rb + Rp,c + the slow branch's r) drop")
+            drop = "Rb + Rp,c + the slow branch's r" if branch is not None else "Rb + Rp,c"
+            half_gap_how = f"half the branch difference less the branches' I·({drop}) drop"
             inner = ((ocv_mod.HALF_GAP_SOC[0] <= ocv_mod.FINE_SOC)
                      & (ocv_mod.HALF_GAP_SOC[1] >= ocv_mod.FINE_SOC))
             raw = float(np.median(model.raw_half_gap_v()[inner]))

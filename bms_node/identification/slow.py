@@ -26,6 +26,7 @@ import numpy as np
 from bms_node.model import slow
 from bms_node.model.params import CellParams, SlowBranch
 from bms_node.model.simulate import simulate_voltage_given_soc
+from bms_node.recording import Recording
 
 MIN_REST_S = 600.0  # rests at least this long are used (s)
 MIN_SKIP_S = 120.0  # from at least this far into each rest (s)
@@ -48,17 +49,6 @@ class SlowFit:
     note: str
 
 
-@dataclass(frozen=True)
-class Series:
-    """One recording as the fit needs it: time (s), current (A, charge > 0), voltage (V),
-    SOC (fraction) per sample."""
-
-    time_s: np.ndarray
-    current_a: np.ndarray
-    voltage_v: np.ndarray
-    soc: np.ndarray
-
-
 def rests(time_s: np.ndarray, current_a: np.ndarray, rest_a: float,
           min_s: float = MIN_REST_S) -> list[tuple[int, int]]:
     """Index ranges [start, stop) of the runs of |I| <= ``rest_a`` lasting >= ``min_s``."""
@@ -69,10 +59,11 @@ def rests(time_s: np.ndarray, current_a: np.ndarray, rest_a: float,
             if time_s[b - 1] - time_s[a] >= min_s]
 
 
-def fit(cell: CellParams, recordings: Sequence[Series], rest_a: float) -> SlowFit:
+def fit(cell: CellParams, recordings: Sequence[Recording], socs: Sequence[np.ndarray],
+        rest_a: float) -> SlowFit:
     """Fit the slow branch of ``cell`` (its other parameters held; any slow branch it has
-    is ignored) to the long rests of ``recordings``; ``rest_a``: |I| at or below this is
-    rest (A)."""
+    is ignored) to the long rests of ``recordings``, each with its SOC series ``socs``
+    (fractions); ``rest_a``: |I| at or below this is rest (A)."""
     cell = replace(cell, slow_branch=None)
     lim = cell.limits
     skip_s = max(MIN_SKIP_S, 5.0 * float(np.max(cell.rpt_ohm * cell.cp_f)))
@@ -80,24 +71,25 @@ def fit(cell: CellParams, recordings: Sequence[Series], rest_a: float) -> SlowFi
     sxr = np.zeros(len(TAUS_S))
     srr = 0.0
     count = samples = 0
-    for rec in recordings:
-        spans = rests(rec.time_s, rec.current_a, rest_a)
+    for rec, soc in zip(recordings, socs, strict=True):
+        time_s, current_a = np.asarray(rec.time_s, float), np.asarray(rec.current_a, float)
+        voltage_v = np.asarray(rec.voltage_v, float)
+        spans = rests(time_s, current_a, rest_a)
         masks = []
         for a, b in spans:
-            before_v = float(rec.voltage_v[max(a - 1, 0)])
-            if (not INNER_SOC[0] <= float(np.mean(rec.soc[a:b])) <= INNER_SOC[1]
+            before_v = float(voltage_v[max(a - 1, 0)])
+            if (not INNER_SOC[0] <= float(np.mean(soc[a:b])) <= INNER_SOC[1]
                     or before_v <= lim.voltage_min_v + LIMIT_MARGIN_V
                     or before_v >= lim.voltage_max_v - LIMIT_MARGIN_V):
                 continue  # diffusion-limited at an end: not the branch of the drive range
-            m = np.zeros(len(rec.time_s), bool)
-            m[a:b] = rec.time_s[a:b] >= rec.time_s[a] + skip_s
+            m = np.zeros(len(time_s), bool)
+            m[a:b] = time_s[a:b] >= time_s[a] + skip_s
             if np.count_nonzero(m) >= 10:
                 masks.append(m)
         if not masks:
             continue
-        model = simulate_voltage_given_soc(cell, rec.time_s, rec.current_a, rec.soc).voltage_v
-        residual = np.asarray(rec.voltage_v, float) - model
-        responses = [slow.unit_response(tau, rec.time_s, rec.current_a) for tau in TAUS_S]
+        residual = voltage_v - simulate_voltage_given_soc(cell, time_s, current_a, soc).voltage_v
+        responses = [slow.unit_response(tau, time_s, current_a) for tau in TAUS_S]
         for m in masks:
             r = residual[m] - residual[m].mean()
             srr += float(r @ r)

@@ -3,6 +3,7 @@ saved SOC, survives a corrupted file (OCV start, a clear log line), and saves at
 
 import dataclasses
 import logging
+import re
 import threading
 import time
 import uuid
@@ -134,4 +135,7 @@ def test_resume_widens_for_the_time_off_and_refuses_an_old_state(channel, tmp_pa
             assert run.cycles[0].soc_std > std and "1σ widened by" in line
         else:
             assert run.cycles[0].status is Status.INITIALIZING
-            assert "saved 3600 s ago; at up to 32 A" in line and "(OCV)" in line
+            # the age is measured at the daemon's start, a second or so after the stamp
+            age = re.search(r"saved (\d+) s ago; at up to 32 A", line)
+            assert age is not None and 3600 <= int(age.group(1)) <= 3610, line
+            assert "(OCV)" in line

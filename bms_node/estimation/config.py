@@ -157,11 +157,12 @@ SCHEMA: dict[str, tuple[str, ...]] = {
     "rest_check": ("current_c", "check_s", "voltage_tolerance_v", "relaxation_tau_s",
                    "sigmas"),
 }
-#: Accepted ranges of the rest_check keys (C-rate, s, V, s, σ); a rest shorter than 10 s
-#: cannot tell a rate of relaxation from the sensor's noise.
+#: Accepted ranges of the rest_check keys (C-rate, s, V, s, σ, SOC fraction; hysteresis_soc is
+#: optional, 0 = off); a rest shorter than 10 s cannot tell a rate of relaxation from the
+#: sensor's noise.
 REST_CHECK_BOUNDS = {"current_c": (0.001, 1.0), "check_s": (10.0, 3600.0),
                      "voltage_tolerance_v": (0.0, 0.5), "relaxation_tau_s": (1.0, 86400.0),
-                     "sigmas": (1.0, 10.0)}
+                     "sigmas": (1.0, 10.0), "hysteresis_soc": (0.0, 0.5)}
 
 
 class _Checker(KeyChecker):
@@ -250,9 +251,9 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         )
     rest = None
     if top.get("rest_check") is not None:
-        sec = c.section(top["rest_check"], "rest_check")
+        sec = c.section(top["rest_check"], "rest_check", optional=("hysteresis_soc",))
         rest = RestSettings(**{key: c.number(sec, "rest_check", key, low=lo, high=hi)
-                               for key, (lo, hi) in REST_CHECK_BOUNDS.items()})
+                               for key, (lo, hi) in REST_CHECK_BOUNDS.items() if key in sec})
     return EstimatorConfig(
         name=top["name"], source=source, filter=kind, model=model,
         soc0=c.number(init, "initial", "soc", high=1.0),

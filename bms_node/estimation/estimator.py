@@ -156,6 +156,8 @@ class Estimator:
         """Time update without a measurement (stale or invalid voltage): σ grows."""
         current_a, dt_s = self._check_inputs(current_a, dt_s)
         slow_v = slow_after(self.cell, self._slow_v, self._previous_current_a, current_a, dt_s)
+        if self._rest is not None:
+            self._rest.follow(current_a, dt_s)
         out = self._advance(current_a, dt_s, None)
         self._slow_v = slow_v
         return out
@@ -190,7 +192,7 @@ class Estimator:
         if self._ohmic is not None:
             self._ohmic.gap()
         if self._rest is not None:
-            self._rest.reset()
+            self._rest.forget()
         rp_ohm = float(np.interp(soc, t.soc_axis, t.rpt))
         self.last = self._estimate(rp_ohm, voltage_v, np.nan)
         return self.last
@@ -212,7 +214,7 @@ class Estimator:
             s[SOC] = np.clip(s[SOC] + shift, 0.0, 1.0)
         s[P00] += (1.0 - spread) * extra_std * extra_std
         if self._rest is not None:
-            self._rest.reset()
+            self._rest.forget()
 
     def restrict_soc(self, soc_low: float, soc_high: float) -> None:
         """Only SOC in [``soc_low``, ``soc_high``] (fractions) is possible now (e.g. a rested

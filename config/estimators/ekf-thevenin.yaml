@@ -44,3 +44,4 @@ rest_check:                   # at every rest the rested voltage checks the SOC 
   voltage_tolerance_v: 0.005  # the rested voltage is the OCV within hysteresis + this (V) ...
   relaxation_tau_s: 1800.0    # ... + this x its rate of change (the slowest relaxation, s)
   sigmas: 3.0                 # an estimate's range: +- this many sigma
+  hysteresis_soc: 0.05        # the hysteresis side follows the current, e-fold per 5 % SOC (slowest assumed)

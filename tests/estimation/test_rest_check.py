@@ -11,7 +11,13 @@ import pytest
 from bms_node import resources
 from bms_node.estimation import load_config
 from bms_node.estimation.estimator import Estimator
-from bms_node.estimation.rest import EARLY_S, RestCheck, RestSettings
+from bms_node.estimation.rest import (
+    EARLY_S,
+    HYSTERESIS_MARGIN,
+    RestCheck,
+    RestSettings,
+    hysteresis_side,
+)
 from bms_node.model.cell import load_cell
 
 CELL = load_cell(resources.cell_path("lfp-8ah"))
@@ -52,7 +58,8 @@ def test_a_contradiction_shows_from_30_s_and_restarts_once_before_the_full_check
     assert verdict.soc_band == pytest.approx(band_of(3.355), abs=1e-9)
     assert 0.8 < verdict.soc_band[0] < 0.9 < verdict.soc_band[1] < 0.95
     assert verdict.describe().startswith(
-        "3.3550 V after 30 s at rest, moving +0.0 ± 0.0 µV/s (relaxation left +0.0 to +0.0 mV)")
+        "3.3550 V after 30 s at rest, moving +0.0 ± 0.0 µV/s (last 10 s 3.3550 V; relaxation "
+        "left +0.0 to +0.0 mV), says SOC 86.2-93.6 % (that OCV +0.0 ± 9.6 mV)")
     assert rest_for(check, 3.355, 89.8) == []  # restarted once: no early checks left
     (due,) = rest_for(check, 3.355, 0.2)
     assert due == pytest.approx(120.0)
@@ -92,7 +99,8 @@ def test_a_voltage_narrower_than_the_estimate_narrows_it_to_where_both_agree():
 def test_a_voltage_still_relaxing_moves_the_range_its_way_by_up_to_tau_times_its_rate(
         rate_v_per_s):
     """Rising (after a discharge) or falling (after a charge) 20 µV/s at 120 s: the OCV lies
-    that way of the voltage, by up to 1800 s × (20 µV/s + 2 se), and not the other way."""
+    that way of the voltage, by up to 1800 s × (20 µV/s + 2 se), and not the other way
+    (beyond the lagging average, which trails the voltage)."""
     check = RestCheck(SETTINGS, CELL)
     t = np.arange(1, 1201) * 0.1
     for v in 3.30 + rate_v_per_s * t:
@@ -104,10 +112,64 @@ def test_a_voltage_still_relaxing_moves_the_range_its_way_by_up_to_tau_times_its
     assert ahead == pytest.approx(1800.0 * 20e-6, rel=1e-3) and behind == 0.0
     band_v = float(CELL.ocv_hysteresis_v) + 0.005
     assert verdict.band_v == pytest.approx(band_v, rel=1e-9)
-    edges = (verdict.voltage_v + verdict.remaining_low_v - band_v,
-             verdict.voltage_v + verdict.remaining_high_v + band_v)
+    # the lagging average trails the ramp by rate × 10 s: the edge behind starts from it
+    assert verdict.recent_v - verdict.voltage_v == pytest.approx(-rate_v_per_s * 10.0,
+                                                                 rel=0.01)
+    levels = sorted((verdict.voltage_v, verdict.recent_v))
+    edges = (levels[0] + verdict.remaining_low_v - band_v,
+             levels[1] + verdict.remaining_high_v + band_v)
     assert verdict.voltage_soc == pytest.approx(
         tuple(np.interp(edges, CELL.ocv_v, CELL.soc_axis)), abs=1e-9)
+
+
+def test_the_hysteresis_side_follows_the_throughput_exactly():
+    """e-fold toward sign(I) per ``settle_soc`` of capacity, in one step or many; no
+    current (or the tracker off) leaves it."""
+    q_as = 3600.0 * CELL.capacity_ah
+    one = hysteresis_side(0.0, -8.0, 0.05 * q_as / 8.0, CELL.capacity_ah, 0.05)
+    assert one == pytest.approx(-(1.0 - np.exp(-1.0)), rel=1e-12)
+    many = 0.0
+    for _ in range(100):
+        many = hysteresis_side(many, -8.0, 0.0005 * q_as / 8.0, CELL.capacity_ah, 0.05)
+    assert many == pytest.approx(one, rel=1e-12)
+    assert hysteresis_side(-0.9, 8.0, 0.05 * q_as / 8.0, CELL.capacity_ah, 0.05) == (
+        pytest.approx(1.0 - 1.9 * np.exp(-1.0), rel=1e-12))
+    assert hysteresis_side(0.4, 0.0, 1e6, CELL.capacity_ah, 0.05) == 0.4
+    assert hysteresis_side(0.4, -8.0, 1e6, CELL.capacity_ah, 0.0) == 0.4
+
+
+@pytest.mark.parametrize("current_a", [-8.0, 8.0])
+def test_after_a_long_discharge_or_charge_the_rested_voltage_is_on_that_side(current_a):
+    """20 % of SOC one way (ĥ = ∓0.98), then 120 s at rest at a steady voltage: the OCV is
+    the voltage + (−) (|ĥ| − margin/2)·half-gap, within ± (1 − |ĥ| + margin/2)·half-gap
+    + 5 mV (without the side: ± the half-gap + 5 mV); ``forget`` (history unknown) gives
+    the symmetric range."""
+    settings = dataclasses.replace(SETTINGS, hysteresis_soc=0.05)
+    check = RestCheck(settings, CELL)
+    for _ in range(round(0.2 * 3600.0 * CELL.capacity_ah / abs(current_a))):
+        check.observe(current_a, 3.30, 1.0)
+    side = check.hysteresis_side
+    assert side == pytest.approx(np.sign(current_a) * (1.0 - np.exp(-4.0)), rel=1e-5)
+    h = float(CELL.ocv_hysteresis_v)
+    rest_for(check, 3.30, 120.0, current_a=0.0)
+    verdict = judge(check, 0.5, 0.05)
+    # h within [−1, ĥ + 1 − |ĥ| + margin] (discharge; mirrored for charge)
+    assert verdict.hysteresis_shift_v == pytest.approx(
+        -np.sign(current_a) * h * (abs(side) - HYSTERESIS_MARGIN / 2.0), rel=1e-9)
+    assert verdict.band_v == pytest.approx(
+        h * (1.0 - abs(side) + HYSTERESIS_MARGIN / 2.0) + 0.005, rel=1e-9)
+    symmetric = band_of(3.30)
+    low, high = verdict.voltage_soc
+    if current_a < 0.0:  # discharge side: the OCV above the voltage
+        assert symmetric[0] < low < high == pytest.approx(symmetric[1], abs=2e-3)
+    else:
+        assert symmetric[1] > high > low == pytest.approx(symmetric[0], abs=2e-3)
+    check.forget()
+    assert check.hysteresis_side == 0.0
+    rest_for(check, 3.30, 120.0, current_a=0.0)
+    verdict = judge(check, 0.5, 0.05)
+    assert verdict.hysteresis_shift_v == 0.0 and verdict.voltage_soc == pytest.approx(
+        symmetric, abs=1e-9)
 
 
 def test_the_state_resumes_the_rest_exactly_and_refuses_garbage():
@@ -118,7 +180,12 @@ def test_the_state_resumes_the_rest_exactly_and_refuses_garbage():
     b.set_state(a.state())
     assert rest_for(a, 3.3, 60.0) == rest_for(b, 3.3, 60.0)
     assert judge(a, 0.5, 0.02) == judge(b, 0.5, 0.02)
-    for bad in ({}, {**a.state(), "rested_s": -1.0}, {**a.state(), "fit": {"n": "x"}}):
+    older = a.state()
+    del older["hysteresis_side"]  # state files from before the hysteresis side: unknown
+    b.set_state(older)
+    assert b.hysteresis_side == 0.0
+    for bad in ({}, {**a.state(), "rested_s": -1.0}, {**a.state(), "fit": {"n": "x"}},
+                {**a.state(), "hysteresis_side": 1.5}, {**a.state(), "hysteresis_side": "x"}):
         with pytest.raises(ValueError, match=r"(rest check|relaxation fit) state"):
             b.set_state(bad)
 

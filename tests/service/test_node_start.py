@@ -147,9 +147,10 @@ def test_a_start_under_30_a_without_state_is_honest():
     """No state, no initial SOC, the first sample under -30 A (true 90 %): the estimate
     starts from knowing nothing and is never TRACKING with |e| > 2σ through 60 s at -30 A,
     10 min of UDDS and 10 min at rest, and the rest, its voltage less the cell file's slow
-    branch, places it: measured at the rest's end -3.2 % ± 3.9 % (without the slow branch:
-    -12.0 % ± 10.1 %, the rested voltage on the plateau still 20 mV below the OCV and rising;
-    what is left is mostly the 5 mV hysteresis, 1 mV per % here)."""
+    branch, places it within 3 % (issue 11): measured at the rest's end +0.5 % ± 2.3 %, the
+    rest check taking the hysteresis on its discharge side after 23 % of SOC discharged
+    (either side, ± the 4.6 mV half-gap: -3.2 % ± 3.9 %; without the slow branch either:
+    -12.0 % ± 10.1 %, the rested voltage on the plateau still 20 mV below the OCV)."""
     udds = profiles.drive_cycle("udds")
     segments = [profiles.constant(-30.0, 60.0, "d30"),
                 profiles.Segment(udds.current_a[:6000], "udds"), profiles.rest(600.0)]
@@ -162,4 +163,4 @@ def test_a_start_under_30_a_without_state_is_honest():
     print(f"first sample: {100 * e[1]:+.1f} % ± {100 * std[1]:.1f} %; end of the rest: "
           f"{100 * e[-1]:+.1f} % ± {100 * std[-1]:.1f} %")
     assert not untrue_tracking(soc, std, status, truth)[1:].any()
-    assert abs(e[-1]) <= 2.0 * std[-1] and abs(e[-1]) < 0.05 and std[-1] < 0.05
+    assert abs(e[-1]) <= 2.0 * std[-1] and abs(e[-1]) < 0.03 and std[-1] < 0.03

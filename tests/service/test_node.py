@@ -284,13 +284,17 @@ def test_one_sender_with_replays_and_jumps_now_and_then_is_no_conflict(codec):
         assert node.status != Status.INPUT_CONFLICT
 
 
+@pytest.mark.parametrize("max_pace", [25.0, 1.0])
 @pytest.mark.parametrize("batch", [1, 16])
 def test_a_flood_is_shed_reported_and_never_runs_the_model_clock_ahead(codec, caplog,
-                                                                        batch):
+                                                                        batch, max_pace):
     """1000 valid frames/s for 5 s: measurement time never more than pace_burst_s (1 s)
-    ahead of max_pace (25) × wall time, the status says input conflict within 1 s, and
-    once the flood ends the node is back to one cycle per sample in real time."""
+    ahead of max_pace × wall time (shipped 25, for replays; 1: never more than 1 s ahead of
+    the wall clock itself), the status says input conflict within 1 s, and once the flood
+    ends the node is back to one cycle per sample in real time."""
     node, est = make(codec, initial_soc=0.5)
+    node.cfg = dataclasses.replace(node.cfg, timing=dataclasses.replace(node.cfg.timing,
+                                                                        max_pace=max_pace))
     timing = node.cfg.timing
     ahead = []
     orig_step = est.step
@@ -317,7 +321,7 @@ def test_a_flood_is_shed_reported_and_never_runs_the_model_clock_ahead(codec, ca
     assert node.diag.shed >= n - (timing.max_pace * 5.0 + timing.pace_burst_s) / 0.1
     first_conflict = next(t for t, s in pub if s == Status.INPUT_CONFLICT)
     assert first_conflict - 1.0 <= 1.0
-    assert "faster than 25 x real time" in caplog.text
+    assert f"faster than {max_pace:g} x real time" in caplog.text
     # the flood ends; a backlog of 300 frames is read in batches of 64 right after it
     steps = len(est.calls)
     t_end = now[0]
@@ -329,12 +333,18 @@ def test_a_flood_is_shed_reported_and_never_runs_the_model_clock_ahead(codec, ca
                                    newest=k == ks[-1])
     assert len(after) <= 4 * 5  # at most one cycle per batch, not 4 frames per frame
     assert len(est.calls) - steps <= 5
-    # then the pack at 10 Hz: one cycle per sample, conflict over after CONFLICT_HOLD_S
-    statuses = []
+    # then the pack at 10 Hz: one cycle per sample, conflict over after CONFLICT_HOLD_S (at
+    # pace 1 the credit refills only as fast as real time spends it: the first sample, 99 ms
+    # after the backlog, is shed)
+    statuses, shed = [], 0
     for j in range(40):
         out = node.on_frame(meas(codec, (n + 300 + j) % 15, -5.0, 3.3), t_end + 0.1 * (j + 1))
+        if not out:
+            shed += 1
+            continue
         assert len(out) == 4
         statuses.append(decoded(codec, out)["BMS_SOC"]["Status"])
+    assert shed <= (0 if max_pace > 1.0 else 1)
     assert statuses[-1] == Status.TRACKING and Status.INPUT_CONFLICT in statuses
 
 

@@ -55,7 +55,22 @@ CASES = [
      "'rest_check.relaxation_tau_s': inf outside"),
     (lambda d: d["rest_check"].update(seconds=30), "'rest_check.seconds': unknown key"),
     (lambda d: d["rest_check"].pop("sigmas"), "'rest_check.sigmas': missing"),
+    (lambda d: d["rest_check"].update(hysteresis_soc=0.6),
+     "'rest_check.hysteresis_soc': 0.6 outside"),
+    (lambda d: d["rest_check"].update(hysteresis_soc=float("nan")),
+     "'rest_check.hysteresis_soc': nan"),
 ]
+
+
+def test_the_hysteresis_side_is_optional_and_off_when_absent(tmp_path):
+    """Shipped: 0.05 (the side follows the current); a file without the key (as before it
+    existed) loads with 0, the side never taken as known."""
+    assert load_config("ekpf-dpr").rest.hysteresis_soc == 0.05
+    data = copy.deepcopy(base())
+    del data["rest_check"]["hysteresis_soc"]
+    path = tmp_path / "older.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert load_config(path).rest.hysteresis_soc == 0.0
 
 
 @pytest.mark.parametrize(("edit", "message"), CASES)

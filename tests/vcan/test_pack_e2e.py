@@ -35,7 +35,11 @@ pytestmark = pytest.mark.vcan
 
 ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent
-CELLS, WEAK, SOC0, DURATION_S, TIME_SCALE, SEED = 16, 5, 0.4, 800.0, 10.0, 3
+CELLS, WEAK, SOC0, DURATION_S, TIME_SCALE, SEED = 16, 5, 0.4, 800.0, 5.0, 3
+# 5x, not 10x: in the sandbox (one UML CPU for the pack node, the daemon, two candumps and
+# cantools decode, ~1500 frames/s at 10x) a loaded host once cost the daemon 612 of the 8000
+# samples (fresh-clone CI on ab47772: stalls of 2-5 s, none rejected, so most likely dropped
+# from its receive buffer; the same test alone passed)
 SAMPLES = round(DURATION_S / 0.1)
 
 

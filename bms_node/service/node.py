@@ -64,6 +64,11 @@ CONFLICT_HOLD_S = 2.0
 #: time) are reported as one (a single replayed frame or counter glitch is not)
 SECOND_SENDER_FRAMES = 3
 SECOND_SENDER_WINDOW_S = 1.0
+#: while a second sender is reported, its counter offset looks like lost samples and a
+#: stalled sender's catch-up like a skip ahead: each accepted sample counts one period and
+#: measurement time runs at most at real time, ahead of it by at most this slack (s, the
+#: arrival jitter of one sender)
+SECOND_SENDER_SLACK_S = 0.3
 #: SOC σ of knowing nothing (uniform on [0, 1]): a resumed state widened to this is dropped
 UNIFORM_SOC_STD = math.sqrt(1.0 / 12.0)
 
@@ -168,6 +173,7 @@ class EstimatorNode:
         self._credit_s = cfg.timing.pace_burst_s  # measurement time the pace still allows
         self._credit_at_s = start_s
         self._conflict_until_s = -math.inf
+        self._second_sender_until_s = -math.inf
         self._foreign_seen = 0  # validator.foreign_frames already looked at
         self._foreign_times: list[float] = []  # the last SECOND_SENDER_FRAMES of them
         self._shedding_until_s = -math.inf
@@ -199,18 +205,21 @@ class EstimatorNode:
             self._log.warning(exc.reason, f"rejected input frame ({exc.reason}): {exc}", now_s)
             return []
         self._watch.valid(now_s)
+        timing = self.cfg.timing
+        # the pace budget: measurement time may not run ahead of wall time × max_pace
+        pace, burst_s = timing.max_pace, timing.pace_burst_s
+        if now_s < self._second_sender_until_s:
+            periods = 1
+            pace, burst_s = min(pace, 1.0), min(burst_s, SECOND_SENDER_SLACK_S)
         self.diag.rx_accepted += 1
         self.diag.missed_cycles += periods - 1
-        period = self.cfg.timing.sample_period_s
-        # the pace budget: measurement time may not run ahead of wall time × max_pace
-        timing = self.cfg.timing
-        credit = min(self._credit_s + timing.max_pace * (now_s - self._credit_at_s),
-                     timing.pace_burst_s)
+        period = timing.sample_period_s
+        credit = min(self._credit_s + pace * (now_s - self._credit_at_s), burst_s)
         self._credit_at_s = now_s
         dt_budget = periods * period
         if dt_budget > credit + 1e-9 or (not newest and now_s < self._shedding_until_s):
             self._credit_s = credit
-            self._shed(now_s)
+            self._shed(now_s, pace)
             return []
         self._credit_s = credit - dt_budget
         # sample time t = (sample index) × period, Δt = t_k − t_(k−1): the same floats as
@@ -328,17 +337,22 @@ class EstimatorNode:
             if now_s >= self._conflict_until_s:
                 log.warning("input conflict: %d frames in %.2f s look like a second sender on "
                             "PACK_Measurement (last: %s); using the first counter sequence "
-                            "only", SECOND_SENDER_FRAMES, now_s - times[0], what)
-            self._conflict_until_s = now_s + CONFLICT_HOLD_S
+                            "only, one period per sample, at most real time", SECOND_SENDER_FRAMES,
+                            now_s - times[0], what)
+            self._conflict_until_s = max(self._conflict_until_s, now_s + CONFLICT_HOLD_S)
+            self._second_sender_until_s = now_s + CONFLICT_HOLD_S
+            self._credit_s = min(self._credit_s, SECOND_SENDER_SLACK_S)
 
-    def _shed(self, now_s: float) -> None:
-        """Drop an accepted sample beyond the pace budget (a gap in measurement time)."""
+    def _shed(self, now_s: float, pace: float) -> None:
+        """Drop an accepted sample beyond the pace budget (``pace`` × wall time; a gap in
+        measurement time)."""
         self.diag.shed += 1
         self.diag.missed_cycles += 1
         if now_s >= self._shedding_until_s:
             log.warning("input conflict: measurement frames faster than %g x real time "
-                        "(timing.max_pace): dropping samples beyond it, stepping only the "
-                        "newest of a backlog", self.cfg.timing.max_pace)
+                        "(%s): dropping samples beyond it, stepping only the newest of a "
+                        "backlog", pace, "timing.max_pace" if pace == self.cfg.timing.max_pace
+                        else "a second sender")
         self._shedding_until_s = now_s + CONFLICT_HOLD_S
         self._conflict_until_s = max(self._conflict_until_s, now_s + CONFLICT_HOLD_S)
 

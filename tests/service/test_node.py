@@ -273,6 +273,35 @@ def test_two_interleaved_senders_are_reported_and_keep_real_time(codec, caplog, 
     assert node.diag.second_sender_frames >= 290
 
 
+@pytest.mark.parametrize("offset", [2, 3, 12, 13])
+def test_two_senders_that_stall_and_catch_up_keep_the_model_clock_at_real_time(codec, offset):
+    """Two senders, counters ``offset`` apart (inside or just outside the lost-sample window
+    of 3), each descheduled now and then and sending its late frames at once (as in the
+    sandbox on a loaded host, where measurement time ran 21.1 s over 19.9 s of samples):
+    once they are reported the switches between their sequences count no offset as lost
+    samples and measurement time runs at most at real time: never more than 0.5 s ahead of
+    wall time (without: 4.9-8.4 s ahead by the end of the 30 s)."""
+    node, est = make(codec, initial_soc=0.5)
+    frames = []
+    for k in range(300):  # 30 s; A stalls 0.4 s every 3 s, B 0.3 s every 2.2 s
+        t_a, t_b = 0.1 * k, 0.1 * k + 0.05
+        if k % 30 in range(10, 14):
+            t_a = 0.1 * (k - k % 30 + 14)
+        if k % 22 in range(5, 8):
+            t_b = 0.1 * (k - k % 22 + 8) + 0.05
+        frames += [(t_a, k), (t_b, k + offset)]
+    ahead = []
+    for t, c in sorted(frames, key=lambda f: f[0]):
+        node.on_frame(meas(codec, c % 15), 1.0 + t)
+        ahead.append((t, model_time(est) - t))
+    assert node.status == Status.INPUT_CONFLICT
+    # before the report (~0.2 s) an in-window offset counts as lost samples, up to twice;
+    # after it measurement time runs no faster than wall time
+    bound = 0.1 + 2 * 0.1 * (node.cfg.timing.max_counter_jump - 1)
+    assert max(a for _, a in ahead) <= bound + 1e-9
+    assert abs(model_time(est) - 30.0) <= bound + 1e-9
+
+
 def test_one_sender_with_replays_and_jumps_now_and_then_is_no_conflict(codec):
     node, _ = make(codec, initial_soc=0.5)
     for k in range(100):

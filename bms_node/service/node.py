@@ -341,7 +341,6 @@ class EstimatorNode:
                             now_s - times[0], what)
             self._conflict_until_s = max(self._conflict_until_s, now_s + CONFLICT_HOLD_S)
             self._second_sender_until_s = now_s + CONFLICT_HOLD_S
-            self._credit_s = min(self._credit_s, SECOND_SENDER_SLACK_S)
 
     def _shed(self, now_s: float, pace: float) -> None:
         """Drop an accepted sample beyond the pace budget (``pace`` × wall time; a gap in

@@ -13,13 +13,15 @@ bias σ to show what the plateau gives back when the model error shrinks:
 - scenarios: ``table6`` (the validation profile from 10 %, estimator at 50 %; convergence
   and mean/max after it as ``bms-node evaluate``), ``demo-udds`` (one UDDS from 90 %, the
   estimator started from the first, loaded voltage as the demo does; error ± σ at the end,
-  1370 s) and ``start-30a`` (no state, first sample at −30 A from 90 %: 60 s at −30 A, 600 s
-  of UDDS, 600 s rest; error ± σ at the end of the rest);
+  1369 s), ``demo-park`` (the same UDDS, then parked as ``bms-sim`` plays it by default:
+  600 s at 0 A; error ± σ at 1800 s of profile time) and ``start-30a`` (no state, first
+  sample at −30 A from 90 %: 60 s at −30 A, 600 s of UDDS, 600 s rest; error ± σ at the end
+  of the rest);
 - ``process_noise.bias_std_v``: the shipped 40 mV and smaller values (``--bias-mv``).
 
-Every row also gives |e| ≤ 2σ over the run. The estimator's cell file is the shipped
-``lfp-8ah`` (identified from the full simulated cell) in every row, without its slow branch
-on ``known-slow``. Run from the repository root::
+Every row also gives |e| ≤ 2σ over the run and the time its error ± σ is taken at. The
+estimator's cell file is the shipped ``lfp-8ah`` (identified from the full simulated cell)
+in every row, without its slow branch on ``known-slow``. Run from the repository root::
 
     nice python benchmarks/ceiling.py --jobs 2 [--bias-mv 40 10 3] [--json]
 """
@@ -51,10 +53,12 @@ from bms_node.recording import Recording  # noqa: E402
 from bms_node.resources import cell_path  # noqa: E402
 from sim import profiles  # noqa: E402
 from sim.cell import SimCellParams, load_params  # noqa: E402
+from sim.node import PARK_S  # noqa: E402
 from sim.scenario import make_recording  # noqa: E402
 
 CELLS = ("simulated", "known-slow")
-SCENARIOS = ("table6", "demo-udds", "start-30a")
+SCENARIOS = ("table6", "demo-udds", "demo-park", "start-30a")
+CHECK_AT_S = {"demo-park": 1800.0}  # the "end" figures at this profile time (else the end)
 CONFIG = "ekpf-dpr"
 SLOW_BRANCH_S = 300.0  # branches slower than this are the "slow" ones known-slow drops
 
@@ -69,6 +73,7 @@ class Row:
     convergence_s: float | None
     mean_pct: float | None
     max_pct: float | None
+    at_s: float
     end_error_pct: float
     end_std_pct: float
     within_2sigma: float
@@ -90,8 +95,9 @@ def recording(scenario: str, cell: SimCellParams) -> Recording:
     """The scenario's noisy recording of ``cell`` (fixed seeds)."""
     if scenario == "table6":
         return make_recording("validation", seed=0, cell_params=cell)
-    if scenario == "demo-udds":
-        return make_recording("udds", soc0=0.9, seed=1, cell_params=cell)
+    if scenario in ("demo-udds", "demo-park"):
+        return make_recording("udds", soc0=0.9, seed=1, cell_params=cell,
+                              park_s=PARK_S if scenario == "demo-park" else 0.0)
     if scenario == "start-30a":
         udds = profiles.drive_cycle("udds")
         segments = [profiles.constant(-30.0, 60.0, "d30"),
@@ -115,8 +121,11 @@ def run_case(cell_name: str, scenario: str, bias_mv: float) -> Row:
     trace = run(estimator, rec)
     error = trace.soc - rec.soc_true
     m = metrics.compute(rec.time_s, trace.soc, rec.soc_true, trace.soc_std)
+    at = min(int(np.searchsorted(rec.time_s, CHECK_AT_S.get(scenario, math.inf))),
+             len(rec.time_s) - 1)
     return Row(cell_name, scenario, bias_mv, m.convergence_s, m.mean_error_pct,
-               m.max_error_pct, 100.0 * float(error[-1]), 100.0 * float(trace.soc_std[-1]),
+               m.max_error_pct, float(rec.time_s[at]), 100.0 * float(error[at]),
+               100.0 * float(trace.soc_std[at]),
                float(np.mean(np.abs(error) <= 2.0 * trace.soc_std)),
                time.perf_counter() - started)
 
@@ -137,11 +146,11 @@ def _number(value: float | None, digits: int) -> str:
 def format_table(rows: Sequence[Row]) -> str:
     """One line per run."""
     lines = [f"{'cell':11s} {'bias σ':>7s} {'scenario':10s} {'conv s':>7s} {'mean %':>7s} "
-             f"{'max %':>6s} {'end e ± σ %':>15s} {'|e|≤2σ':>7s} {'wall s':>6s}"]
+             f"{'max %':>6s} {'at s':>6s} {'e ± σ %':>15s} {'|e|≤2σ':>7s} {'wall s':>6s}"]
     for r in rows:
         lines.append(f"{r.cell:11s} {r.bias_mv:5.0f}mV {r.scenario:10s} "
                      f"{_number(r.convergence_s, 0):>7s} {_number(r.mean_pct, 2):>7s} "
-                     f"{_number(r.max_pct, 2):>6s} "
+                     f"{_number(r.max_pct, 2):>6s} {r.at_s:6.0f} "
                      f"{r.end_error_pct:+7.2f} ± {r.end_std_pct:5.2f} "
                      f"{100 * r.within_2sigma:6.1f}% {r.wall_s:6.1f}")
     return "\n".join(lines)

@@ -6,6 +6,8 @@ counter). Samples come from :func:`sim.scenario.make_recording` (the same functi
 ``bms-node evaluate --profile`` uses, so the same name, SOC and seed give the same samples),
 or from a CSV file: ``time_s,current_a`` (a current profile, run through the simulated cell)
 or ``time_s,current_a,voltage_v[,soc_true][,up_true_v]`` (a recording, sent as it is).
+After a simulated profile the pack stays on the bus at 0 A for ``--park-s`` (600 s): the
+vehicle parked, its BMS awake, so a receiver sees the rest that follows a drive.
 
 Sending schedule: sample ``k`` leaves at ``t0 + k · 0.1 s / time_scale`` on the monotonic
 clock (absolute deadlines, so no drift accumulates; a late sample is sent at once and the
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import csv
 import logging
+import math
 import signal
 import sys
 import threading
@@ -40,16 +43,25 @@ from sim.pack import PackRecording
 
 log = logging.getLogger("bms_node.sim")
 SAMPLE_PERIOD_S = 0.1
+PARK_S = 600.0  # default --park-s for simulated profiles (s)
 MAX_CELLS = 200  # the DBC's cell signals (tools/pack-dbc)
 
 
-def load_samples(profile: str, soc0: float | None, seed: int, noise: bool) -> Recording:
-    """The samples to play: a profile name for :mod:`sim.profiles` or a CSV path."""
+def load_samples(profile: str, soc0: float | None, seed: int, noise: bool,
+                 park_s: float | None = None) -> Recording:
+    """The samples to play: a profile name for :mod:`sim.profiles` or a CSV path.
+
+    :param park_s: 0 A after a simulated profile (s); default :data:`PARK_S`, none for a
+        recording (its voltage cannot be extended).
+    :raises RecordingError: a bad CSV, or ``park_s`` > 0 with a recording.
+    """
     from sim import profiles, scenario
 
     path = Path(profile)
+    simulated_park_s = PARK_S if park_s is None else park_s
     if not is_csv(path):
-        return scenario.make_recording(profile, soc0=soc0, seed=seed, noise=noise)
+        return scenario.make_recording(profile, soc0=soc0, seed=seed, noise=noise,
+                                       park_s=simulated_park_s)
     try:
         with open_text(path) as fh:
             header = [h.strip() for h in next(csv.reader(fh))]
@@ -60,12 +72,17 @@ def load_samples(profile: str, soc0: float | None, seed: int, noise: bool) -> Re
     except (OSError, EOFError, UnicodeDecodeError, csv.Error) as exc:
         raise RecordingError(f"{path}: cannot read: {exc}") from None
     if "voltage_v" in header:
+        if park_s:
+            raise RecordingError(f"{path}: a recording (it has voltage_v) is sent as it is: "
+                                 f"--park-s {park_s:g} needs a profile name or a "
+                                 "time_s,current_a file")
         rec = read_csv(path)
     else:
         rec = read_csv(path, columns={"voltage_v": "current_a"},  # voltage unused
                        limits={"voltage_v": LIMITS["current_a"]})
-        prof = profiles.Profile(rec.time_s - rec.time_s[0], rec.current_a,
-                                np.full(len(rec), path.stem, dtype=object))
+        prof = profiles.park(profiles.Profile(rec.time_s - rec.time_s[0], rec.current_a,
+                                              np.full(len(rec), path.stem, dtype=object)),
+                             simulated_park_s)
         rec = scenario.make_recording(prof, soc0=soc0, seed=seed, noise=noise)
     if len(rec) > 1:
         dt = np.diff(rec.time_s)
@@ -173,6 +190,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "unchanged: 0.1 s per counter step)")
     p.add_argument("--duration", type=float,
                    help="stop after this much profile time (s); default the whole profile")
+    p.add_argument("--park-s", type=float, metavar="S",
+                   help=f"after the profile, S at 0 A: parked, the BMS awake (default "
+                   f"{PARK_S:g} for a profile name or a current CSV; 0 stops at its end)")
     p.add_argument("--dbc", type=Path, help="DBC file (default: the shipped dbc/bms.dbc)")
     p.add_argument("--cells", type=int,
                    help="a pack of N series cells (sim.pack: seeded spread of capacity +-3 %%, "
@@ -189,8 +209,8 @@ def load_pack(args: argparse.Namespace) -> tuple[PackRecording, np.ndarray]:
     :raises ValueError: a bad cell count, weak cell or profile (a CSV is one cell's).
     """
     from sim import pack as sim_pack
+    from sim import profiles
     from sim.cell import load_params
-    from sim.profiles import DEFAULT_SOC0
 
     if not 1 <= args.cells <= MAX_CELLS:
         raise ValueError(f"--cells must be in 1..{MAX_CELLS}, got {args.cells}")
@@ -199,11 +219,13 @@ def load_pack(args: argparse.Namespace) -> tuple[PackRecording, np.ndarray]:
     weak = None if args.weak_cell is None else args.weak_cell - 1
     if weak is not None and not 0 <= weak < args.cells:
         raise ValueError(f"--weak-cell must be in 1..{args.cells}, got {args.weak_cell}")
-    soc0 = args.soc0 if args.soc0 is not None else DEFAULT_SOC0.get(args.profile, 0.1)
+    soc0 = args.soc0 if args.soc0 is not None else profiles.DEFAULT_SOC0.get(args.profile, 0.1)
     cells = sim_pack.draw_cells(args.cells, soc0, args.seed,
                                 sim_pack.PackSpread(weak_cell=weak))
     samples = None if args.duration is None else max(1, round(args.duration / SAMPLE_PERIOD_S))
-    pack = sim_pack.simulate_pack(args.profile, cells, args.seed, not args.no_noise,
+    profile = profiles.build(args.profile,
+                             park_s=PARK_S if args.park_s is None else args.park_s)
+    pack = sim_pack.simulate_pack(profile, cells, args.seed, not args.no_noise,
                                   samples=samples)
     return pack, load_params().capacity_ah * cells.capacity_factor
 
@@ -218,11 +240,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.weak_cell is not None and args.cells is None:
         log.error("--weak-cell needs --cells")
         return 2
+    if args.park_s is not None and not (math.isfinite(args.park_s) and args.park_s >= 0):
+        log.error("--park-s must be finite and >= 0, got %s", args.park_s)
+        return 2
     try:
         if args.cells is not None:
             pack, capacity_ah = load_pack(args)
         else:
-            rec = load_samples(args.profile, args.soc0, args.seed, not args.no_noise)
+            rec = load_samples(args.profile, args.soc0, args.seed, not args.no_noise,
+                               args.park_s)
         codec = BmsCodec(args.dbc) if args.cells is None else PackCodec(args.cells, args.dbc)
     except (RecordingError, ValueError) as exc:  # DbcError is a ValueError
         log.error("%s", exc)

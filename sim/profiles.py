@@ -26,10 +26,14 @@ Names and options (all keyword, all optional unless marked):
   charge 80 %, rest.
 - ``ident-ocv``: low-rate OCV run. Start full and rested. Rest ``rest_s`` (3600), discharge
   at ``rate_c`` (0.05) from full to empty, rest, charge back to full, rest.
+
+Every name also takes ``park_s`` (0): after the profile, this long at 0 A (the vehicle
+parked, its BMS still awake), as ``bms-sim`` plays by default.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -203,8 +207,23 @@ def build(name: str, **options: Any) -> Profile:
     capacity_ah = float(options.pop("capacity_ah", DEFAULT_CAPACITY_AH))
     if capacity_ah <= 0:
         raise ValueError(f"profile {name!r}: capacity_ah must be > 0, got {capacity_ah}")
+    park_s = float(options.pop("park_s", 0.0))
+    if not (math.isfinite(park_s) and park_s >= 0.0):
+        raise ValueError(f"profile {name!r}: park_s must be finite and >= 0, got {park_s}")
     try:
         segments = BUILDERS[name](capacity_ah, **options)
     except TypeError as exc:
         raise ValueError(f"profile {name!r}: bad option: {exc}") from None
-    return concatenate(segments)
+    return park(concatenate(segments), park_s)
+
+
+def park(profile: Profile, park_s: float) -> Profile:
+    """``profile`` followed by ``park_s`` at 0 A (labelled ``park``; whole 0.1 s samples,
+    none for 0)."""
+    samples = round(park_s * RATE_HZ)
+    if samples <= 0:
+        return profile
+    start = profile.time_s[-1] + DT_S if len(profile.time_s) else 0.0
+    return Profile(np.concatenate([profile.time_s, start + np.arange(samples) * DT_S]),
+                   np.concatenate([profile.current_a, np.zeros(samples)]),
+                   np.concatenate([profile.segment, np.full(samples, "park", dtype=object)]))

@@ -38,11 +38,21 @@ def test_the_start_under_load_scenario_ends_with_a_ten_minute_rest():
         ceiling.recording("nosuch", ceiling.sim_cell("simulated"))
 
 
+def test_the_parked_demo_is_the_demo_drive_then_bms_sims_park():
+    cell = ceiling.sim_cell("simulated")
+    drive, parked = ceiling.recording("demo-udds", cell), ceiling.recording("demo-park", cell)
+    n = len(drive)
+    assert len(parked) == n + 6000 and set(np.asarray(parked.segment)[n:]) == {"park"}
+    np.testing.assert_array_equal(parked.current_a[:n], drive.current_a)
+    assert parked.time_s[n - 1] < ceiling.CHECK_AT_S["demo-park"] < parked.time_s[-1]
+
+
 def test_one_run_gives_a_finite_row_and_the_table_renders_it():
     row = ceiling.run_case("known-slow", "start-30a", 40.0)
     assert (row.cell, row.scenario, row.bias_mv) == ("known-slow", "start-30a", 40.0)
     assert np.isfinite([row.end_error_pct, row.end_std_pct]).all() and row.end_std_pct > 0
     assert 0.0 <= row.within_2sigma <= 1.0
+    assert row.at_s == pytest.approx(1259.9)  # no checkpoint: the end of the run
     table = ceiling.format_table([row])
     assert "known-slow" in table and "start-30a" in table
 

@@ -11,7 +11,7 @@ import pytest
 from bms_node import __version__
 from bms_node.can.codec import BmsCodec
 from bms_node.recording import RecordingError
-from sim.node import PackNode, load_samples, main
+from sim.node import PARK_S, PackNode, load_samples, main
 from sim.scenario import make_recording
 
 
@@ -57,12 +57,18 @@ def test_csv_inputs(tmp_path):
     profile = tmp_path / "current.csv"
     profile.write_text("time_s,current_a\n" + "".join(f"{k / 10:.1f},-8.0\n"
                                                       for k in range(50)))
-    rec = load_samples(str(profile), soc0=0.5, seed=0, noise=False)
+    rec = load_samples(str(profile), soc0=0.5, seed=0, noise=False, park_s=0.0)
     assert len(rec) == 50 and rec.soc_true[-1] < 0.5  # simulated: 8 A discharge
+    parked = load_samples(str(profile), soc0=0.5, seed=0, noise=False)  # default park
+    assert len(parked) == 50 + round(10 * PARK_S)
+    assert np.all(parked.current_a[50:] == 0.0) and parked.soc_true[-1] == rec.soc_true[-1]
+    assert load_samples("rest", 0.5, 0, False, park_s=2.5).time_s.shape == (6025,)
     recorded = tmp_path / "recorded.csv"
     recorded.write_text("time_s,current_a,voltage_v\n0.0,1.0,3.3\n0.1,1.0,3.31\n")
     rec = load_samples(str(recorded), soc0=None, seed=0, noise=True)
     assert list(rec.voltage_v) == [3.3, 3.31] and rec.soc_true is None  # sent as recorded
+    with pytest.raises(RecordingError, match=r"recorded\.csv: a recording .* --park-s 5"):
+        load_samples(str(recorded), None, 0, True, park_s=5.0)
     slow = tmp_path / "slow.csv"
     slow.write_text("time_s,current_a\n0,1\n1,1\n")
     with pytest.raises(RecordingError, match=r"slow\.csv: row 3: time step 1\.0000 s"):
@@ -82,6 +88,8 @@ def test_bad_arguments_exit_2_before_touching_the_bus(capsys, restore_logging):
     assert main(["--profile", "nope", "--interface", "virtual"]) == 2
     assert "unknown profile 'nope'" in capsys.readouterr().err
     assert main(["--time-scale", "0", "--interface", "virtual"]) == 2
+    assert main(["--park-s", "-1", "--interface", "virtual"]) == 2
+    assert "--park-s must be finite and >= 0, got -1" in capsys.readouterr().err
 
 
 def test_version(capsys):

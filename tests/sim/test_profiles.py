@@ -56,3 +56,19 @@ def test_bad_names_and_options():
         profiles.build("cc")
     with pytest.raises(ValueError, match="bad option"):
         profiles.build("cc", c_rate=1, colour="red")
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="park_s must be finite and >= 0"):
+            profiles.build("udds", park_s=bad)
+
+
+def test_park_appends_zero_current_after_the_profile():
+    drive = profiles.build("udds")
+    parked = profiles.build("udds", park_s=600.0)
+    n = len(drive.time_s)
+    assert len(parked.time_s) == n + 6000
+    np.testing.assert_array_equal(parked.current_a[:n], drive.current_a)
+    assert np.all(parked.current_a[n:] == 0.0) and set(parked.segment[n:]) == {"park"}
+    np.testing.assert_allclose(np.diff(parked.time_s), profiles.DT_S)  # one time base
+    assert profiles.build("udds", park_s=0.0).time_s.shape == drive.time_s.shape
+    truth = simulate(parked, 0.9)
+    assert np.all(truth.soc_true[n:] == truth.soc_true[n])  # parked: no charge moves

@@ -336,21 +336,26 @@ def test_evaluate_on_the_candump_log_prints_the_same_numbers(udds_run, profile_e
             assert from_log["metrics"][key] == expected, key
 
 
-def test_daemon_started_first_without_a_soc_is_honest_from_the_first_sample(tmp_path):
+def test_daemon_started_first_without_a_soc_is_honest_and_within_3_points_by_1800_s(
+        tmp_path):
     """The design card's scenario (issue 10): ``bms-node run`` is up before the pack node, no
     initial SOC, no state file, so it starts from the first voltage, taken under load in a
-    UDDS from 90 %. On the sandbox's vcan0 the published SOC stays within 2σ of the
-    simulator's SIM_Truth on every sample (it used to start at 39.5 % ± 6.6), and its σ
-    shrinks as the voltage tells more."""
-    samples = 6000  # 600 s of profile time at 10x
+    UDDS from 90 % (``bms-sim --profile udds --time-scale 20``, which parks the pack at 0 A
+    for 600 s after the drive). On the sandbox's vcan0 the published SOC stays within 2σ of
+    the simulator's SIM_Truth on every sample (it used to start at 39.5 % ± 6.6), and by
+    1800 s of profile time (430 s into the park: the rest checks have the rested voltage)
+    it is within 3 points (after the drive alone, 1369 s, it is about −15 ± 13 %: the
+    plateau under load does not say more)."""
+    samples, time_scale = 18000, 20.0  # 1800 s of profile time
     procs = ProcessGroup()
 
     def feed() -> None:
         sim = procs.spawn([str(BIN / "bms-sim"), "--profile", "udds", "--seed", str(SEED),
-                           "--soc0", str(TRUE_SOC0), "--time-scale", str(TIME_SCALE),
+                           "--soc0", str(TRUE_SOC0), "--time-scale", str(time_scale),
                            "--duration", str(samples / 10)], stderr=subprocess.PIPE)
-        _, err = sim.communicate(timeout=samples * 0.1 / TIME_SCALE + 120)
+        _, err = sim.communicate(timeout=samples * 0.1 / time_scale + 120)
         assert sim.returncode == 0, err
+        assert f"done after {samples} samples" in err, err
 
     try:
         frames, _ = serve(procs, feed, samples, 30, tmp_path / "first.log",
@@ -372,8 +377,11 @@ def test_daemon_started_first_without_a_soc_is_honest_from_the_first_sample(tmp_
     soc, std, truth = np.array(soc), np.array(std), np.array(truth)
     assert len(soc) == samples
     error = np.abs(soc - truth)
-    print(f"daemon first, UDDS from 90 %: |e| first {100 * error[0]:.1f} ± {100 * std[0]:.1f}, "
-          f"last {100 * error[-1]:.1f} ± {100 * std[-1]:.1f} %, max |e|/σ "
-          f"{np.max(error / std):.2f}")
+    drive_end = UDDS_SAMPLES - 1
+    print(f"daemon first, UDDS from 90 % then parked: |e| first {100 * error[0]:.1f} ± "
+          f"{100 * std[0]:.1f}, end of the drive {100 * error[drive_end]:.1f} ± "
+          f"{100 * std[drive_end]:.1f}, at 1800 s {100 * error[-1]:.1f} ± {100 * std[-1]:.1f} "
+          f"%, max |e|/σ {np.max(error / std):.2f}")
     assert np.all(error <= 2.0 * std)
     assert std[-1] < std[0]
+    assert error[-1] <= 0.03

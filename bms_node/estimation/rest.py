@@ -283,13 +283,12 @@ class RestCheck:
         self.cells = cells
         self._cell = cell
         self._fit = RelaxationFit(cells)
-        self._side = 0.0  # hysteresis ĥ: 0 = either side
-        self.reset()
+        self.forget()
 
     def forget(self) -> None:
         """The history is unknown (a start, time unobserved): the rest is broken and the
         hysteresis side no longer known."""
-        self._side = 0.0
+        self._side = 0.0  # hysteresis ĥ: 0 = either side
         self.reset()
 
     def reset(self) -> None:

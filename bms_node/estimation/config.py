@@ -22,6 +22,7 @@ FORMAT_VERSION = 1
 FILTERS = ("ekf", "ekpf")
 MODELS = ("dpr", "thevenin")
 WEIGHTINGS = ("likelihood", "full")
+NOISE_SOURCES = ("cell", "config")
 SPLIT_PASSES = 8
 
 
@@ -102,6 +103,9 @@ class EstimatorConfig:
     ``ohmic`` (section ``ohmic_tracking``, optional) scales Rb online by the measured
     voltage steps at current steps (:mod:`bms_node.estimation.ohmic`); None: the cell
     file's Rb as it is (the paper).
+    ``noise_source`` ``cell``: the cell file's identified ``model_error`` replaces
+    ``bias_std_v`` (by operating point), ``bias_tau_s`` and ``voltage_std_v`` where the
+    file has one (:mod:`bms_node.estimation.noise`); ``config``: these constants always.
     ``rest`` (section ``rest_check``, optional) checks the estimate against the rested
     voltage at every rest (:mod:`bms_node.estimation.rest`) and restarts or narrows the
     SOC where that voltage says so; None: no rest checks (the paper).
@@ -139,6 +143,7 @@ class EstimatorConfig:
     particles: ParticleConfig | None = None
     ohmic: OhmicSettings | None = None
     rest: RestSettings | None = None
+    noise_source: str = "config"
 
 
 SCHEMA: dict[str, tuple[str, ...]] = {
@@ -202,7 +207,7 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
     """Validate a parsed configuration; ``source`` names the file in errors."""
     c = _Checker(source)
     top = c.section(data, "", optional=("particles", "description", "ohmic_tracking",
-                                        "rest_check"))
+                                        "rest_check", "noise_source"))
     if top["format_version"] != FORMAT_VERSION or isinstance(top["format_version"], bool):
         raise c.fail("format_version", f"expected {FORMAT_VERSION}, got {top['format_version']!r}")
     if not isinstance(top["name"], str):
@@ -289,6 +294,8 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         particles=particles,
         ohmic=ohmic,
         rest=rest,
+        noise_source=(c.choice(top, "noise_source", NOISE_SOURCES, "noise_source")
+                      if "noise_source" in top else "config"),
     )
 
 

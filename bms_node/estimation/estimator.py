@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from bms_node.estimation import gaussian, resampling
+from bms_node.estimation import gaussian, noise, resampling
 from bms_node.estimation.config import SPLIT_PASSES, EstimatorConfig, ParticleConfig
 from bms_node.estimation.gaussian import (
     BIAS,
@@ -87,8 +87,10 @@ class Estimator:
 
     def __init__(self, config: EstimatorConfig, cell: CellParams, soc0: float | None = None,
                  seed: int | None = None) -> None:
+        config = noise.resolve(config, cell)
         self.config = config
         self.cell = cell
+        self._noise = noise.SlowError(config, cell)
         self._tables = ModelTables(cell, config.model)
         self._cell_id = cell_fingerprint(cell)
         self._particles = config.particles
@@ -249,6 +251,7 @@ class Estimator:
             "wp_tracker": None if self._tracker is None else self._tracker.state(),
             "ohmic_tracker": None if self._ohmic is None else self._ohmic.state(),
             "rest_check": None if self._rest is None else self._rest.state(),
+            "slow_error": self._noise.state(),
             "rng": self._rng.bit_generator.state,
         }
 
@@ -319,6 +322,13 @@ class Estimator:
                     rest.set_state(snapshot["rest_check"])
                 except ValueError as exc:
                     raise bad(str(exc)) from None
+        slow_error = noise.SlowError(self.config, self.cell)
+        if snapshot.get("slow_error") is not None:  # absent in older state files
+            try:
+                slow_error.set_state(snapshot["slow_error"])
+            except ValueError as exc:
+                raise bad(str(exc)) from None
+        self._noise = slow_error
         self._state, self._log_w, self._rng = state, log_w, rng
         self._w = resampling.normalize_log_weights(log_w)
         self._previous_current_a, self._transient_a = prev, transient
@@ -357,7 +367,8 @@ class Estimator:
             s[SOC, :even] = (np.arange(even) + 0.5) / max(even, 1)
         s[P00] = (1.0 - spread) * soc_std**2
         s[P11] = (1.0 - spread) * cfg.up0_std_v**2
-        s[P22] = cfg.bias0_std_v**2
+        s[P22] = cfg.bias0_std_v**2  # with the cell file's model error: set at the first step
+        self._noise.restart()
 
     def _advance(self, current_a: float, dt_s: float, voltage_v: float | None) -> Estimate:
         cfg = self.config
@@ -367,9 +378,18 @@ class Estimator:
         prior_w = self._w
         if self._count > 1 and self._particles is not None and self._particles.shared_impedance:
             self._tables.impedance_soc = float(prior_w.dot(state[SOC]))
+        bias_std: float | None = None
+        rise = 0.0
+        if self._noise.varies:
+            if not self._noise.started:
+                state[P22] = self._noise.start_std(state[SOC], current_a) ** 2
+                state[P02] = state[P12] = 0.0
+            std, rises = self._noise.step(current_a, dt_s, float(prior_w.dot(state[SOC])))
+            bias_std, rise = float(std[0]), float(rises[0])
         rp = time_update_over(state, self._tables, cfg, previous, current_a, dt_s, wp,
                               self.cell.capacity_c,
-                              max(0.0, self._excess[0] - self._excess[1]))
+                              max(0.0, self._excess[0] - self._excess[1]), bias_std, rise,
+                              self._noise.cap_std_v)
         transient = (self._transient_a * math.exp(-dt_s / cfg.transient_tau_s)
                      + abs(current_a - previous))
         log_w, weights, excess = self._log_w, self._w, self._excess
@@ -490,9 +510,10 @@ class Estimator:
         spread = s[SOC] - soc
         var = max(float(w.dot(s[P00] + spread * spread)), 0.0)
         mismatch = model_error_v
-        if cfg.mismatch_bias_sigma > 0.0 and cfg.bias_std_v > 0.0:
+        bias_std = float(self._noise.std_v[0])
+        if cfg.mismatch_bias_sigma > 0.0 and bias_std > 0.0:
             mismatch = max(mismatch, abs(float(w.dot(s[BIAS])))
-                           - cfg.mismatch_bias_sigma * cfg.bias_std_v)
+                           - cfg.mismatch_bias_sigma * bias_std)
         if mismatch > 0.0:
             var = float(widened_soc_var(self._tables, soc, var, mismatch))
         return Estimate(
@@ -620,14 +641,20 @@ def uniform_count(particles: ParticleConfig) -> int:
 
 def time_update_over(state: np.ndarray, tables: ModelTables, cfg: EstimatorConfig,
                      previous_a: float, current_a: float, dt_s: float, wp: float,
-                     capacity_c: float | np.ndarray, bias_excess_v2: float = 0.0
-                     ) -> float | np.ndarray:
+                     capacity_c: float | np.ndarray, bias_excess_v2: float = 0.0,
+                     bias_std_v: float | np.ndarray | None = None,
+                     bias_rise_v2: float | np.ndarray = 0.0,
+                     bias_cap_std_v: float | None = None) -> float | np.ndarray:
     """:func:`gaussian.time_update` over ``dt_s`` (s) in sub-steps of at most
     ``MAX_SUBSTEP_S``, the current (A) ramping from ``previous_a`` to ``current_a``, with
-    this configuration's process noise: the bias decorrelates with time and with charge
-    throughput over ``capacity_c`` (C; one per row for a pack), grows by ``bias_step_ohm``
-    × the current step and, with ``bias_adapt_tau_s``, by the persistent innovation excess
-    ``bias_excess_v2`` (V²) per ``bias_adapt_tau_s``. Returns the last sub-step's Rp (Ω)."""
+    this configuration's process noise: the bias, of stationary σ ``bias_std_v`` (V; one
+    per row for a pack; None: the configuration's), decorrelates with time and with charge
+    throughput over ``capacity_c`` (C; one per row for a pack), gains ``bias_rise_v2`` (V²,
+    the rise of its stationary variance since the last step, :mod:`.noise`; its variance
+    capped at (2·``bias_cap_std_v``)², None: twice the stationary σ), grows by
+    ``bias_step_ohm`` × the current step and, with ``bias_adapt_tau_s``, by the persistent
+    innovation excess ``bias_excess_v2`` (V²) per ``bias_adapt_tau_s``. Returns the last
+    sub-step's Rp (Ω)."""
     substeps = max(1, math.ceil(dt_s / MAX_SUBSTEP_S - 1e-9))
     h = dt_s / substeps
     q_soc = (cfg.soc_var_per_s + cfg.soc_var_per_as * abs(current_a)) * h
@@ -636,7 +663,9 @@ def time_update_over(state: np.ndarray, tables: ModelTables, cfg: EstimatorConfi
                   / capacity_c)
     decay = -h / cfg.bias_tau_s - throughput / cfg.bias_soc_length
     beta = math.exp(decay) if isinstance(decay, float) else np.exp(decay)
-    q_bias = cfg.bias_std_v**2 * (1.0 - beta * beta)
+    sigma_b = cfg.bias_std_v if bias_std_v is None else bias_std_v
+    cap_v2 = 4.0 * (sigma_b if bias_cap_std_v is None else bias_cap_std_v) ** 2
+    q_bias = sigma_b**2 * (1.0 - beta * beta)
     if cfg.bias_adapt_tau_s > 0.0:  # covariance matching: persistent excess → bias
         q_bias += bias_excess_v2 * h / cfg.bias_adapt_tau_s
     step_var = (cfg.bias_step_ohm * (current_a - previous_a)) ** 2 / substeps
@@ -644,8 +673,9 @@ def time_update_over(state: np.ndarray, tables: ModelTables, cfg: EstimatorConfi
     for n in range(substeps):
         i0 = previous_a + (current_a - previous_a) * n / substeps
         i1 = previous_a + (current_a - previous_a) * (n + 1) / substeps
+        rise = bias_rise_v2 if n == 0 else 0.0  # the new error enters once
         rp = gaussian.time_update(state, tables, i0, i1, h, wp, q_soc, q_up, beta,
-                                  q_bias + step_var, 4.0 * cfg.bias_std_v**2)
+                                  q_bias + rise + step_var, cap_v2)
     return rp
 
 

@@ -25,6 +25,7 @@ import numpy as np
 from bms_node.estimation import ohmic
 from bms_node.identification import drive as drive_mod
 from bms_node.identification import hysteresis, wp_fit
+from bms_node.identification import model_error as error_mod
 from bms_node.identification import ocv as ocv_mod
 from bms_node.identification import pulse as pulse_mod
 from bms_node.identification import rpc as rpc_mod
@@ -239,7 +240,8 @@ def _rpc_rows(cc_recs: list[Recording], runs: dict, soc: dict, curve: ocv_mod.Oc
 def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
              ocv_recs: list[Recording], options: Options | None = None,
              check_recs: Sequence[Recording] = (), report: bool = True,
-             drive_recs: Sequence[Recording] = ()) -> Identification:
+             drive_recs: Sequence[Recording] = (), model_error: bool = True
+             ) -> Identification:
     """Identify a cell from pulse tests and/or drive recordings, constant-current runs and
     low-rate OCV branches (see the module docstring).
 
@@ -248,10 +250,14 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
     have one (else SOC counted from ``options.soc0``). ``report=False`` skips the open-loop
     errors on the pulse and constant-current tests (the slow part); the low-rate run is
     never simulated (its fit quality is the spread of its two branches, not a dynamic test).
+    With ``model_error`` the cell's voltage error is measured out of sample
+    (:func:`_model_error`) and written into it.
     """
     o = options or Options()
     pulse_recs, cc_recs, ocv_recs = list(pulse_recs), list(cc_recs), list(ocv_recs)
     drive_recs, check_recs = list(drive_recs), list(check_recs)
+    given = {"pulse": list(pulse_recs), "cc": list(cc_recs), "ocv": list(ocv_recs),
+             "drive": list(drive_recs)}
     if not pulse_recs and not drive_recs:
         raise IdentificationError("identification needs pulse tests (--pulse) or a drive "
                                   "recording (--drive)")
@@ -483,9 +489,36 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
               for kind, recs in ((("pulse", pulse_recs), ("cc", cc_recs)) if report else ())
               + (("drive", drive_recs), ("check", check_recs))
               for rec in recs]
+    if model_error:
+        corrected = {"pulse": pulse_recs, "cc": cc_recs, "drive": drive_recs}
+        scored = _model_error_scores(cell, given, corrected, check_recs, soc, o)
+        cell = replace(cell, model_error=error_mod.measure(scored, capacity))
     return Identification(cell, capacity, measured, offset, curve, fits, singles, rows, rates,
                           errors, all_windows, step_count, half_gap_how, drive_fit,
                           drive_wp_max, tuple(notes), offset_how)
+
+
+def _model_error_scores(cell: CellParams, given: dict[str, list[Recording]],
+                        corrected: dict[str, list[Recording]], check_recs: list[Recording],
+                        soc: dict[int, np.ndarray], o: Options) -> list[error_mod.Scored]:
+    """Every dynamic test scored out of sample where it can be: by the cell identified
+    from the other tests (``given``, as passed in), if they still identify one; else in
+    sample by ``cell``. The ``check_recs`` are scored by ``cell`` (out of sample: nothing
+    was fitted to them). ``corrected`` are the tests with the current offset taken off,
+    in the order of ``given``; ``soc`` their SOC series by ``id``."""
+    scored = [error_mod.score(cell, rec, soc[id(rec)], "check", True) for rec in check_recs]
+    for kind, recs in corrected.items():
+        for k, rec in enumerate(recs):
+            rest = {key: [r for j, r in enumerate(value) if not (key == kind and j == k)]
+                    for key, value in given.items()}
+            try:
+                other = identify(rest["pulse"], rest["cc"], rest["ocv"], o, report=False,
+                                 drive_recs=rest["drive"], model_error=False).cell
+            except IdentificationError:
+                scored.append(error_mod.score(cell, rec, soc[id(rec)], kind, False))
+            else:
+                scored.append(error_mod.score(other, rec, soc[id(rec)], kind, True))
+    return scored
 
 
 def open_loop_error(cell: CellParams, rec: Recording, soc: np.ndarray, kind: str,

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from bms_node.estimation import ohmic
 from bms_node.identification.observability import format_resolution, soc_resolution
 from bms_node.identification.pipeline import Identification
 from bms_node.identification.wp_fit import at_bound
+from bms_node.model.params import CellParams
 
 
 def _per_current_table(result: Identification, attribute: str, scale: float) -> list[str]:
@@ -119,5 +122,30 @@ def _tail(result: Identification, out: list[str]) -> str:
                        f"{e.max_thevenin_v * 1e3:7.2f} {e.rmse_dpr_midline_v * 1e3:16.2f} "
                        f"{e.rmse_dpr_inner_v * 1e3:18.2f} / {e.rmse_thevenin_inner_v * 1e3:6.2f}"
                        f"  {e.source}")
+    out += _model_error_lines(cell)
     out += format_resolution(soc_resolution(cell))
     return "\n".join(out)
+
+
+def _model_error_lines(cell: CellParams) -> list[str]:
+    """The cell file's ``model_error`` section, for a terminal (none: nothing)."""
+    e = cell.model_error
+    if e is None:
+        return []
+    out = [f"model error (model_error; the estimators take their voltage noise from it): "
+           f"slow part = the residual's {e.window_s:g} s moving average, decorrelating in "
+           f"{e.bias_tau_s:.0f} s (bias_tau_s) and {100 * e.bias_soc_length:.0f} % SOC "
+           f"throughput (bias_soc_length), its excursions in "
+           f"{e.current_tau_s:.0f} s (current_tau_s); fast part RMS {e.voltage_std_v * 1e3:.2f} mV "
+           "(voltage_std_v); scored on:"]
+    out += [f"  {line}" for line in e.scored]
+    edges = e.current_edges_c
+    heads = [f"{lo:g}-{hi:g}C" for lo, hi in itertools.pairwise(edges)]
+    heads.append(f">={edges[-1]:g}C")
+    out.append("  slow-error RMS mV (bias_std_v) by SOC band and effective current "
+               "(|I| low-passed over current_tau_s):")
+    out.append("    SOC %   " + "".join(f"{h:>10s}" for h in heads))
+    for lo, hi, row in zip(e.soc_edges[:-1], e.soc_edges[1:], e.bias_std_v, strict=True):
+        out.append(f"  {100 * lo:3.0f}–{100 * hi:3.0f}  "
+                   + "".join(f"{1e3 * v:10.2f}" for v in row))
+    return out

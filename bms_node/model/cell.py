@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from bms_node.model.params import CellParams, Limits, SlowBranch, WpLaw
+from bms_node.model.params import CellParams, Limits, ModelError, SlowBranch, WpLaw
 from bms_node.yamlfile import KeyChecker
 
 __all__ = ["CellFileError", "CellParams", "Limits", "SlowBranch", "WpLaw", "dump_cell",
@@ -22,7 +22,9 @@ FORMAT_VERSION = 1
 TOP_KEYS = ("format_version", "name", "source", "capacity_ah", "coulombic_efficiency",
             "limits", "soc_axis", "ocv_v", "rb_ohm", "rpt_ohm", "cp_f", "rpc", "wp_law")
 LIMIT_KEYS = ("voltage_min_v", "voltage_max_v", "current_min_a", "current_max_a")
-OPTIONAL_KEYS = ("rb_step_ratio", "ocv_hysteresis_v", "slow_branch")
+OPTIONAL_KEYS = ("rb_step_ratio", "ocv_hysteresis_v", "slow_branch", "model_error")
+ERROR_KEYS = ("window_s", "bias_tau_s", "bias_soc_length", "current_tau_s",
+              "voltage_std_v", "soc_edges", "current_edges_c", "bias_std_v", "scored")
 SLOW_KEYS = ("r_ohm", "tau_s")
 #: A slow branch's time constant must lie in this range (s): slower than any pulse-fitted
 #: branch, faster than a day.
@@ -52,12 +54,13 @@ class _Checker(KeyChecker):
             raise self.fail(key, f"expected a string, got {type(value).__name__}")
         return value
 
-    def vector(self, value: Any, key: str, length: int | None = None) -> np.ndarray:
+    def vector(self, value: Any, key: str, length: int | None = None,
+               why: str = "len(soc_axis)") -> np.ndarray:
         if not isinstance(value, list | tuple):
             raise self.fail(key, f"expected a list of numbers, got {type(value).__name__}")
         out = np.array([self.number(v, f"{key}[{i}]") for i, v in enumerate(value)])
         if length is not None and len(out) != length:
-            raise self.fail(key, f"expected {length} values (len(soc_axis)), got {len(out)}")
+            raise self.fail(key, f"expected {length} values ({why}), got {len(out)}")
         return out
 
     def increasing(self, values: np.ndarray, key: str) -> None:
@@ -151,6 +154,8 @@ def from_dict(data: Any, source: str = "<memory>") -> CellParams:
             raise c.fail("slow_branch.tau_s", f"must be in [{low:g}, {high:g}] s, got "
                                               f"{slow.tau_s!r}")
 
+    error = _model_error(c, top["model_error"]) if "model_error" in top else None
+
     wp = c.mapping(top["wp_law"], "wp_law", WP_KEYS)
     poly = c.vector(wp["rise_poly"], "wp_law.rise_poly")
     if len(poly) != 3:
@@ -182,7 +187,49 @@ def from_dict(data: Any, source: str = "<memory>") -> CellParams:
         soc_axis=soc_axis, ocv_v=ocv_v, rb_ohm=tables["rb_ohm"], rpt_ohm=tables["rpt_ohm"],
         cp_f=tables["cp_f"], rpc_current_axis_a=current_axis, rpc_ohm=rpc_ohm, wp_law=law,
         rb_step_ratio=step_ratio, ocv_hysteresis_v=hysteresis, slow_branch=slow,
+        model_error=error,
     )
+
+
+def _model_error(c: _Checker, value: Any) -> ModelError:
+    """The ``model_error`` section (:class:`ModelError`), checked."""
+    m = c.mapping(value, "model_error", ERROR_KEYS)
+    scalars = {k: c.number(m[k], f"model_error.{k}")
+               for k in ("window_s", "bias_tau_s", "bias_soc_length", "current_tau_s",
+                         "voltage_std_v")}
+    for key, number in scalars.items():
+        if number <= 0:
+            raise c.fail(f"model_error.{key}", f"must be > 0, got {number!r}")
+    soc_edges = c.vector(m["soc_edges"], "model_error.soc_edges")
+    current_edges = c.vector(m["current_edges_c"], "model_error.current_edges_c")
+    for key, edges in (("soc_edges", soc_edges), ("current_edges_c", current_edges)):
+        if len(edges) < 2:
+            raise c.fail(f"model_error.{key}", f"needs at least 2 edges, got {len(edges)}")
+        c.increasing(edges, f"model_error.{key}")
+    if soc_edges[0] != 0.0 or soc_edges[-1] != 1.0:
+        raise c.fail("model_error.soc_edges", f"must run from 0 to 1, got [{soc_edges[0]!r}, "
+                                              f"{soc_edges[-1]!r}]")
+    if current_edges[0] != 0.0:
+        raise c.fail("model_error.current_edges_c", f"must start at 0, got {current_edges[0]!r}")
+    rows = m["bias_std_v"]
+    if not isinstance(rows, list) or len(rows) != len(soc_edges) - 1:
+        got = len(rows) if isinstance(rows, list) else type(rows).__name__
+        raise c.fail("model_error.bias_std_v", f"expected {len(soc_edges) - 1} rows (one per "
+                                               f"SOC band), got {got}")
+    table = np.array([c.vector(r, f"model_error.bias_std_v[{i}]", len(current_edges),
+                               "one per current band")
+                      for i, r in enumerate(rows)])
+    for i, row in enumerate(table):
+        c.positive(row, f"model_error.bias_std_v[{i}]")
+    scored = m["scored"]
+    if not isinstance(scored, list) or not all(isinstance(v, str) for v in scored):
+        raise c.fail("model_error.scored", "expected a list of strings (where it was measured)")
+    return ModelError(bias_std_v=table, soc_edges=soc_edges, current_edges_c=current_edges,
+                      bias_tau_s=scalars["bias_tau_s"],
+                      bias_soc_length=scalars["bias_soc_length"],
+                      current_tau_s=scalars["current_tau_s"],
+                      voltage_std_v=scalars["voltage_std_v"],
+                      window_s=scalars["window_s"], scored=tuple(scored))
 
 
 def load_cell(path: str | Path) -> CellParams:
@@ -208,6 +255,15 @@ def to_dict(cell: CellParams) -> dict[str, Any]:
     slow = ({"slow_branch": {"r_ohm": float(cell.slow_branch.r_ohm),
                              "tau_s": float(cell.slow_branch.tau_s)}}
             if cell.slow_branch is not None else {})
+    error = cell.model_error
+    errors = ({"model_error": {
+        "window_s": float(error.window_s), "bias_tau_s": float(error.bias_tau_s),
+        "bias_soc_length": float(error.bias_soc_length),
+        "current_tau_s": float(error.current_tau_s),
+        "voltage_std_v": float(error.voltage_std_v), "soc_edges": floats(error.soc_edges),
+        "current_edges_c": floats(error.current_edges_c),
+        "bias_std_v": floats(error.bias_std_v), "scored": list(error.scored)}}
+        if error is not None else {})
     return {
         "format_version": FORMAT_VERSION,
         "name": cell.name,
@@ -228,6 +284,7 @@ def to_dict(cell: CellParams) -> dict[str, Any]:
         "ocv_hysteresis_v": (float(cell.ocv_hysteresis_v) if np.ndim(cell.ocv_hysteresis_v) == 0
                              else floats(cell.ocv_hysteresis_v)),
         **slow,
+        **errors,
     }
 
 

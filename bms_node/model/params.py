@@ -44,6 +44,45 @@ class SlowBranch:
 
 
 @dataclass(frozen=True)
+class ModelError:
+    """The model's voltage error on the cell, as identified (``model_error`` of a cell file).
+
+    The residual measured − modelled voltage (the DPR model on the midline OCV with the true
+    SOC, as the estimators run it) split into a slow part (its moving average over
+    ``window_s``: what a voltage-bias state carries) and a fast part (the rest).
+
+    :param bias_std_v: RMS of the slow part (V) per band: rows the SOC bands between
+        ``soc_edges`` (fractions), columns the bands of the effective current between
+        ``current_edges_c`` (C-rate of |I| low-passed over ``current_tau_s``; the last band
+        open-ended): :func:`bms_node.model.error.effective_current_c`.
+    :param bias_tau_s: how long the slow part persists (s) and
+    :param bias_soc_length: over how much charge throughput (a fraction of capacity): its
+        correlation between two samples is exp(−Δt/``bias_tau_s`` − ΔQ/``bias_soc_length``).
+    :param current_tau_s: the same about its mean (s): how long its excursions last.
+    :param voltage_std_v: RMS of the fast part (V).
+    :param window_s: the moving-average window that splits slow from fast (s).
+    :param scored: where it was measured: one ``"kind source (out of sample|in sample)"``
+        line per recording.
+    """
+
+    bias_std_v: np.ndarray
+    soc_edges: np.ndarray
+    current_edges_c: np.ndarray
+    bias_tau_s: float
+    bias_soc_length: float
+    current_tau_s: float
+    voltage_std_v: float
+    window_s: float
+    scored: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        for name in ("bias_std_v", "soc_edges", "current_edges_c"):
+            array = np.array(getattr(self, name), dtype=float)
+            array.flags.writeable = False
+            object.__setattr__(self, name, array)
+
+
+@dataclass(frozen=True)
 class CellParams:
     """Parameter tables of one cell type; arrays are read-only.
 
@@ -56,6 +95,8 @@ class CellParams:
     estimators do not model hysteresis: it says how far the cell's rested voltage can sit
     from ``ocv_v``. ``slow_branch``: an optional slow RC branch (diffusion) in series, driven
     by the measured current alone (:mod:`bms_node.model.slow`); None: the paper's model.
+    ``model_error``: the identified voltage error (:class:`ModelError`); None: not measured
+    (the estimator configuration's own noise figures apply).
     """
 
     name: str
@@ -74,6 +115,7 @@ class CellParams:
     rb_step_ratio: float = 1.0
     ocv_hysteresis_v: float | np.ndarray = 0.0
     slow_branch: SlowBranch | None = None
+    model_error: ModelError | None = None
 
     def __post_init__(self) -> None:
         if np.ndim(self.ocv_hysteresis_v):

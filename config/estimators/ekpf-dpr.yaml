@@ -4,6 +4,7 @@ name: ekpf-dpr
 description: "EKPF (M = 200), DPR model (Eq. 4, wp by Eq. 6), improved-Euler time update"
 filter: ekpf
 model: dpr
+noise_source: cell            # the cell file's identified model_error where it has one; else the constants below
 initial:
   soc: 0.5                    # default start; evaluate/daemon usually pass soc0
   soc_std: 0.3

@@ -16,11 +16,12 @@ TABLES = ("soc_axis", "ocv_v", "rb_ohm", "rpt_ohm", "cp_f", "rpc_current_axis_a"
 
 @pytest.fixture(scope="module")
 def regenerated():
-    # the same recordings as the CSVs named in the file's header (seeds 1, 2, 3), in memory
+    # the same recordings as the CSVs named in the file's header (seeds 1, 2, 3, and the
+    # --check validation run, seed 4), in memory
     recs = [make_recording(name, seed=seed)
             for seed, name in enumerate(("ident-pulse", "ident-cc", "ident-ocv"), start=1)]
     return identify([recs[0]], [recs[1]], [recs[2]], Options(name="lfp-8ah", soc0=1.0),
-                    report=False).cell
+                    check_recs=[make_recording("validation", seed=4)], report=False).cell
 
 
 def test_committed_default_cell_matches_regeneration(regenerated):
@@ -43,6 +44,23 @@ def test_committed_default_cell_matches_regeneration(regenerated):
     # the simulated cell's hysteresis_v is 5 mV (sim/cells/lfp-8ah-sim.yaml)
     assert committed.ocv_hysteresis_v == pytest.approx(0.005, abs=1e-3)
     assert 0.8 < committed.rb_step_ratio < 1.0  # the pulse fit's Rb exceeds a 0.1 s step's
+
+
+def test_committed_default_cell_carries_its_identified_model_error(regenerated):
+    committed, fresh = load_cell(DEFAULT_CELL).model_error, regenerated.model_error
+    assert committed is not None and fresh is not None
+    # the validation run is the out-of-sample one; the single pulse and CC tests cannot be
+    # left out (nothing would identify a cell without them), so they are scored in sample
+    assert committed.scored[0] == "check validation.csv (out of sample)"
+    assert [line.split()[0] for line in committed.scored] == ["check", "pulse", "cc"]
+    assert all(line.endswith("(in sample)") for line in committed.scored[1:])
+    # CSV rounding only (the decorrelation fit is a grid search: one grid step apart at most)
+    np.testing.assert_allclose(committed.bias_std_v, fresh.bias_std_v, rtol=0.02)
+    assert committed.bias_tau_s == pytest.approx(fresh.bias_tau_s, rel=0.13)
+    assert committed.current_tau_s == pytest.approx(fresh.current_tau_s, rel=0.05)
+    assert committed.voltage_std_v == pytest.approx(fresh.voltage_std_v, rel=0.02)
+    # the simulated cell is the easy case: a few mV of slow error on the plateau
+    assert 0.002 < committed.bias_std_v[2, 0] < 0.008
 
 
 def test_dpr_beats_thevenin_open_loop_on_table6(regenerated):

@@ -29,22 +29,30 @@ def statuses(soc_std: np.ndarray, mismatch_v: np.ndarray,
             for s, m in zip(soc_std.tolist(), mismatch_v.tolist(), strict=True)]
 
 
+def trace_columns(result: Result, recording: Recording) -> dict[str, np.ndarray | list[str]]:
+    """One configuration's per-sample columns, in :data:`COLUMNS` order without ``config``:
+    time (s), the step Δt the estimator used (s; more than the period where samples were
+    lost), SOC and its 1σ (fractions), Up (V), w_p, innovation and model mismatch (V),
+    status, and ``soc_true`` (fraction) if known."""
+    tr = result.trace
+    columns: dict[str, np.ndarray | list[str]] = {
+        "time_s": tr.time_s, "dt_s": step_lengths(tr.time_s), "soc": tr.soc,
+        "soc_std": tr.soc_std, "up_v": tr.up_v, "wp": tr.wp, "innovation_v": tr.innovation_v,
+        "model_mismatch_v": tr.model_mismatch_v,
+        "status": statuses(tr.soc_std, tr.model_mismatch_v)}
+    if recording.soc_true is not None:
+        columns["soc_true"] = recording.soc_true
+    return columns
+
+
 def write_trace(results: Sequence[Result], recording: Recording, path: str | Path) -> None:
-    """One row per configuration and sample: time (s), the step Δt the estimator used (s;
-    more than the period where samples were lost), SOC and its 1σ (fractions), Up (V),
-    w_p, innovation and model mismatch (V), status, and ``soc_true`` (fraction) if known."""
-    truth = recording.soc_true
+    """One CSV row per configuration and sample: ``config`` and :func:`trace_columns`
+    (numbers to 9 significant digits)."""
     with Path(path).open("w", newline="") as fh:
         writer = csv.writer(fh)
-        writer.writerow([*COLUMNS, *(("soc_true",) if truth is not None else ())])
+        writer.writerow([*COLUMNS, *(("soc_true",) if recording.soc_true is not None else ())])
         for r in results:
-            tr = r.trace
-            dt = step_lengths(tr.time_s)
-            status = statuses(tr.soc_std, tr.model_mismatch_v)
-            columns = [tr.time_s, dt, tr.soc, tr.soc_std, tr.up_v, tr.wp, tr.innovation_v,
-                       tr.model_mismatch_v]
-            for k in range(len(tr.time_s)):
-                row = [r.config.name, *(f"{c[k]:.9g}" for c in columns), status[k]]
-                if truth is not None:
-                    row.append(f"{truth[k]:.9g}")
-                writer.writerow(row)
+            values = list(trace_columns(r, recording).values())
+            for k in range(len(r.trace.time_s)):
+                writer.writerow([r.config.name, *(v[k] if isinstance(v, list) else
+                                                  f"{v[k]:.9g}" for v in values)])

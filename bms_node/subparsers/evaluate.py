@@ -8,20 +8,25 @@ import math
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from bms_node import resources
 from bms_node.calibration import GAIN_MAX, GAIN_MIN, CurrentSensor
 from bms_node.can.codec import DbcError
-from bms_node.can.signal_map import SignalMapError, load_signal_map
+from bms_node.can.signal_map import SignalMapError
 from bms_node.cli import add_can_log_arguments, output_problem
 from bms_node.estimation import EstimatorConfigError, available_configs
 from bms_node.evaluation import metrics
-from bms_node.evaluation.evaluate import DEFAULT_CONFIGS, evaluate, format_table, to_json
-from bms_node.evaluation.inputs import PROFILE_PREFIX, load_recording
+from bms_node.evaluation.evaluate import DEFAULT_CONFIGS, format_table
+from bms_node.evaluation.inputs import PROFILE_PREFIX
+from bms_node.evaluation.source import (
+    Settings,
+    evaluate_pack_source,
+    evaluate_source,
+    pack_report,
+    report,
+)
 from bms_node.evaluation.trace import write_trace
 from bms_node.io.canlog import log_suffix
-from bms_node.model import CellFileError, load_cell
+from bms_node.model import CellFileError
 from bms_node.recording import RecordingError
 from bms_node.service.config import MAX_PACK_CELLS
 
@@ -110,25 +115,18 @@ def main(args: argparse.Namespace) -> int:
         print("bms-node evaluate: --signal-map and --dbc decode a CAN log: give the log "
               "(LOG or --csv), not a --profile", file=sys.stderr)
         return 2
-    sensor = CurrentSensor(args.current_offset_a, args.current_gain)
+    settings = Settings(args.cell, args.soc0_est, args.seed,
+                        CurrentSensor(args.current_offset_a, args.current_gain), args.band,
+                        args.hold)
     source = recorded if recorded is not None else PROFILE_PREFIX + args.profile
     try:
-        signal_map = load_signal_map(args.signal_map) if args.signal_map is not None else None
-        recording = load_recording(source, soc0_true=args.soc0_true, seed=args.seed,
-                                   noise=not args.no_noise, dbc=args.dbc,
-                                   signal_map=signal_map)
+        recording, results = evaluate_source(
+            source, args.config or DEFAULT_CONFIGS, settings, soc0_true=args.soc0_true,
+            noise=not args.no_noise, dbc=args.dbc, signal_map=args.signal_map)
     except (SignalMapError, DbcError) as exc:
         print(f"bms-node evaluate: {exc}", file=sys.stderr)
         return EXIT_CONFIG
-    except RecordingError as exc:
-        print(f"bms-node evaluate: {exc}", file=sys.stderr)
-        return 2
-    try:
-        cell = load_cell(args.cell)
-        results = evaluate(args.config or DEFAULT_CONFIGS, cell, sensor.apply(recording),
-                           args.soc0_est,
-                           seed=args.seed, band_pct=args.band, hold_s=args.hold)
-    except (CellFileError, EstimatorConfigError, RecordingError) as exc:
+    except (RecordingError, CellFileError, EstimatorConfigError) as exc:
         print(f"bms-node evaluate: {exc}", file=sys.stderr)
         return 2
     if args.trace is not None:
@@ -143,17 +141,14 @@ def main(args: argparse.Namespace) -> int:
             print(f"bms-node evaluate: {exc}", file=sys.stderr)
             return 2
     if args.json:
-        print(json.dumps({"source": str(source), "cell": str(args.cell),
-                          "soc0_est": args.soc0_est,
-                          "soc0_true": None if recorded is not None else args.soc0_true,
-                          "seed": args.seed, "current_offset_a": sensor.offset_a,
-                          "current_gain": sensor.gain, "band_pct": args.band, "hold_s": args.hold,
-                          "results": to_json(results)}, indent=2))
+        soc0_true = None if recorded is not None else args.soc0_true
+        print(json.dumps(report(source, settings, results, soc0_true), indent=2))
     else:
         print(f"input: {source}   cell: {args.cell}   estimator start SOC: "
               f"{100 * args.soc0_est:.0f} %   seed: {args.seed}"
-              + ("" if sensor.identity else f"   current sensor: offset {sensor.offset_a:+g} A,"
-                 f" gain {sensor.gain:g}"))
+              + ("" if settings.sensor.identity else
+                 f"   current sensor: offset {settings.sensor.offset_a:+g} A,"
+                 f" gain {settings.sensor.gain:g}"))
         if recording.soc_true is None:
             print("(no soc_true column: accuracy cannot be scored) final SOC: " + ", ".join(
                 f"{r.config.name} {100 * r.trace.soc[-1]:.2f} % ± {100 * r.trace.soc_std[-1]:.2f}"
@@ -164,10 +159,6 @@ def main(args: argparse.Namespace) -> int:
 
 def _pack(args: argparse.Namespace, log: Path | None) -> int:
     """``evaluate --cells N LOG``: per-cell and pack scores of the pack estimator."""
-    from bms_node.estimation import load_config
-    from bms_node.evaluation.pack import evaluate_pack_log
-    from bms_node.service.config import load_config as load_node_config
-
     if log is None or log_suffix(log) is None:
         print("bms-node evaluate: --cells needs a CAN log of the pack (LOG: .log, .asc, "
               ".blf, ...)", file=sys.stderr)
@@ -177,30 +168,22 @@ def _pack(args: argparse.Namespace, log: Path | None) -> int:
               "--config", file=sys.stderr)
         return 2
     name = args.config[0] if args.config else "ekpf-dpr"
+    settings = Settings(args.cell, args.soc0_est, args.seed, band_pct=args.band,
+                        hold_s=args.hold)
     try:
-        result = evaluate_pack_log(log, load_config(name), load_cell(args.cell), args.cells,
-                                   load_node_config(resources.node_yaml_path()),
-                                   soc0=args.soc0_est, seed=args.seed, dbc=args.dbc)
+        result = evaluate_pack_source(log, name, args.cells, settings, dbc=args.dbc)
     except DbcError as exc:
         print(f"bms-node evaluate: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     except (RecordingError, CellFileError, EstimatorConfigError, ValueError) as exc:
         print(f"bms-node evaluate: {exc}", file=sys.stderr)
         return 2
+    if args.json:
+        print(json.dumps(pack_report(log, name, args.cells, settings, result), indent=2))
+        return 0
     cells = result.cell_metrics(args.band, args.hold)
     pack = result.pack_metrics(args.band, args.hold)
     cells_2sigma, pack_2sigma = result.within_2sigma()
-    if args.json:
-        print(json.dumps({"source": str(log), "config": name, "cells": args.cells,
-                          "samples": len(result.time_s),
-                          "cell_metrics": [m.to_dict() for m in cells],
-                          "pack_metrics": None if pack is None else pack.to_dict(),
-                          "cell_within_2sigma_all": [None if np.isnan(v) else float(v)
-                                                     for v in cells_2sigma],
-                          "pack_within_2sigma_all": pack_2sigma,
-                          "final_pack_soc": float(result.pack_soc[-1]),
-                          "final_min_cell": int(result.min_cell[-1]) + 1}, indent=2))
-        return 0
     print(f"input: {log}   {args.cells} cells, {name}, {len(result.time_s)} samples, "
           f"estimator start SOC {100 * args.soc0_est:.0f} %")
     print(f"{'':10s} {'conv. s':>9s} {'mean %':>7s} {'max %':>7s} {'2σ all':>8s} "

@@ -1,0 +1,66 @@
+"""Where the fleet's tasks run: a dask.distributed cluster, local or given by address."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from typing import Any, TextIO
+
+from distributed import Client, LocalCluster, as_completed, progress
+
+from bms_node.fleet.task import LogSpec, failed_row, run_log
+
+#: a task whose worker dies is run again this often on another one
+RETRIES = 1
+
+
+def machine_workers() -> int:
+    """Worker processes of the default local cluster: one per core this process may use."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
+
+
+def worker_count(client: Client) -> int:
+    """Workers the scheduler has now."""
+    return len(client.scheduler_info(n_workers=-1)["workers"])
+
+
+@contextmanager
+def connect(scheduler: str | None, workers: int | None) -> Iterator[Client]:
+    """A client of the scheduler at ``scheduler`` (``tcp://host:8786``), or of a new local
+    cluster of ``workers`` single-threaded processes (default :func:`machine_workers`:
+    the estimator holds the GIL, so processes, not threads)."""
+    if scheduler is not None:
+        with Client(scheduler) as client:
+            yield client
+        return
+    with LocalCluster(n_workers=workers or machine_workers(), threads_per_worker=1,
+                      processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        yield client
+
+
+def run(client: Client, specs: Sequence[LogSpec], out: TextIO, every: int,
+        bar: bool) -> list[dict[str, Any]]:
+    """Run :func:`~bms_node.fleet.task.run_log` on every spec as pure tasks; return the
+    rows in the specs' order. Progress: Dask's bar if ``bar``, else a line on ``out`` per
+    ``every`` logs done. A task that raised (or whose workers kept dying) is a failed row."""
+    futures = client.map(run_log, specs, pure=True, retries=RETRIES)
+    index = {f.key: k for k, f in enumerate(futures)}
+    rows: list[dict[str, Any]] = [{} for _ in specs]
+    if bar:
+        progress(futures)
+    failed = 0
+    for done, (future, result) in enumerate(
+            as_completed(futures, with_results=True, raise_errors=False), start=1):
+        k = index[future.key]
+        if future.status == "finished":
+            rows[k] = result
+        else:
+            rows[k] = failed_row(specs[k], f"task error: {type(result).__name__}: {result}")
+        failed += rows[k]["status"] != "ok"
+        if not bar and (done % every == 0 or done == len(specs)):
+            print(f"fleet: {done}/{len(specs)} logs done, {failed} failed", file=out,
+                  flush=True)
+    return rows

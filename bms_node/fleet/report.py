@@ -105,6 +105,7 @@ def _plot(rows: Sequence[dict[str, Any]], status_time: dict[str, float],
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        from matplotlib.ticker import MaxNLocator
     except ImportError:
         return None
     fig, axes = plt.subplots(2, 2, figsize=(10, 7))
@@ -119,6 +120,8 @@ def _plot(rows: Sequence[dict[str, Any]], status_time: dict[str, float],
         for values, label in zip(data, labels, strict=True):
             if values:
                 ax.hist(values, bins=min(30, max(5, len(values))), alpha=0.6, label=label)
+        ax.set_xlim(left=0)
+        ax.yaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_xlabel(xlabel)
         ax.set_ylabel("logs")
         if len(labels) > 1 and all(data):

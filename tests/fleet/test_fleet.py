@@ -23,6 +23,7 @@ import pytest
 import yaml
 from distributed import Client
 
+from bms_node import resources
 from bms_node.can.pack_codec import PackCodec
 from bms_node.cli import main
 from bms_node.fleet.task import METRIC_KEYS
@@ -113,7 +114,7 @@ def fleet_dir(tmp_path_factory) -> Path:
         {"log": "logs/v2/foreign.asc", "vehicle": "V2", "signal_map": "map.yaml",
          "dbc": "vehicle.dbc"},
         {"log": "logs/v2/wrong.asc", "vehicle": "V2", "signal_map": "map.yaml",
-         "dbc": str(Path(__file__).parents[2] / "dbc/bms.dbc")},
+         "dbc": str(resources.dbc_path())},
         {"log": "logs/v3/pack.log", "vehicle": "V3", "cells": PACK_CELLS},
     ]
     (root / "manifest.yaml").write_text(yaml.safe_dump({"logs": manifest}))

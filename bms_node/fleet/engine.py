@@ -7,6 +7,7 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any, TextIO
 
+import dask
 from distributed import Client, LocalCluster, as_completed, progress
 
 from bms_node.fleet.task import LogSpec, failed_row, run_log
@@ -27,18 +28,21 @@ def worker_count(client: Client) -> int:
 
 
 @contextmanager
-def connect(scheduler: str | None, workers: int | None) -> Iterator[Client]:
-    """A client of the scheduler at ``scheduler`` (``tcp://host:8786``), or of a new local
-    cluster of ``workers`` single-threaded processes (default :func:`machine_workers`:
-    the estimator holds the GIL, so processes, not threads)."""
-    if scheduler is not None:
-        with Client(scheduler) as client:
-            yield client
+def connect(scheduler: str | None, workers: int | None) -> Iterator[tuple[Client, str]]:
+    """A client and what it is connected to: the scheduler at ``scheduler``
+    (``tcp://host:8786``; default Dask's ``scheduler-address`` setting, e.g.
+    ``DASK_SCHEDULER_ADDRESS``), or else a new local cluster of ``workers``
+    single-threaded processes (default :func:`machine_workers`: the estimator holds the
+    GIL, so processes, not threads)."""
+    address = scheduler or dask.config.get("scheduler-address", None)
+    if address is not None:
+        with Client(address) as client:
+            yield client, address
         return
     with LocalCluster(n_workers=workers or machine_workers(), threads_per_worker=1,
                       processes=True, dashboard_address=None) as cluster, \
             Client(cluster) as client:
-        yield client
+        yield client, "a local cluster"
 
 
 def run(client: Client, specs: Sequence[LogSpec], out: TextIO, every: int,

@@ -38,8 +38,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                         "defaults for what it does not say")
     engine = p.add_mutually_exclusive_group()
     engine.add_argument("--scheduler", metavar="ADDRESS",
-                        help="an existing Dask scheduler (tcp://host:8786); default: a local "
-                             "cluster")
+                        help="an existing Dask scheduler (tcp://host:8786); default: Dask's "
+                             "scheduler-address setting if any, else a local cluster")
     engine.add_argument("--workers", type=int, metavar="N",
                         help="worker processes of the local cluster (default: one per core)")
     p.add_argument("--progress-every", type=int, default=10, metavar="N",
@@ -101,8 +101,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"bms-node fleet: {exc}", file=sys.stderr)
         return 2
     out.mkdir(parents=True, exist_ok=True)
-    with engine.connect(args.scheduler, args.workers) as client:
-        where = args.scheduler or "a local cluster"
+    with engine.connect(args.scheduler, args.workers) as (client, where):
         print(f"fleet: {len(specs)} logs on {engine.worker_count(client)} Dask workers of "
               f"{where}", flush=True)
         start = time.perf_counter()

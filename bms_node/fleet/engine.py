@@ -12,9 +12,6 @@ from distributed import Client, LocalCluster, as_completed, progress
 
 from bms_node.fleet.task import LogSpec, failed_row, run_log
 
-#: a task whose worker dies is run again this often on another one
-RETRIES = 1
-
 
 def machine_workers() -> int:
     """Worker processes of the default local cluster: one per core this process may use."""
@@ -49,8 +46,10 @@ def run(client: Client, specs: Sequence[LogSpec], out: TextIO, every: int,
         bar: bool) -> list[dict[str, Any]]:
     """Run :func:`~bms_node.fleet.task.run_log` on every spec as pure tasks; return the
     rows in the specs' order. Progress: Dask's bar if ``bar``, else a line on ``out`` per
-    ``every`` logs done. A task that raised (or whose workers kept dying) is a failed row."""
-    futures = client.map(run_log, specs, pure=True, retries=RETRIES)
+    ``every`` logs done. A task that raised (a bug: input errors are already failed rows), or
+    whose workers kept dying (Dask reschedules it up to ``distributed.scheduler.allowed-failures``
+    times, then gives up with KilledWorker), is a failed row."""
+    futures = client.map(run_log, specs, pure=True)
     index = {f.key: k for k, f in enumerate(futures)}
     rows: list[dict[str, Any]] = [{} for _ in specs]
     if bar:

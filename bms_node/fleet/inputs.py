@@ -68,7 +68,7 @@ def expand(inputs: Sequence[str]) -> list[str]:
     (by name: :func:`is_log_name`), a glob its matching logs, anything else itself (a
     missing file then fails in its own row).
 
-    :raises InputError: a directory or glob with no log in it.
+    :raises InputError: a directory or glob that names no log.
     """
     found: dict[str, None] = {}
     for item in inputs:
@@ -82,7 +82,7 @@ def expand(inputs: Sequence[str]) -> list[str]:
             continue
         logs = [p for p in names if is_log_name(p)]
         if not logs:
-            raise InputError(f"{item}: no log in it (recording .csv, CAN logs "
+            raise InputError(f"{item}: names no log (recording .csv, CAN logs "
                              ".asc/.blf/.trc/.log/.csv/.mf4/.db, also .gz)")
         for p in logs:
             found.setdefault(location(fs.unstrip_protocol(p)))

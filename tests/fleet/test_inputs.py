@@ -30,7 +30,7 @@ def test_a_directory_gives_its_logs_a_glob_its_matches_a_name_itself(tree):
                    str(tree / "missing.asc")]) == [
         str(tree / "v2/c.blf"), str(tree / "v2/d.csv.gz"), str(tree / "v1/a.csv"),
         str(tree / "missing.asc")]
-    with pytest.raises(InputError, match="no log in it"):
+    with pytest.raises(InputError, match="names no log"):
         expand([str(tree / "v2/*.txt")])
 
 

@@ -35,7 +35,7 @@ def add_can_log_arguments(p: argparse.ArgumentParser) -> None:
                         "--signal-map: the vehicle's DBC, instead of the map's dbc key)")
     p.add_argument("--signal-map", type=Path, metavar="YAML",
                    help="which message/signals of the DBC are pack current and voltage, "
-                        "sign, series/parallel count, E2E (README: Signal map)")
+                        "sign, series/parallel count, E2E (docs/guide/signal-map.md)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -61,7 +61,8 @@ class Recording:
                     f"{self.source}: time_s not strictly increasing at row {r + 3} "
                     f"({self.time_s[r + 1]:g} s after {self.time_s[r]:g} s): time_s is each "
                     "sample's own time; for a CAN log with bursty timestamps evaluate the "
-                    "log itself, which sequences its frames (README: Reading CAN logs)")
+                    "log itself, which sequences its frames (docs/guide/signal-map.md, "
+                    "Reading CAN logs)")
 
     def __len__(self) -> int:
         return len(self.time_s)

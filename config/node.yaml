@@ -14,7 +14,7 @@ seed: 0                        # estimator random seed (particle filter)
 log_level: info                # debug | info | warning | error
 state_file: null               # estimator state file (JSON, atomic writes); null: none
 state_save_interval_s: 0.5     # save every this much measurement time (s), <= 1
-signal_map: null               # input from the vehicle's own DBC (README: Signal map); null: PACK_Measurement
+signal_map: null               # input from the vehicle's own DBC (docs/guide/signal-map.md); null: PACK_Measurement
 timing:
   sample_period_s: 0.1         # measurement period: estimator Δt per alive-counter step
   stale_timeout_s: 0.3         # no valid sample this long (wall clock): status input stale

@@ -1,4 +1,5 @@
-"""The Python API of README "Python API": names from ``bms_node``, imported on first use."""
+"""The Python API of docs/start.md ("The Python API"): names from ``bms_node``, imported on
+first use."""
 
 import subprocess
 import sys

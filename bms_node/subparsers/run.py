@@ -102,8 +102,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--dbc", help="DBC file, or a shipped DBC's name (the BMS frames; the "
                    "input too without a signal map)")
     p.add_argument("--signal-map", type=Path,
-                   help="read pack current and voltage from the vehicle's own DBC (README: "
-                   "Signal map; default: the YAML's signal_map, else PACK_Measurement)")
+                   help="read pack current and voltage from the vehicle's own DBC "
+                   "(docs/guide/signal-map.md; default: the YAML's signal_map, else "
+                   "PACK_Measurement)")
     p.add_argument("--estimator", help="estimator configuration name or YAML path")
     p.add_argument("--initial-soc", type=float,
                    help="initial SOC estimate, fraction 0..1 (default: from first voltage)")

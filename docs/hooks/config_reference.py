@@ -49,6 +49,8 @@ def _value(value: Any) -> str:
         return f"list of {len(value)}" if len(value) > 4 else f"`{list(value)}`"
     if isinstance(value, Mapping):
         return "section"
+    if isinstance(value, float):
+        return f"`{value:.6g}`"
     return f"`{value}`"
 
 
@@ -69,6 +71,31 @@ def _doc(obj: object) -> str:
 def _roles(text: str) -> str:
     text = re.sub(r":(?:class|func|mod|data|meth|attr):`~?\.?([^`]+)`", r"`\1`", text)
     return text.replace("``", "`")
+
+
+def _literal_blocks(text: str, language: str) -> str:
+    """A docstring whose ``::`` literal blocks (indented) become fenced code blocks."""
+    out: list[str] = []
+    block: list[str] | None = None
+    for line in text.splitlines():
+        if block is not None:
+            if line.startswith("    ") or not line.strip():
+                block.append(line[4:])
+                continue
+            while block and not block[-1].strip():
+                block.pop()
+            while block and not block[0].strip():
+                block.pop(0)
+            out += ["", f"```{language}", *block, "```", ""]
+            block = None
+        if line.endswith("::"):
+            out.append(_roles(line[:-1]))
+            block = []
+            continue
+        out.append(_roles(line))
+    if block is not None:
+        out += [f"```{language}", *block, "```"]
+    return "\n".join(out)
 
 
 def _params(obj: object) -> dict[str, str]:
@@ -126,19 +153,20 @@ def node_section() -> str:
            _doc(node.NodeConfig) + " " + _doc(node).split("\n\n")[0], "",
            f"Which file is read: {_doc(node.find_config)}", "",
            "Top-level keys (fields of `NodeConfig`; a section's keys follow below):", ""]
-    rows = []
-    for f in dataclasses.fields(node.NodeConfig):
-        if f.name == "source":
-            continue
-        rows.append((f"`{f.name}`", _type(f), _value(_default(f)),
-                     _value(shipped.get(f.name, "(absent)")) if f.name in shipped else "—",
-                     comments.get(f.name, "")))
-    out += [_table(("key", "type", "default", "shipped", "shipped file's comment"), rows), ""]
     bounds = {**{f"timing.{k}": f"[{lo:g}, {hi:g}]" for k, (lo, hi) in
                  node.TIMING_BOUNDS_S.items()},
               "bus.receive_buffer_bytes": f"[0, {node.MAX_RECEIVE_BUFFER_BYTES}]",
               "current_sensor.gain": f"[{GAIN_MIN:g}, {GAIN_MAX:g}]",
               "log_level": ", ".join(node.LOG_LEVELS)}
+    rows: list[tuple[str, ...]] = []
+    for f in dataclasses.fields(node.NodeConfig):
+        if f.name == "source":
+            continue
+        rows.append((f"`{f.name}`", _type(f), _value(_default(f)),
+                     _value(shipped[f.name]) if f.name in shipped else "—",
+                     bounds.get(f.name, ""), comments.get(f.name, "")))
+    out += [_table(("key", "type", "default", "shipped", "accepted", "shipped file's comment"),
+                   rows), ""]
     for name, cls in sections.items():
         out += [f"### `{name}`", "", _doc(cls), ""]
         rows = []
@@ -239,9 +267,8 @@ def signal_map_section() -> str:
 
     lo, hi = sm.PERIOD_BOUNDS_S
     return "\n".join([
-        "## Signal maps (`--signal-map`, `signal_map:`)", "", _roles(
-            (inspect.getdoc(sm) or "").replace("::\n", ":\n\n```yaml\n", 1).replace(
-                "\n\n:class:", "\n```\n\n:class:", 1)), "",
+        "## Signal maps (`--signal-map`, `signal_map:`)", "", _literal_blocks(
+            inspect.getdoc(sm) or "", "yaml"), "",
         _table(("key", "accepted"), [
             ("keys", ", ".join(f"`{k}`" for k in sm.KEYS)),
             ("`current_sign`", ", ".join(sm.SIGNS)),

@@ -127,7 +127,7 @@ def test_arxml_export_loads_back_into_cantools(db, tmp_path):
     # unique signal names: before, 'CRC'/'Counter' in all 6 messages gave "multiple elements
     # with path '/Cluster/CAN/CAN/CRC'". AUTOSAR 3.2.3: canmatrix's 4.1.0 export lacks the
     # BASE-TYPE-ENCODING cantools requires. Scaling, ranges and cycle times do not survive
-    # either version (README, E2E parameters).
+    # either version (docs/guide/can-contract.md, E2E parameters).
     matrix = canmatrix.formats.loadp_flat(str(default_dbc_path()))
     api_out = tmp_path / "api.arxml"
     canmatrix.formats.dumpp({"": matrix}, str(api_out), arVersion="3.2.3")
@@ -136,7 +136,8 @@ def test_arxml_export_loads_back_into_cantools(db, tmp_path):
     subprocess.run([str(canconvert), "--arxmlExportVersion", "3.2.3", str(default_dbc_path()),
                     str(cli_out)], check=True, capture_output=True, timeout=120)
     # canmatrix's export drops multiplexing: the pack frames' cell signals then overlap,
-    # which strict loading refuses; every layout survives (README, which formats keep what)
+    # which strict loading refuses; every layout survives (docs/guide/can-contract.md, which
+    # formats keep what)
     multiplexed = {m.frame_id for m in db.messages if m.is_multiplexed()}
     for out in (api_out, cli_out):
         back = cantools.database.load_file(str(out), strict=False)

@@ -114,7 +114,7 @@ def test_tracker_state_round_trip_and_malformed_state():
 
 
 # ekf-dpr only: since issue 10 ekpf-dpr runs without ohmic tracking (its cloud spans the
-# cell file's SOC-dependent Rb, so the tracker has no reference; see the README)
+# cell file's SOC-dependent Rb, so the tracker has no reference; see docs/estimators.md)
 @pytest.mark.parametrize("name", ["ekf-dpr"])
 def test_estimator_with_tracking_follows_an_aged_cell(name):
     """Data from a cell with 1.4× Rb: the tracker's scale reaches ~1.4, the SOC error is

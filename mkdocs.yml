@@ -20,6 +20,7 @@ theme:
 
 hooks:
   - docs/hooks/config_reference.py
+  - docs/hooks/sphinx_roles.py
 
 markdown_extensions:
   - admonition

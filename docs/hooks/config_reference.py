@@ -150,8 +150,9 @@ def node_section() -> str:
     comments = _comments(shipped_path)
     sections = dict(node._SECTIONS)
     out = ["## node.yaml (`bms-node run`)", "",
-           _doc(node.NodeConfig) + " " + _doc(node).split("\n\n")[0], "",
-           f"Which file is read: {_doc(node.find_config)}", "",
+           _doc(node).split("\n\n")[0] + " " + _doc(node.NodeConfig), "",
+           "Which file is read: " + _doc(node.find_config).replace(
+               "`SYSTEM_CONFIG`", f"`{node.SYSTEM_CONFIG}`"), "",
            "Top-level keys (fields of `NodeConfig`; a section's keys follow below):", ""]
     bounds = {**{f"timing.{k}": f"[{lo:g}, {hi:g}]" for k, (lo, hi) in
                  node.TIMING_BOUNDS_S.items()},

@@ -9,6 +9,7 @@ measured in the same run on the same input; the ratio is the point. Run as
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import statistics
@@ -251,8 +252,10 @@ def bench(cell: CellParams, steps: int = 2000, repeats: int = 5, particles: int 
     out["loop_ekpf_us_per_step"] = statistics.median(ref_times)
     out["ekpf_speedup"] = out["loop_ekpf_us_per_step"] / out["ekpf_us_per_step"]
     # cross-check: the vectorized EKPF and the loop reference agree on the same samples
-    est = make_estimator(ekpf_cfg, cell, soc0=0.5, seed=seed)
-    loop = LoopEKPF(ekpf_cfg, cell, 0.5, seed)
+    # (the reference has the configuration's constant noise, not a cell file's model_error)
+    constant = dataclasses.replace(ekpf_cfg, noise_source="config")
+    est = make_estimator(constant, cell, soc0=0.5, seed=seed)
+    loop = LoopEKPF(constant, cell, 0.5, seed)
     diff = 0.0
     for k in range(reference_steps):
         i, v = float(recording.current_a[k]), float(recording.voltage_v[k])

@@ -384,7 +384,8 @@ class Estimator:
             if not self._noise.started:
                 state[P22] = self._noise.start_std(state[SOC], current_a) ** 2
                 state[P02] = state[P12] = 0.0
-            std, rises = self._noise.step(current_a, dt_s, float(prior_w.dot(state[SOC])))
+            std, rises = self._noise.step(current_a, dt_s, float(prior_w.dot(state[SOC])),
+                                          float(prior_w.dot(state[BIAS])))
             bias_std, rise = float(std[0]), float(rises[0])
         rp = time_update_over(state, self._tables, cfg, previous, current_a, dt_s, wp,
                               self.cell.capacity_c,
@@ -510,7 +511,7 @@ class Estimator:
         spread = s[SOC] - soc
         var = max(float(w.dot(s[P00] + spread * spread)), 0.0)
         mismatch = model_error_v
-        bias_std = float(self._noise.std_v[0])
+        bias_std = float(self._noise.table_std_v[0])
         if cfg.mismatch_bias_sigma > 0.0 and bias_std > 0.0:
             mismatch = max(mismatch, abs(float(w.dot(s[BIAS])))
                            - cfg.mismatch_bias_sigma * bias_std)
@@ -642,13 +643,13 @@ def uniform_count(particles: ParticleConfig) -> int:
 def time_update_over(state: np.ndarray, tables: ModelTables, cfg: EstimatorConfig,
                      previous_a: float, current_a: float, dt_s: float, wp: float,
                      capacity_c: float | np.ndarray, bias_excess_v2: float = 0.0,
-                     bias_std_v: float | np.ndarray | None = None,
-                     bias_rise_v2: float | np.ndarray = 0.0,
+                     bias_std_v: float | None = None,
+                     bias_rise_v2: float = 0.0,
                      bias_cap_std_v: float | None = None) -> float | np.ndarray:
     """:func:`gaussian.time_update` over ``dt_s`` (s) in sub-steps of at most
     ``MAX_SUBSTEP_S``, the current (A) ramping from ``previous_a`` to ``current_a``, with
-    this configuration's process noise: the bias, of stationary σ ``bias_std_v`` (V; one
-    per row for a pack; None: the configuration's), decorrelates with time and with charge
+    this configuration's process noise: the bias, of stationary σ ``bias_std_v`` (V; None:
+    the configuration's), decorrelates with time and with charge
     throughput over ``capacity_c`` (C; one per row for a pack), gains ``bias_rise_v2`` (V²,
     the rise of its stationary variance since the last step, :mod:`.noise`; its variance
     capped at (2·``bias_cap_std_v``)², None: twice the stationary σ), grows by

@@ -220,7 +220,7 @@ class ModelTables:
 def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
                 next_current_a: float, dt_s: float, wp: float, q_soc: float,
                 q_up_v2: float, bias_decay: float | np.ndarray, q_bias_v2: float | np.ndarray,
-                bias_var_max_v2: float | np.ndarray = np.inf) -> float | np.ndarray:
+                bias_var_max_v2: float = np.inf) -> float | np.ndarray:
     """Advance the batch from k to k+1 in place; return Rp (Ω) used: one float where
     every row takes the same impedance (:attr:`ModelTables.impedance_soc` set, or a batch
     of one row), else an array per row.
@@ -228,8 +228,7 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
     ``current_a`` is I_k, ``next_current_a`` I_{k+1}; Rp(SOC_k, I_k, wp_k) and Cp(SOC_k);
     ``q_*`` are this step's process-noise variances, ``bias_decay`` = e^(−Δt/τ_b) (the
     bias decay and its noise may be per row, a pack's cells, where the impedance is); the
-    bias variance is capped at ``bias_var_max_v2`` (one cap, or one per row; correlations
-    clipped to match).
+    bias variance is capped at ``bias_var_max_v2`` (correlations clipped to match).
     """
     beta = bias_decay
     d_soc = (tables.cell.coulombic_efficiency * dt_s * 0.5 * (current_a + next_current_a)
@@ -274,8 +273,7 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
         state[P00] += q_soc
         state[P11] += q_up_v2
         state[P22] += q_bias_v2
-    if (np.any(state[P22] > bias_var_max_v2) if isinstance(bias_var_max_v2, np.ndarray)
-            else np.maximum.reduce(state[P22]) > bias_var_max_v2):
+    if np.maximum.reduce(state[P22]) > bias_var_max_v2:
         np.minimum(state[P22], bias_var_max_v2, out=state[P22])
         _guard(state[P00:])
     return rp

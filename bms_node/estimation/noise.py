@@ -73,8 +73,10 @@ class SlowError:
     def __init__(self, config: EstimatorConfig, cell: CellParams, cells: int = 1) -> None:
         self._error = model_error(config, cell)
         self._capacity_ah = cell.capacity_ah
+        self._sigmas = config.mismatch_bias_sigma
         self.current_c = np.zeros(cells)  # effective current (C-rate)
-        self.std_v = np.full(cells, config.bias_std_v)
+        self.std_v = np.full(cells, config.bias_std_v)  # the bias σ in use (V)
+        self.table_std_v = self.std_v  # the identified σ at the operating point (V)
         self._started = False
 
     @property
@@ -84,10 +86,13 @@ class SlowError:
 
     @property
     def cap_std_v(self) -> float | None:
-        """The σ (V) whose double caps the bias σ: the table's largest (a bias that held a
-        large error keeps its variance when the operating point improves; it decays);
-        None with the configuration's constant (twice that constant caps it)."""
-        return None if self._error is None else float(self._error.bias_std_v.max())
+        """The σ (V) whose double caps the bias σ: the table's largest or the widened σ in
+        use, whichever is larger (a bias that held a large error keeps its variance when
+        the operating point improves; it decays); None with the configuration's constant
+        (twice that constant caps it)."""
+        if self._error is None:
+            return None
+        return max(float(self._error.bias_std_v.max()), float(self.std_v.max()))
 
     @property
     def started(self) -> bool:
@@ -104,10 +109,14 @@ class SlowError:
         assert self._error is not None
         return bias_std_at(self._error, soc, abs(current_a) / self._capacity_ah)
 
-    def step(self, current_a: float, dt_s: float,
-             soc: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Advance by a sample of ``current_a`` (A) ``dt_s`` (s) on, at SOC ``soc`` (one per
-        cell); returns (σ now in V, the rise of σ² since the last step in V², >= 0), C each."""
+    def step(self, current_a: float, dt_s: float, soc: float | np.ndarray,
+             bias_v: float | np.ndarray = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Advance by a sample of ``current_a`` (A) ``dt_s`` (s) on, at SOC ``soc`` and bias
+        estimate ``bias_v`` (V; one each per cell); returns (σ now in V, the rise of σ²
+        since the last step in V², >= 0), C each. Where the bias estimate lies beyond
+        ``mismatch_bias_sigma`` times the identified σ, the cell is not the cell file's (aged,
+        another temperature): σ is widened to that bias over ``mismatch_bias_sigma``, so
+        the bias can hold the larger error instead of the SOC."""
         error = self._error
         if error is None:
             return self.std_v, np.zeros_like(self.std_v)
@@ -116,7 +125,10 @@ class SlowError:
                 self.current_c, current_a, self._capacity_ah, dt_s, error.current_tau_s))
         else:
             self.current_c = np.full_like(self.current_c, abs(current_a) / self._capacity_ah)
-        std = bias_std_at(error, soc, self.current_c)
+        self.table_std_v = bias_std_at(error, soc, self.current_c)
+        std = self.table_std_v
+        if self._sigmas > 0.0:
+            std = np.maximum(std, np.abs(bias_v) / self._sigmas)
         previous = self.std_v if self._started else std
         rise = np.maximum(std * std - previous * previous, 0.0)
         self.std_v, self._started = std, True

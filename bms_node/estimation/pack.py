@@ -29,7 +29,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from bms_node.estimation import gaussian, noise
+from bms_node.estimation import gaussian
 from bms_node.estimation.config import SPLIT_PASSES, EstimatorConfig
 from bms_node.estimation.estimator import (
     MAX_DT_S,
@@ -40,18 +40,7 @@ from bms_node.estimation.estimator import (
     uniform_count,
     widened_soc_var,
 )
-from bms_node.estimation.gaussian import (
-    BIAS,
-    P00,
-    P02,
-    P11,
-    P12,
-    P22,
-    ROWS,
-    SOC,
-    UP,
-    ModelTables,
-)
+from bms_node.estimation.gaussian import BIAS, P00, P11, P22, ROWS, SOC, UP, ModelTables
 from bms_node.estimation.rest import RestCheck, RestVerdicts
 from bms_node.model.params import CellParams
 from bms_node.model.wp import WpTracker
@@ -153,9 +142,12 @@ class PackEstimator:
         if unsupported:
             raise ValueError(f"estimator {config.name!r}: pack estimation does not support "
                              f"{', '.join(unsupported)}")
-        config = noise.resolve(config, cell)
+        # the cell file's identified model error (noise_source: cell) covers the cell it was
+        # identified on, not the spread between a pack's cells: a pack takes the
+        # configuration's constants (measured: a weak cell, -15 % Ah / +30 % R, read 23 points
+        # low with σ 9 % under the identified noise)
+        config = replace(config, noise_source="config")
         self.config, self.cell, self.cells = config, cell, cells
-        self._noise = noise.SlowError(config, cell, cells)
         self._m = part.count if part is not None else 1
         capacity = _per_cell(capacity_factors, cells, 1.0, "capacity_factors")
         resistance = _per_cell(resistance_factors, cells, 1.0, "resistance_factors")
@@ -240,8 +232,7 @@ class PackEstimator:
         s[SOC], s[UP] = soc.ravel(), up.ravel()
         s[P00] = (1.0 - spread) * cfg.soc0_std**2
         s[P11] = (1.0 - spread) * cfg.up0_std_v**2
-        s[P22] = cfg.bias0_std_v**2  # with the cell file's model error: set at the first step
-        self._noise.restart()
+        s[P22] = cfg.bias0_std_v**2
 
     def _cell_mean(self, weights: np.ndarray, row: np.ndarray) -> np.ndarray:
         """Weighted mean per cell (C) of one state row (C·M)."""
@@ -258,17 +249,8 @@ class PackEstimator:
             tables.impedance_soc = np.repeat(self._cell_mean(prior_w, state[SOC]), m)
         else:
             tables.impedance_soc = None
-        bias_std: np.ndarray | None = None
-        rise: float | np.ndarray = 0.0
-        if self._noise.varies:
-            if not self._noise.started:
-                state[P22] = self._noise.start_std(state[SOC], current_a) ** 2
-                state[P02] = state[P12] = 0.0
-            std, rises = self._noise.step(current_a, dt_s, self._cell_mean(prior_w, state[SOC]))
-            bias_std, rise = np.repeat(std, m), np.repeat(rises, m)
         time_update_over(state, tables, cfg, previous, current_a, dt_s, wp,
-                         self._row_capacity_c, bias_std_v=bias_std, bias_rise_v2=rise,
-                         bias_cap_std_v=self._noise.cap_std_v)
+                         self._row_capacity_c)
         transient = (self._transient_a * math.exp(-dt_s / cfg.transient_tau_s)
                      + abs(current_a - previous))
         r_v2 = measurement_variance(cfg, current_a, transient, dt_s)
@@ -346,10 +328,9 @@ class PackEstimator:
         var = np.maximum(np.einsum("cm,cm->c", w, s[P00].reshape(spread.shape) + spread**2),
                          0.0)
         mismatch = np.zeros(self.cells)
-        bias_std = self._noise.std_v
-        if cfg.mismatch_bias_sigma > 0.0 and np.all(bias_std > 0.0):
+        if cfg.mismatch_bias_sigma > 0.0 and cfg.bias_std_v > 0.0:
             mismatch = np.maximum(np.abs(self._cell_mean(w, s[BIAS]))
-                                  - cfg.mismatch_bias_sigma * bias_std, 0.0)
+                                  - cfg.mismatch_bias_sigma * cfg.bias_std_v, 0.0)
             if np.any(mismatch > 0.0):
                 var = np.where(mismatch > 0.0, widened_soc_var(t, soc, var, mismatch), var)
         return PackEstimate(

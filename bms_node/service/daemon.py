@@ -52,6 +52,7 @@ from bms_node.can.bus import open_bus, receive_nowait, send
 from bms_node.can.codec import BmsCodec, MeasurementDecoder
 from bms_node.can.pack_codec import CELL_VOLTAGE, PackCodec
 from bms_node.can.signal_map import MappedInput, SignalMapError, load_signal_map
+from bms_node.estimation import noise
 from bms_node.estimation.pack import PackEstimator
 from bms_node.service.collector import IdleCollector
 from bms_node.service.config import NodeConfig
@@ -149,6 +150,7 @@ class Daemon:
                  bus_cfg.interface, bus_cfg.channel,
                  self.decoder.input_name, self.decoder.input_frame_id, pack,
                  self.cfg.estimator, self.cfg.cell, self.cfg.source)
+        log.info("%s", noise.describe(self.estimator.config, self.estimator.cell))
         if self._store is not None:
             self._saver = persistence.BackgroundSaver(self._store, self._on_save_error)
         try:

@@ -48,6 +48,7 @@ from bms_node.can.codec import (
     MeasurementDecoder,
     Status,
 )
+from bms_node.estimation.config import EstimatorConfig
 from bms_node.estimation.rest import RestVerdict
 from bms_node.model.params import CellParams
 from bms_node.service.config import NodeConfig
@@ -107,6 +108,7 @@ class Estimator(Protocol):
     """The part of :func:`bms_node.estimation.make_estimator`'s result the node uses."""
 
     cell: CellParams
+    config: EstimatorConfig
 
     def step(self, current_a: float, voltage_v: float, dt_s: float) -> Estimate: ...
 

@@ -4,7 +4,9 @@ name: ekpf-dpr
 description: "EKPF (M = 200), DPR model (Eq. 4, wp by Eq. 6), improved-Euler time update"
 filter: ekpf
 model: dpr
-noise_source: cell            # the cell file's identified model_error where it has one; else the constants below
+noise_source: config          # 'cell': the cell file's identified model_error instead of the constants below
+                              # (Table 6 converges at ~90 s with it, but an aged cell reads 11 points low
+                              # with σ 1.5 %: the default waits for online capacity tracking)
 initial:
   soc: 0.5                    # default start; evaluate/daemon usually pass soc0
   soc_std: 0.3

@@ -24,13 +24,19 @@ ERROR = ModelError(
     window_s=30.0, scored=("check x.csv (out of sample)",))
 
 
+def cell_noise(name: str = "ekpf-dpr"):
+    """A shipped configuration with ``noise_source: cell``."""
+    return dataclasses.replace(load_config(name), noise_source="cell")
+
+
 def cell_with_error():
     return dataclasses.replace(make_cell(), model_error=ERROR)
 
 
-def test_shipped_ekpf_takes_the_cell_files_noise_and_old_configs_their_own():
-    assert load_config("ekpf-dpr").noise_source == "cell"
+def test_noise_source_is_read_and_old_configs_take_their_own():
     data = yaml.safe_load(estimator_path("ekpf-dpr").read_text())
+    data["noise_source"] = "cell"
+    assert config_from_dict(data).noise_source == "cell"
     del data["noise_source"]
     assert config_from_dict(data).noise_source == "config"
     data["noise_source"] = "sometimes"
@@ -39,7 +45,7 @@ def test_shipped_ekpf_takes_the_cell_files_noise_and_old_configs_their_own():
 
 
 def test_resolve_takes_the_identified_figures_only_where_it_should():
-    cfg = load_config("ekpf-dpr")
+    cfg = cell_noise()
     got = resolve(cfg, cell_with_error())
     assert (got.bias_tau_s, got.bias_soc_length, got.voltage_std_v) == (4000.0, 2.0, 0.0015)
     assert resolve(cfg, make_cell()) is cfg  # no model_error: the fallback
@@ -54,7 +60,7 @@ def test_resolve_takes_the_identified_figures_only_where_it_should():
 def test_without_model_error_the_run_is_the_configurations_bit_for_bit():
     cell = make_cell()
     rec = model_recording(cell, duration_s=300.0)
-    cfg = load_config("ekpf-dpr")
+    cfg = cell_noise()
     a = Estimator(cfg, cell, soc0=0.4)
     b = Estimator(dataclasses.replace(cfg, noise_source="config"), cell, soc0=0.4)
     for i, v in zip(rec.current_a.tolist(), rec.voltage_v.tolist(), strict=True):
@@ -62,7 +68,7 @@ def test_without_model_error_the_run_is_the_configurations_bit_for_bit():
 
 
 def test_the_slow_error_follows_the_operating_point():
-    cfg = resolve(load_config("ekpf-dpr"), cell_with_error())
+    cfg = resolve(cell_noise(), cell_with_error())
     slow = SlowError(cfg, cell_with_error())
     std, rise = slow.step(0.0, 0.1, np.array([0.5]))
     assert std[0] == pytest.approx(0.003) and rise[0] == 0.0  # a start: no rise
@@ -87,7 +93,7 @@ def test_a_high_rate_the_model_is_bad_at_leaves_the_soc_honest():
     low = rec.voltage_v - np.where(np.abs(rec.current_a) > 12.0, 0.08, 0.0)
     worst = {}
     for name, c in (("identified", cell), ("flat", flat)):
-        est = Estimator(load_config("ekpf-dpr"), c, soc0=float(rec.soc_true[0]))
+        est = Estimator(cell_noise(), c, soc0=float(rec.soc_true[0]))
         z = [abs(est.step(i, v, 0.1).soc - s) / est.last.soc_std  # type: ignore[union-attr]
              for i, v, s in zip(rec.current_a.tolist(), low.tolist(), rec.soc_true.tolist(),
                                 strict=True)]
@@ -98,12 +104,12 @@ def test_a_high_rate_the_model_is_bad_at_leaves_the_soc_honest():
 def test_snapshot_keeps_the_slow_error_state():
     cell = cell_with_error()
     rec = model_recording(make_cell(), duration_s=120.0)
-    a = Estimator(load_config("ekpf-dpr"), cell, soc0=0.4, seed=5)
+    a = Estimator(cell_noise(), cell, soc0=0.4, seed=5)
     for k in range(600):
         a.step(rec.current_a[k], rec.voltage_v[k], 0.1)
     snap = json.loads(json.dumps(a.snapshot()))
     assert snap["slow_error"]["started"] is True
-    b = Estimator(load_config("ekpf-dpr"), cell, soc0=0.9, seed=99)
+    b = Estimator(cell_noise(), cell, soc0=0.9, seed=99)
     b.restore(snap)
     for k in range(600, 1200):
         assert a.step(rec.current_a[k], rec.voltage_v[k], 0.1) == b.step(
@@ -113,11 +119,7 @@ def test_snapshot_keeps_the_slow_error_state():
         b.restore(snap)
 
 
-def test_the_pack_takes_the_same_noise_per_cell():
-    two_bands = dataclasses.replace(ERROR, soc_edges=np.array([0.0, 0.4, 1.0]),
-                                    bias_std_v=ERROR.bias_std_v[:2])
-    cell = dataclasses.replace(make_cell(), model_error=two_bands)
-    pack = PackEstimator(load_config("ekpf-dpr"), cell, cells=2, soc0=[0.02, 0.9])
-    out = pack.step(0.0, [3.0, 3.34], 0.1)
-    assert out.soc[0] < 0.4 < out.soc[1]
-    np.testing.assert_allclose(pack._noise.std_v, [0.03, 0.003])  # each cell its own band
+def test_a_pack_takes_the_configurations_noise():
+    # cell-to-cell spread is not in a cell file's identified error
+    pack = PackEstimator(cell_noise(), cell_with_error(), cells=2)
+    assert pack.config.noise_source == "config"

@@ -21,8 +21,7 @@ import numpy as np
 from bms_node import resources
 from bms_node.estimation import EstimatorConfig, gaussian, load_config, make_estimator
 from bms_node.estimation.config import ParticleConfig
-from bms_node.estimation.estimator import measurement_variance, uniform_count
-from bms_node.estimation.pack import PackEstimator
+from bms_node.estimation.kernel import PackEstimator, measurement_variance, uniform_count
 from bms_node.evaluation.run import run
 from bms_node.model import load_cell, lookup, slow
 from bms_node.model.params import CellParams

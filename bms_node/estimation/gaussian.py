@@ -71,7 +71,9 @@ class ModelTables:
         self.rb = np.asarray(cell.rb_ohm)
         self.rpt = np.asarray(cell.rpt_ohm)
         self.cp = np.asarray(cell.cp_f)
-        self.rb_scale = 1.0  # Rb multiplier, set by the estimator's online ohmic tracker
+        # Rb multiplier, set by the estimator's online ohmic tracker: a float for one cell
+        # (scalar resistance_factor), else one per row
+        self.rb_scale: float | np.ndarray = 1.0
         # None: Rb, Rp, Cp at each row's SOC; a number: at that one SOC for every row (the
         # filter's estimate, as in a single EKF), so rows differ only in OCV(SOC); an array:
         # one SOC per row (a pack: each cell's estimate for that cell's rows)
@@ -108,7 +110,7 @@ class ModelTables:
     def for_rows(self, rows: slice) -> ModelTables:
         """These tables for the batch rows ``rows`` (per-row settings sliced, tables shared)."""
         part = copy.copy(self)
-        for name in ("impedance_soc", "capacity_factor", "resistance_factor"):
+        for name in ("impedance_soc", "capacity_factor", "resistance_factor", "rb_scale"):
             value = getattr(self, name)
             if isinstance(value, np.ndarray):
                 setattr(part, name, value[rows])
@@ -192,8 +194,8 @@ class ModelTables:
         if isinstance(at, float):
             rb_v = current_a * self.rb_scale * self.rb_at(at)
         elif at is not None:  # one SOC per row; a (rows, points) grid takes its row's Rb
-            rb = np.interp(at, self.soc_axis, self.rb) * self.resistance_factor
-            rb_v = current_a * self.rb_scale * (rb[:, None] if np.ndim(soc) == 2 else rb)
+            rb = np.interp(at, self.soc_axis, self.rb) * self.resistance_factor * self.rb_scale
+            rb_v = current_a * (rb[:, None] if np.ndim(soc) == 2 else rb)
         segment = self.soc_axis.searchsorted(soc, "right")
         if rb_v is not None:
             lines = self._ocv_lines
@@ -205,7 +207,8 @@ class ModelTables:
         else:  # Rb at each row's SOC, scaled per row: OCV and Rb lines taken apart
             lines = self._ocv_lines
             rows = self._rb_lines.take(segment, axis=1)
-            rows *= current_a * self.rb_scale * self.resistance_factor
+            scale = current_a * self.rb_scale * self.resistance_factor
+            rows *= scale[:, None] if np.ndim(soc) == 2 else scale
             rows += lines.take(segment, axis=1)
             intercept, value_slope, slope = rows
         value = value_slope * soc

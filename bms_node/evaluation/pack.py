@@ -21,7 +21,7 @@ import numpy as np
 from bms_node.can.codec import TRUTH, FrameError, counter_signal
 from bms_node.can.pack_codec import CELL_TRUTH, CELL_VOLTAGE, PackCodec
 from bms_node.estimation.config import EstimatorConfig
-from bms_node.estimation.pack import PackEstimator
+from bms_node.estimation.kernel import PackEstimator
 from bms_node.evaluation import metrics
 from bms_node.io.canlog import log_frames
 from bms_node.model.params import CellParams
@@ -78,7 +78,7 @@ def evaluate_pack_log(path: Path, config: EstimatorConfig, cell: CellParams, cel
     """Run the pack estimator over the log at ``path`` (see the module docstring).
 
     :raises RecordingError: unreadable log, or no complete sample of a ``cells`` pack in it.
-    :raises ValueError: a configuration the pack estimator does not support.
+    :raises ValueError: a start SOC outside [0, 1].
     """
     codec = PackCodec(cells, dbc)
     cfg = dataclasses.replace(node_cfg, pack=PackConfig(cells))

@@ -14,7 +14,7 @@ MODELS = ("dpr", "thevenin")
 
 #: Longest integration step (s): a longer sample interval is split into equal sub-steps,
 #: the current linear between the samples. The same as the estimator's
-#: ``bms_node.estimation.estimator.MAX_SUBSTEP_S``, so open loop and filter step alike.
+#: ``bms_node.estimation.kernel.MAX_SUBSTEP_S``, so open loop and filter step alike.
 MAX_SUBSTEP_S = 1.0
 
 

@@ -52,7 +52,7 @@ from bms_node.can.bus import open_bus, receive_nowait, send
 from bms_node.can.codec import BmsCodec, MeasurementDecoder
 from bms_node.can.pack_codec import CELL_VOLTAGE, PackCodec
 from bms_node.can.signal_map import MappedInput, SignalMapError, load_signal_map
-from bms_node.estimation.pack import PackEstimator
+from bms_node.estimation.kernel import PackEstimator
 from bms_node.service.collector import IdleCollector
 from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog

@@ -31,7 +31,8 @@ import numpy as np
 
 from bms_node.can.codec import FrameError, Measurement, Status
 from bms_node.can.pack_codec import CELL_VOLTAGE, VOLTAGE_CELLS, PackCodec, PackOut, groups
-from bms_node.estimation.pack import PackEstimate, PackEstimator, PackSoc, pack_soc
+from bms_node.estimation.kernel import PackEstimate, PackEstimator
+from bms_node.estimation.pack import PackSoc, pack_soc
 from bms_node.estimation.rest import NARROW, RESTART, RestVerdicts
 from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog

@@ -23,7 +23,7 @@ from bms_node.service.config import (
 from bms_node.service.logs import setup_logging
 
 if TYPE_CHECKING:  # imported where used, in _run
-    from bms_node.estimation.pack import PackEstimator
+    from bms_node.estimation.kernel import PackEstimator
     from bms_node.service.node import Estimator
 
 log = logging.getLogger("bms_node.run")
@@ -58,7 +58,7 @@ def _run(args: argparse.Namespace) -> int:
                                       seed=cfg.seed)
         else:
             from bms_node.estimation import load_config as load_estimator
-            from bms_node.estimation.pack import PackEstimator
+            from bms_node.estimation.kernel import PackEstimator
 
             def build() -> Estimator | PackEstimator:
                 return PackEstimator(load_estimator(cfg.estimator), cell, pack.cells,

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from bms_node.estimation import gaussian
-from bms_node.estimation.estimator import condition_on_band
 from bms_node.estimation.gaussian import (
     BIAS,
     P00,
@@ -23,6 +22,7 @@ from bms_node.estimation.gaussian import (
     SOC,
     UP,
 )
+from bms_node.estimation.kernel import condition_on_band
 
 
 def one_row(soc=0.5, soc_std=0.1, up=0.01, bias=0.02, corr_up=0.5, corr_b=-0.3) -> np.ndarray:

@@ -4,6 +4,7 @@ capacity and resistance factors are the cell file scaled, and the pack's usable 
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -12,14 +13,15 @@ from estimation_data import make_cell, model_recording
 
 from bms_node.estimation import Estimator, config_from_dict, load_config
 from bms_node.estimation.config import resolve_config_path
-from bms_node.estimation.pack import PackEstimator, pack_soc
+from bms_node.estimation.kernel import PackEstimator
+from bms_node.estimation.pack import pack_soc
 
 STEPS = 3000
 
 
 def configuration(name: str, model: str | None = None):
-    """``name`` without the two features a pack does not support (ohmic tracking, the
-    innovation-fed bias), optionally on another ``model``."""
+    """``name`` without online ohmic tracking and the innovation-fed bias (the plain filter
+    the scaled-cell comparisons below are about), optionally on another ``model``."""
     raw = yaml.safe_load(resolve_config_path(name).read_text())
     raw.pop("ohmic_tracking", None)
     raw["process_noise"]["bias_adapt_tau_s"] = 0.0
@@ -29,7 +31,8 @@ def configuration(name: str, model: str | None = None):
 
 
 def plain_ekf():
-    """ekf-dpr as a pack runs it: a deterministic filter to compare cell by cell."""
+    """ekf-dpr without ohmic tracking and the fed bias: a deterministic filter to compare
+    cell by cell."""
     return configuration("ekf-dpr")
 
 
@@ -104,14 +107,65 @@ def test_ekpf_pack_tracks_cells_at_different_soc():
     assert np.all(np.abs(error) <= 2.0 * e.soc_std), (error, e.soc_std)
 
 
-def test_unsupported_configuration_is_named():
-    with pytest.raises(ValueError, match="ohmic_tracking"):
-        PackEstimator(load_config("ekf-dpr"), make_cell(), 4)
+def test_bad_factors_and_voltages_are_named():
     with pytest.raises(ValueError, match="capacity_factors: expected one number or 4"):
         PackEstimator(load_config("ekpf-dpr"), make_cell(), 4, capacity_factors=[1.0, 1.0])
     pack = PackEstimator(load_config("ekpf-dpr"), make_cell(), 4)
     with pytest.raises(ValueError, match="voltages_v: expected 4 finite values or NaN"):
         pack.step(-5.0, [3.3, 3.3, float("inf"), 3.3], 0.1)
+
+
+@pytest.mark.parametrize("name", ["ekf-thevenin", "ekf-dpr"])
+def test_the_shipped_ekf_configurations_run_a_pack_cell_by_cell(name):
+    """The shipped EKF configurations (online ohmic tracking and the innovation-fed bias,
+    one per cell): a pack of one is the single-cell filter bit for bit; in a pack of three
+    with their own start SOC and voltages, one of them a cell whose Rb is 1.6 × its
+    file's, each cell equals a single-cell run on its own voltages (its own Rb scale)."""
+    cell, config = make_cell(), load_config(name)
+    recs = [model_recording(c, soc0=s, seed=k) for k, (c, s) in enumerate(
+        ((cell, 0.2), (dataclasses.replace(cell, rb_ohm=1.6 * cell.rb_ohm), 0.45),
+         (cell, 0.8)))]
+    one = PackEstimator(config, cell, 1, soc0=0.5)
+    got = np.array([[e.soc[0], e.soc_std[0], e.up_v[0]] for e in (
+        one.step(i, [v], 0.1) for i, v in zip(recs[0].current_a[:STEPS],
+                                              recs[0].voltage_v[:STEPS], strict=True))])
+    np.testing.assert_array_equal(got, single_trace(config, cell, recs[0], 0.5))
+    pack = PackEstimator(config, cell, 3, soc0=0.5)
+    out = [pack.step(recs[0].current_a[k], [r.voltage_v[k] for r in recs], 0.1)
+           for k in range(STEPS)]
+    got = np.array([[[e.soc[c], e.soc_std[c], e.up_v[c]] for c in range(3)] for e in out])
+    for c in range(3):
+        single = dataclasses.replace(recs[c], current_a=recs[0].current_a)
+        np.testing.assert_allclose(got[:, c], single_trace(config, cell, single, 0.5),
+                                   rtol=1e-9, atol=1e-12)
+    assert out[-1].rb_scale[1] > 1.3 and out[-1].rb_scale[0] == out[-1].rb_scale[2] == 1.0
+
+
+def test_a_pack_snapshot_resumes_every_cell_and_refuses_another_pack():
+    """EKPF-200 on three cells: a JSON snapshot mid-run restored into a fresh pack goes on
+    exactly as the original; a pack of another cell count or other factors refuses it,
+    naming why, and keeps its state."""
+    cell, config = make_cell(), load_config("ekpf-dpr")
+    recs = [model_recording(cell, duration_s=120.0, soc0=s, seed=k)
+            for k, s in enumerate((0.2, 0.5, 0.8))]
+    volts = np.array([r.voltage_v for r in recs]).T
+    current = recs[0].current_a
+    a = PackEstimator(config, cell, 3, soc0=0.5, seed=3, capacity_factors=[1.0, 0.9, 1.1])
+    for k in range(600):
+        a.step(current[k], volts[k], 0.1)
+    snap = json.loads(json.dumps(a.snapshot()))
+    b = PackEstimator(config, cell, 3, soc0=0.1, seed=8, capacity_factors=[1.0, 0.9, 1.1])
+    b.restore(snap)
+    for k in range(600, 1200):
+        ea, eb = a.step(current[k], volts[k], 0.1), b.step(current[k], volts[k], 0.1)
+        np.testing.assert_array_equal(ea.soc, eb.soc)
+        np.testing.assert_array_equal(ea.soc_std, eb.soc_std)
+    for other, message in ((PackEstimator(config, cell, 4), "made for 3 cells"),
+                           (PackEstimator(config, cell, 3), "cell factors")):
+        before = other.snapshot()
+        with pytest.raises(ValueError, match=message):
+            other.restore(snap)
+        assert other.snapshot() == before
 
 
 def test_a_cell_without_its_voltage_is_only_predicted():

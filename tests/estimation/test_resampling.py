@@ -1,15 +1,11 @@
-"""Systematic resampling and the effective sample size."""
+"""Systematic resampling and weight normalization, of one row of weights or several."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from bms_node.estimation.resampling import (
-    effective_sample_size,
-    normalize_log_weights,
-    systematic_resample,
-)
+from bms_node.estimation.resampling import normalize_log_weights, systematic_resample
 
 
 def test_exact_multiples_of_one_over_m_are_copied_exactly():
@@ -41,8 +37,19 @@ def test_weighted_mean_is_kept_in_expectation():
     assert np.std(means) < 0.02
 
 
-def test_effective_sample_size_and_normalization():
-    assert effective_sample_size(np.full(10, 0.1)) == pytest.approx(10)
-    assert effective_sample_size(np.eye(1, 10)[0]) == pytest.approx(1)
+def test_normalization_of_one_row_and_of_rows():
     w = normalize_log_weights(np.array([-1000.0, -1000.0 + np.log(3.0)]))
     np.testing.assert_allclose(w, [0.25, 0.75])
+    rows = normalize_log_weights(np.array([[0.0, np.log(3.0)], [5.0, 5.0]]))
+    np.testing.assert_allclose(rows, [[0.25, 0.75], [0.5, 0.5]])
+
+
+def test_rows_are_resampled_each_as_alone():
+    """Several rows (a pack's cells) at once: each row's indices are those of resampling it
+    alone with its own u."""
+    rng = np.random.default_rng(5)
+    weights = rng.dirichlet(np.full(30, 0.5), size=4)
+    u = rng.random(4)
+    np.testing.assert_array_equal(systematic_resample(weights, u),
+                                  [systematic_resample(w, v) for w, v in zip(weights, u,
+                                                                             strict=True)])

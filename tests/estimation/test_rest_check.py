@@ -232,7 +232,7 @@ def test_an_estimator_snapshot_taken_mid_rest_resumes_the_same_checks():
     widened = ekpf()
     widened.restore(a.snapshot())
     widened.widen_soc(0.01)  # time off: the rest is broken, counted again from the resume
-    assert widened._rest.rested_s == 0.0
+    assert widened.snapshot()["rest_check"]["rested_s"] == 0.0
 
 
 def test_each_full_check_fits_only_the_samples_since_the_last_one():

@@ -12,7 +12,7 @@ from estimation_data import make_cell, model_recording
 from test_pack_estimator import scaled
 
 from bms_node.estimation import Estimator, load_config
-from bms_node.estimation.pack import PackEstimator
+from bms_node.estimation.kernel import PackEstimator
 from bms_node.model import slow
 from bms_node.model.params import SlowBranch
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bms_node.estimation import estimator
+from bms_node.estimation import kernel
 from bms_node.model import load_cell, simulate_voltage_given_soc
 from bms_node.model.simulate import MAX_SUBSTEP_S, substeps
 
@@ -36,7 +36,7 @@ def dense():
 
 
 def test_the_substep_is_the_estimators():
-    assert MAX_SUBSTEP_S == estimator.MAX_SUBSTEP_S
+    assert MAX_SUBSTEP_S == kernel.MAX_SUBSTEP_S
 
 
 @pytest.mark.parametrize("model", ["thevenin", "dpr"])

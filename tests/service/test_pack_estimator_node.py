@@ -14,7 +14,7 @@ import pytest
 from bms_node.can.codec import Measurement, Status
 from bms_node.can.pack_codec import CELL_SOC, CELL_VOLTAGE, PACK_LIMITS, PACK_SOC, PackCodec
 from bms_node.estimation import load_config as load_estimator
-from bms_node.estimation.pack import PackEstimator
+from bms_node.estimation.kernel import PackEstimator
 from bms_node.estimation.rest import NARROW, RESTART
 from bms_node.model.cell import load_cell
 from bms_node.service.config import ConfigError, from_dict, load_config

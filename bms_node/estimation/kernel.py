@@ -155,6 +155,7 @@ class PackEstimator:
         self._slow_v = 0.0  # the cell file's slow branch voltage (V) at factor 1
         self._excess = np.zeros((2, cells))  # smoothed innovation² and its variance S (V²)
         self._rb_scale = np.ones(cells)  # each cell's Rb scale from its ohmic tracker
+        self._rb_moved = False  # some cell's Rb scale is not 1
         self._resamples = 0
         self._rest = RestCheck(config.rest, cell, cells) if config.rest is not None else None
         start = per_cell(soc0, cells, config.soc0, "soc0")
@@ -520,8 +521,8 @@ class PackEstimator:
         rp_ohm = np.array([rp]) if isinstance(rp, float) else self._mean(prior_w, rp)
         # a cell whose ohmic resistance moved (tracked) is not the cell file's cell: its
         # polarization may be off by as much, a voltage error the SOC must allow for
-        moved = (None if self._ohmic is None
-                 else np.abs(self._rb_scale - 1.0) * rp_ohm * abs(current_a))
+        moved = (np.abs(self._rb_scale - 1.0) * rp_ohm * abs(current_a) if self._rb_moved
+                 else None)
         pred_v = self._mean(prior_w, predicted)
         if slow_v:
             pred_v = pred_v + slow_v * self._slow_scale
@@ -532,8 +533,10 @@ class PackEstimator:
         """Take the ohmic trackers' Rb scales (C) and give them to the tables (a float for
         one cell, else one per row)."""
         assert self._ohmic is not None
-        self._rb_scale = scales = np.array([t.scale for t in self._ohmic])
-        self._tables.rb_scale = scales.item() if self._one else np.repeat(scales, self._m)
+        scales = [t.scale for t in self._ohmic]
+        self._rb_moved = any(scale != 1.0 for scale in scales)
+        self._rb_scale = np.array(scales)
+        self._tables.rb_scale = scales[0] if self._one else np.repeat(self._rb_scale, self._m)
 
     def _track_ohmic(self, current_a: float, voltages: np.ndarray | None,
                      missing: np.ndarray | None, dt_s: float) -> None:

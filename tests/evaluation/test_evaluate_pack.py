@@ -63,6 +63,18 @@ def test_pack_log_scores_every_cell_and_the_pack(pack_log):
                   + 0.02)
 
 
+@pytest.mark.parametrize("name", ["ekf-dpr", "ekf-thevenin"])
+def test_the_ekf_configurations_score_a_pack_log(pack_log, name):
+    """The shipped EKFs (online ohmic tracking and the innovation-fed bias, per cell) run a
+    pack log as the EKPF does: every sample stepped, every cell's SOC and σ a number.
+    (Scored only for running: 150 s from 50 % is not long enough for an EKF to converge.)"""
+    path, _ = pack_log
+    result = evaluate_pack_log(path, load_config(name), load_cell(resources.cell_path()),
+                               CELLS, load_node_config(resources.node_yaml_path()), soc0=0.5)
+    assert len(result.time_s) == SAMPLES and len(result.cell_metrics()) == CELLS
+    assert np.all((result.soc >= 0.0) & (result.soc <= 1.0) & (result.soc_std > 0.0))
+
+
 def test_the_cli_prints_a_row_per_cell_and_the_pack(pack_log):
     path, _ = pack_log
     done = subprocess.run([sys.executable, "-m", "bms_node", "evaluate", "--cells",

@@ -74,8 +74,8 @@ class Estimator:
         start = config.soc0 if soc0 is None else soc0
         if not 0.0 <= start <= 1.0:
             raise ValueError(f"initial SOC {start!r} outside [0, 1]")
-        self.config, self.cell = config, cell
         self._kernel = PackEstimator(config, cell, 1, soc0=start, seed=seed)
+        self.config, self.cell = self._kernel.config, cell  # the configuration it runs
         self.last: Estimate | None = None
 
     @property

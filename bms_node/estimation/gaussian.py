@@ -106,6 +106,9 @@ class ModelTables:
         self._axis_list = axis.tolist()
         self._rb_list = self.rb.tolist()
         self._rb_slopes = (np.diff(self.rb) / np.diff(axis)).tolist()
+        # the (factor, term) columns of :func:`time_update` for one impedance: SOC and P00
+        # factors stay 1, the off-diagonal terms 0
+        self.scalar_step = np.ones((ROWS, 1)), np.zeros((ROWS, 1))
 
     def for_rows(self, rows: slice) -> ModelTables:
         """These tables for the batch rows ``rows`` (per-row settings sliced, tables shared)."""
@@ -249,11 +252,15 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
         # rows SOC, Up, b, P00, P01, P02, P11, P12, P22: Φ·P·Φᵀ is P01·phi, P02·beta,
         # P11·phi², P12·phi·beta, P22·beta² (the last two in a second call, bit for bit
         # the products of the batched path below)
-        state *= np.array([[1.0], [phi], [beta], [1.0], [phi], [beta], [phi * phi], [phi],
-                           [beta]])
+        factors, terms = tables.scalar_step  # columns of ROWS, filled in place
+        factors[1::3] = phi
+        factors[2::3] = beta
+        factors[P11] = phi * phi
+        terms[SOC], terms[UP], terms[P00], terms[P11], terms[P22] = (d_soc, drive, q_soc,
+                                                                     q_up_v2, q_bias_v2)
+        state *= factors
         state[P12:] *= beta
-        state += np.array([[d_soc], [drive], [0.0], [q_soc], [0.0], [0.0], [q_up_v2], [0.0],
-                           [q_bias_v2]])
+        state += terms
     else:
         rp, cp = tables.dynamics(state[SOC] if at is None else at, current_a, wp)
         factor = tables.resistance_factor

@@ -108,7 +108,8 @@ def per_cell(values: Values | None, cells: int, default: float, what: str) -> np
 class PackEstimator:
     """C cells × M particles of one configuration on one cell file (module docstring).
 
-    The configuration is taken here and nowhere else.
+    The configuration enters the filter here, in the constructor, and nowhere else:
+    :attr:`config` is the one it runs.
 
     :param cells: number of series cells C (1: a single cell).
     :param soc0: start SOC, one for all cells or one per cell (default ``initial.soc``).

@@ -12,8 +12,8 @@ from estimation_data import make_cell, model_recording
 
 from bms_node.estimation import Estimator, EstimatorConfigError, load_config
 from bms_node.estimation.config import config_from_dict
+from bms_node.estimation.kernel import PackEstimator
 from bms_node.estimation.noise import SlowError, describe, resolve
-from bms_node.estimation.pack import PackEstimator
 from bms_node.model.params import ModelError
 from bms_node.resources import estimator_path
 
@@ -119,7 +119,11 @@ def test_snapshot_keeps_the_slow_error_state():
         b.restore(snap)
 
 
-def test_a_pack_takes_the_configurations_noise():
-    # cell-to-cell spread is not in a cell file's identified error
-    pack = PackEstimator(cell_noise(), cell_with_error(), cells=2)
-    assert pack.config.noise_source == "config"
+def test_the_pack_takes_the_same_noise_per_cell():
+    two_bands = dataclasses.replace(ERROR, soc_edges=np.array([0.0, 0.4, 1.0]),
+                                    bias_std_v=ERROR.bias_std_v[:2])
+    cell = dataclasses.replace(make_cell(), model_error=two_bands)
+    pack = PackEstimator(cell_noise(), cell, cells=2, soc0=[0.02, 0.9])
+    out = pack.step(0.0, [3.0, 3.34], 0.1)
+    assert out.soc[0] < 0.4 < out.soc[1]
+    np.testing.assert_allclose(pack._noise.std_v, [0.03, 0.003])  # each cell its own band

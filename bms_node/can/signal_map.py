@@ -36,7 +36,7 @@ import cantools
 
 from bms_node.can import e2e
 from bms_node.can.codec import DbcError, FrameError, Measurement, load_dbc
-from bms_node.yamlfile import YamlFileError, read_yaml
+from bms_node.yamlfile import YamlFileError, read_yaml, short
 
 SIGNS = {"charge-positive": 1.0, "discharge-positive": -1.0}
 CURRENT_UNITS = {"A": 1.0, "mA": 1e-3}
@@ -73,7 +73,7 @@ class SignalMap:
 
 
 def _fail(source: str, key: str, message: str) -> SignalMapError:
-    return SignalMapError(f"{source}: key {key!r}: {message}")
+    return SignalMapError(f"{source}: key {short(key)}: {message}")
 
 
 def from_dict(data: Any, source: str = "<memory>", base: Path | None = None) -> SignalMap:
@@ -89,14 +89,14 @@ def from_dict(data: Any, source: str = "<memory>", base: Path | None = None) -> 
             raise _fail(source, key, "missing")
         value = data[key]
         if not isinstance(value, str) or not value.strip():
-            raise _fail(source, key, f"expected a name, got {value!r}")
+            raise _fail(source, key, f"expected a name, got {short(value)}")
         return value.strip()
 
     def count(key: str) -> int:
         value = data.get(key, 1)
         if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_CELLS:
             raise _fail(source, key, f"expected a whole number of cells 1..{MAX_CELLS}, "
-                        f"got {value!r}")
+                        f"got {short(value)}")
         return value
 
     message, current = text("message"), text("current")
@@ -109,27 +109,27 @@ def from_dict(data: Any, source: str = "<memory>", base: Path | None = None) -> 
                     "cell's already)")
     sign = text("current_sign")
     if sign not in SIGNS:
-        raise _fail(source, "current_sign", f"must be one of {', '.join(SIGNS)}, got {sign!r}")
+        raise _fail(source, "current_sign", f"must be one of {', '.join(SIGNS)}, got {short(sign)}")
     enabled = data.get("e2e", False)
     if not isinstance(enabled, bool):
-        raise _fail(source, "e2e", f"expected true or false, got {enabled!r}")
+        raise _fail(source, "e2e", f"expected true or false, got {short(enabled)}")
     data_id = data.get("e2e_data_id")
     if data_id is not None:
         if not enabled:
             raise _fail(source, "e2e_data_id", "needs e2e: true")
         if isinstance(data_id, bool) or not isinstance(data_id, int) or not 0 <= data_id <= 0xFFFF:
-            raise _fail(source, "e2e_data_id", f"must be 0..65535, got {data_id!r}")
+            raise _fail(source, "e2e_data_id", f"must be 0..65535, got {short(data_id)}")
     period = data.get("sample_period_s")
     if period is not None:
         lo, hi = PERIOD_BOUNDS_S
         if isinstance(period, bool) or not isinstance(period, int | float) or not (
                 lo <= period <= hi):
             raise _fail(source, "sample_period_s", f"must be in [{lo:g}, {hi:g}] s, got "
-                        f"{period!r}")
+                        f"{short(period)}")
         period = float(period)
     for key, units in (("current_unit", CURRENT_UNITS), ("voltage_unit", VOLTAGE_UNITS)):
         if key in data and data[key] not in units:
-            raise _fail(source, key, f"must be one of {', '.join(units)}, got {data[key]!r}")
+            raise _fail(source, key, f"must be one of {', '.join(units)}, got {short(data[key])}")
     dbc_path = None
     if "dbc" in data:
         dbc_path = Path(text("dbc")).expanduser()
@@ -147,14 +147,9 @@ def load_signal_map(path: str | Path) -> SignalMap:
     """Read and validate a signal map YAML file. :raises SignalMapError:"""
     path = Path(path)
     try:
-        if not path.is_file():
-            raise SignalMapError(f"{path}: no such file" if not path.exists()
-                                 else f"{path}: not a regular file")
         data = read_yaml(path, MAX_MAP_BYTES, "signal map")
     except YamlFileError as exc:
         raise SignalMapError(str(exc)) from None
-    except OSError as exc:  # stat of the path itself (e.g. a directory we may not search)
-        raise SignalMapError(f"{path}: cannot read: {exc.strerror or exc}") from None
     return from_dict(data, str(path), path.resolve().parent)
 
 

@@ -6,23 +6,24 @@ Every error names the file and the key. A configuration is referred to by name (
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from bms_node import resources
 from bms_node.estimation.ohmic import OhmicSettings
 from bms_node.estimation.rest import RestSettings
-from bms_node.yamlfile import KeyChecker
+from bms_node.yamlfile import KeyChecker, YamlFileError, read_yaml, short
 
 FORMAT_VERSION = 1
 FILTERS = ("ekf", "ekpf")
 MODELS = ("dpr", "thevenin")
 WEIGHTINGS = ("likelihood", "full")
 SPLIT_PASSES = 8
+#: Largest estimator configuration read (bytes); the shipped ones are 3-4 kB.
+MAX_CONFIG_BYTES = 1 << 20
 
 
 class EstimatorConfigError(ValueError):
@@ -178,23 +179,26 @@ class _Checker(KeyChecker):
         key = f"{section}.{name}" if section else name
         value = data[name]
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.fail(key, f"expected a number, got {type(value).__name__} {value!r}")
+            raise self.fail(key, f"expected a number, got {type(value).__name__} "
+                                 f"{short(value)}")
         value = float(value)
-        if not (low < value if low_open else low <= value) or value > high:
+        finite = math.isfinite(value)  # 1e400 reads as inf
+        if not finite or not (low < value if low_open else low <= value) or value > high:
             bound = f"{'(' if low_open else '['}{low}, {high}]"
-            raise self.fail(key, f"{value!r} outside {bound}")
+            raise self.fail(key, f"{value!r} outside {bound}"
+                                 + ("" if finite else " (must be finite)"))
         return value
 
     def choice(self, data: Mapping, name: str, allowed: tuple[str, ...], key: str) -> str:
         value = data[name]
         if value not in allowed:
-            raise self.fail(key, f"expected one of {', '.join(allowed)}, got {value!r}")
+            raise self.fail(key, f"expected one of {', '.join(allowed)}, got {short(value)}")
         return value
 
     def integer(self, data: Mapping, name: str, key: str, low: int) -> int:
         value = data[name]
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
-            raise self.fail(key, f"expected an integer >= {low}, got {value!r}")
+            raise self.fail(key, f"expected an integer >= {low}, got {short(value)}")
         return value
 
 
@@ -204,7 +208,8 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
     top = c.section(data, "", optional=("particles", "description", "ohmic_tracking",
                                         "rest_check"))
     if top["format_version"] != FORMAT_VERSION or isinstance(top["format_version"], bool):
-        raise c.fail("format_version", f"expected {FORMAT_VERSION}, got {top['format_version']!r}")
+        raise c.fail("format_version",
+                     f"expected {FORMAT_VERSION}, got {short(top['format_version'])}")
     if not isinstance(top["name"], str):
         raise c.fail("name", "expected a string")
     kind = c.choice(top, "filter", FILTERS, "filter")
@@ -221,7 +226,8 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
                          optional=("shared_impedance", "initial_uniform"))
         shared = part.get("shared_impedance", False)
         if not isinstance(shared, bool):
-            raise c.fail("particles.shared_impedance", f"expected true or false, got {shared!r}")
+            raise c.fail("particles.shared_impedance",
+                         f"expected true or false, got {short(shared)}")
         particles = ParticleConfig(
             count=c.integer(part, "count", "particles.count", 1),
             weighting=c.choice(part, "weighting", WEIGHTINGS, "particles.weighting"),
@@ -309,14 +315,8 @@ def load_config(config: str | Path) -> EstimatorConfig:
     """Load a configuration by name or path; raises :class:`EstimatorConfigError`."""
     path = resolve_config_path(config)
     try:
-        text = path.read_text()
-    except OSError as exc:
-        known = ", ".join(available_configs())
-        raise EstimatorConfigError(
-            f"{path}: cannot read estimator configuration ({exc.strerror}); "
-            f"known names: {known}") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise EstimatorConfigError(f"{path}: not valid YAML: {exc}") from None
+        data = read_yaml(path, MAX_CONFIG_BYTES, "estimator configuration")
+    except YamlFileError as exc:
+        known = f"; known names: {', '.join(available_configs())}" if exc.missing else ""
+        raise EstimatorConfigError(f"{exc}{known}") from None
     return config_from_dict(data, str(path))

@@ -13,7 +13,7 @@ import numpy as np
 import yaml
 
 from bms_node.model.params import CellParams, Limits, SlowBranch, WpLaw
-from bms_node.yamlfile import KeyChecker
+from bms_node.yamlfile import KeyChecker, YamlFileError, read_yaml, short
 
 __all__ = ["CellFileError", "CellParams", "Limits", "SlowBranch", "WpLaw", "dump_cell",
            "from_dict", "load_cell", "to_dict"]
@@ -28,6 +28,8 @@ SLOW_KEYS = ("r_ohm", "tau_s")
 #: branch, faster than a day.
 SLOW_TAU_RANGE_S = (30.0, 86400.0)
 RPC_KEYS = ("current_axis_a", "rpc_ohm")
+#: Largest cell file read (bytes); the shipped one is 11 kB.
+MAX_CELL_BYTES = 1 << 20
 WP_KEYS = ("window_s", "e30_threshold_c", "didt_hold_c_per_s", "didt_fall_c_per_s",
            "rise_poly", "fall_step_per_s", "fall_fluct_per_s")
 
@@ -42,8 +44,9 @@ class _Checker(KeyChecker):
 
     def number(self, value: Any, key: str) -> float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.fail(key, f"expected a number, got {type(value).__name__} {value!r}")
-        if not np.isfinite(value):
+            raise self.fail(key, f"expected a number, got {type(value).__name__} "
+                                 f"{short(value)}")
+        if not np.isfinite(value):  # 1e400 reads as inf
             raise self.fail(key, f"not finite: {value!r}")
         return float(value)
 
@@ -81,7 +84,7 @@ def from_dict(data: Any, source: str = "<memory>") -> CellParams:
     top = c.mapping(data, "", TOP_KEYS, OPTIONAL_KEYS)
     version = top["format_version"]
     if isinstance(version, bool) or version != FORMAT_VERSION:
-        raise c.fail("format_version", f"expected {FORMAT_VERSION}, got {version!r}")
+        raise c.fail("format_version", f"expected {FORMAT_VERSION}, got {short(version)}")
     capacity = c.number(top["capacity_ah"], "capacity_ah")
     if capacity <= 0:
         raise c.fail("capacity_ah", f"must be > 0, got {capacity!r}")
@@ -189,13 +192,9 @@ def load_cell(path: str | Path) -> CellParams:
     """Read and validate a cell YAML file; raises :class:`CellFileError`."""
     path = Path(path)
     try:
-        text = path.read_text()
-    except OSError as exc:
-        raise CellFileError(f"{path}: cannot read: {exc.strerror}") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise CellFileError(f"{path}: not valid YAML: {exc}") from None
+        data = read_yaml(path, MAX_CELL_BYTES, "cell file")
+    except YamlFileError as exc:
+        raise CellFileError(str(exc)) from None
     return from_dict(data, str(path))
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import stat
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +18,7 @@ from typing import Any
 
 from bms_node import persistence, resources
 from bms_node.calibration import GAIN_MAX, GAIN_MIN, CurrentSensor
-from bms_node.yamlfile import YamlFileError, read_yaml
+from bms_node.yamlfile import YamlFileError, read_yaml, short
 
 
 class ConfigError(ValueError):
@@ -172,7 +173,7 @@ def _absolute(p: Path) -> Path:
 
 
 def _fail(source: str, key: str, message: str) -> ConfigError:
-    return ConfigError(f"{source}: key {key!r}: {message}")
+    return ConfigError(f"{source}: key {short(key)}: {message}")
 
 
 def _shipped_or_path(source: str, key: str, value: str, base: Path) -> Path:
@@ -183,7 +184,7 @@ def _shipped_or_path(source: str, key: str, value: str, base: Path) -> Path:
         return p if p.is_absolute() else (base / p).resolve()
     p = lookup(value)
     if not p.is_file():
-        raise _fail(source, key, f"{value!r} is not a shipped {key} (shipped: "
+        raise _fail(source, key, f"{short(value)} is not a shipped {key} (shipped: "
                     f"{', '.join(names())}; or a path to a {suffixes[0]} file)")
     return p
 
@@ -191,14 +192,14 @@ def _shipped_or_path(source: str, key: str, value: str, base: Path) -> Path:
 def _typed(source: str, key: str, value: Any, kind: type) -> Any:
     if kind is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise _fail(source, key, f"expected a number, got {value!r}")
+            raise _fail(source, key, f"expected a number, got {short(value)}")
         return float(value)
     if kind is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise _fail(source, key, f"expected an integer, got {value!r}")
+            raise _fail(source, key, f"expected an integer, got {short(value)}")
         return value
     if not isinstance(value, str) or not value:
-        raise _fail(source, key, f"expected a non-empty string, got {value!r}")
+        raise _fail(source, key, f"expected a non-empty string, got {short(value)}")
     return value
 
 
@@ -288,7 +289,7 @@ def _pack(source: str, data: Any) -> PackConfig:
             continue
         if not isinstance(value, list) or len(value) != cells:
             raise _fail(source, f"pack.{key}", f"expected a list of {cells} numbers (one per "
-                        f"cell), got {value!r:.80}")
+                        f"cell), got {short(value)}")
         numbers = tuple(_typed(source, f"pack.{key}[{i}]", v, float)
                         for i, v in enumerate(value))
         bad = [i for i, v in enumerate(numbers) if not 0.2 <= v <= 5.0]
@@ -299,6 +300,17 @@ def _pack(source: str, data: Any) -> PackConfig:
     return PackConfig(cells, factors["capacity_factors"], factors["resistance_factors"])
 
 
+def _file_problem(p: Path) -> str | None:
+    """Why ``p`` cannot be read as an input file (None: a regular file)."""
+    try:
+        mode = p.stat().st_mode
+    except FileNotFoundError:
+        return "no such file"
+    except OSError as exc:
+        return f"cannot read ({exc.strerror or exc})"
+    return None if stat.S_ISREG(mode) else "not a regular file"
+
+
 def validate(cfg: NodeConfig) -> NodeConfig:
     """Check value ranges and that the files exist; returns ``cfg``.
 
@@ -306,8 +318,9 @@ def validate(cfg: NodeConfig) -> NodeConfig:
     """
     src = cfg.source
     for key, p in (("cell", cfg.cell), ("dbc", cfg.dbc), ("signal_map", cfg.signal_map)):
-        if p is not None and not p.is_file():
-            raise _fail(src, key, f"no such file: {p}")
+        problem = None if p is None else _file_problem(p)
+        if problem is not None:
+            raise _fail(src, key, f"{problem}: {p}")
     if cfg.pack is not None:  # what a pack does not have yet, named rather than ignored
         for key, value in (("signal_map", cfg.signal_map), ("state_file", cfg.state_file)):
             if value is not None:
@@ -317,7 +330,7 @@ def validate(cfg: NodeConfig) -> NodeConfig:
         raise _fail(src, "initial_soc", f"must be in [0, 1], got {cfg.initial_soc}")
     if cfg.log_level not in LOG_LEVELS:
         raise _fail(src, "log_level", f"must be one of {', '.join(LOG_LEVELS)}, "
-                    f"got {cfg.log_level!r}")
+                    f"got {short(cfg.log_level)}")
     t = cfg.timing
     for key, (lo, hi) in TIMING_BOUNDS_S.items():
         value = getattr(t, key)
@@ -385,15 +398,9 @@ def load_config(path: str | Path) -> NodeConfig:
     """Read and validate a node YAML file. :raises ConfigError:"""
     path = Path(path)
     try:
-        if path.is_dir():
-            raise ConfigError(f"{path}: is a directory, not a YAML file")
-        if path.exists() and not path.is_file():  # a FIFO would block the open
-            raise ConfigError(f"{path}: not a regular file")
         data = read_yaml(path, MAX_CONFIG_BYTES, "node file")
     except YamlFileError as exc:
         raise ConfigError(str(exc)) from None
-    except OSError as exc:  # stat of the path itself (e.g. a directory we may not search)
-        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
     return from_dict(data, str(path), path.resolve().parent)
 
 

@@ -142,7 +142,7 @@ def test_plot_without_matplotlib_names_the_extra(files, tmp_path):
 
 @pytest.mark.parametrize(("args", "message"), [
     (["--config", "ekf-nope"], "known names"),
-    (["--cell", "missing.yaml"], "missing.yaml: cannot read"),
+    (["--cell", "missing.yaml"], "missing.yaml: no such file"),
     (["--csv", "missing.csv"], "missing.csv: no such file"),
 ])
 def test_bad_input_is_a_clear_error(files, capsys, args, message):

@@ -129,7 +129,7 @@ def test_dump_refuses_a_cell_that_would_not_load(tmp_path):
 
 
 def test_unreadable_and_non_yaml_files_name_the_file(tmp_path):
-    with pytest.raises(CellFileError, match=r"nope\.yaml: cannot read"):
+    with pytest.raises(CellFileError, match=r"nope\.yaml: no such file"):
         load_cell(tmp_path / "nope.yaml")
     path = tmp_path / "broken.yaml"
     path.write_text("soc_axis: [0, 1\n")

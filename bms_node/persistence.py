@@ -19,20 +19,29 @@ new one; leftover temporary files (``.<name>.*.tmp``) are ignored by :meth:`~Sta
 and removed by the first :meth:`~StateStore.save`. :class:`BackgroundSaver` does the
 writing on a worker thread, so a slow fsync never delays the estimator's cycle.
 
-This module knows nothing of the estimator; the payload is any JSON object with string keys
-(numbers, lists, nested objects; objects with a ``tolist()`` method such as numpy arrays are
-written as lists and come back as lists).
+The payload is any JSON object with string keys (numbers, lists, nested objects; objects
+with a ``tolist()`` method such as numpy arrays are written as lists and come back as lists).
+
+One file, one process: :meth:`StateStore.claim` takes an exclusive ``flock`` on the lock
+file beside it (``.<name>.lock``, holding the holder's pid), so a second daemon on the same
+file is refused and told whose it is, and refuses a path that holds something other than a
+state file of this program (a node.yaml, say): :meth:`~StateStore.save` never replaces such
+a file either. :func:`check_resumable` range-checks the numbers of a resumed node snapshot
+against the cell file and the input limits (:class:`ResumeLimits`): a hand-edited state
+with a recomputed checksum is refused like a corrupt one.
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
 import hashlib
 import json
 import logging
 import math
 import os
+import re
 import stat
 import tempfile
 import threading
@@ -48,6 +57,11 @@ FORMAT = "bms-node-state"
 VERSION = 1
 MAX_FILE_BYTES = 16 * 1024 * 1024
 _TEMP_SUFFIX = ".tmp"
+_LOCK_SUFFIX = ".lock"
+#: A state file of this program: a JSON object whose first ``_MAGIC_BYTES`` bytes hold the
+#: format field (the writer puts it first; a hand edit with jq or json.dump keeps it early)
+_MAGIC = re.compile(rb'\A\s*\{[^\x00]*?"format"\s*:\s*"' + FORMAT.encode() + rb'"')
+_MAGIC_BYTES = 4096
 SAVE_ERROR_INTERVAL_S = 30.0  # BackgroundSaver reports a failing save at most this often
 _KINDS = ((stat.S_ISLNK, "a symbolic link"), (stat.S_ISFIFO, "a FIFO"),
           (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
@@ -112,6 +126,14 @@ class StateFileIncompatible(StateFileError):
     """The state file is not a bms-node state document or has another format version."""
 
 
+class StateFileForeign(StateFileError):
+    """The path holds a file that is not a bms-node state file: it is never replaced."""
+
+
+class StateFileLocked(StateFileError):
+    """Another process (another daemon) holds the state file."""
+
+
 class StatePayloadError(StateFileError):
     """The payload is of the wrong type (on load), or cannot be written as JSON (on save)."""
 
@@ -126,6 +148,95 @@ class SavedState:
 
     payload: dict[str, Any]
     saved_at_unix_s: float
+
+
+@dataclass(frozen=True)
+class ResumeLimits:
+    """What the numbers of a resumed node snapshot may be (:func:`check_resumable`); the
+    daemon derives them from the cell file, the input limits and the estimator's settings.
+
+    :param current_min_a: lowest current (A) the estimator can have been given.
+    :param current_max_a: highest current (A).
+    :param voltage_max_v: the cell's highest voltage (V): no polarization, bias or
+        slow-branch voltage is larger, and no innovation power exceeds its square (V²).
+    :param transient_max_a: largest current transient (A): a full swing per sample, summed
+        over the transient's decay time.
+    :param rp_max_ohm: largest polarization resistance (Ω) the estimate can report.
+    """
+
+    current_min_a: float
+    current_max_a: float
+    voltage_max_v: float
+    transient_max_a: float
+    rp_max_ohm: float
+
+
+#: Rows of the estimator's state array (bms_node.estimation.gaussian): SOC, Up, bias and
+#: their variances, checked by :func:`check_resumable` (SOC in [0, 1] by the estimator).
+_UP_ROW, _BIAS_ROW, _P00_ROW, _P11_ROW, _P22_ROW = 1, 2, 3, 6, 8
+
+
+def check_resumable(path: Path, payload: Mapping[str, Any], limits: ResumeLimits) -> None:
+    """Refuse a node snapshot (``{"estimator": ..., "estimate": ...}``) that holds a number
+    no run can have produced: every number the estimator carries from sample to sample
+    (previous current, transient, innovation power, slow-branch voltage, the wp tracker's
+    currents, each particle's Up, bias and variances) and the saved estimate, against
+    ``limits``. What is absent or not a number is left to the estimator's own restore.
+
+    :raises StatePayloadError: naming the field, its value and the range."""
+    cur, volt = (limits.current_min_a, limits.current_max_a), (-limits.voltage_max_v,
+                                                              limits.voltage_max_v)
+    power = (0.0, limits.voltage_max_v ** 2)
+
+    def check(where: str, value: Any, bounds: tuple[float, float], unit: str) -> None:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            return
+        low, high = bounds
+        if not low <= value <= high:
+            raise StatePayloadError(path, f"{where} = {value!r:.40} outside [{low:.4g}, "
+                                    f"{high:.4g}]{unit}: no run gives that, not resumed")
+
+    def items(value: Any) -> list[Any]:
+        return value if isinstance(value, list) else []
+
+    estimate = payload.get("estimate")
+    if isinstance(estimate, Mapping):
+        for key, bounds, unit in (("soc", (0.0, 1.0), ""), ("soc_std", (0.0, 1.0), ""),
+                                  ("wp", (0.0, 1.0), ""), ("up_v", volt, " V"),
+                                  ("rp_ohm", (0.0, limits.rp_max_ohm), " Ω")):
+            check(f"estimate.{key}", estimate.get(key), bounds, unit)
+    est = payload.get("estimator")
+    if not isinstance(est, Mapping):
+        return
+    check("estimator.previous_current_a", est.get("previous_current_a"), cur, " A")
+    check("estimator.transient_a", est.get("transient_a"), (0.0, limits.transient_max_a), " A")
+    for i, v in enumerate(items(est.get("excess_v2"))):
+        check(f"estimator.excess_v2[{i}]", v, power, " V²")
+    check("estimator.slow_v", est.get("slow_v"), volt, " V")
+    rows = items(est.get("state"))
+    for row, name, bounds, unit in ((_UP_ROW, "Up", volt, " V"), (_BIAS_ROW, "bias", volt, " V"),
+                                    (_P00_ROW, "SOC variance", (0.0, 1.0), ""),
+                                    (_P11_ROW, "Up variance", power, " V²"),
+                                    (_P22_ROW, "bias variance", power, " V²")):
+        for k, v in enumerate(items(rows[row]) if len(rows) > row else []):
+            check(f"estimator.state[{row}][{k}] ({name})", v, bounds, unit)
+    tracker = est.get("wp_tracker")
+    if isinstance(tracker, Mapping):
+        check("estimator.wp_tracker.previous_current_a", tracker.get("previous_current_a"),
+              cur, " A")
+        for k, entry in enumerate(items(tracker.get("window"))):
+            if isinstance(entry, list) and len(entry) == 2:
+                check(f"estimator.wp_tracker.window[{k}] current", entry[0], cur, " A")
+                check(f"estimator.wp_tracker.window[{k}] dt", entry[1], (0.0, 3600.0), " s")
+        sums = items(tracker.get("sums"))
+        if len(sums) == 3 and all(isinstance(v, int | float) for v in sums):
+            seconds = sum(e[1] for e in items(tracker.get("window"))
+                          if isinstance(e, list) and len(e) == 2
+                          and isinstance(e[1], int | float)) + 1.0
+            peak = max(-cur[0], cur[1])
+            for i, bound in enumerate((seconds, peak * seconds, peak * peak * seconds)):
+                check(f"estimator.wp_tracker.sums[{i}]", sums[i],
+                      (0.0 if i != 1 else -2.0 * bound, 2.0 * bound), "")
 
 
 def _dumps(value: Any) -> str:
@@ -173,6 +284,79 @@ class StateStore:
         self.min_interval_s = float(min_interval_s)
         self._last_attempt_s: float | None = None
         self._cleaned = False
+        self._lock_fd: int | None = None
+
+    # -- ownership --------------------------------------------------------------------------
+
+    @property
+    def lock_path(self) -> Path:
+        """The lock file beside the state file (``.<name>.lock``)."""
+        return self.path.with_name(f".{self.path.name}{_LOCK_SUFFIX}")
+
+    def claim(self) -> str | None:
+        """Take the state file for this process until :meth:`release`: an exclusive
+        ``flock`` on :attr:`lock_path` (created if need be, the pid written into it), and
+        a check that the file, if there is one, is a state file of this program.
+
+        Returns why no lock could be taken when that is not another holder (the directory
+        does not exist yet, a read-only one): the caller may go on, and saves report
+        their own errors. :raises StateFileLocked: another process holds it (its pid named
+        if it wrote one). :raises StateFileForeign: the file is something else."""
+        if self._lock_fd is None:
+            flags = os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC
+            try:
+                fd = os.open(self.lock_path, flags, 0o600)
+            except OSError as exc:
+                return f"lock file {self.lock_path} cannot be opened: {exc.strerror or exc}"
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.read(fd, 32).decode("ascii", "replace").strip()
+                os.close(fd)
+                who = f"pid {holder}" if holder.isdigit() else "pid unknown"
+                raise StateFileLocked(
+                    self.path, f"is in use by another process ({who}; lock {self.lock_path}):"
+                    " refused, two daemons on one state file would overwrite each other"
+                ) from None
+            except OSError as exc:
+                os.close(fd)
+                return f"lock file {self.lock_path} cannot be locked: {exc.strerror or exc}"
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode("ascii"))
+            self._lock_fd = fd
+        problem = self._foreign()
+        if problem is not None:
+            self.release()
+            raise StateFileForeign(self.path, problem)
+        return None
+
+    def release(self) -> None:
+        """Give up the lock of :meth:`claim` (closing the lock file; it stays on disk)."""
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+    def _foreign(self) -> str | None:
+        """Why the file at :attr:`path` must not be replaced: it exists and is not empty,
+        and its first bytes are not a state document's (None: absent, empty or ours;
+        what is not a regular file is :func:`check_path`'s to refuse)."""
+        try:
+            fd = os.open(self.path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+        except OSError:
+            return None
+        try:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                return None
+            head = os.read(fd, _MAGIC_BYTES)
+        except OSError:
+            return None
+        finally:
+            os.close(fd)
+        if not head or _MAGIC.match(head):
+            return None
+        start = head[:40].decode("utf-8", "replace")
+        return (f"holds something else (starting {start!r}), not a {FORMAT} file: refused, "
+                "it is never overwritten; point state_file at a path of its own")
 
     # -- load -------------------------------------------------------------------------------
 
@@ -312,7 +496,7 @@ class StateStore:
             raise StateWriteError(
                 self.path, f"cannot be written: directory {directory} does not exist"
             )
-        problem = check_path(self.path)
+        problem = check_path(self.path) or self._foreign()
         if problem is not None:
             raise StateWriteError(self.path, f"not written: {problem}")
         if not self._cleaned:
@@ -327,8 +511,8 @@ class StateStore:
                 fh.write(data)
                 fh.flush()
                 os.fsync(fh.fileno())
-            problem = check_path(self.path)  # again: it may have been swapped meanwhile
-            if problem is not None:
+            problem = check_path(self.path) or self._foreign()  # again: it may have been
+            if problem is not None:                             # swapped meanwhile
                 raise StateWriteError(self.path, f"not written: {problem}")
             os.replace(tmp_name, self.path)
             tmp_name = None

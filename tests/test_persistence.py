@@ -529,3 +529,102 @@ def test_save_errors_are_rate_limited_with_exact_totals_at_close(tmp_path: Path,
     with caplog.at_level("ERROR", logger="bms_node.persistence"):
         assert saver.close()
     assert "120 of 120 saves failed" in caplog.text
+
+
+# -- one file, one process; never a foreign file (issue 23) --------------------------------
+
+FOREIGN = b"cell: lfp-8ah\nestimator: ekpf-dpr\ndbc: bms\n"
+
+
+def _untouched(path: Path, content: bytes, mtime_ns: int) -> bool:
+    return path.read_bytes() == content and path.stat().st_mtime_ns == mtime_ns
+
+
+def test_a_foreign_file_is_never_claimed_nor_overwritten(tmp_path: Path) -> None:
+    path = tmp_path / "node.yaml"
+    path.write_bytes(FOREIGN)
+    mtime = path.stat().st_mtime_ns
+    store = StateStore(path)
+    with pytest.raises(persistence.StateFileForeign,
+                       match=r"node\.yaml: holds something else \(starting 'cell: lfp-8ah\\n"
+                             r"estimator: ekpf-dpr\\ndbc: b'\), not a bms-node-state file: "
+                             r"refused, it is never overwritten"):
+        store.claim()
+    with pytest.raises(StateWriteError, match="not written: holds something else"):
+        store.save({"soc": 0.5})
+    assert _untouched(path, FOREIGN, mtime)
+    assert not list(tmp_path.glob(".node.yaml.*.tmp"))
+
+
+@pytest.mark.parametrize("content", [
+    b"",  # empty: nothing to lose
+    b'{"format":"bms-node-state","version":1,"saved_at_unix_s":1.0,"sha',  # ours, cut short
+    b'{\n  "version": 2,\n  "format": "bms-node-state",\n  "payload": {}\n}\n',  # ours, edited
+])
+def test_empty_or_own_files_are_claimed_and_replaced(tmp_path: Path, content: bytes) -> None:
+    store = StateStore(tmp_path / "state.json")
+    store.path.write_bytes(content)
+    assert store.claim() is None
+    store.save({"soc": 0.5})
+    assert store.load() == {"soc": 0.5}
+    store.release()
+
+
+@pytest.mark.parametrize("content", [
+    b"not json at all", b"[1, 2, 3]", b'{"format": "something-else"}', b"\xff\xfe\x00",
+    b'{"payload": {}, "x": "' + b"y" * 5000 + b'", "format": "bms-node-state"}',  # too late
+])
+def test_what_does_not_look_like_a_state_file_is_foreign(tmp_path: Path,
+                                                         content: bytes) -> None:
+    store = StateStore(tmp_path / "state.json")
+    store.path.write_bytes(content)
+    with pytest.raises(persistence.StateFileForeign):
+        store.claim()
+    assert store.path.read_bytes() == content
+
+
+def test_a_second_claim_is_refused_naming_the_holder(tmp_path: Path) -> None:
+    first, second = StateStore(tmp_path / "state.json"), StateStore(tmp_path / "state.json")
+    assert first.claim() is None
+    assert first.lock_path == tmp_path / ".state.json.lock"
+    assert first.lock_path.read_text() == f"{os.getpid()}\n"
+    with pytest.raises(persistence.StateFileLocked,
+                       match=rf"state\.json: is in use by another process \(pid {os.getpid()}; "
+                             r"lock .*\.state\.json\.lock\): refused"):
+        second.claim()
+    first.release()
+    assert second.claim() is None  # released: free again
+    second.release()
+
+
+_HOLD = """
+import sys, time
+from bms_node.persistence import StateStore
+store = StateStore(sys.argv[1])
+assert store.claim() is None
+print("held", flush=True)
+time.sleep(30)
+"""
+
+
+def test_the_lock_holds_across_processes_and_dies_with_its_holder(tmp_path: Path) -> None:
+    path = tmp_path / "state.json"
+    holder = subprocess.Popen([sys.executable, "-c", _HOLD, str(path)], stdout=subprocess.PIPE,
+                              text=True)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline() == "held\n"
+        with pytest.raises(persistence.StateFileLocked, match=rf"\(pid {holder.pid}; lock"):
+            StateStore(path).claim()
+    finally:
+        holder.kill()
+        holder.wait()
+    store = StateStore(path)
+    assert store.claim() is None  # the kernel dropped the dead holder's lock
+    store.release()
+
+
+def test_claim_without_a_directory_reports_instead_of_raising(tmp_path: Path) -> None:
+    store = StateStore(tmp_path / "later" / "state.json")
+    problem = store.claim()
+    assert problem is not None and "cannot be opened" in problem
+    assert not (tmp_path / "later").exists()

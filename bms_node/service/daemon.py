@@ -45,6 +45,7 @@ import time
 from collections.abc import Callable, Iterable
 
 import can
+import numpy as np
 from can.interfaces.socketcan.socketcan import SocketcanBus
 
 from bms_node import persistence, systemd
@@ -91,6 +92,24 @@ def input_decoder(cfg: NodeConfig, codec: BmsCodec) -> MeasurementDecoder:
                              f"timing.sample_period_s {cfg.timing.sample_period_s:g} s: make "
                              "them equal")
     return decoder
+
+
+def resume_limits(cfg: NodeConfig, estimator: Estimator) -> persistence.ResumeLimits:
+    """The ranges a resumed state's numbers must lie in: currents within the cell file's
+    limits or the input limits (through the current sensor's calibration), whichever is
+    wider; voltages up to the cell's highest; a transient of at most a full swing per
+    sample summed over ``transient_tau_s``; Rp up to 10× the cell file's largest
+    resistances (the ohmic tracker's widest scale)."""
+    cell, lim = estimator.cell, cfg.input_limits
+    sensor = cfg.current_sensor
+    readings = (sensor.true_current_a(lim.current_min_a), sensor.true_current_a(lim.current_max_a))
+    low = min(cell.limits.current_min_a, *readings)
+    high = max(cell.limits.current_max_a, *readings)
+    tau_s = estimator.config.transient_tau_s
+    transient_a = (high - low) * (1.0 + tau_s / cfg.timing.sample_period_s)
+    rp_ohm = 10.0 * (float(np.max(cell.rb_ohm)) + float(np.max(cell.rpt_ohm))
+                     + float(np.max(cell.rpc_ohm)))
+    return persistence.ResumeLimits(low, high, cell.limits.voltage_max_v, transient_a, rp_ohm)
 
 
 class Daemon:
@@ -141,7 +160,17 @@ class Daemon:
         :raises can.CanError, OSError: the bus cannot be opened at start.
         """
         bus_cfg = self.cfg.bus
-        self.bus = self._open_bus()
+        if self._store is not None:
+            problem = self._store.claim()  # raises: another daemon's, or not a state file
+            if problem is not None:
+                log.warning("state file %s: not locked against a second daemon (%s)",
+                            self._store.path, problem)
+        try:
+            self.bus = self._open_bus()
+        except BaseException:
+            if self._store is not None:
+                self._store.release()
+            raise
         pack = ("" if not isinstance(self.codec, PackCodec) else
                 f" and {CELL_VOLTAGE} (0x{self.codec.frame_id(CELL_VOLTAGE):X}), a pack of "
                 f"{self.codec.cells} cells")
@@ -167,6 +196,8 @@ class Daemon:
                     last_sample = time.time() - (time.monotonic() - node.last_sample_s)
                     self._saver.submit(node.snapshot(), last_sample)
                 self._saver.close()
+            if self._store is not None:
+                self._store.release()
             systemd.stopping()
         if self.node is not None:
             log.info("stopped: %s", self.node.summary())
@@ -197,6 +228,8 @@ class Daemon:
                  else f"from the configured initial SOC {self.cfg.initial_soc}")
         try:
             saved = self._store.read()
+            persistence.check_resumable(self._store.path, saved.payload,
+                                        resume_limits(self.cfg, node.estimator))
             off_s = time.time() - saved.saved_at_unix_s
             widened = node.restore(saved.payload, off_s)
         except persistence.StateFileMissing as exc:

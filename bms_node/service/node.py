@@ -48,6 +48,7 @@ from bms_node.can.codec import (
     MeasurementDecoder,
     Status,
 )
+from bms_node.estimation.config import EstimatorConfig
 from bms_node.estimation.rest import RestVerdict
 from bms_node.model.params import CellParams
 from bms_node.service.config import NodeConfig
@@ -104,9 +105,11 @@ class Estimate(Protocol):
 
 
 class Estimator(Protocol):
-    """The part of :func:`bms_node.estimation.make_estimator`'s result the node uses."""
+    """The part of :func:`bms_node.estimation.make_estimator`'s result the node (and the
+    daemon's resume check) uses."""
 
     cell: CellParams
+    config: EstimatorConfig
 
     def step(self, current_a: float, voltage_v: float, dt_s: float) -> Estimate: ...
 
@@ -164,6 +167,9 @@ class EstimatorNode:
                                     cfg.initial_soc if cfg.initial_soc is not None else 0.0,
                                     1.0, 0.0, 0.0, 0.0, 0.0)
         self._needs_voltage_init = cfg.initial_soc is None
+        # the estimator as made: a re-initialization after a failed step starts from it,
+        # so nothing the failure (or a resumed state) left behind survives it
+        self._fresh = estimator.snapshot()
         # what the first full rest check after the start checks (for its log line), or
         # None once it is done
         self._rest_check: str | None = ("estimate from the first voltage"
@@ -361,6 +367,8 @@ class EstimatorNode:
         start = time.perf_counter()
         try:
             if not self.initialized and self._needs_voltage_init:
+                if self.fault:
+                    est.restore(self._fresh)
                 est.init_from_voltage(sample.voltage_v)
             out = est.step(current_a, sample.voltage_v, dt_s)
             values = (out.soc, out.soc_std, out.wp, out.up_v, out.rp_ohm, out.innovation_v)

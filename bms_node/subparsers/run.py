@@ -12,6 +12,7 @@ import can
 
 from bms_node.can.bus import BusConfigError
 from bms_node.can.codec import DbcError
+from bms_node.persistence import StateFileForeign, StateFileLocked
 from bms_node.service.config import (
     ENV_CONFIG,
     SYSTEM_CONFIG,
@@ -74,6 +75,9 @@ def _run(args: argparse.Namespace) -> int:
         return EXIT_CONFIG
     try:
         return daemon.run()
+    except (StateFileForeign, StateFileLocked) as exc:  # another daemon's, or not ours
+        log.error("%s (%s: key 'state_file')", exc, cfg.source)
+        return EXIT_CONFIG
     except BusConfigError as exc:  # retrying cannot help: keep systemd from restarting
         log.error("%s: bus.interface/bus.channel (--interface/--channel) %s %s: %s",
                   cfg.source, cfg.bus.interface, cfg.bus.channel, exc)

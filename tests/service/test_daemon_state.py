@@ -3,6 +3,7 @@ saved SOC, survives a corrupted file (OCV start, a clear log line), and saves at
 
 import dataclasses
 import logging
+import os
 import re
 import threading
 import time
@@ -15,6 +16,7 @@ import pytest
 from bms_node import persistence
 from bms_node.can.codec import BmsCodec, Status
 from bms_node.can.cycles import CycleAssembler
+from bms_node.cli import main
 from bms_node.estimation import make_estimator
 from bms_node.model.cell import load_cell
 from bms_node.service.config import load_config, with_overrides
@@ -139,3 +141,69 @@ def test_resume_widens_for_the_time_off_and_refuses_an_old_state(channel, tmp_pa
             age = re.search(r"saved (\d+) s ago; at up to 32 A", line)
             assert age is not None and 3600 <= int(age.group(1)) <= 3610, line
             assert "(OCV)" in line
+
+
+@pytest.fixture
+def restore_logging():
+    """``bms-node run`` configures the bms_node logger; undo it for the other tests."""
+    logger = logging.getLogger("bms_node")
+    saved = logger.handlers[:], logger.level, logger.propagate
+    yield
+    logger.handlers[:], logger.level, logger.propagate = saved
+
+
+def test_a_second_daemon_on_the_same_state_file_refuses(channel, tmp_path, capsys,
+                                                        restore_logging):
+    state = tmp_path / "state.json"
+    first = Running(channel, state, initial_soc=0.7)
+    try:
+        first.collect(lambda: first.cycles)
+        status = main(["run", "--config", str(NODE_YAML), "--interface", "virtual",
+                       "--channel", channel, "--estimator", "ekf-dpr", "--initial-soc", "0.7",
+                       "--state-file", str(state)])
+        # (the first daemon, in this process, logs through the handler run installed)
+        err = [line for line in capsys.readouterr().err.splitlines()
+               if "bms_node.run" in line or "Traceback" in line]
+        first.play(10)
+        first.collect(lambda: first.cycles[-1].rx_accepted == 10)  # the first one unharmed
+    finally:
+        first.stop()
+    assert status == 78
+    assert len(err) == 1, err
+    assert (f"state file {state}: is in use by another process (pid {os.getpid()}; lock "
+            f"{tmp_path / '.state.json.lock'}): refused") in err[0]
+    assert persistence.StateStore(state).load()["estimate"]["soc"] == pytest.approx(
+        first.cycles[-1].soc, abs=1e-4)  # saved at exit by the first daemon
+
+
+def test_a_hand_edited_state_with_a_recomputed_checksum_is_not_resumed(channel, tmp_path,
+                                                                       caplog):
+    """previous_current_a 1e308, saved through StateStore (so the checksum fits): refused
+    at the start (OCV start, one ERROR line naming the field), no FAULT afterwards."""
+    state = tmp_path / "state.json"
+    first = Running(channel, state, initial_soc=0.7)
+    try:
+        first.collect(lambda: first.cycles)
+        first.play(20)
+        first.collect(lambda: first.cycles[-1].rx_accepted == 20)
+    finally:
+        first.stop()
+    store = persistence.StateStore(state)
+    saved = store.read()
+    saved.payload["estimator"]["previous_current_a"] = 1e308
+    store.save(saved.payload, saved.saved_at_unix_s)
+    with caplog.at_level(logging.INFO, logger="bms_node"):
+        second = Running(channel, state, initial_soc=None)
+        try:
+            second.collect(lambda: second.cycles)
+            assert second.cycles[0].status is Status.INITIALIZING
+            second.play(10, start=20)
+            second.collect(lambda: second.cycles[-1].rx_accepted == 10)
+        finally:
+            second.stop()
+    assert Status.FAULT not in {c.status for c in second.cycles}
+    lines = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+    assert len(lines) == 1, lines
+    assert lines[0].startswith(f"cannot resume: state file {state}: "
+                               "estimator.previous_current_a = 1e+308 outside [-100, 100] A")
+    assert lines[0].endswith("(OCV)")

@@ -120,6 +120,14 @@ START_UP_CASES = {
                           ["key 'state_file'", "is a FIFO"]),
     "state file a symlink": (lambda t: ["--state-file", str(_symlink(t))], 78,
                              ["key 'state_file'", "is a symbolic link"]),
+    "state file a node.yaml": (lambda t: ["--state-file", str(_write(
+        t / "node.yaml", NODE_YAML.read_bytes()))], 78,
+        ["node.yaml: holds something else", "never overwritten", "key 'state_file'"]),
+    "cell not UTF-8": (lambda t: ["--cell", str(_write(t / "c.yaml", b"name: caf\xe9\n"))],
+                       78, ["c.yaml: not UTF-8 text (byte 9)"]),
+    "cell with a duplicate key": (lambda t: ["--cell", str(_write(
+        t / "c.yaml", (ROOT / "config" / "cells" / "lfp-8ah.yaml").read_bytes()
+        + b"capacity_ah: 9\n"))], 78, ["c.yaml: line", "duplicate key 'capacity_ah'"]),
 }
 
 
@@ -138,6 +146,9 @@ def test_start_up_errors_are_one_line_and_the_right_status(case, tmp_path, capsy
         assert word in err
     if case == "state file a symlink":
         assert (tmp_path / "target").read_text() == "keep me"
+    if case == "state file a node.yaml":  # refused before anything was written to it
+        assert (tmp_path / "node.yaml").read_bytes() == NODE_YAML.read_bytes()
+        assert not list(tmp_path.glob(".node.yaml.*.tmp"))
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root reads any file")

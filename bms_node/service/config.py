@@ -67,12 +67,14 @@ class TimingConfig:
     sample) switches the status to input stale; ``watchdog_period_s`` is how often the
     watchdog checks and, while no samples arrive, publishes.
 
-    ``max_pace``: measurement time may run at most this many times faster than wall time
-    (time-scaled replays: ``bms-sim --time-scale``, ``canplayer``, the demo); over any
-    stretch of wall time the estimator steps through at most ``max_pace`` × that time +
-    ``pace_burst_s`` of measurement time, and samples beyond it are dropped (counted as
-    missed cycles, status input conflict). 1.05 would suit a vehicle, where only real time
-    is legitimate.
+    ``max_pace``: measurement time may be corrected with the voltage at most this many
+    times faster than wall time (time-scaled replays: ``bms-sim --time-scale``,
+    ``canplayer``, the demo); over any stretch of wall time the estimator steps through at
+    most ``max_pace`` × that time + ``pace_burst_s`` of measurement time. Samples beyond it
+    are shed (counted as missed cycles, status input conflict, nothing published): their
+    voltage is not used, but their time and charge are (a time update without a
+    measurement, σ growing over it). 1.05 would suit a vehicle, where only real time is
+    legitimate.
     """
 
     sample_period_s: float = 0.1

@@ -346,8 +346,8 @@ class Daemon:
 
     def _readable(self) -> None:
         """Read what waits (up to ``MAX_FRAMES_PER_WAKE`` frames), then handle it in order;
-        all but the last are marked as not the newest (the node skips them when it sheds
-        load, see :meth:`EstimatorNode.on_frame`)."""
+        all but the last are marked as not the newest (near the end of the pace budget the
+        node keeps a sample's worth of it for the newest, see :meth:`EstimatorNode.on_frame`)."""
         batch: list[can.Message] = []
         failure: Exception | None = None
         drained = False

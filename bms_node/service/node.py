@@ -7,15 +7,21 @@ to send, so the same object runs under the daemon's event loop and in unit tests
 Timing model: one estimator step per accepted measurement sample, with Δt taken from the
 measurement's own time base (alive-counter steps × ``sample_period_s``), never from the
 wall clock. The wall clock only drives the watchdog (stale input, publishing while no
-samples arrive) and bounds the measurement clock: over any stretch of wall time the
-estimator steps through at most ``timing.max_pace`` × that time + ``timing.pace_burst_s``
-of measurement time (a token bucket, refilled at ``max_pace`` per wall second, capped at
-``pace_burst_s``). A sample beyond the budget is dropped ("shed": counted as accepted and
-as a missed cycle, no step, nothing published), and while shedding only the newest frame
-of a backlog is stepped, so a flood can neither run the model clock ahead nor leave a
-backlog that is replayed after it. Shedding and a second sender on the ID (interleaved or
-repeated alive counters, see :mod:`bms_node.service.rx`) set the status input conflict for
-``CONFLICT_HOLD_S``.
+samples arrive) and bounds how much measurement time the estimator *corrects* with the
+voltage: over any stretch of wall time at most ``timing.max_pace`` × that time +
+``timing.pace_burst_s`` of it (a token bucket, refilled at ``max_pace`` per wall second,
+capped at ``pace_burst_s``). A sample beyond the budget is "shed": counted as accepted and
+as a missed cycle, nothing published, its voltage unused, but its time and its charge
+kept: the shed samples since the last step are integrated by a time update without a
+measurement (their charge at their mean current over their span, at most
+``SHED_SPAN_MAX_S`` at a time, σ growing by the process noise over it) before the next
+step, tick or snapshot. A frame with more waiting behind it (``newest`` False) leaves one
+sample's budget for the newest, so a backlog steps its newest sample; once the backlog is
+gone, only the budget decides, and shedding stops with it. Shedding and a second sender on
+the ID (interleaved or repeated alive counters, see :mod:`bms_node.service.rx`) set the
+status input conflict for ``CONFLICT_HOLD_S``; while a second sender is reported, a shed
+frame is a duplicate and is dropped without its charge (each accepted sample counts one
+period at most at real time).
 
 Starts: a resumed state's SOC σ is widened by what the time off could have done (the cell's
 largest current over that time: a pack can be charged or driven while the daemon is off); a
@@ -72,6 +78,9 @@ SECOND_SENDER_WINDOW_S = 1.0
 SECOND_SENDER_SLACK_S = 0.3
 #: SOC σ of knowing nothing (uniform on [0, 1]): a resumed state widened to this is dropped
 UNIFORM_SOC_STD = math.sqrt(1.0 / 12.0)
+#: shed samples are integrated in spans of at most this much measurement time (s; one
+#: substep of the estimator's time update)
+SHED_SPAN_MAX_S = 1.0
 
 
 class Estimate(Protocol):
@@ -112,6 +121,8 @@ class Estimator(Protocol):
     config: EstimatorConfig
 
     def step(self, current_a: float, voltage_v: float, dt_s: float) -> Estimate: ...
+
+    def predict_only(self, current_a: float, dt_s: float) -> Estimate: ...
 
     def init_from_voltage(self, voltage_v: float) -> object: ...
 
@@ -183,6 +194,8 @@ class EstimatorNode:
         self._foreign_seen = 0  # validator.foreign_frames already looked at
         self._foreign_times: list[float] = []  # the last SECOND_SENDER_FRAMES of them
         self._shedding_until_s = -math.inf
+        self._shed_span_s = 0.0  # measurement time of the shed samples not yet integrated
+        self._shed_charge_c = 0.0  # their charge (A·s, calibrated current)
         self._log = RateLimitedLog(log)  # rejections, bus errors, model mismatch
 
     # --- events -----------------------------------------------------------------------
@@ -191,7 +204,8 @@ class EstimatorNode:
         """Handle a frame from the bus; returns the frames to publish (empty if rejected).
 
         :param newest: False if more frames already wait behind this one (the daemon's
-            receive batch): while the node is shedding load, such a frame is only checked.
+            receive batch): such a frame is stepped only if the pace budget still holds one
+            more sample after it (for the newest), else shed.
 
         A SocketCAN error frame (the controller's report of bus-off, error passive, ...) is
         not an input frame: it is counted in ``diag.bus_errors`` and logged (rate-limited).
@@ -214,7 +228,8 @@ class EstimatorNode:
         timing = self.cfg.timing
         # the pace budget: measurement time may not run ahead of wall time × max_pace
         pace, burst_s = timing.max_pace, timing.pace_burst_s
-        if now_s < self._second_sender_until_s:
+        second_sender = now_s < self._second_sender_until_s
+        if second_sender:
             periods = 1
             pace, burst_s = min(pace, 1.0), min(burst_s, SECOND_SENDER_SLACK_S)
         self.diag.rx_accepted += 1
@@ -223,19 +238,31 @@ class EstimatorNode:
         credit = min(self._credit_s + pace * (now_s - self._credit_at_s), burst_s)
         self._credit_at_s = now_s
         dt_budget = periods * period
-        if dt_budget > credit + 1e-9 or (not newest and now_s < self._shedding_until_s):
+        if dt_budget + (0.0 if newest else period) > credit + 1e-9:
             self._credit_s = credit
             self._shed(now_s, pace)
+            if not second_sender:  # a real sample: its time and charge still count
+                dt_s = self._advance(periods)
+                current_a = self.cfg.current_sensor.true_current_a(sample.current_a)
+                self._shed_span_s += dt_s
+                self._shed_charge_c += current_a * dt_s
+                if self._shed_span_s >= SHED_SPAN_MAX_S - 1e-9:
+                    self._integrate_shed()
             return []
         self._credit_s = credit - dt_budget
-        # sample time t = (sample index) × period, Δt = t_k − t_(k−1): the same floats as
-        # a recording's time_s = k × period gives bms-node evaluate, so both agree exactly
-        previous = self._sample_index
-        self._sample_index += periods
-        dt_s = (self._sample_index * period - previous * period) if previous >= 0 else period
-        self._step(sample, dt_s, now_s)
+        self._integrate_shed()
+        self._step(sample, self._advance(periods), now_s)
         self._watch.tick_publishing = False
         return self._publish(now_s, stale=False)
+
+    def _advance(self, periods: int) -> float:
+        """Count ``periods`` more sample periods; the Δt (s) to the previous sample."""
+        # sample time t = (sample index) × period, Δt = t_k − t_(k−1): the same floats as
+        # a recording's time_s = k × period gives bms-node evaluate, so both agree exactly
+        period = self.cfg.timing.sample_period_s
+        previous = self._sample_index
+        self._sample_index += periods
+        return (self._sample_index * period - previous * period) if previous >= 0 else period
 
     def on_tick(self, now_s: float, publish: bool = True) -> list[can.Message]:
         """Watchdog, every ``watchdog_period_s``: publish if the sample-driven publication
@@ -245,6 +272,7 @@ class EstimatorNode:
         :param publish: False while there is no bus to publish on (no frames are encoded;
             the stale bookkeeping still runs).
         """
+        self._integrate_shed()
         stale = self._watch.tick(now_s)
         if stale is None:
             return []
@@ -272,7 +300,9 @@ class EstimatorNode:
         return self._publish(now_s, stale=self._watch.stale)
 
     def snapshot(self) -> dict:
-        """JSON-able state to resume from (estimator snapshot + last estimate)."""
+        """JSON-able state to resume from (estimator snapshot + last estimate), up to the
+        last accepted sample (shed ones integrated first)."""
+        self._integrate_shed()
         e = self.estimate
         return {"estimator": self.estimator.snapshot(),
                 "estimate": {"soc": e.soc, "soc_std": e.soc_std, "wp": e.wp, "up_v": e.up_v,
@@ -349,17 +379,42 @@ class EstimatorNode:
             self._second_sender_until_s = now_s + CONFLICT_HOLD_S
 
     def _shed(self, now_s: float, pace: float) -> None:
-        """Drop an accepted sample beyond the pace budget (``pace`` × wall time; a gap in
-        measurement time)."""
+        """Count an accepted sample beyond the pace budget (``pace`` × wall time) as shed:
+        no step, no voltage update, nothing published (the caller keeps its charge)."""
         self.diag.shed += 1
         self.diag.missed_cycles += 1
         if now_s >= self._shedding_until_s:
             log.warning("input conflict: measurement frames faster than %g x real time "
-                        "(%s): dropping samples beyond it, stepping only the newest of a "
-                        "backlog", pace, "timing.max_pace" if pace == self.cfg.timing.max_pace
-                        else "a second sender")
+                        "(%s): samples beyond it are integrated without their voltage, "
+                        "stepping the newest of a backlog", pace,
+                        "timing.max_pace" if pace == self.cfg.timing.max_pace
+                        else "a second sender: its frames dropped")
         self._shedding_until_s = now_s + CONFLICT_HOLD_S
         self._conflict_until_s = max(self._conflict_until_s, now_s + CONFLICT_HOLD_S)
+
+    def _integrate_shed(self) -> None:
+        """Advance the estimator over the shed samples not yet integrated: a time update
+        without a measurement at their mean (calibrated) current over their span, so their
+        charge counts and the SOC σ grows by the process noise over it. Before the
+        estimator has a SOC (a start or re-initialization from the voltage still to come)
+        there is nothing to advance."""
+        span_s, charge_c = self._shed_span_s, self._shed_charge_c
+        self._shed_span_s = self._shed_charge_c = 0.0
+        if span_s <= 0.0 or (not self.initialized and self._needs_voltage_init):
+            return
+        try:
+            out = self.estimator.predict_only(charge_c / span_s, span_s)
+            values = (out.soc, out.soc_std, out.wp, out.up_v, out.rp_ohm)
+            if not all(math.isfinite(v) for v in values):
+                raise FloatingPointError(f"non-finite estimate {values}")
+        except Exception as exc:  # as for a failing step: FAULT, re-init from the voltage
+            log.error("estimator time update over %.2f s of shed samples failed: %s",
+                      span_s, exc)
+            self.fault = True
+            self.initialized = False
+            self._needs_voltage_init = True
+            return
+        self.estimate = EstimateOut(self.estimate.status, *values, 0.0)
 
     def _step(self, sample: Measurement, dt_s: float, now_s: float) -> None:
         est = self.estimator

@@ -13,7 +13,7 @@ from bms_node.calibration import CurrentSensor
 from bms_node.can.codec import BmsCodec, Measurement, Status
 from bms_node.model.cell import load_cell
 from bms_node.service.config import load_config
-from bms_node.service.node import EstimatorNode
+from bms_node.service.node import SHED_SPAN_MAX_S, EstimatorNode
 
 NODE_YAML = Path(__file__).resolve().parents[2] / "config" / "node.yaml"
 
@@ -48,6 +48,13 @@ class RecordingEstimator:
         self.fail_next = None
         return SimpleNamespace(soc=self.soc, soc_std=std, up_v=0.001, wp=0.2, rp_ohm=0.003,
                                innovation_v=0.0005, model_mismatch_v=self.mismatch_v,
+                               rb_scale=1.0, rest=None)
+
+    def predict_only(self, current_a, dt_s):
+        self.calls.append(("predict", current_a, dt_s))
+        self.soc += current_a * dt_s / 28800.0
+        return SimpleNamespace(soc=self.soc, soc_std=0.01, up_v=0.001, wp=0.2, rp_ohm=0.003,
+                               innovation_v=float("nan"), model_mismatch_v=0.0,
                                rb_scale=1.0, rest=None)
 
     def snapshot(self):
@@ -313,14 +320,19 @@ def test_one_sender_with_replays_and_jumps_now_and_then_is_no_conflict(codec):
         assert node.status != Status.INPUT_CONFLICT
 
 
+def predicted_time(est):
+    return sum(c[2] for c in est.calls if c[0] == "predict")
+
+
 @pytest.mark.parametrize("max_pace", [25.0, 1.0])
 @pytest.mark.parametrize("batch", [1, 16])
-def test_a_flood_is_shed_reported_and_never_runs_the_model_clock_ahead(codec, caplog,
-                                                                        batch, max_pace):
-    """1000 valid frames/s for 5 s: measurement time never more than pace_burst_s (1 s)
-    ahead of max_pace × wall time (shipped 25, for replays; 1: never more than 1 s ahead of
-    the wall clock itself), the status says input conflict within 1 s, and once the flood
-    ends the node is back to one cycle per sample in real time."""
+def test_a_flood_is_shed_reported_and_keeps_its_charge(codec, caplog, batch, max_pace):
+    """1000 valid frames/s for 5 s: the voltage corrects at most pace_burst_s (1 s) of
+    measurement time beyond max_pace × wall time (shipped 25, for replays; 1: real time),
+    the rest is shed, but every sample's time and charge count (issue 23: a shed sample
+    advanced nothing, its charge was lost); the status says input conflict within 1 s;
+    a backlog after the flood is not stepped sample by sample; once the flood ends, the
+    node is back to one cycle per sample in real time at once."""
     node, est = make(codec, initial_soc=0.5)
     node.cfg = dataclasses.replace(node.cfg, timing=dataclasses.replace(node.cfg.timing,
                                                                         max_pace=max_pace))
@@ -328,7 +340,7 @@ def test_a_flood_is_shed_reported_and_never_runs_the_model_clock_ahead(codec, ca
     ahead = []
     orig_step = est.step
 
-    def step(current_a, voltage_v, dt_s):  # record how far ahead each step is
+    def step(current_a, voltage_v, dt_s):  # record how far ahead each corrected step is
         ahead.append(model_time(est) + dt_s - timing.max_pace * (now[0] - 1.0))
         return orig_step(current_a, voltage_v, dt_s)
 
@@ -348,11 +360,16 @@ def test_a_flood_is_shed_reported_and_never_runs_the_model_clock_ahead(codec, ca
     assert max(ahead) <= timing.pace_burst_s + 1e-9
     assert model_time(est) <= timing.max_pace * 5.0 + timing.pace_burst_s + 1e-9
     assert node.diag.shed >= n - (timing.max_pace * 5.0 + timing.pace_burst_s) / 0.1
+    node.on_tick(now[0])  # integrates what is still pending
+    # every sample's time and charge: the counter's 500 s, -5 A throughout
+    assert model_time(est) + predicted_time(est) == pytest.approx(n * 0.1, abs=1e-9)
+    assert est.soc == pytest.approx(0.5 - 5.0 * n * 0.1 / 28800.0, abs=1e-12)
+    assert max(c[2] for c in est.calls if c[0] == "predict") <= SHED_SPAN_MAX_S + 1e-9
     first_conflict = next(t for t, s in pub if s == Status.INPUT_CONFLICT)
     assert first_conflict - 1.0 <= 1.0
     assert f"faster than {max_pace:g} x real time" in caplog.text
     # the flood ends; a backlog of 300 frames is read in batches of 64 right after it
-    steps = len(est.calls)
+    steps = model_time(est)
     t_end = now[0]
     after = []
     for start in range(0, 300, 64):
@@ -361,7 +378,7 @@ def test_a_flood_is_shed_reported_and_never_runs_the_model_clock_ahead(codec, ca
             after += node.on_frame(meas(codec, k % 15, -5.0, 3.3), t_end + 0.001,
                                    newest=k == ks[-1])
     assert len(after) <= 4 * 5  # at most one cycle per batch, not 4 frames per frame
-    assert len(est.calls) - steps <= 5
+    assert model_time(est) - steps <= 5 * 0.1 + 1e-9
     # then the pack at 10 Hz: one cycle per sample, conflict over after CONFLICT_HOLD_S (at
     # pace 1 the credit refills only as fast as real time spends it: the first sample, 99 ms
     # after the backlog, is shed)
@@ -375,6 +392,8 @@ def test_a_flood_is_shed_reported_and_never_runs_the_model_clock_ahead(codec, ca
         statuses.append(decoded(codec, out)["BMS_SOC"]["Status"])
     assert shed <= (0 if max_pace > 1.0 else 1)
     assert statuses[-1] == Status.TRACKING and Status.INPUT_CONFLICT in statuses
+    assert model_time(est) + predicted_time(est) == pytest.approx((n + 340) * 0.1, abs=1e-9)
+    assert est.soc == pytest.approx(0.5 - 5.0 * (n + 340) * 0.1 / 28800.0, abs=1e-12)
 
 
 @pytest.mark.parametrize(("period_s", "stall_every", "stall_s"),

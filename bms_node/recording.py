@@ -27,6 +27,8 @@ MAX_LINE_CHARS = 1 << 20
 LIMITS = {"time_s": (-1e9, 1e10), "current_a": (-1e5, 1e5), "voltage_v": (0.0, 1e3),
           "soc_true": (-0.01, 1.01), "up_true_v": (-1e3, 1e3)}
 MAX_TIME_STEP_S = 86400.0  # one day; the model sub-steps at 1 s, so a step costs its length
+#: rows parsed at a time by :func:`read_csv` (its text is what it holds besides the arrays)
+CHUNK_ROWS = 1 << 14
 
 
 class RecordingError(ValueError):
@@ -53,10 +55,11 @@ class Recording:
                 raise RecordingError(
                     f"{self.source}: column {name!r} has {len(value)} samples, expected {n}"
                 )
-        if n > 1:
-            bad = np.flatnonzero(np.diff(self.time_s) <= 0)
+        for start in range(0, n - 1, CHUNK_ROWS):  # in blocks: no second array as long
+            block = self.time_s[start:start + CHUNK_ROWS + 1]
+            bad = np.flatnonzero(np.diff(block) <= 0)
             if bad.size:
-                r = int(bad[0])
+                r = start + int(bad[0])
                 raise RecordingError(
                     f"{self.source}: time_s not strictly increasing at row {r + 3} "
                     f"({self.time_s[r + 1]:g} s after {self.time_s[r]:g} s): time_s is each "
@@ -108,9 +111,99 @@ def _lines(fh: TextIO, path: Path):
         yield line
 
 
+def _count_lines(path: Path) -> int:
+    """Lines in the (decompressed) file: an upper bound of its CSV rows."""
+    opener = gzip.open if path.suffix.lower() == ".gz" else open
+    lines, last = 0, b"\n"
+    with opener(path, "rb") as fh:
+        while block := fh.read(1 << 20):
+            lines += block.count(b"\n")
+            last = block[-1:]
+    return lines + (last != b"\n")
+
+
+class _Columns:
+    """The numeric columns of a CSV, filled chunk by chunk into arrays preallocated for
+    ``capacity`` rows (memory: 8 bytes per value, one chunk of rows as text besides), with
+    each value checked: a strict decimal number (no ``_`` digit separators, no non-ASCII
+    digits, both of which Python's ``float`` accepts: "3_3" read as 33 V), finite, within
+    ``limits``, time steps at most :data:`MAX_TIME_STEP_S`."""
+
+    def __init__(self, path: Path, index: Mapping[str, int], names: Mapping[str, str],
+                 limits: Mapping[str, tuple[float, float]], capacity: int) -> None:
+        self.path, self.names, self.limits = path, names, limits
+        self.keys = [k for k in (*REQUIRED, *OPTIONAL_FLOAT) if names[k] in index]
+        self.index = {k: index[names[k]] for k in self.keys}
+        self.values = {k: np.empty(capacity) for k in self.keys}
+        self.segment_at = index.get(names["segment"], -1)
+        self.segment = np.empty(capacity, dtype=object) if self.segment_at >= 0 else None
+        self._labels: dict[str, str] = {}  # one str object per distinct segment label
+        self.rows = 0
+
+    def add(self, chunk: list[list[str]]) -> None:
+        """Parse and check rows ``chunk`` (the rows after the ones added so far)."""
+        start, stop = self.rows, self.rows + len(chunk)
+        if stop > len(self.values["time_s"]):
+            raise RecordingError(f"{self.path}: changed while read (more rows than lines)")
+        for key in self.keys:
+            self.values[key][start:stop] = self._parse(chunk, key, start)
+        time_s = self.values["time_s"]
+        steps = np.diff(time_s[max(0, start - 1):stop])
+        big = np.flatnonzero(steps > MAX_TIME_STEP_S)
+        if big.size:
+            r = max(0, start - 1) + int(big[0])
+            raise RecordingError(f"{self.path}: row {r + 3}, column {self.names['time_s']!r}: "
+                                 f"time step {steps[big[0]]:g} s, more than "
+                                 f"{MAX_TIME_STEP_S:g} s")
+        if self.segment is not None:
+            i, labels = self.segment_at, self._labels
+            self.segment[start:stop] = [labels.setdefault(row[i], row[i]) if i < len(row)
+                                        else "" for row in chunk]
+        self.rows = stop
+
+    def _parse(self, chunk: list[list[str]], key: str, start: int) -> np.ndarray:
+        i, name = self.index[key], self.names[key]
+        out = None
+        try:  # fast path; on failure the row loop below names the bad row
+            cells = [row[i] for row in chunk]
+            joined = "".join(cells)
+            if "_" not in joined and joined.isascii():
+                out = np.array(cells, dtype=float)
+        except (ValueError, IndexError):
+            pass
+        if out is not None and np.all(np.isfinite(out)):
+            return self._bounded(out, key, start)
+        for r, row in enumerate(chunk, start=start):
+            cell = row[i] if i < len(row) else None
+            try:
+                if cell is None or "_" in cell or not cell.isascii():
+                    raise ValueError(cell)
+                value = float(cell)
+            except ValueError:
+                raise RecordingError(
+                    f"{self.path}: row {r + 2}, column {name!r}: not a number: "
+                    f"{'<missing>' if cell is None else cell[:80]!r}") from None
+            if not np.isfinite(value):
+                raise RecordingError(f"{self.path}: row {r + 2}, column {name!r}: {value}")
+        raise AssertionError("unreachable: the fast path failed on a valid chunk")
+
+    def _bounded(self, out: np.ndarray, key: str, start: int) -> np.ndarray:
+        lo, hi = self.limits[key]
+        bad = np.flatnonzero(~((out >= lo) & (out <= hi)))
+        if bad.size:
+            r = start + int(bad[0])
+            raise RecordingError(f"{self.path}: row {r + 2}, column {self.names[key]!r}: "
+                                 f"{out[bad[0]]:g} outside [{lo:g}, {hi:g}]"
+                                 + (" (soc_true is a fraction)" if key == "soc_true" else ""))
+        return out
+
+
 def read_csv(path: str | Path, columns: Mapping[str, str] | None = None,
              limits: Mapping[str, tuple[float, float]] | None = None) -> Recording:
-    """Read a recording CSV (gzip-compressed if the name ends in ``.gz``).
+    """Read a recording CSV (gzip-compressed if the name ends in ``.gz``), streamed: the
+    file is counted once, then parsed :data:`CHUNK_ROWS` rows at a time into arrays made
+    for it (memory: 8 bytes per number, about 32 bytes a row for four columns; a 10 M-row
+    file once took 3.4 GB as rows of text).
 
     :param columns: maps our column name (``time_s``, ``current_a``, ...) to the file's
         header name, for files that name their columns differently.
@@ -120,11 +213,26 @@ def read_csv(path: str | Path, columns: Mapping[str, str] | None = None,
     path = Path(path)
     names = {key: key for key in (*REQUIRED, *OPTIONAL_FLOAT, "segment")}
     names.update(columns or {})
+    blanks = 0  # blank rows since the last data row: trailing ones are dropped
     try:
         with open_text(path) as fh:
             reader = csv.reader(_lines(fh, path))
             header = [h.strip() for h in next(reader)]
-            rows = list(reader)
+            index = _header_index(path, header, names)
+            table = _Columns(path, index, names, limits, _count_lines(path))
+            chunk: list[list[str]] = []
+            for row in reader:
+                if not any(cell.strip() for cell in row):
+                    blanks += 1
+                    continue
+                if blanks:
+                    raise RecordingError(f"{path}: row {table.rows + len(chunk) + 2}: a blank "
+                                         "row between data rows")
+                chunk.append(row)
+                if len(chunk) >= CHUNK_ROWS:
+                    table.add(chunk)
+                    chunk = []
+            table.add(chunk)
     except FileNotFoundError:
         raise RecordingError(f"{path}: no such file") from None
     except IsADirectoryError:
@@ -135,10 +243,22 @@ def read_csv(path: str | Path, columns: Mapping[str, str] | None = None,
         raise RecordingError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     except (OSError, EOFError, csv.Error) as exc:
         raise RecordingError(f"{path}: cannot read: {' '.join(str(exc).split())}") from None
-    while rows and not any(cell.strip() for cell in rows[-1]):
-        rows.pop()  # trailing blank lines
-    if not rows:
+    n = table.rows
+    if not n:
         raise RecordingError(f"{path}: header only, no data rows")
+    v = table.values
+
+    def cut(key: str) -> np.ndarray | None:
+        return v[key][:n] if key in v else None
+
+    return Recording(
+        v["time_s"][:n], v["current_a"][:n], v["voltage_v"][:n], cut("soc_true"),
+        cut("up_true_v"), None if table.segment is None else table.segment[:n], str(path),
+    )
+
+
+def _header_index(path: Path, header: list[str], names: Mapping[str, str]) -> dict[str, int]:
+    """Column positions by header name; refuses a name given twice or a missing column."""
     seen: set[str] = set()
     for h in header:
         if h in seen and h:
@@ -148,61 +268,7 @@ def read_csv(path: str | Path, columns: Mapping[str, str] | None = None,
     for key in REQUIRED:
         if names[key] not in index:
             raise RecordingError(f"{path}: missing column {names[key]!r} (have {header})")
-
-    def column(key: str) -> np.ndarray | None:
-        if names[key] not in index:
-            return None
-        i = index[names[key]]
-        try:  # fast path; on failure the row loop below names the bad row
-            out = np.array([row[i] for row in rows], dtype=float)
-            if np.all(np.isfinite(out)):
-                return out
-        except (ValueError, IndexError):
-            pass
-        out = np.empty(len(rows))
-        for r, row in enumerate(rows):
-            try:
-                out[r] = float(row[i])
-            except (ValueError, IndexError):
-                raise RecordingError(
-                    f"{path}: row {r + 2}, column {names[key]!r}: not a number: "
-                    f"{row[i] if i < len(row) else '<missing>'!r}"
-                ) from None
-            if not np.isfinite(out[r]):
-                raise RecordingError(f"{path}: row {r + 2}, column {names[key]!r}: {out[r]}")
-        return out
-
-    def bounded(key: str) -> np.ndarray | None:
-        out = column(key)
-        if out is None:
-            return None
-        lo, hi = limits[key]
-        bad = np.flatnonzero(~((out >= lo) & (out <= hi)))
-        if bad.size:
-            r = int(bad[0])
-            raise RecordingError(f"{path}: row {r + 2}, column {names[key]!r}: {out[r]:g} "
-                                 f"outside [{lo:g}, {hi:g}]"
-                                 + (" (soc_true is a fraction)" if key == "soc_true" else ""))
-        return out
-
-    time_s = bounded("time_s")
-    assert time_s is not None
-    if time_s.size > 1:
-        steps = np.diff(time_s)
-        big = np.flatnonzero(steps > MAX_TIME_STEP_S)
-        if big.size:
-            r = int(big[0])
-            raise RecordingError(f"{path}: row {r + 3}, column {names['time_s']!r}: time step "
-                                 f"{steps[r]:g} s, more than {MAX_TIME_STEP_S:g} s")
-
-    segment = None
-    if names["segment"] in index:
-        i = index[names["segment"]]
-        segment = np.array([row[i] if i < len(row) else "" for row in rows], dtype=object)
-    return Recording(
-        time_s, bounded("current_a"), bounded("voltage_v"),  # type: ignore[arg-type]
-        bounded("soc_true"), bounded("up_true_v"), segment, str(path),
-    )
+    return index
 
 
 def write_csv(recording: Recording, path: str | Path) -> None:

@@ -24,11 +24,19 @@ Time base (the sample index × the sample period, never the raw log timestamps):
 SIM_Truth frames, where present (native logs), give ``soc_true`` and ``up_true_v`` (matched
 by alive counter to the measurement just before them); if the log ends between a
 measurement and its truth frame, that last measurement is dropped.
+
+A log cut short (a copy interrupted, a logger killed) is read up to where it stops and
+reported with a warning (logger ``bms_node.io.canlog``) naming the file, the byte and the
+frames read: a text log whose last line has no line end, a BLF log shorter than its header
+says, a reader error after the first frame (a gzip stream that ends early, an unparsable
+line); a reader error before any frame is still an error.
 """
 
 from __future__ import annotations
 
+import logging
 import math
+import os
 from collections import Counter
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -42,8 +50,12 @@ from bms_node.recording import MAX_TIME_STEP_S, Recording, RecordingError
 from bms_node.service.config import InputLimits
 from bms_node.service.rx import InputValidator
 
+log = logging.getLogger(__name__)
+
 #: suffixes :class:`can.LogReader` reads (each also with ``.gz`` appended)
 LOG_SUFFIXES = (".asc", ".blf", ".csv", ".db", ".log", ".mf4", ".trc")
+#: the text formats among them: one frame per line
+_TEXT_SUFFIXES = (".asc", ".csv", ".log", ".trc")
 
 
 def log_suffix(path: str | Path) -> str | None:
@@ -72,7 +84,8 @@ def timestamp_index(stamps: Sequence[float], period_s: float, source: str) -> np
 
 
 def log_frames(path: Path) -> Iterator[can.Message]:
-    """The log's frames, with python-can's reader errors as :class:`RecordingError`."""
+    """The log's frames, with python-can's reader errors as :class:`RecordingError`; a log
+    cut short yields what precedes the cut and logs a warning saying where it stops."""
     try:
         reader = can.LogReader(path)
     except (ImportError, NotImplementedError):  # .mf4 without python-can's asammdf
@@ -83,11 +96,52 @@ def log_frames(path: Path) -> Iterator[can.Message]:
         raise RecordingError(f"{path}: cannot read: {exc.strerror or exc}") from None
     except Exception as exc:  # python-can's readers raise many kinds (struct, zlib, BLF, ...)
         raise _unreadable(path, exc) from None
+    count, last_s = 0, math.nan
     try:
         with reader:
-            yield from reader
+            for frame in reader:
+                count, last_s = count + 1, frame.timestamp
+                yield frame
     except Exception as exc:  # as above, while reading on
-        raise _unreadable(path, exc) from None
+        if not count:
+            raise _unreadable(path, exc) from None
+        where = _cut(path)
+        if where is None and isinstance(exc, EOFError):  # gzip: the stream ended early
+            where = f"at byte {os.path.getsize(path)}, the end of the file, inside its stream"
+        log.warning("%s: truncated or damaged: reading stops %s (%s: %s); scoring the %d "
+                    "frames before it (the last at log time %.6f s)", path,
+                    where or f"at frame {count + 1}", type(exc).__name__,
+                    " ".join(str(exc).split())[:120], count, last_s)
+        return
+    where = _cut(path, getattr(reader, "file_size", None))
+    if where is not None:
+        log.warning("%s: truncated: it stops %s; scoring the %d frames before it (the last "
+                    "at log time %.6f s)", path, where, count, last_s)
+
+
+def _cut(path: Path, header_size: int | None = None) -> str | None:
+    """Where an uncompressed log ends mid-record, or None: a text log's last line without
+    its line end (from its first byte), a BLF log shorter than ``header_size`` (bytes, as
+    its header says). (A gzip-compressed log that ends early says so by its reader's
+    error.)"""
+    suffix = log_suffix(path)
+    try:
+        size = os.path.getsize(path)
+        if suffix in _TEXT_SUFFIXES and size:
+            with path.open("rb") as fh:
+                fh.seek(max(0, size - (1 << 16)))
+                tail = fh.read()
+            if not tail.endswith(b"\n"):
+                end = tail.rfind(b"\n")
+                if end < 0 and len(tail) < size:
+                    return f"mid-line (its last {len(tail)} of {size} bytes have no line end)"
+                start = size - len(tail) + end + 1
+                return f"mid-line at byte {start} of {size} (its last line has no line end)"
+    except OSError:
+        return None
+    if suffix == ".blf" and isinstance(header_size, int) and header_size > size:
+        return f"at byte {size}, where its header says it has {header_size} bytes"
+    return None
 
 
 def _unreadable(path: Path, exc: Exception) -> RecordingError:

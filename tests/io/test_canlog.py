@@ -1,6 +1,9 @@
 """CAN logs → Recording: the daemon's acceptance rules and time base."""
 
 import gzip
+import re
+import subprocess
+import sys
 
 import can
 import numpy as np
@@ -126,3 +129,54 @@ def test_unreadable_blf_is_one_line(tmp_path):
     bad.write_bytes(b"LOGG" + bytes(200))
     with pytest.raises(RecordingError, match=r"bad\.blf: not a readable \.blf log"):
         read_log(bad)
+
+
+def _python_can_log(path, frames):
+    with can.Logger(str(path)) as writer:
+        for k, frame in enumerate(frames):
+            frame.timestamp = 1700000000.0 + 0.1 * k
+            frame.channel = "vcan0"
+            writer.on_message_received(frame)
+
+
+@pytest.mark.parametrize(("suffix", "where"), [
+    (".log", r"mid-line at byte \d+ of \d+"), (".asc", r"mid-line at byte \d+ of \d+"),
+    (".trc", r"mid-line at byte \d+ of \d+"), (".csv", r"mid-line at byte \d+ of \d+"),
+    (".blf", r"at byte \d+, where its header says it has \d+ bytes"),
+    (".log.gz", r"at byte \d+, the end of the file, inside its stream"),
+])
+def test_a_log_cut_short_is_read_to_the_cut_with_a_warning(codec, tmp_path, caplog, suffix,
+                                                           where):
+    """Issue 23: a log cut at 60 % was scored without a word (or refused whole: .log,
+    .csv, .gz); now the frames before the cut are read and one warning says where."""
+    frames = [codec.encode_measurement(Measurement(k % 15, -1.0, 3.3)) for k in range(400)]
+    full = tmp_path / f"full{suffix}"
+    _python_can_log(full, frames)
+    with caplog.at_level("WARNING", logger="bms_node"):
+        assert len(read_log(full, codec)) == 400
+    assert not caplog.records
+    data = full.read_bytes()
+    cut = tmp_path / f"cut{suffix}"
+    cut.write_bytes(data[:len(data) * 6 // 10 + 7])
+    with caplog.at_level("WARNING", logger="bms_node"):
+        rec = read_log(cut, codec)
+    assert 100 < len(rec) < 400
+    warnings = [r.getMessage() for r in caplog.records if r.name == "bms_node.io.canlog"]
+    assert len(warnings) == 1, warnings
+    assert re.match(rf"{re.escape(str(cut))}: truncated.* stops {where}", warnings[0]), warnings
+    assert "scoring the" in warnings[0]
+
+
+def test_evaluate_scores_a_cut_log_and_warns_on_stderr(codec, tmp_path):
+    """The warning reaches the user of ``bms-node evaluate`` (exit 0, the table printed)."""
+    frames = [codec.encode_measurement(Measurement(k % 15, -1.0, 3.3)) for k in range(300)]
+    _python_can_log(tmp_path / "full.log", frames)
+    data = (tmp_path / "full.log").read_bytes()
+    (tmp_path / "cut.log").write_bytes(data[:len(data) // 2 + 5])
+    proc = subprocess.run([sys.executable, "-m", "bms_node", "evaluate", "--config", "ekf-dpr",
+                           str(tmp_path / "cut.log")], capture_output=True, text=True,
+                          timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"{tmp_path / 'cut.log'}: truncated"), lines
+    assert "mid-line at byte" in lines[0] and "ekf-dpr" in proc.stdout

@@ -248,6 +248,10 @@ def test_unit_declares_what_issue_6_requires() -> None:
     assert s["Service.StateDirectory"] == ["bms-node"]
     assert set(s["Service.RestrictAddressFamilies"][0].split()) == {"AF_CAN", "AF_UNIX",
                                                                     "AF_NETLINK"}
+    # issue 23: a runaway is bounded (memory), and so is a crash loop (starts)
+    assert s["Service.MemoryMax"] == ["512M"] and s["Service.MemorySwapMax"] == ["0"]
+    assert s["Unit.StartLimitIntervalSec"] == ["10min"]
+    assert s["Unit.StartLimitBurst"] == ["100"]
     assert s["Service.CapabilityBoundingSet"] == [""]
     assert s["Service.AmbientCapabilities"] == [""]
     assert "Service.PrivateNetwork" not in s

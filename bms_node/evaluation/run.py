@@ -7,8 +7,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from bms_node.estimation import Estimator
+from bms_node.estimation.estimator import MAX_DT_S
 from bms_node.estimation.rest import OUTCOMES
-from bms_node.recording import Recording
+from bms_node.recording import Recording, RecordingError
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,12 @@ def run(estimator: Estimator, recording: Recording) -> Trace:
     :func:`step_lengths`."""
     t = recording.time_s
     dt = step_lengths(t)
+    long = np.flatnonzero(dt > MAX_DT_S)
+    if long.size:  # the estimator refuses them (with a traceback, before this check)
+        k = int(long[0])
+        raise RecordingError(f"{recording.source}: sample {k + 1} (row {k + 2} of a CSV) at "
+                             f"{t[k]:g} s: time step {dt[k]:g} s, more than the estimator's "
+                             f"{MAX_DT_S:g} s; evaluate the parts before and after the gap")
     n = len(t)
     out = np.empty((7, n))
     rest = np.zeros(n, dtype=np.int8)

@@ -4,10 +4,12 @@ where a shipped file is (for ``cantools decode``, the systemd unit, the sandbox)
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
 from pathlib import Path
 
-from bms_node import resources
+from bms_node import persistence, resources
 from bms_node.cli import output_problem
 from bms_node.service.config import ENV_CONFIG, SYSTEM_CONFIG, find_config
 
@@ -24,16 +26,39 @@ def _config(args: argparse.Namespace) -> int:
         path, origin = find_config(None)
         print(f"{path} ({origin})")
         return 0
-    if args.write.exists() and not args.force:
-        print(f"bms-node config: --write {args.write}: exists (--force replaces it)",
-              file=sys.stderr)
-        return 2
-    if (problem := output_problem(args.write)) is not None:
+    target = args.write
+    # lstat: a symlink (dangling too), a FIFO or a device is refused, never written through
+    problem = persistence.check_path(target)
+    if problem is not None:
+        problem = f"{target} {problem}"
+    elif os.path.lexists(target) and not args.force:
+        problem = f"{target}: exists (--force replaces it)"
+    else:
+        problem = output_problem(target)
+    if problem is None:
+        problem = _replace(target, resources.node_yaml_path().read_bytes())
+    if problem is not None:
         print(f"bms-node config: --write {problem}", file=sys.stderr)
         return 2
-    args.write.write_bytes(resources.node_yaml_path().read_bytes())
-    print(f"wrote {args.write}: edit it, then `bms-node run --config {args.write}`")
+    print(f"wrote {target}: edit it, then `bms-node run --config {target}`")
     return 0
+
+
+def _replace(path: Path, data: bytes) -> str | None:
+    """Write ``data`` to a new file beside ``path`` (mode 0666 less the umask, as a plain
+    write would) and rename it over ``path``: what was there is replaced, not written into.
+    Returns why not, or None."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o666)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        return f"{path}: cannot write: {exc.strerror or exc}"
+    return None
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:

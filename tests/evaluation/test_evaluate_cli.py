@@ -194,6 +194,9 @@ HOSTILE_CSVS = {
     "negative voltage": b"time_s,current_a,voltage_v\n0,1,-3.3\n0.1,1,3.3\n",
     "duplicate columns": b"time_s,current_a,voltage_v,voltage_v\n0,1,3.3,3.2\n",
     "a directory": None,
+    # issue 23: tracebacks before (the estimator's dt limit), a value read as 33 V
+    "an 85 800 s time step": b"time_s,current_a,voltage_v\n0,1,3.3\n85800,1,3.3\n",
+    "3_3": b"time_s,current_a,voltage_v\n0,1,3.3\n0.1,1,3_3\n",
 }
 
 
@@ -218,6 +221,16 @@ def test_hostile_input_is_one_line_and_exit_2(files, tmp_path, capsys, case):
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     named = case.split()[0] if case.startswith("--") else "x.csv"
     assert named in err
+
+
+def test_a_cell_file_that_is_not_utf8_is_one_line_naming_it(files, tmp_path, capsys):
+    csv, _ = files
+    cell = tmp_path / "latin1.yaml"
+    cell.write_bytes(b"name: caf\xe9\n")
+    assert main(["evaluate", "--csv", str(csv), "--cell", str(cell), "--config",
+                 "ekf-dpr"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"bms-node evaluate: {cell}: not UTF-8 text (byte 9)\n"
 
 
 def test_exit_status_of_a_real_process(tmp_path):

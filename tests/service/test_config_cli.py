@@ -42,3 +42,44 @@ def test_path_names_each_shipped_file(capsys):
                        ("vcan-sandbox", resources.sandbox_path())):
         assert main(["config", "--path", name]) == 0
         assert capsys.readouterr().out == f"{path}\n"
+
+
+def test_write_never_goes_through_a_link_or_into_a_fifo(tmp_path, capsys):
+    """Issue 23: ``--write LINK --force`` wrote through the link, ``--write FIFO`` hung."""
+    import os
+
+    keep = tmp_path / "keep.txt"
+    keep.write_text("keep me\n")
+    link = tmp_path / "link.yaml"
+    link.symlink_to(keep)
+    assert main(["config", "--write", str(link), "--force"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"--write {link} is a symbolic link" in err[0], err
+    assert keep.read_text() == "keep me\n" and link.is_symlink()
+    dangling = tmp_path / "dangling.yaml"
+    dangling.symlink_to(tmp_path / "nowhere.yaml")
+    assert main(["config", "--write", str(dangling)]) == 2
+    assert not (tmp_path / "nowhere.yaml").exists()
+    fifo = tmp_path / "fifo.yaml"
+    os.mkfifo(fifo)
+    assert main(["config", "--write", str(fifo), "--force"]) == 2  # at once, no reader
+    assert "is a FIFO" in capsys.readouterr().err
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_force_replaces_the_file_with_the_default_readable_by_others(tmp_path):
+    import os
+    import stat
+
+    target = tmp_path / "node.yaml"
+    target.write_text("mine\n")
+    hard = tmp_path / "hardlink.yaml"
+    os.link(target, hard)
+    old = os.umask(0o022)
+    try:
+        assert main(["config", "--write", str(target), "--force"]) == 0
+    finally:
+        os.umask(old)
+    assert target.read_bytes() == resources.node_yaml_path().read_bytes()
+    assert hard.read_text() == "mine\n"  # replaced, not written into
+    assert stat.S_IMODE(target.stat().st_mode) == 0o644  # the daemon's user reads it

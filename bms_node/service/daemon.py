@@ -22,7 +22,10 @@ estimator keeps its state.
 A cycle coroutine on absolute monotonic deadlines calls :meth:`EstimatorNode.on_tick`
 every ``watchdog_period_s`` and feeds the systemd watchdog from there (only the cycle
 feeds it, so a stalled loop stops feeding). Everything runs on the loop's thread, so the
-node needs no locks. With a state file, the state is restored at start, saved at most every
+node needs no locks. With a state file, the file is claimed first (an exclusive lock beside
+it: a second daemon on it exits 78, as for a file that is not a state file), the state is
+restored if its numbers pass :func:`bms_node.persistence.check_resumable` against
+:func:`resume_limits`, saved at most every
 ``state_save_interval_s`` of *measurement* time on a worker thread, and once more at exit
 (stamped with the wall time of the last accepted sample: the next start widens the SOC σ for
 the time since, see :meth:`EstimatorNode.restore`).

@@ -6,7 +6,6 @@ messages that quote at most ~80 characters of a value."""
 from __future__ import annotations
 
 import os
-import resource
 import subprocess
 import sys
 import time
@@ -72,32 +71,38 @@ def test_alias_bomb_is_refused_at_once_in_every_file(kind, tmp_path):
     assert len(text) < 200
 
 
+#: ``bms-node run`` in a child that caps its own address space at 2 GB (an expansion then
+#: fails fast instead of eating the machine) and reports its peak RSS (VmHWM, kB) at exit:
+#: the child's own, after exec (wait4's ru_maxrss also counts the forked parent's pages)
+_RUN_MEASURED = """
+import atexit, resource, sys
+resource.setrlimit(resource.RLIMIT_AS, (2 << 30, 2 << 30))
+def peak():
+    with open("/proc/self/status") as fh:
+        hwm = next(line.split()[1] for line in fh if line.startswith("VmHWM:"))
+    print(f"VmHWM {hwm}", file=sys.stderr)
+atexit.register(peak)
+from bms_node.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
 @pytest.mark.parametrize("option", ["--config", "--cell", "--estimator", "--signal-map"])
 def test_alias_bomb_through_run_is_one_line_exit_78_in_1_s_and_under_100_mb(option, tmp_path):
-    """The process as systemd would start it: one line, exit 78, its peak RSS (wait4)
-    < 100 MB. Address space capped at 2 GB, so an expansion fails fast instead of eating
-    the machine (main bbd2446: 9.3 GB and 52 s)."""
+    """The process as systemd would start it: one line, exit 78, peak RSS < 100 MB (main
+    bbd2446: 9.3 GB and 52 s for a 2.1 GB error line)."""
     path = tmp_path / "bomb.yaml"
     path.write_text(_bomb())
-
-    def cap() -> None:
-        resource.setrlimit(resource.RLIMIT_AS, (2 << 30, 2 << 30))
-
-    argv = [sys.executable, "-m", "bms_node", "run", "--interface", "virtual", option,
+    argv = [sys.executable, "-c", _RUN_MEASURED, "run", "--interface", "virtual", option,
             str(path)]
     start = time.monotonic()
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=cap, cwd=tmp_path)
-    _, status, usage = os.wait4(proc.pid, 0)
+    proc = subprocess.run(argv, capture_output=True, text=True, cwd=tmp_path, timeout=120,
+                          check=False)
     elapsed = time.monotonic() - start
-    assert proc.stderr is not None
-    err = proc.stderr.read()
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    proc.communicate()
-    assert proc.returncode == 78, err
-    lines = err.strip().splitlines()
+    assert proc.returncode == 78, proc.stderr
+    *lines, peak = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "bomb.yaml: line 2, column 8: alias *a refused" in lines[0]
-    assert usage.ru_maxrss < 100 * 1024  # kB
+    assert peak.startswith("VmHWM ") and int(peak.split()[1]) < 100 * 1024  # kB
     assert elapsed < 10.0  # the interpreter and imports included; the refusal itself < 1 s
 
 

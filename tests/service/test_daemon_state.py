@@ -145,9 +145,12 @@ def test_resume_widens_for_the_time_off_and_refuses_an_old_state(channel, tmp_pa
 
 @pytest.fixture
 def restore_logging():
-    """``bms-node run`` configures the bms_node logger; undo it for the other tests."""
+    """``bms-node run`` configures the bms_node logger: start from none (a handler an earlier
+    test's run left behind writes to that test's closed capture: tests/can/test_signal_map
+    calls run), undo it for the other tests."""
     logger = logging.getLogger("bms_node")
     saved = logger.handlers[:], logger.level, logger.propagate
+    logger.handlers[:], logger.level, logger.propagate = [], logging.NOTSET, True
     yield
     logger.handlers[:], logger.level, logger.propagate = saved
 
@@ -162,14 +165,15 @@ def test_a_second_daemon_on_the_same_state_file_refuses(channel, tmp_path, capsy
                        "--channel", channel, "--estimator", "ekf-dpr", "--initial-soc", "0.7",
                        "--state-file", str(state)])
         # (the first daemon, in this process, logs through the handler run installed)
-        err = [line for line in capsys.readouterr().err.splitlines()
+        captured = capsys.readouterr().err
+        err = [line for line in captured.splitlines()
                if "bms_node.run" in line or "Traceback" in line]
         first.play(10)
         first.collect(lambda: first.cycles[-1].rx_accepted == 10)  # the first one unharmed
     finally:
         first.stop()
     assert status == 78
-    assert len(err) == 1, err
+    assert len(err) == 1, captured
     assert (f"state file {state}: is in use by another process (pid {os.getpid()}; lock "
             f"{tmp_path / '.state.json.lock'}): refused") in err[0]
     assert persistence.StateStore(state).load()["estimate"]["soc"] == pytest.approx(

@@ -41,7 +41,7 @@ class LoopEKPF:
     def __init__(self, config: EstimatorConfig, cell: CellParams, soc0: float,
                  seed: int) -> None:
         part = config.particles
-        assert part is not None and part.proposal_scale == 0.0 and part.weighting == "full"
+        assert part is not None
         self.cfg, self.cell, self.part = config, cell, part
         self.rng = np.random.default_rng(seed)
         self.tracker = WpTracker(cell.wp_law, cell.capacity_ah)
@@ -123,8 +123,6 @@ class LoopEKPF:
         w_prior = np.exp(np.array(self.log_w) - max(self.log_w))
         w_prior /= w_prior.sum()
         e_mean = s_mean = 0.0
-        tau = self.part.likelihood_tau_s
-        temper = 1.0 if tau <= 0 else min(1.0, dt_s / tau)
         predicted_x, predicted_p = [], []
         # shared impedance: Rb, Rp, Cp of every particle at the cloud's mean SOC
         self.impedance_soc = (float(sum(wi * xi[0] for wi, xi in zip(w_prior, self.x,
@@ -162,8 +160,7 @@ class LoopEKPF:
             self.p[i], self.x[i] = p, x
             e_mean += w_prior[i] * innovation
             s_mean += w_prior[i] * (cpc + r)
-            q_s = s + self.part.likelihood_std_v**2
-            self.log_w[i] -= temper * (0.5 * innovation**2 / q_s + 0.5 * math.log(q_s))
+            self.log_w[i] -= 0.5 * innovation**2 / s + 0.5 * math.log(s)
         if cfg.bias_adapt_tau_s > 0:
             lam = min(1.0, dt_s / cfg.bias_adapt_tau_s)
             self.excess = [(1 - lam) * self.excess[0] + lam * e_mean * e_mean,
@@ -220,7 +217,7 @@ def _numpy_add_us() -> float:
 def _particle_config(config: EstimatorConfig, particles: int) -> EstimatorConfig:
     import dataclasses
 
-    part = config.particles or ParticleConfig(particles, "full", 0.0, 0.0, 0.5, 0.5)
+    part = config.particles or ParticleConfig(particles, 0.5, 0.5)
     return dataclasses.replace(config, filter="ekpf",
                                particles=dataclasses.replace(part, count=particles))
 

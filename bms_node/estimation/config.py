@@ -20,8 +20,10 @@ from bms_node.yamlfile import KeyChecker, YamlFileError, read_yaml, short
 FORMAT_VERSION = 1
 FILTERS = ("ekf", "ekpf")
 MODELS = ("dpr", "thevenin")
-WEIGHTINGS = ("likelihood", "full")
 NOISE_SOURCES = ("cell", "config")
+#: Research switches no shipped configuration used (the paper's Eq. 21 weighting, tempering,
+#: proposal sampling): a file that still sets one is refused naming it
+REMOVED_PARTICLE_KEYS = ("weighting", "likelihood_std_v", "proposal_scale", "likelihood_tau_s")
 SPLIT_PASSES = 8
 #: Largest estimator configuration read (bytes); the shipped ones are 3-4 kB.
 MAX_CONFIG_BYTES = 1 << 20
@@ -35,16 +37,12 @@ class EstimatorConfigError(ValueError):
 class ParticleConfig:
     """EKPF settings.
 
+    Each particle is an EKF kept at its own posterior mean; its weight is the previous one
+    times its predictive likelihood N(y; ŷ⁻, S) (the full EKPF weight with the EKF mean as
+    the proposal).
+
     :param count: number of particles M.
-    :param weighting: ``likelihood`` (paper Eq. 21: w ∝ likelihood of this sample alone) or
-        ``full`` (previous weight × likelihood × transition prior / proposal).
-    :param likelihood_std_v: √Qp of Eq. 21 in V (added in quadrature to the measurement
-        noise of the step, so it never claims more precision than the EKF does).
-    :param proposal_scale: particles are drawn from N(x̂⁺, scale²·P⁺); 0 keeps the EKF mean.
     :param resample_threshold: resample (systematic) when N_eff < threshold·M.
-    :param likelihood_tau_s: correlation time of the model error; each sample's
-        log-likelihood enters the weights scaled by min(1, Δt/τ) (samples 0.1 s apart are not
-        independent evidence); 0 = unscaled, as in the paper.
     :param initial_spread: share of the initial variance (SOC and Up) held by the spread of
         the cloud; the rest is each particle's own covariance (mixture variance = initial).
     :param shared_impedance: Rb, Rp and Cp of every particle at the cloud's mean SOC (as a
@@ -58,12 +56,8 @@ class ParticleConfig:
     """
 
     count: int
-    weighting: str
-    likelihood_std_v: float
-    proposal_scale: float
     resample_threshold: float
     initial_spread: float
-    likelihood_tau_s: float = 0.0
     shared_impedance: bool = False
     initial_uniform: float = 0.0
 
@@ -156,8 +150,7 @@ SCHEMA: dict[str, tuple[str, ...]] = {
                       "bias_floor_std_v", "mismatch_bias_sigma"),
     "measurement_noise": ("voltage_std_v", "current_ohm", "transient_ohm", "transient_tau_s",
                           "gate_sigma", "split_soc_step"),
-    "particles": ("count", "weighting", "likelihood_std_v", "proposal_scale",
-                  "resample_threshold", "initial_spread", "likelihood_tau_s"),
+    "particles": ("count", "resample_threshold", "initial_spread"),
     "ohmic_tracking": ("min_step_v", "window_steps", "prior_steps", "scale_min", "scale_max",
                        "deadband", "max_gap_s"),
     "rest_check": ("current_c", "check_s", "voltage_tolerance_v", "relaxation_tau_s",
@@ -227,6 +220,11 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
     if kind == "ekpf":
         if "particles" not in top:
             raise c.fail("particles", "missing (required for filter: ekpf)")
+        removed = [k for k in REMOVED_PARTICLE_KEYS
+                   if isinstance(top["particles"], Mapping) and k in top["particles"]]
+        if removed:
+            raise c.fail(f"particles.{removed[0]}", "removed: every particle keeps its EKF "
+                         "mean and is weighted by its full predictive likelihood; delete the key")
         part = c.section(top["particles"], "particles",
                          optional=("shared_impedance", "initial_uniform"))
         shared = part.get("shared_impedance", False)
@@ -235,12 +233,8 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
                          f"expected true or false, got {short(shared)}")
         particles = ParticleConfig(
             count=c.integer(part, "count", "particles.count", 1),
-            weighting=c.choice(part, "weighting", WEIGHTINGS, "particles.weighting"),
-            likelihood_std_v=c.number(part, "particles", "likelihood_std_v"),
-            proposal_scale=c.number(part, "particles", "proposal_scale", high=10.0),
             resample_threshold=c.number(part, "particles", "resample_threshold", high=1.0),
             initial_spread=c.number(part, "particles", "initial_spread", high=0.99),
-            likelihood_tau_s=c.number(part, "particles", "likelihood_tau_s"),
             shared_impedance=shared,
             initial_uniform=(c.number(part, "particles", "initial_uniform", high=1.0)
                              if "initial_uniform" in part else 0.0),

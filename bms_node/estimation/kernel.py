@@ -508,14 +508,13 @@ class PackEstimator:
             e_mean = np.full(c, np.nan)
         else:
             r_v2 = measurement_variance(cfg, current_a, transient, dt_s)
-            sampling = part is not None and part.proposal_scale > 0.0
             rows = None if missing is None else np.repeat(missing, m)
             volts: float | np.ndarray
             if missing is not None:
                 volts = np.repeat(np.where(missing, 0.0, voltages), m)
             else:
                 volts = float(voltages[0]) if c == 1 else np.repeat(voltages, m)
-            prior = state.copy() if sampling or rows is not None else state
+            prior = state.copy() if rows is not None else state
             predicted, innovation, s_var, r_used = gaussian.measurement_update(
                 state, tables, current_a, volts, r_v2, cfg.gate_sigma, cfg.split_soc_step,
                 SPLIT_PASSES, cfg.bias_floor_std_v**2, cfg.quadrature_soc_std)
@@ -533,8 +532,7 @@ class PackEstimator:
                 fresh[1] += lam * s_mean
                 excess = fresh if missing is None else np.where(missing, excess, fresh)
             if part is not None:
-                state, log_w, weights = self._reweight(prior, state, log_w, current_a, volts,
-                                                       innovation, s_var, r_used, dt_s, rows)
+                state, log_w, weights = self._reweight(state, log_w, innovation, s_var, rows)
         if not math.isfinite(np.add.reduce(state, axis=None)):  # NaN/inf propagates into it
             raise FloatingPointError("estimator produced non-finite state; step discarded")
         self._state, self._log_w, self._w = state, log_w, weights
@@ -593,50 +591,22 @@ class PackEstimator:
                 st[P01, rows] = st[P02, rows] = st[P12, rows] = 0.0
         self._set_rb_scale()
 
-    def _reweight(self, prior: np.ndarray, post: np.ndarray, log_w: np.ndarray,
-                  current_a: float, voltage_v: float | np.ndarray, innovation: np.ndarray,
-                  s_var: np.ndarray, r_used: np.ndarray, dt_s: float,
-                  missing_rows: np.ndarray | None
+    def _reweight(self, post: np.ndarray, log_w: np.ndarray, innovation: np.ndarray,
+                  s_var: np.ndarray, missing_rows: np.ndarray | None
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """EKPF: draw each particle from its EKF posterior (``proposal_scale`` > 0), weight
-        it, and resample (systematic) the cells whose N_eff fell below the threshold. Rows
-        of cells without a voltage keep their state and weights."""
+        """EKPF: weight each particle (kept at its EKF posterior mean) by its predictive
+        likelihood N(y; ŷ⁻, S) (prior × likelihood / proposal integrates to it: the
+        Gaussian-sum weight), and resample (systematic) the cells whose N_eff fell below
+        the threshold. Rows of cells without a voltage keep their weights."""
         part, c, m = self._particles, self.cells, self._m
         assert part is not None
-        scale = part.proposal_scale
-        temper = 1.0 if part.likelihood_tau_s <= 0.0 else min(1.0, dt_s / part.likelihood_tau_s)
-        if scale > 0.0:
-            z = self._rng.standard_normal((3, c * m))
-            if missing_rows is not None:
-                z[:, missing_rows] = 0.0
-            chol = _cholesky(post)
-            post[:3] += scale * _lower_times(chol, z)
-            np.maximum(post[SOC], 0.0, out=post[SOC])
-            np.minimum(post[SOC], 1.0, out=post[SOC])
-        if part.weighting == "full" and scale > 0.0:
-            # prev × likelihood(y | x) × N(x; x̂⁻, P⁻) / N(x; x̂⁺, scale²·P⁺); the proposal
-            # density of x = x̂⁺ + scale·L·z is N(z; 0, I)/(scale³·|L|) (SOC clipping at the
-            # [0, 1] bounds is ignored there)
-            terms = [temper * self._log_likelihood(post, current_a, voltage_v, r_used),
-                     _log_normal3(post[:3] - prior[:3], _cholesky(prior)),
-                     0.5 * (z * z).sum(axis=0) + np.log(chol[0] * chol[2] * chol[5])]
-        elif part.weighting == "full":
-            # proposal = the EKF mean: prior × likelihood / proposal integrates to the
-            # predictive likelihood N(y; ŷ⁻, S) (the Gaussian-sum weight)
-            q_s = s_var + part.likelihood_std_v**2 if part.likelihood_std_v > 0.0 else s_var
-            log_lik = innovation * innovation
-            log_lik /= q_s
-            log_lik += np.log(q_s)
-            log_lik *= -0.5 * temper
-            terms = [log_lik]
-        else:  # paper Eq. 21: this step's likelihood alone
-            terms = [temper * self._log_likelihood(post, current_a, voltage_v, r_used)]
-            log_w = np.zeros_like(log_w) if missing_rows is None else np.where(
-                missing_rows.reshape(c, m), log_w, 0.0)
-        for term in terms:  # in this order: bit for bit the sum as written
-            if missing_rows is not None:
-                term[missing_rows] = 0.0
-            log_w = log_w + term.reshape(c, m)
+        log_lik = innovation * innovation
+        log_lik /= s_var
+        log_lik += np.log(s_var)
+        log_lik *= -0.5
+        if missing_rows is not None:
+            log_lik[missing_rows] = 0.0
+        log_w = log_w + log_lik.reshape(c, m)
         log_w -= np.maximum.reduce(log_w, axis=1, keepdims=True)
         weights = np.exp(log_w)
         weights /= np.add.reduce(weights, axis=1, keepdims=True)
@@ -654,15 +624,6 @@ class PackEstimator:
             weights[low] = 1.0 / m
             self._resamples += 1
         return post, log_w, weights
-
-    def _log_likelihood(self, state: np.ndarray, current_a: float,
-                        voltage_v: float | np.ndarray, r_used: np.ndarray) -> np.ndarray:
-        """log N(y; h(x_i), Qp) per particle, Qp = step's R + likelihood_std_v² (Eq. 21)."""
-        assert self._particles is not None
-        q_p = r_used + self._particles.likelihood_std_v**2
-        value, _ = self._tables.output(state[SOC], current_a)
-        residual = voltage_v - value - state[UP] - state[BIAS]
-        return -0.5 * residual * residual / q_p - 0.5 * np.log(q_p)
 
     def _estimate(self, rp_ohm: np.ndarray, voltage_pred_v: np.ndarray,
                   innovation_v: np.ndarray, model_error_v: np.ndarray | None,
@@ -896,36 +857,6 @@ def measurement_variance(cfg: EstimatorConfig, current_a: float, transient_a: fl
     r_v2 = (cfg.voltage_std_v**2 + (cfg.current_ohm * current_a) ** 2
             + (cfg.transient_ohm * transient_a) ** 2)
     return r_v2 * max(1.0, cfg.correlation_time_s / dt_s)
-
-
-def _cholesky(state: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Lower Cholesky factor (l00, l10, l11, l20, l21, l22) of each row's 3×3 covariance."""
-    l00 = np.sqrt(state[P00])
-    l10 = state[P01] / l00
-    l20 = state[P02] / l00
-    l11 = np.sqrt(np.maximum(state[P11] - l10 * l10, 0.0))
-    np.maximum(l11, TINY_STD, out=l11)
-    l21 = (state[P12] - l20 * l10) / l11
-    l22 = np.sqrt(np.maximum(state[P22] - l20 * l20 - l21 * l21, 0.0))
-    np.maximum(l22, TINY_STD, out=l22)
-    return l00, l10, l11, l20, l21, l22
-
-
-def _lower_times(chol: tuple[np.ndarray, ...], z: np.ndarray) -> np.ndarray:
-    """L·z per row for the Cholesky factor of :func:`_cholesky` (a draw from N(0, P))."""
-    l00, l10, l11, l20, l21, l22 = chol
-    l22 = np.where(l22 > TINY_STD, l22, 0.0)
-    return np.stack((l00 * z[0], l10 * z[0] + l11 * z[1],
-                     l20 * z[0] + l21 * z[1] + l22 * z[2]))
-
-
-def _log_normal3(d: np.ndarray, chol: tuple[np.ndarray, ...]) -> np.ndarray:
-    """log N(d; 0, L·Lᵀ) per row (up to the constant shared by prior and proposal)."""
-    l00, l10, l11, l20, l21, l22 = chol
-    y0 = d[0] / l00
-    y1 = (d[1] - l10 * y0) / l11
-    y2 = (d[2] - l20 * y0 - l21 * y1) / l22
-    return -0.5 * (y0 * y0 + y1 * y1 + y2 * y2) - np.log(l00 * l11 * l22)
 
 
 def _positive_semidefinite(state: np.ndarray) -> bool:

@@ -93,7 +93,6 @@ def to_json(results: Sequence[Result]) -> list[dict]:
     return [{
         "config": r.config.name, "filter": r.config.filter, "model": r.config.model,
         "particles": r.config.particles.count if r.config.particles else 1,
-        "weighting": r.config.particles.weighting if r.config.particles else None,
         "elapsed_s": r.elapsed_s,
         "final_soc": float(r.trace.soc[-1]), "final_soc_std": float(r.trace.soc_std[-1]),
         "model_mismatch_share": r.trace.mismatch_share,

@@ -37,12 +37,8 @@ measurement_noise:
 seed: 0
 particles:
   count: 200
-  weighting: full             # full EKPF weight; 'likelihood' = paper Eq. 21
-  likelihood_std_v: 0.0       # √Qp added in quadrature to the step's measurement σ
-  proposal_scale: 0.0         # draw from N(x̂⁺, scale²·P⁺); 0 = keep the EKF mean
   resample_threshold: 0.5     # resample when N_eff < 0.5·M
   initial_spread: 0.99        # the SOC uncertainty is carried by the cloud: each particle an EKF of Up, b given its SOC
-  likelihood_tau_s: 0.0       # untempered: correlated error is in the measurement variance (correlation_time_s)
   shared_impedance: true      # Rb, Rp, Cp at the cloud's mean SOC: particles differ in OCV(SOC) only
   initial_uniform: 0.2        # 20 % of the particles start evenly over [0, 1]: a start SOC can be wrong by anything
 # no ohmic_tracking: with a wide cloud the file's Rb at the cell's SOC is not known (DFN cell:

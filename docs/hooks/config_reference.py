@@ -209,8 +209,8 @@ def estimator_section() -> str:
     out = ["## Estimator configurations (`config/estimators/*.yaml`)", "",
            _doc(est).split("\n\n")[0], "", _doc(est.EstimatorConfig), "",
            f"`filter` is one of {', '.join(est.FILTERS)}; `model` one of "
-           f"{', '.join(est.MODELS)}; `particles.weighting` one of "
-           f"{', '.join(est.WEIGHTINGS)}; `format_version` is {est.FORMAT_VERSION}.", "",
+           f"{', '.join(est.MODELS)}; `noise_source` one of {', '.join(est.NOISE_SOURCES)}; "
+           f"`format_version` is {est.FORMAT_VERSION}.", "",
            "Keys `SCHEMA` requires are marked *required*; the others are the keys the shipped "
            "files add (optional: the loader has a default for them, or the feature is off "
            "without the section); `particles` is required with `filter: ekpf` and refused "

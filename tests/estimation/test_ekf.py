@@ -81,15 +81,13 @@ def test_ekpf_with_one_particle_and_no_sampling_is_the_ekf():
     cell = make_cell()
     ekf_cfg = load_config("ekf-dpr")
     ekpf_cfg = load_config("ekpf-dpr")
-    for weighting in ("likelihood", "full"):
-        particles = dataclasses.replace(ekpf_cfg.particles, count=1, proposal_scale=0.0,
-                                        resample_threshold=0.0, weighting=weighting)
-        cfg = dataclasses.replace(ekf_cfg, filter="ekpf", particles=particles)
-        ekf, ekpf = make_estimator(ekf_cfg, cell, 0.3), make_estimator(cfg, cell, 0.3)
-        rng = np.random.default_rng(2)
-        for _ in range(800):
-            i, v = float(rng.uniform(-16, 16)), float(rng.uniform(3.1, 3.4))
-            assert ekf.step(i, v, 0.1) == ekpf.step(i, v, 0.1)
+    particles = dataclasses.replace(ekpf_cfg.particles, count=1, resample_threshold=0.0)
+    cfg = dataclasses.replace(ekf_cfg, filter="ekpf", particles=particles)
+    ekf, ekpf = make_estimator(ekf_cfg, cell, 0.3), make_estimator(cfg, cell, 0.3)
+    rng = np.random.default_rng(2)
+    for _ in range(800):
+        i, v = float(rng.uniform(-16, 16)), float(rng.uniform(3.1, 3.4))
+        assert ekf.step(i, v, 0.1) == ekpf.step(i, v, 0.1)
 
 
 def test_filter_time_update_is_the_models_improved_euler_step():

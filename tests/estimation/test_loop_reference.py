@@ -15,8 +15,8 @@ def test_vectorized_ekpf_matches_loop_reference():
     cell = make_cell()
     cfg = load_config("ekpf-dpr")
     cfg = dataclasses.replace(cfg, particles=dataclasses.replace(
-        cfg.particles, count=20, resample_threshold=0.9, likelihood_tau_s=0.0,
-        initial_spread=0.5))  # spread-out cloud, untempered weights: resamples often
+        cfg.particles, count=20, resample_threshold=0.9,
+        initial_spread=0.5))  # spread-out cloud: resamples often
     # data from a different cell (OCV 15 mV higher): innovations beyond S drive the
     # adaptive bias, weights spread, resampling happens
     other = make_cell(ocv_v=cell.ocv_v + 0.015)

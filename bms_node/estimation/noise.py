@@ -72,6 +72,7 @@ class SlowError:
 
     def __init__(self, config: EstimatorConfig, cell: CellParams, cells: int = 1) -> None:
         self._error = model_error(config, cell)
+        self._table_max_v = None if self._error is None else float(self._error.bias_std_v.max())
         self._capacity_ah = cell.capacity_ah
         self._sigmas = config.mismatch_bias_sigma
         self.current_c = np.zeros(cells)  # effective current (C-rate)
@@ -90,9 +91,9 @@ class SlowError:
         use, whichever is larger (a bias that held a large error keeps its variance when
         the operating point improves; it decays); None with the configuration's constant
         (twice that constant caps it)."""
-        if self._error is None:
+        if self._table_max_v is None:
             return None
-        return max(float(self._error.bias_std_v.max()), float(self.std_v.max()))
+        return max(self._table_max_v, float(self.std_v.max()))
 
     @property
     def started(self) -> bool:
@@ -113,13 +114,12 @@ class SlowError:
              bias_v: float | np.ndarray = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Advance by a sample of ``current_a`` (A) ``dt_s`` (s) on, at SOC ``soc`` and bias
         estimate ``bias_v`` (V; one each per cell); returns (σ now in V, the rise of σ²
-        since the last step in V², >= 0), C each. Where the bias estimate lies beyond
-        ``mismatch_bias_sigma`` times the identified σ, the cell is not the cell file's (aged,
-        another temperature): σ is widened to that bias over ``mismatch_bias_sigma``, so
-        the bias can hold the larger error instead of the SOC."""
+        since the last step in V², >= 0), C each (only where :attr:`varies`). Where the
+        bias estimate lies beyond ``mismatch_bias_sigma`` times the identified σ, the cell
+        is not the cell file's (aged, another temperature): σ is widened to that bias over
+        ``mismatch_bias_sigma``, so the bias can hold the larger error instead of the SOC."""
         error = self._error
-        if error is None:
-            return self.std_v, np.zeros_like(self.std_v)
+        assert error is not None
         if self._started:
             self.current_c = np.asarray(effective_current_step(
                 self.current_c, current_a, self._capacity_ah, dt_s, error.current_tau_s))

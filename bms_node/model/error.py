@@ -28,13 +28,12 @@ def effective_current_c(time_s: np.ndarray, current_a: np.ndarray, capacity_ah: 
                         tau_s: float) -> np.ndarray:
     """:func:`effective_current_step` over a recording (C-rate per sample), starting at the
     first sample's |I|."""
-    t = np.asarray(time_s, dtype=float)
-    rate = (np.abs(np.asarray(current_a, dtype=float)) / capacity_ah).tolist()
-    decay = np.exp(-np.diff(t, prepend=t[0]) / tau_s).tolist()
-    out = [0.0] * len(rate)
-    y = rate[0] if rate else 0.0
-    for k, (r, a) in enumerate(zip(rate, decay, strict=True)):
-        y = a * y + (1.0 - a) * r
+    t = np.asarray(time_s, dtype=float).tolist()
+    current = np.asarray(current_a, dtype=float).tolist()
+    out = [0.0] * len(current)
+    y = abs(current[0]) / capacity_ah if current else 0.0
+    for k, (i, dt) in enumerate(zip(current, np.diff(t, prepend=t[:1]).tolist(), strict=True)):
+        y = float(effective_current_step(y, i, capacity_ah, dt, tau_s))
         out[k] = y
     return np.array(out)
 

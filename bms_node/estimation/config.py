@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from bms_node import resources
+from bms_node.estimation.capacity import CapacitySettings
 from bms_node.estimation.ohmic import OhmicSettings
 from bms_node.estimation.rest import RestSettings
 from bms_node.yamlfile import KeyChecker, YamlFileError, read_yaml, short
@@ -104,6 +105,9 @@ class EstimatorConfig:
     ``rest`` (section ``rest_check``, optional) checks the estimate against the rested
     voltage at every rest (:mod:`bms_node.estimation.rest`) and restarts or narrows the
     SOC where that voltage says so; None: no rest checks (the paper).
+    ``capacity`` (section ``capacity_learning``, optional, needs ``rest_check``) learns
+    each cell's capacity from its rested SOC against the charge counted between rests and
+    steps the SOC with it (:mod:`bms_node.estimation.capacity`); None: the cell file's.
     """
 
     name: str
@@ -139,6 +143,7 @@ class EstimatorConfig:
     ohmic: OhmicSettings | None = None
     rest: RestSettings | None = None
     noise_source: str = "config"
+    capacity: CapacitySettings | None = None
 
 
 SCHEMA: dict[str, tuple[str, ...]] = {
@@ -155,6 +160,7 @@ SCHEMA: dict[str, tuple[str, ...]] = {
                        "deadband", "max_gap_s"),
     "rest_check": ("current_c", "check_s", "voltage_tolerance_v", "relaxation_tau_s",
                    "sigmas"),
+    "capacity_learning": ("prior_std", "gate_sigma", "memory_fec", "min_soc_change"),
 }
 #: Accepted ranges of the rest_check keys (C-rate, s, V, s, σ, SOC fraction; hysteresis_soc is
 #: optional, 0 = off); a rest shorter than 10 s cannot tell a rate of relaxation from the
@@ -162,6 +168,10 @@ SCHEMA: dict[str, tuple[str, ...]] = {
 REST_CHECK_BOUNDS = {"current_c": (0.001, 1.0), "check_s": (10.0, 3600.0),
                      "voltage_tolerance_v": (0.0, 0.5), "relaxation_tau_s": (1.0, 86400.0),
                      "sigmas": (1.0, 10.0), "hysteresis_soc": (0.0, 0.5)}
+#: Accepted ranges of the capacity_learning keys (relative σ, σ, full equivalent cycles,
+#: SOC fraction).
+CAPACITY_BOUNDS = {"prior_std": (0.001, 0.5), "gate_sigma": (1.0, 100.0),
+                   "memory_fec": (0.1, 1e6), "min_soc_change": (0.0, 1.0)}
 
 
 class _Checker(KeyChecker):
@@ -204,7 +214,8 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
     """Validate a parsed configuration; ``source`` names the file in errors."""
     c = _Checker(source)
     top = c.section(data, "", optional=("particles", "description", "ohmic_tracking",
-                                        "rest_check", "noise_source"))
+                                        "rest_check", "noise_source",
+                                        "capacity_learning"))
     if top["format_version"] != FORMAT_VERSION or isinstance(top["format_version"], bool):
         raise c.fail("format_version",
                      f"expected {FORMAT_VERSION}, got {short(top['format_version'])}")
@@ -259,6 +270,14 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         sec = c.section(top["rest_check"], "rest_check", optional=("hysteresis_soc",))
         rest = RestSettings(**{key: c.number(sec, "rest_check", key, low=lo, high=hi)
                                for key, (lo, hi) in REST_CHECK_BOUNDS.items() if key in sec})
+    capacity = None
+    if top.get("capacity_learning") is not None:
+        if rest is None:
+            raise c.fail("capacity_learning", "needs rest_check (its anchors are the rests)")
+        sec = c.section(top["capacity_learning"], "capacity_learning")
+        capacity = CapacitySettings(**{key: c.number(sec, "capacity_learning", key, low=lo,
+                                                     high=hi)
+                                       for key, (lo, hi) in CAPACITY_BOUNDS.items()})
     return EstimatorConfig(
         name=top["name"], source=source, filter=kind, model=model,
         soc0=c.number(init, "initial", "soc", high=1.0),
@@ -296,6 +315,7 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         rest=rest,
         noise_source=(c.choice(top, "noise_source", NOISE_SOURCES, "noise_source")
                       if "noise_source" in top else "config"),
+        capacity=capacity,
     )
 
 

@@ -39,6 +39,9 @@ class Estimate:
     :param rest: the rest check made before this sample's update (None: none was due);
         its outcome ``restart`` has restarted the SOC on its ``soc_band``, ``narrow`` has
         conditioned it on that band (:func:`.kernel.act_on_rest`).
+    :param capacity_ah: the cell's capacity the step used, A·h (learned with
+        ``capacity_learning``, else the cell file's).
+    :param capacity_std_ah: its 1σ, A·h (None: not learned).
     """
 
     soc: float
@@ -51,6 +54,8 @@ class Estimate:
     model_mismatch_v: float = 0.0
     rb_scale: float = 1.0
     rest: RestVerdict | None = None
+    capacity_ah: float | None = None
+    capacity_std_ah: float | None = None
 
 
 def cell_estimate(e: PackEstimate) -> Estimate:
@@ -59,7 +64,9 @@ def cell_estimate(e: PackEstimate) -> Estimate:
         soc=e.soc.item(), soc_std=e.soc_std.item(), up_v=e.up_v.item(), wp=e.wp,
         rp_ohm=e.rp_ohm.item(), voltage_pred_v=e.voltage_pred_v.item(),
         innovation_v=e.innovation_v.item(), model_mismatch_v=e.model_mismatch_v.item(),
-        rb_scale=e.rb_scale.item(), rest=None if e.rest is None else e.rest.cell(0))
+        rb_scale=e.rb_scale.item(), rest=None if e.rest is None else e.rest.cell(0),
+        capacity_ah=None if e.capacity_ah is None else e.capacity_ah.item(),
+        capacity_std_ah=None if e.capacity_std_ah is None else e.capacity_std_ah.item())
 
 
 class Estimator:

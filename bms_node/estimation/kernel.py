@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from bms_node.estimation import gaussian, noise, resampling
+from bms_node.estimation.capacity import CapacityLearner
 from bms_node.estimation.config import SPLIT_PASSES, EstimatorConfig, ParticleConfig
 from bms_node.estimation.gaussian import (
     BIAS,
@@ -80,6 +81,9 @@ class PackEstimate:
     :param rest: the rest check made before this sample's update (None: none was due);
         cells with outcome restart were restarted on their band, narrow ones conditioned
         on it (:func:`act_on_rest`).
+    :param capacity_ah: each cell's capacity the step used, A·h (learned with
+        ``capacity_learning``, else the cell file's × its factor).
+    :param capacity_std_ah: its 1σ, A·h (None: not learned).
     """
 
     soc: np.ndarray
@@ -92,6 +96,8 @@ class PackEstimate:
     voltage_pred_v: np.ndarray
     rb_scale: np.ndarray
     rest: RestVerdicts | None = None
+    capacity_ah: np.ndarray | None = None
+    capacity_std_ah: np.ndarray | None = None
 
 
 def per_cell(values: Values | None, cells: int, default: float, what: str) -> np.ndarray:
@@ -164,6 +170,10 @@ class PackEstimator:
         start = per_cell(soc0, cells, config.soc0, "soc0")
         if np.any((start < 0.0) | (start > 1.0)):
             raise ValueError(f"initial SOC outside [0, 1]: {start.tolist()}")
+        self._learner = (CapacityLearner(config.capacity, self.capacity_ah,
+                                         cell.coulombic_efficiency, config.soc_var_per_s,
+                                         config.soc_var_per_as)
+                         if config.capacity is not None else None)
         self._draw(start, np.full(cells, config.soc0_std), config.up0_v)
         self.last: PackEstimate | None = None
 
@@ -202,6 +212,9 @@ class PackEstimator:
         if (self._rest is not None and self._rest.observe(current_a, voltages, dt_s)
                 and self.last is not None):
             verdicts = self._rest.judge(self.last.soc, self.last.soc_std)
+            if (verdicts is not None and verdicts.final and self._learner is not None
+                    and self._learner.anchor(verdicts.voltage_low, verdicts.voltage_high).any()):
+                self._set_capacity()
             if verdicts is not None:
                 state, self._w, self._log_w = act_on_rest(
                     self._state.reshape(ROWS, self.cells, self._m), self._w, verdicts,
@@ -254,6 +267,8 @@ class PackEstimator:
             tracker.gap()
         if self._rest is not None:
             self._rest.forget()
+        if self._learner is not None:
+            self._learner.gap()
         rp_ohm = np.interp(soc, t.soc_axis, t.rpt) * self._factors[1]
         self.last = self._estimate(rp_ohm, voltages, np.full(c, np.nan), None, None)
         return self.last
@@ -276,6 +291,8 @@ class PackEstimator:
         s[P00] += (1.0 - spread) * extra_std * extra_std
         if self._rest is not None:
             self._rest.forget()
+        if self._learner is not None:
+            self._learner.gap()
 
     def restrict_soc(self, soc_low: Values, soc_high: Values) -> None:
         """Only SOC in [``soc_low``, ``soc_high``] (fractions; one for all cells or one per
@@ -321,6 +338,7 @@ class PackEstimator:
             "ohmic_tracker": ohmic[0] if ohmic is not None and self.cells == 1 else ohmic,
             "rest_check": None if self._rest is None else self._rest.state(),
             "slow_error": self._noise.state(),
+            "capacity": None if self._learner is None else self._learner.state(),
             "rng": self._rng.bit_generator.state,
         }
 
@@ -412,7 +430,20 @@ class PackEstimator:
                 slow_error.set_state(snapshot["slow_error"])
             except ValueError as exc:
                 raise bad(str(exc)) from None
+        learner = self._learner
+        if learner is not None:
+            learner = CapacityLearner(learner.settings, learner.prior_ah,
+                                      self.cell.coulombic_efficiency,
+                                      self.config.soc_var_per_s, self.config.soc_var_per_as)
+            if snapshot.get("capacity") is not None:  # absent in older state files
+                try:
+                    learner.set_state(snapshot["capacity"])
+                except ValueError as exc:
+                    raise bad(str(exc)) from None
         self._noise = slow_error
+        self._learner = learner
+        if learner is not None:
+            self._set_capacity()
         self._state, self._log_w, self._rng = state, log_w.reshape(c, m), rng
         self._w = resampling.normalize_log_weights(self._log_w)
         self._previous_current_a, self._transient_a = prev, transient
@@ -499,6 +530,10 @@ class PackEstimator:
         rp = time_update_over(state, tables, cfg, previous, current_a, dt_s, wp,
                               self._row_capacity_c, bias_excess, bias_std, rise,
                               self._noise.cap_std_v)
+        learner = self._learner
+        if learner is not None:  # the capacity's σ: SOC drifts with the net charge
+            growth = learner.soc_variance_growth(learner.stored_ah(current_a, dt_s))
+            state[P00] += growth.item() if self._one else np.repeat(growth, m)
         transient = (self._transient_a * math.exp(-dt_s / cfg.transient_tau_s)
                      + abs(current_a - previous))
         log_w, weights = self._log_w, self._w
@@ -539,6 +574,9 @@ class PackEstimator:
         self._previous_current_a = current_a
         self._transient_a = transient
         self._excess = excess
+        if learner is not None:
+            assert cfg.rest is not None  # capacity learning needs rest checks
+            learner.count(current_a, dt_s, cfg.rest.current_c * self.cell.capacity_ah)
         if self._tracker is not None:
             self._tracker.update(current_a, dt_s)
         if self._ohmic is not None:
@@ -553,6 +591,21 @@ class PackEstimator:
             pred_v = pred_v + slow_v * self._slow_scale
         self.last = self._estimate(rp_ohm, pred_v, e_mean, moved, verdicts)
         return self.last
+
+    def _set_capacity(self) -> None:
+        """Step every cell with its learned capacity (the per-row paths from now on)."""
+        assert self._learner is not None
+        self.capacity_ah = self._learner.capacity_ah.copy()
+        t, m = self._tables, self._m
+        if self._one and np.array_equal(self.capacity_ah, [self.cell.capacity_ah]):
+            return
+        self._one = False
+        t.capacity_factor = np.repeat(self.capacity_ah / self.cell.capacity_ah, m)
+        t.resistance_factor = np.repeat(self._factors[1], m)
+        self._row_capacity_c = self.cell.capacity_c * t.capacity_factor
+        self._slow_scale = self._factors[1]
+        if self._ohmic is not None:
+            self._set_rb_scale()
 
     def _set_rb_scale(self) -> None:
         """Take the ohmic trackers' Rb scales (C) and give them to the tables (a float for
@@ -655,7 +708,9 @@ class PackEstimator:
             soc=soc, soc_std=np.sqrt(var), up_v=self._mean(w, s[UP]), innovation_v=innovation_v,
             model_mismatch_v=mismatch, wp=0.0 if self._tracker is None else self._tracker.wp,
             rp_ohm=rp_ohm, voltage_pred_v=voltage_pred_v, rb_scale=self._rb_scale,
-            rest=verdicts)
+            rest=verdicts, capacity_ah=self.capacity_ah,
+            capacity_std_ah=(None if self._learner is None
+                             else np.sqrt(self._learner.capacity_var_ah2)))
 
 
 def check_inputs(current_a: float, dt_s: float) -> tuple[float, float]:

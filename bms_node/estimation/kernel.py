@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from bms_node.estimation import gaussian, noise, resampling
+from bms_node.estimation import gaussian, noise, power, resampling
 from bms_node.estimation.config import SPLIT_PASSES, EstimatorConfig, ParticleConfig
 from bms_node.estimation.gaussian import (
     BIAS,
@@ -292,6 +292,21 @@ class PackEstimator:
             self._state.reshape(ROWS, self.cells, self._m), np.arange(self.cells), low, high,
             self.config.bias0_std_v).reshape(ROWS, self.cells * self._m)
         self._log_w, self._w = equal_weights(self.cells, self._m)
+
+    def power_view(self) -> power.FilterView:
+        """The state the state of power predicts from (:func:`.power.view_of`), as of the
+        last step (before any: the start)."""
+        c, m = self.cells, self._m
+        last = self.last
+        soc_std = last.soc_std if last is not None else np.zeros(c)
+        effective = (self._noise.current_c if self._noise.started
+                     else np.full(c, abs(self._previous_current_a or 0.0) / self.cell.capacity_ah))
+        return power.view_of(
+            self.cell, self._state.reshape(ROWS, c, m), self._w, soc_std, self.capacity_ah,
+            self._factors[1] * self._rb_scale, self._factors[1],
+            np.broadcast_to(self._slow_v * self._slow_scale, (c,)), effective,
+            0.0 if self._tracker is None else self._tracker.wp,
+            self._previous_current_a or 0.0, self.config.voltage_std_v, self.config.bias_std_v)
 
     def snapshot(self) -> dict[str, Any]:
         """JSON-serializable state that :meth:`restore` resumes exactly. Per-cell entries

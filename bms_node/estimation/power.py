@@ -1,0 +1,258 @@
+"""State of power: the largest charge and discharge currents a cell, or a series pack, can
+carry for a horizon without crossing its voltage limits, at a stated confidence.
+
+For each cell, horizon T and direction, a constant current I applied from now is predicted
+with the DPR model (EQUATIONS.md Eq. 1, 4) from the filter's state (:class:`FilterView`):
+on the grid t = 0, T/N, …, T (N = :data:`SUBSTEPS`; Rp and Cp at the horizon's mid SOC,
+OCV and Rb at each t)::
+
+    V(t) = Uocv(SOC + η·I·t/Q) + I·Rb·f_b + Up(t) + Us(t)
+    Up(t) = Up·e^(−t/τ) + I·Rp·(1 − e^(−t/τ)),   τ = Rp·Cp
+
+Rp is the larger of the DPR law's two ends over the horizon (wp falls to 0 at a step and
+rises at most by Eq. 6's rise rate; a larger Rp moves Up further). Its σ at each t is
+
+    σ² = g·Σ·gᵀ + σ_model² + σ_fast²,   g = [dUocv/dSOC + I·dRb/dSOC·f_b, e^(−t/τ)]
+
+with Σ the filter's mixture covariance of (SOC, Up) (SOC variance at least the estimate's
+``soc_std``², which includes any model-mismatch widening), σ_model the cell file's
+identified slow model error (``model_error``) at the predicted SOC and the larger of the
+effective current and the pulse's own C-rate (the filter's constant ``bias_std_v`` for a
+file without one), σ_fast its fast part (the filter's measurement σ without one). The voltage-bias state is not added: the
+identified error is the residual of the model without it. The current is accepted where
+V − z·σ ≥ ``voltage_min_v`` (discharge) or V + z·σ ≤ ``voltage_max_v`` (charge) at every
+grid point, z the one-sided normal quantile of ``confidence``; the limit is the largest such
+|I| up to the current limit, by bisection. A series pack carries one current: its limit is
+that of its limiting cell. Sign: current positive = charge; discharge limits and powers are
+negative. Pure numpy: no CAN, files or clocks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from statistics import NormalDist
+
+import numpy as np
+
+from bms_node.estimation.gaussian import P00, P01, P11, SOC, UP
+from bms_node.model import lookup
+from bms_node.model.error import bias_std_at
+from bms_node.model.params import CellParams
+
+#: Intervals of every horizon's grid (the times the limits are checked at).
+SUBSTEPS = 10
+#: Bisection steps on the current (resolution: the current limit / 2**BISECTIONS).
+BISECTIONS = 18
+DEFAULT_HORIZONS_S = (2.0, 10.0, 30.0)
+DEFAULT_CONFIDENCE = 0.975
+#: Accepted ranges: horizons (s; the BMS_PowerLimits frame carries 1..63 s), how many
+#: horizons (the frame is sent once per horizon per cycle), confidence (one-sided).
+HORIZON_BOUNDS_S = (1.0, 63.0)
+MAX_HORIZONS = 3
+CONFIDENCE_BOUNDS = (0.5, 0.9999)
+
+
+@dataclass(frozen=True)
+class PowerSettings:
+    """What the state of power is computed for (section ``state_of_power`` of an estimator
+    configuration).
+
+    :param horizons_s: horizons (s), each in :data:`HORIZON_BOUNDS_S`, at most
+        :data:`MAX_HORIZONS`.
+    :param confidence: probability (one-sided) that a published limit holds under the
+        filter's σ, in :data:`CONFIDENCE_BOUNDS`.
+    """
+
+    horizons_s: tuple[float, ...] = DEFAULT_HORIZONS_S
+    confidence: float = DEFAULT_CONFIDENCE
+
+    @property
+    def z(self) -> float:
+        """The one-sided normal quantile of :attr:`confidence` (1.96 at 97.5 %)."""
+        return NormalDist().inv_cdf(self.confidence)
+
+
+@dataclass(frozen=True)
+class FilterView:
+    """The filter's state as the state of power reads it; arrays of C (cell order).
+
+    :param soc: SOC estimate (fraction); :param soc_std: its 1σ (the estimate's, widened).
+    :param up_v: polarization voltage Up (V); :param up_std_v: its 1σ (V).
+    :param soc_up_cov: covariance of SOC and Up (fraction·V).
+    :param capacity_ah: capacity (Ah).
+    :param rb_factor: × the cell file's Rb (resistance factor × ohmic tracking scale).
+    :param rp_factor: × the cell file's Rp and slow-branch r, ÷ Cp.
+    :param slow_v: the slow branch voltage Us (V; 0 without a slow branch).
+    :param effective_current_c: the low-passed |I| the model error is banded by (C-rate).
+    :param wp: the pack's DPR weight wp now (0 for Thevenin).
+    :param current_a: the last sample's current (A, charge > 0).
+    :param fast_std_v: σ of the fast model error and sensor (V).
+    :param model_std_v: the slow model error σ (V) for a cell file without ``model_error``.
+    """
+
+    soc: np.ndarray
+    soc_std: np.ndarray
+    up_v: np.ndarray
+    up_std_v: np.ndarray
+    soc_up_cov: np.ndarray
+    capacity_ah: np.ndarray
+    rb_factor: np.ndarray
+    rp_factor: np.ndarray
+    slow_v: np.ndarray
+    effective_current_c: np.ndarray
+    wp: float
+    current_a: float
+    fast_std_v: float
+    model_std_v: float
+
+
+@dataclass(frozen=True)
+class PowerLimits:
+    """Limits per horizon (rows, :attr:`horizons_s` order) for each cell and for the pack.
+
+    Per cell (H, C): ``charge_current_a`` (A, >= 0), ``discharge_current_a`` (A, <= 0);
+    ``*_by_current``: True where the cell file's current limit, not a voltage limit, set it.
+    Pack (H): ``pack_*_current_a`` the limiting cell's current, ``*_cell`` its index
+    (0-based), ``*_power_w`` (W; charge >= 0, discharge <= 0) the current times the pack's
+    predicted mean voltage at the end of the horizon (Σ of the cells') while carrying it.
+    """
+
+    horizons_s: tuple[float, ...]
+    confidence: float
+    charge_current_a: np.ndarray
+    discharge_current_a: np.ndarray
+    charge_by_current: np.ndarray
+    discharge_by_current: np.ndarray
+    pack_charge_current_a: np.ndarray
+    pack_discharge_current_a: np.ndarray
+    charge_cell: np.ndarray
+    discharge_cell: np.ndarray
+    charge_power_w: np.ndarray
+    discharge_power_w: np.ndarray
+
+
+def view_of(cell: CellParams, state: np.ndarray, weights: np.ndarray, soc_std: np.ndarray,
+            capacity_ah: np.ndarray, rb_factor: np.ndarray, rp_factor: np.ndarray,
+            slow_v: np.ndarray, effective_current_c: np.ndarray, wp: float,
+            current_a: float, fast_std_v: float, model_std_v: float) -> FilterView:
+    """:class:`FilterView` from the kernel's particles: ``state`` (ROWS, C, M) in the
+    layout of :mod:`.gaussian`, ``weights`` (C, M) normalized; the mixture moments of SOC
+    and Up (particle covariances plus spread) per cell, the SOC variance at least
+    ``soc_std``² (C)."""
+    soc_p, up_p = state[SOC], state[UP]
+    soc = np.einsum("cm,cm->c", weights, soc_p)
+    up = np.einsum("cm,cm->c", weights, up_p)
+    ds, du = soc_p - soc[:, None], up_p - up[:, None]
+    var_soc = np.einsum("cm,cm->c", weights, state[P00] + ds * ds)
+    var_up = np.einsum("cm,cm->c", weights, state[P11] + du * du)
+    cov = np.einsum("cm,cm->c", weights, state[P01] + ds * du)
+    soc_var = np.maximum(var_soc, np.asarray(soc_std, float) ** 2)
+    return FilterView(
+        soc=np.clip(soc, 0.0, 1.0), soc_std=np.sqrt(soc_var), up_v=up,
+        up_std_v=np.sqrt(np.maximum(var_up, 0.0)), soc_up_cov=cov,
+        capacity_ah=np.asarray(capacity_ah, float), rb_factor=np.asarray(rb_factor, float),
+        rp_factor=np.asarray(rp_factor, float), slow_v=np.asarray(slow_v, float),
+        effective_current_c=np.asarray(effective_current_c, float), wp=float(wp),
+        current_a=float(current_a), fast_std_v=float(fast_std_v),
+        model_std_v=float(model_std_v))
+
+
+def predict(cell: CellParams, view: FilterView, current_a: np.ndarray, horizon_s: np.ndarray,
+            z: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The voltage of each cell under a constant ``current_a`` (A, charge > 0) for
+    ``horizon_s`` (s); both broadcast against (C,) (e.g. (2, H, C) and (1, H, 1)).
+
+    :returns: (lowest V − z·σ, highest V + z·σ over the grid t = 0 … T, mean V at T), V,
+        each of the broadcast shape.
+    """
+    current = np.asarray(current_a, dtype=float)
+    horizon = np.asarray(horizon_s, dtype=float)
+    shape = np.broadcast_shapes(current.shape, horizon.shape, view.soc.shape)
+    current, horizon = np.broadcast_to(current, shape), np.broadcast_to(horizon, shape)
+    soc_rate = cell.coulombic_efficiency * current / (view.capacity_ah * 3600.0)
+    # impedance at the horizon's mid SOC (the SOC moves a few % at most over it)
+    mid = np.clip(view.soc + 0.5 * soc_rate * horizon, 0.0, 1.0)
+    rise = np.polyval(cell.wp_law.rise_poly, current / cell.capacity_ah)
+    wp_high = np.clip(view.wp + np.maximum(rise, 0.0) * horizon, 0.0, 1.0)
+    transient = lookup.rpt(cell, mid)
+    steady = wp_high * lookup.rpc(cell, mid, current) + (1.0 - wp_high) * transient
+    rp = np.maximum(transient, steady) * view.rp_factor
+    tau = rp * lookup.cp(cell, mid) / view.rp_factor
+    t = horizon * (np.arange(SUBSTEPS + 1) / SUBSTEPS).reshape((-1,) + (1,) * len(shape))
+    gain = np.exp(-t / tau)
+    up = gain * view.up_v + (1.0 - gain) * current * rp
+    soc_t = np.clip(view.soc + soc_rate * t, 0.0, 1.0)
+    rb_gain = current * view.rb_factor
+    mean = (lookup.ocv(cell, soc_t) + rb_gain * lookup.rb(cell, soc_t) + up
+            + slow_at(cell, view, current, t))
+    g_soc = lookup.docv_dsoc(cell, soc_t) + rb_gain * lookup.drb_dsoc(cell, soc_t)
+    c_rate = np.maximum(view.effective_current_c, np.abs(current) / cell.capacity_ah)
+    var = (g_soc * g_soc * view.soc_std**2 + 2.0 * g_soc * gain * view.soc_up_cov
+           + gain * gain * view.up_std_v**2 + model_var(cell, view, soc_t, c_rate))
+    spread = z * np.sqrt(np.maximum(var, 0.0))
+    return (mean - spread).min(axis=0), (mean + spread).max(axis=0), mean[-1]
+
+
+def slow_at(cell: CellParams, view: FilterView, current_a: np.ndarray,
+            t_s: np.ndarray) -> np.ndarray | float:
+    """The slow branch voltage (V) ``t_s`` (s) into a constant ``current_a`` (A)."""
+    branch = cell.slow_branch
+    if branch is None:
+        return 0.0
+    a = np.exp(-t_s / branch.tau_s)
+    return a * view.slow_v + (1.0 - a) * branch.r_ohm * view.rp_factor * current_a
+
+
+def model_var(cell: CellParams, view: FilterView, soc: np.ndarray,
+              current_c: np.ndarray) -> np.ndarray | float:
+    """The model error's variance (V², slow plus fast) at ``soc`` (fraction) and
+    ``current_c`` (C-rate): the cell file's ``model_error``, else the filter's figures."""
+    error = cell.model_error
+    if error is None:
+        return view.model_std_v**2 + view.fast_std_v**2
+    return bias_std_at(error, soc, current_c) ** 2 + error.voltage_std_v**2
+
+
+def limits(cell: CellParams, view: FilterView, settings: PowerSettings,
+           current_min_a: float | None = None,
+           current_max_a: float | None = None) -> PowerLimits:
+    """The charge and discharge current limits of every cell and of the pack (module
+    docstring) for ``settings``' horizons; the currents are capped at ``current_min_a``
+    (< 0) and ``current_max_a`` (> 0) A, by default the cell file's limits."""
+    low_cap = cell.limits.current_min_a if current_min_a is None else current_min_a
+    high_cap = cell.limits.current_max_a if current_max_a is None else current_max_a
+    if not (low_cap < 0.0 < high_cap):
+        raise ValueError(f"current limits must bracket 0, got [{low_cap!r}, {high_cap!r}] A")
+    z, cells = settings.z, view.soc.size
+    horizon = np.asarray(settings.horizons_s, dtype=float)[None, :, None]
+    sign = np.array([1.0, -1.0])[:, None, None]  # row 0 charge, row 1 discharge
+    cap = np.broadcast_to(np.array([high_cap, -low_cap])[:, None, None],
+                          (2, horizon.shape[1], cells))
+
+    def holds(magnitude: np.ndarray) -> np.ndarray:
+        low, high, _ = predict(cell, view, sign * magnitude, horizon, z)
+        return np.where(sign > 0, high <= cell.limits.voltage_max_v,
+                        low >= cell.limits.voltage_min_v)
+
+    by_current = holds(cap)
+    lo, hi = np.zeros(cap.shape), cap.copy()
+    zero_ok = holds(lo)
+    for _ in range(BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        ok = holds(mid)
+        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+    magnitude = np.where(by_current, cap, np.where(zero_ok, lo, 0.0))
+    charge, discharge = magnitude[0], -magnitude[1]
+    charge_cell, discharge_cell = np.argmin(magnitude[0], axis=1), np.argmin(magnitude[1],
+                                                                             axis=1)
+    pack = np.stack((charge[np.arange(charge.shape[0]), charge_cell],
+                     discharge[np.arange(discharge.shape[0]), discharge_cell]))[:, :, None]
+    _, _, end_v = predict(cell, view, pack, horizon, z)
+    power = pack[:, :, 0] * end_v.sum(axis=2)
+    return PowerLimits(
+        horizons_s=tuple(settings.horizons_s), confidence=settings.confidence,
+        charge_current_a=charge, discharge_current_a=discharge,
+        charge_by_current=by_current[0], discharge_by_current=by_current[1],
+        pack_charge_current_a=pack[0, :, 0], pack_discharge_current_a=pack[1, :, 0],
+        charge_cell=charge_cell, discharge_cell=discharge_cell,
+        charge_power_w=power[0], discharge_power_w=power[1])

@@ -8,12 +8,18 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from bms_node import resources
 from bms_node.estimation.ohmic import OhmicSettings
+from bms_node.estimation.power import (
+    CONFIDENCE_BOUNDS,
+    HORIZON_BOUNDS_S,
+    MAX_HORIZONS,
+    PowerSettings,
+)
 from bms_node.estimation.rest import RestSettings
 from bms_node.yamlfile import KeyChecker, YamlFileError, read_yaml, short
 
@@ -104,6 +110,8 @@ class EstimatorConfig:
     ``rest`` (section ``rest_check``, optional) checks the estimate against the rested
     voltage at every rest (:mod:`bms_node.estimation.rest`) and restarts or narrows the
     SOC where that voltage says so; None: no rest checks (the paper).
+    ``power`` (section ``state_of_power``, optional; absent: 2, 10 and 30 s at 97.5 %): the
+    horizons and confidence of the current limits (:mod:`bms_node.estimation.power`).
     """
 
     name: str
@@ -139,6 +147,7 @@ class EstimatorConfig:
     ohmic: OhmicSettings | None = None
     rest: RestSettings | None = None
     noise_source: str = "config"
+    power: PowerSettings = field(default_factory=PowerSettings)
 
 
 SCHEMA: dict[str, tuple[str, ...]] = {
@@ -155,6 +164,7 @@ SCHEMA: dict[str, tuple[str, ...]] = {
                        "deadband", "max_gap_s"),
     "rest_check": ("current_c", "check_s", "voltage_tolerance_v", "relaxation_tau_s",
                    "sigmas"),
+    "state_of_power": ("horizons_s", "confidence"),
 }
 #: Accepted ranges of the rest_check keys (C-rate, s, V, s, σ, SOC fraction; hysteresis_soc is
 #: optional, 0 = off); a rest shorter than 10 s cannot tell a rate of relaxation from the
@@ -204,7 +214,7 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
     """Validate a parsed configuration; ``source`` names the file in errors."""
     c = _Checker(source)
     top = c.section(data, "", optional=("particles", "description", "ohmic_tracking",
-                                        "rest_check", "noise_source"))
+                                        "rest_check", "noise_source", "state_of_power"))
     if top["format_version"] != FORMAT_VERSION or isinstance(top["format_version"], bool):
         raise c.fail("format_version",
                      f"expected {FORMAT_VERSION}, got {short(top['format_version'])}")
@@ -260,6 +270,7 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         rest = RestSettings(**{key: c.number(sec, "rest_check", key, low=lo, high=hi)
                                for key, (lo, hi) in REST_CHECK_BOUNDS.items() if key in sec})
     return EstimatorConfig(
+        power=_power(c, top["state_of_power"]) if "state_of_power" in top else PowerSettings(),
         name=top["name"], source=source, filter=kind, model=model,
         soc0=c.number(init, "initial", "soc", high=1.0),
         soc0_std=c.number(init, "initial", "soc_std", low_open=True, high=1.0),
@@ -297,6 +308,26 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
         noise_source=(c.choice(top, "noise_source", NOISE_SOURCES, "noise_source")
                       if "noise_source" in top else "config"),
     )
+
+
+def _power(c: _Checker, data: Any) -> PowerSettings:
+    """The ``state_of_power`` section: 1 to :data:`MAX_HORIZONS` distinct horizons (s, in
+    :data:`HORIZON_BOUNDS_S`, whole seconds: the frame carries them so) and a confidence
+    in :data:`CONFIDENCE_BOUNDS`."""
+    sec = c.section(data, "state_of_power")
+    horizons = sec["horizons_s"]
+    if not isinstance(horizons, list) or not 1 <= len(horizons) <= MAX_HORIZONS:
+        raise c.fail("state_of_power.horizons_s",
+                     f"expected a list of 1 to {MAX_HORIZONS} horizons (s), got {short(horizons)}")
+    low, high = HORIZON_BOUNDS_S
+    values = tuple(c.number({f"horizons_s[{i}]": h}, "state_of_power", f"horizons_s[{i}]",
+                            low, high) for i, h in enumerate(horizons))
+    if any(v != round(v) for v in values) or len(set(values)) != len(values):
+        raise c.fail("state_of_power.horizons_s",
+                     f"expected distinct whole seconds, got {short(horizons)}")
+    return PowerSettings(horizons_s=values,
+                         confidence=c.number(sec, "state_of_power", "confidence",
+                                             *CONFIDENCE_BOUNDS))
 
 
 def resolve_config_path(config: str | Path) -> Path:

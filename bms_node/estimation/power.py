@@ -18,13 +18,14 @@ with Σ the filter's mixture covariance of (SOC, Up) (SOC variance at least the 
 ``soc_std``², which includes any model-mismatch widening), σ_model the cell file's
 identified slow model error (``model_error``) at the predicted SOC and the larger of the
 effective current and the pulse's own C-rate (the filter's constant ``bias_std_v`` for a
-file without one), σ_fast its fast part (the filter's measurement σ without one). The voltage-bias state is not added: the
-identified error is the residual of the model without it. The current is accepted where
+file without one), σ_fast its fast part (the filter's measurement σ without one). The
+voltage-bias state is not added: the identified error is the residual of the model
+without it. The current is accepted where
 V − z·σ ≥ ``voltage_min_v`` (discharge) or V + z·σ ≤ ``voltage_max_v`` (charge) at every
 grid point, z the one-sided normal quantile of ``confidence``; the limit is the largest such
-|I| up to the current limit, by bisection. A series pack carries one current: its limit is
-that of its limiting cell. Sign: current positive = charge; discharge limits and powers are
-negative. Pure numpy: no CAN, files or clocks.
+|I| up to the current limit (regula falsi, from the side that holds). A series pack
+carries one current: its limit is that of its limiting cell. Sign: current positive =
+charge; discharge limits and powers are negative. Pure numpy: no CAN, files or clocks.
 """
 
 from __future__ import annotations
@@ -41,8 +42,9 @@ from bms_node.model.params import CellParams
 
 #: Intervals of every horizon's grid (the times the limits are checked at).
 SUBSTEPS = 10
-#: Bisection steps on the current (resolution: the current limit / 2**BISECTIONS).
-BISECTIONS = 18
+#: Steps of the root search on the current (Illinois regula falsi; the voltage is nearly
+#: linear in it, so this many leave it within milliamperes of the limit, on the safe side).
+SOLVER_STEPS = 10
 DEFAULT_HORIZONS_S = (2.0, 10.0, 30.0)
 DEFAULT_CONFIDENCE = 0.975
 #: Accepted ranges: horizons (s; the BMS_PowerLimits frame carries 1..63 s), how many
@@ -171,9 +173,9 @@ def predict(cell: CellParams, view: FilterView, current_a: np.ndarray, horizon_s
     current, horizon = np.broadcast_to(current, shape), np.broadcast_to(horizon, shape)
     soc_rate = cell.coulombic_efficiency * current / (view.capacity_ah * 3600.0)
     # impedance at the horizon's mid SOC (the SOC moves a few % at most over it)
-    mid = np.clip(view.soc + 0.5 * soc_rate * horizon, 0.0, 1.0)
+    mid = np.minimum(np.maximum(view.soc + 0.5 * soc_rate * horizon, 0.0), 1.0)
     rise = np.polyval(cell.wp_law.rise_poly, current / cell.capacity_ah)
-    wp_high = np.clip(view.wp + np.maximum(rise, 0.0) * horizon, 0.0, 1.0)
+    wp_high = np.minimum(view.wp + np.maximum(rise, 0.0) * horizon, 1.0)
     transient = lookup.rpt(cell, mid)
     steady = wp_high * lookup.rpc(cell, mid, current) + (1.0 - wp_high) * transient
     rp = np.maximum(transient, steady) * view.rp_factor
@@ -181,7 +183,7 @@ def predict(cell: CellParams, view: FilterView, current_a: np.ndarray, horizon_s
     t = horizon * (np.arange(SUBSTEPS + 1) / SUBSTEPS).reshape((-1,) + (1,) * len(shape))
     gain = np.exp(-t / tau)
     up = gain * view.up_v + (1.0 - gain) * current * rp
-    soc_t = np.clip(view.soc + soc_rate * t, 0.0, 1.0)
+    soc_t = np.minimum(np.maximum(view.soc + soc_rate * t, 0.0), 1.0)
     rb_gain = current * view.rb_factor
     mean = (lookup.ocv(cell, soc_t) + rb_gain * lookup.rb(cell, soc_t) + up
             + slow_at(cell, view, current, t))
@@ -229,19 +231,30 @@ def limits(cell: CellParams, view: FilterView, settings: PowerSettings,
     cap = np.broadcast_to(np.array([high_cap, -low_cap])[:, None, None],
                           (2, horizon.shape[1], cells))
 
-    def holds(magnitude: np.ndarray) -> np.ndarray:
+    def margin(magnitude: np.ndarray) -> np.ndarray:
+        """V how far inside its limit the voltage stays at z·σ (< 0: crossed)."""
         low, high, _ = predict(cell, view, sign * magnitude, horizon, z)
-        return np.where(sign > 0, high <= cell.limits.voltage_max_v,
-                        low >= cell.limits.voltage_min_v)
+        return np.where(sign > 0, cell.limits.voltage_max_v - high,
+                        low - cell.limits.voltage_min_v)
 
-    by_current = holds(cap)
+    # Illinois regula falsi on the bracket [0, cap]: lo always holds, hi never does
     lo, hi = np.zeros(cap.shape), cap.copy()
-    zero_ok = holds(lo)
-    for _ in range(BISECTIONS):
-        mid = 0.5 * (lo + hi)
-        ok = holds(mid)
-        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
-    magnitude = np.where(by_current, cap, np.where(zero_ok, lo, 0.0))
+    f_lo, f_hi = margin(lo), margin(hi)
+    by_current = f_hi >= 0.0
+    active = (f_lo >= 0.0) & ~by_current
+    side = np.zeros(cap.shape)
+    for _ in range(SOLVER_STEPS):
+        safe_hi = np.where(active, f_hi, -1.0)
+        x = np.where(active, hi - safe_hi * (hi - lo) / np.minimum(safe_hi - f_lo, -1e-12), lo)
+        x = np.minimum(np.maximum(x, lo), hi)
+        fx = margin(x)
+        ok = fx >= 0.0
+        f_hi = np.where(ok & (side > 0), 0.5 * f_hi, f_hi)
+        f_lo = np.where(~ok & (side < 0), 0.5 * f_lo, f_lo)
+        lo, f_lo = np.where(ok, x, lo), np.where(ok, fx, f_lo)
+        hi, f_hi = np.where(ok, hi, x), np.where(ok, f_hi, fx)
+        side = np.where(ok, 1.0, -1.0)
+    magnitude = np.where(by_current, cap, np.where(active, lo, 0.0))
     charge, discharge = magnitude[0], -magnitude[1]
     charge_cell, discharge_cell = np.argmin(magnitude[0], axis=1), np.argmin(magnitude[1],
                                                                              axis=1)

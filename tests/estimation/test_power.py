@@ -120,7 +120,9 @@ def test_limit_is_the_model_at_its_voltage_limit(cell: CellParams) -> None:
                                (lim.discharge_current_a[0, 0], cell.limits.voltage_min_v)):
             s, up, dt = soc, 0.01, 0.01
             rise = np.polyval(cell.wp_law.rise_poly, current / cell.capacity_ah)
-            wp = min(1.0, 10.0 * rise)  # the larger Rp end the limits assume
+            mid = soc + 5.0 * current / cell.capacity_c
+            wp = (min(1.0, 10.0 * rise)  # the larger Rp end the limits assume
+                  if lookup.rpc(cell, mid, current) > lookup.rpt(cell, mid) else 0.0)
             for _ in range(1000):
                 s, up = dpr.step(cell, s, up, current, current, dt, wp)
             assert cell.slow_branch is not None  # the file's slow branch, from 0 V

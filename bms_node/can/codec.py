@@ -41,7 +41,10 @@ E2E_SIGNALS = {MEASUREMENT: ("Meas_CRC", "Meas_Counter"), TRUTH: ("Truth_CRC", "
                "SIM_CellTruth": ("CellTruth_CRC", "CellTruth_Counter"),
                "BMS_PackSOC": ("PackSOC_CRC", "PackSOC_Counter"),
                "BMS_PackLimits": ("PackLim_CRC", "PackLim_Counter"),
-               "BMS_CellSOC": ("CellSOC_CRC", "CellSOC_Counter")}
+               "BMS_CellSOC": ("CellSOC_CRC", "CellSOC_Counter"),
+               # state of power (bms_node.can.power)
+               "BMS_PowerLimits": ("PowLim_CRC", "PowLim_Counter"),
+               "BMS_PowerLimitsW": ("PowLimW_CRC", "PowLimW_Counter")}
 #: The signals this code reads or writes, per message (besides the E2E ones).
 REQUIRED_SIGNALS = {
     MEASUREMENT: ("Current", "Voltage"), TRUTH: ("SOC_True", "Up_True"),
@@ -51,6 +54,9 @@ REQUIRED_SIGNALS = {
     "BMS_PackSOC": ("PackStatus", "PackSOC", "PackSOC_Std", "CellCount"),
     "BMS_PackLimits": ("MinCellSOC", "MaxCellSOC", "MinCell", "MaxCell"),
     "BMS_CellSOC": ("CellSOC_Group",),
+    "BMS_PowerLimits": ("PowLim_Horizon", "ChargeCurrentLimit", "DischargeCurrentLimit",
+                        "ChargeLimitCell", "DischargeLimitCell"),
+    "BMS_PowerLimitsW": ("PowLimW_Horizon", "ChargePowerLimit", "DischargePowerLimit"),
 }
 
 

@@ -114,9 +114,11 @@ class PowerLimits:
 
     Per cell (H, C): ``charge_current_a`` (A, >= 0), ``discharge_current_a`` (A, <= 0);
     ``*_by_current``: True where the cell file's current limit, not a voltage limit, set it.
-    Pack (H): ``pack_*_current_a`` the limiting cell's current, ``*_cell`` its index
-    (0-based), ``*_power_w`` (W; charge >= 0, discharge <= 0) the current times the pack's
-    predicted mean voltage at the end of the horizon (Σ of the cells') while carrying it.
+    Pack (H): ``pack_*_current_a`` the smallest of the cells' currents (one series
+    current), ``*_cell`` the index (0-based) of the cell closest to its voltage limit while
+    carrying it (the cell that sets it, or, where the current limit does, the next to),
+    ``*_power_w`` (W; charge >= 0, discharge <= 0) the current times the pack's predicted
+    mean voltage at the end of the horizon (Σ of the cells') while carrying it.
     """
 
     horizons_s: tuple[float, ...]
@@ -256,16 +258,16 @@ def limits(cell: CellParams, view: FilterView, settings: PowerSettings,
         side = np.where(ok, 1.0, -1.0)
     magnitude = np.where(by_current, cap, np.where(active, lo, 0.0))
     charge, discharge = magnitude[0], -magnitude[1]
-    charge_cell, discharge_cell = np.argmin(magnitude[0], axis=1), np.argmin(magnitude[1],
-                                                                             axis=1)
-    pack = np.stack((charge[np.arange(charge.shape[0]), charge_cell],
-                     discharge[np.arange(discharge.shape[0]), discharge_cell]))[:, :, None]
+    pack = (sign * magnitude.min(axis=2, keepdims=True))  # (2, H, 1): one series current
     _, _, end_v = predict(cell, view, pack, horizon, z)
     power = pack[:, :, 0] * end_v.sum(axis=2)
+    # the limiting cell: the one closest to its voltage limit at the pack's current (the
+    # one whose voltage sets it; where the current limit does, the next to)
+    limiting = np.argmin(margin(np.broadcast_to(np.abs(pack), cap.shape)), axis=2)
     return PowerLimits(
         horizons_s=tuple(settings.horizons_s), confidence=settings.confidence,
         charge_current_a=charge, discharge_current_a=discharge,
         charge_by_current=by_current[0], discharge_by_current=by_current[1],
         pack_charge_current_a=pack[0, :, 0], pack_discharge_current_a=pack[1, :, 0],
-        charge_cell=charge_cell, discharge_cell=discharge_cell,
+        charge_cell=limiting[0], discharge_cell=limiting[1],
         charge_power_w=power[0], discharge_power_w=power[1])

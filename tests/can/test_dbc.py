@@ -11,7 +11,7 @@ import canmatrix.formats
 import cantools
 import pytest
 
-from bms_node.can import codec
+from bms_node.can import codec, power
 from bms_node.can.codec import Status, default_dbc_path
 from bms_node.can.pack_codec import PackCodec
 
@@ -34,6 +34,11 @@ EXPECTED_SIGNALS = {
                        "MaxCell"},
     "BMS_CellSOC": {"CellSOC_CRC", "CellSOC_Counter", "CellSOC_Group",
                     *(f"Cell{n}_SOC{s}" for n in range(1, 201) for s in ("", "_Std"))},
+    # state of power (bms_node.can.power)
+    "BMS_PowerLimits": {"PowLim_CRC", "PowLim_Counter", "PowLim_Horizon", "ChargeCurrentLimit",
+                        "DischargeCurrentLimit", "ChargeLimitCell", "DischargeLimitCell"},
+    "BMS_PowerLimitsW": {"PowLimW_CRC", "PowLimW_Counter", "PowLimW_Horizon",
+                         "ChargePowerLimit", "DischargePowerLimit"},
 }
 CELL_SIGNAL = re.compile(r"Cell\d+_")  # one per cell: the multiplexer's comment covers them
 
@@ -65,8 +70,9 @@ def test_canmatrix_loads_without_warnings(caplog):
 def test_messages_and_signals_match_code(db):
     assert {m.name: {s.name for s in m.signals} for m in db.messages} == EXPECTED_SIGNALS
     ids = {m.name: m.frame_id for m in db.messages}
-    c = PackCodec(200)
-    assert {name: c.frame_id(name) for name in EXPECTED_SIGNALS} == ids
+    c, sop = PackCodec(200), codec.BmsCodec(messages=power.MESSAGES)
+    assert {name: (sop if name in power.MESSAGES else c).frame_id(name)
+            for name in EXPECTED_SIGNALS} == ids
     assert len(set(ids.values())) == len(ids)
 
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from bms_node.estimation.config import EstimatorConfig
 from bms_node.estimation.kernel import PackEstimate, PackEstimator, check_inputs
+from bms_node.estimation.power import FilterView
 from bms_node.estimation.rest import RestVerdict
 from bms_node.model.params import CellParams
 
@@ -121,6 +122,10 @@ class Estimator:
         """Restart the SOC uniform on [``soc_low``, ``soc_high``] (fractions; see
         :meth:`.PackEstimator.restrict_soc`)."""
         self._kernel.restrict_soc(float(soc_low), float(soc_high))
+
+    def power_view(self) -> FilterView:
+        """The state the state of power predicts from (:meth:`.PackEstimator.power_view`)."""
+        return self._kernel.power_view()
 
     def snapshot(self) -> dict[str, Any]:
         """JSON-serializable state that :meth:`restore` resumes exactly."""

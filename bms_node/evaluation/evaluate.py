@@ -7,7 +7,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from bms_node.estimation import EstimatorConfig, load_config, make_estimator
-from bms_node.evaluation import metrics
+from bms_node.evaluation import metrics, power
 from bms_node.evaluation.run import Trace, run
 from bms_node.model.params import CellParams
 from bms_node.recording import Recording
@@ -23,25 +23,30 @@ class Result:
     trace: Trace
     metrics: metrics.Metrics | None
     elapsed_s: float
+    power: list[dict] | None = None  # state of power on the plant (simulated inputs only)
 
 
 def evaluate(configs: Sequence[str | EstimatorConfig], cell: CellParams, recording: Recording,
              soc0_est: float, seed: int | None = None, band_pct: float = metrics.BAND_PCT,
-             hold_s: float = metrics.HOLD_S) -> list[Result]:
+             hold_s: float = metrics.HOLD_S, plant: power.Plant | None = None
+             ) -> list[Result]:
     """Run each configuration from ``soc0_est`` over ``recording``; score against
-    ``recording.soc_true`` where present."""
+    ``recording.soc_true`` where present, and the state of power against ``plant`` (the
+    simulated cell the recording came from) if given."""
     results = []
     for config in configs:
         cfg = config if isinstance(config, EstimatorConfig) else load_config(config)
         estimator = make_estimator(cfg, cell, soc0=soc0_est, seed=seed)
+        probe = power.PowerProbe(estimator) if plant is not None else None
         start = time.perf_counter()
-        trace = run(estimator, recording)
+        trace = run(estimator, recording, None if probe is None else probe.observe)
         elapsed = time.perf_counter() - start
         score = None
         if recording.soc_true is not None:
             score = metrics.compute(trace.time_s, trace.soc, recording.soc_true,
                                     trace.soc_std, band_pct, hold_s)
-        results.append(Result(cfg, trace, score, elapsed))
+        sop = None if probe is None or plant is None else power.score(cell, plant, probe.taken)
+        results.append(Result(cfg, trace, score, elapsed, sop))
     return results
 
 
@@ -98,4 +103,5 @@ def to_json(results: Sequence[Result]) -> list[dict]:
         "model_mismatch_share": r.trace.mismatch_share,
         "rest_checks": {o: r.trace.rest_count(o) for o in ("restart", "narrow", "agree")},
         "metrics": None if r.metrics is None else r.metrics.to_dict(),
+        "sop": r.power,
     } for r in results]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,9 +46,11 @@ def step_lengths(t: np.ndarray) -> np.ndarray:
     return np.diff(t, prepend=t[0] - (t[1] - t[0] if len(t) > 1 else 0.1))
 
 
-def run(estimator: Estimator, recording: Recording) -> Trace:
+def run(estimator: Estimator, recording: Recording,
+        observe: Callable[[int, float], None] | None = None) -> Trace:
     """Feed every sample of ``recording`` to ``estimator.step`` with Δt from
-    :func:`step_lengths`."""
+    :func:`step_lengths`; ``observe``, if given, is called after each with the sample's
+    index and time (s)."""
     t = recording.time_s
     dt = step_lengths(t)
     long = np.flatnonzero(dt > MAX_DT_S)
@@ -67,5 +70,7 @@ def run(estimator: Estimator, recording: Recording) -> Trace:
                      e.rb_scale)
         if e.rest is not None:
             rest[k] = OUTCOMES.index(e.rest.outcome)
+        if observe is not None:
+            observe(k, t[k])
     soc, soc_std, up_v, wp, innovation_v, mismatch_v, rb_scale = out
     return Trace(t, soc, soc_std, up_v, wp, innovation_v, mismatch_v, rb_scale, rest)

@@ -19,8 +19,9 @@ from bms_node.can.signal_map import load_signal_map
 from bms_node.estimation import EstimatorConfig
 from bms_node.evaluation import metrics
 from bms_node.evaluation.evaluate import Result, evaluate, to_json
-from bms_node.evaluation.inputs import load_recording
+from bms_node.evaluation.inputs import PROFILE_PREFIX, load_recording
 from bms_node.evaluation.pack import PackEvaluation
+from bms_node.evaluation.power import Plant
 from bms_node.model import load_cell
 from bms_node.recording import Recording
 
@@ -53,8 +54,21 @@ def evaluate_source(source: str | Path, configs: Sequence[str | EstimatorConfig]
                                dbc=dbc, signal_map=smap)
     cell = load_cell(settings.cell)
     results = evaluate(configs, cell, settings.sensor.apply(recording), settings.soc0_est,
-                       seed=settings.seed, band_pct=settings.band_pct, hold_s=settings.hold_s)
+                       seed=settings.seed, band_pct=settings.band_pct, hold_s=settings.hold_s,
+                       plant=simulated_plant(source, soc0_true, settings.seed))
     return recording, results
+
+
+def simulated_plant(source: str | Path, soc0_true: float | None, seed: int) -> Plant | None:
+    """The simulated cell a ``profile:`` input came from (its exact current), for the state
+    of power's closed loop; None for recorded inputs."""
+    if not str(source).startswith(PROFILE_PREFIX):
+        return None
+    from sim.cell import load_params
+
+    truth = load_recording(source, soc0_true=soc0_true, seed=seed, noise=False)
+    assert truth.soc_true is not None  # a simulated recording has its truth
+    return Plant(load_params(), truth.time_s, truth.current_a, float(truth.soc_true[0]))
 
 
 def report(source: str | Path, settings: Settings, results: Sequence[Result],

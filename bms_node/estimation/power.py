@@ -32,6 +32,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from statistics import NormalDist
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -133,6 +134,24 @@ class PowerLimits:
     discharge_cell: np.ndarray
     charge_power_w: np.ndarray
     discharge_power_w: np.ndarray
+
+
+class PowerSource(Protocol):
+    """An estimator the state of power reads (:class:`.Estimator`, :class:`.PackEstimator`):
+    its cell file, its configuration (``config.power``: :class:`PowerSettings`) and state."""
+
+    cell: CellParams
+    config: Any
+
+    def power_view(self) -> FilterView:
+        """Its :class:`FilterView` as of the last step."""
+        ...
+
+
+def of(estimator: PowerSource) -> PowerLimits:
+    """The limits of ``estimator`` now: its configuration's horizons and confidence, the cell
+    file's current limits."""
+    return limits(estimator.cell, estimator.power_view(), estimator.config.power)
 
 
 def view_of(cell: CellParams, state: np.ndarray, weights: np.ndarray, soc_std: np.ndarray,

@@ -13,7 +13,7 @@ capped at the same current limit).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -27,17 +27,6 @@ if TYPE_CHECKING:
 EVERY_S = 300.0
 PLANT_DT_S = 0.1
 BISECTIONS = 20
-
-
-class PowerSource(Protocol):
-    """What the probe reads: the estimator's cell file, configuration and state."""
-
-    cell: CellParams
-    config: Any
-
-    def power_view(self) -> power.FilterView:
-        """:meth:`.PackEstimator.power_view`."""
-        ...
 
 
 @dataclass(frozen=True)
@@ -55,7 +44,7 @@ class PowerProbe:
     """Collects the estimator's limits every :data:`EVERY_S` of a run (:meth:`observe` is
     called after each sample with its index and time)."""
 
-    def __init__(self, estimator: PowerSource) -> None:
+    def __init__(self, estimator: power.PowerSource) -> None:
         self.estimator = estimator
         self.taken: list[tuple[int, power.PowerLimits]] = []
         self._next_s = EVERY_S
@@ -63,8 +52,7 @@ class PowerProbe:
     def observe(self, k: int, time_s: float) -> None:
         """After sample ``k`` at ``time_s`` (s)."""
         if time_s >= self._next_s:
-            est = self.estimator
-            self.taken.append((k, power.limits(est.cell, est.power_view(), est.config.power)))
+            self.taken.append((k, power.of(self.estimator)))
             self._next_s = time_s + EVERY_S
 
 

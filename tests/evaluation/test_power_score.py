@@ -74,8 +74,8 @@ def test_evaluate_json_has_sop_for_simulated_inputs_only(tmp_path) -> None:
     assert all(r["trials"] == 2 * probes for r in rows)
     assert all(r["crossed_pct"] == 0.0 for r in rows), rows
     csv = tmp_path / "rec.csv"
-    subprocess.run([sys.executable, "-m", "sim.export", "udds", str(csv), "--soc0", "0.9"], check=True,
-                   capture_output=True, timeout=120)
+    subprocess.run([sys.executable, "-m", "sim.export", "udds", str(csv), "--soc0", "0.9"],
+                   check=True, capture_output=True, timeout=120)
     out = subprocess.run([*cmd, "--csv", str(csv)], capture_output=True, text=True,
                          timeout=300, check=True)
     assert json.loads(out.stdout)["results"][0]["sop"] is None

@@ -192,6 +192,7 @@ def node_section() -> str:
 def estimator_section() -> str:
     from bms_node import resources
     from bms_node.estimation import config as est
+    from bms_node.estimation import power
     from bms_node.estimation.ohmic import OhmicSettings
     from bms_node.estimation.rest import RestSettings
 
@@ -203,9 +204,17 @@ def estimator_section() -> str:
         comments.update(_comments(files[n]))
     help_ = {**{f"particles.{k}": v for k, v in _params(est.ParticleConfig).items()},
              **{f"ohmic_tracking.{k}": v for k, v in _params(OhmicSettings).items()},
-             **{f"rest_check.{k}": v for k, v in _params(RestSettings).items()}}
+             **{f"rest_check.{k}": v for k, v in _params(RestSettings).items()},
+             **{f"state_of_power.{k}": v for k, v in _params(power.PowerSettings).items()}}
     bounds = {f"rest_check.{k}": f"[{lo:g}, {hi:g}]" for k, (lo, hi) in
               est.REST_CHECK_BOUNDS.items()}
+    defaults = power.PowerSettings()
+    bounds["state_of_power.horizons_s"] = (
+        f"1 to {power.MAX_HORIZONS} whole seconds in [{power.HORIZON_BOUNDS_S[0]:g}, "
+        f"{power.HORIZON_BOUNDS_S[1]:g}] (default {list(map(int, defaults.horizons_s))})")
+    bounds["state_of_power.confidence"] = (
+        f"[{power.CONFIDENCE_BOUNDS[0]:g}, {power.CONFIDENCE_BOUNDS[1]:g}] (default "
+        f"{defaults.confidence:g})")
     out = ["## Estimator configurations (`config/estimators/*.yaml`)", "",
            _doc(est).split("\n\n")[0], "", _doc(est.EstimatorConfig), "",
            f"`filter` is one of {', '.join(est.FILTERS)}; `model` one of "

@@ -1,18 +1,21 @@
 """State of power, closed loop on the simulated cell (issue 25).
 
-Per seed: the simulated cell (``sim/cells/lfp-8ah-sim.yaml``) drives three UDDS cycles from
-97 % down to 6 % SOC (10 Hz, sensor noise of that seed), the filter (``--config``, the
-shipped cell file ``lfp-8ah``) runs on the measured samples from its configured start. At
-``--moments`` instants spaced ``--spacing-s`` apart around each of 90/50/10 % true SOC, the
-filter's 10 s charge and discharge limits (:mod:`bms_node.estimation.power`) are applied to
-a copy of the plant for 10 s (a constant current, its true voltage every 0.1 s). Reported
-per SOC and direction: how often the voltage crossed its limit, how far from it the voltage
-ended where a voltage limit set the published current (mean and worst), and the published
-current over the true limit (bisection on the plant, same cap). Two caps: the cell file's
-current limits (the published limits; where they bind the voltage ends far from its limit)
-and ``--wide-c`` times the capacity (the voltage limits bind everywhere: the model's
-prediction itself is tested). Temperature: 25 °C only (the temperature axis has not
-landed; 0 °C is pending).
+Per seed: the simulated cell (``sim/cells/lfp-8ah-sim.yaml``), parked for 10 min, drives
+three UDDS cycles from 97 % down to 6 % SOC (10 Hz, sensor noise of that seed); the filter
+(``--config``, the shipped cell file ``lfp-8ah``) runs on the measured samples, started as
+the daemon starts without ``initial_soc`` (``--start voltage``: from the first voltage, the
+parked cell's) or from the configuration's prior (``--start prior``: 50 ± 30 % for
+``ekpf-dpr``). At ``--moments`` instants spaced ``--spacing-s`` apart around each of
+90/50/10 % true SOC, the filter's 10 s charge and discharge limits
+(:mod:`bms_node.estimation.power`) are applied to a copy of the plant for 10 s (a constant
+current, its true voltage every 0.1 s). Reported per SOC and direction: how often the
+voltage crossed its limit, how far inside it the voltage ended where a voltage limit set
+the published current and it did not cross (mean and worst), the published current over
+the true limit (bisection on the plant, same cap), and the filter's SOC error and |e|/σ.
+Two caps: the cell file's current limits (the published limits; where they bind the voltage
+ends far from its limit) and ``--wide-c`` times the capacity (the voltage limits bind
+everywhere: the model's prediction itself is tested). Temperature: 25 °C only (the
+temperature axis has not landed; 0 °C is pending).
 
     python benchmarks/sop.py --seeds 0-11 --moments 6
 """
@@ -43,7 +46,8 @@ from sim.sensor import Sensor  # noqa: E402
 TARGETS = (0.9, 0.5, 0.1)
 HORIZON_S = 10.0
 DT_S = 0.1
-START_SOC, END_SOC = 0.97, 0.06  # the drive: three UDDS cycles between them
+START_SOC, END_SOC = 0.97, 0.06  # the drive: three UDDS cycles between them ...
+PARK_S = 600.0  # ... after this long parked (the filter's rest check reads the OCV)
 
 
 def seeds(text: str) -> list[int]:
@@ -83,9 +87,10 @@ def true_limit(plant: SimCellParams, cell: CellParams, state: _State, sign: floa
 
 
 def run_seed(seed: int, config: str, cell: CellParams, plant: SimCellParams,
-             moments: int, spacing_s: float, wide_c: float) -> list[dict]:
+             moments: int, spacing_s: float, wide_c: float, start: str) -> list[dict]:
     """All trials of one seed (module docstring)."""
-    profile = profiles.build("udds", repeat=3, udds_soc_drop=(START_SOC - END_SOC) / 3)
+    drive = profiles.drive_cycle("udds", plant.capacity_ah, (START_SOC - END_SOC) / 3)
+    profile = profiles.concatenate([profiles.rest(PARK_S), drive, drive, drive])
     truth = simulate(profile, START_SOC, plant)
     measured = Sensor(seed=seed).apply(truth)
     soc_true = np.asarray(truth.soc_true)
@@ -102,6 +107,8 @@ def run_seed(seed: int, config: str, cell: CellParams, plant: SimCellParams,
     dt = np.diff(t, prepend=t[0] - DT_S)
     current, voltage = np.asarray(measured.current_a), np.asarray(measured.voltage_v)
     true_current = np.asarray(truth.current_a)
+    if start == "voltage":
+        est.init_from_voltage([float(voltage[0])])
     out = []
     for k in range(stop):
         est.step(float(current[k]), [float(voltage[k])], float(dt[k]))
@@ -134,7 +141,8 @@ def run_seed(seed: int, config: str, cell: CellParams, plant: SimCellParams,
 def summarize(rows: list[dict]) -> list[str]:
     """One line per cap, SOC and direction."""
     lines = [f"{'cap':<5} {'SOC':>4} {'dir':<9} {'n':>4} {'cross':>7} {'by I':>5} "
-             f"{'end margin mV mean/max':>23} {'limit/true min/mean':>20} {'SOC err max':>11}"]
+             f"{'end margin mV mean/max':>23} {'limit/true min/mean':>20} {'SOC err max':>11} "
+             f"{'|e|/σ max':>9}"]
     for cap in ("file", "wide"):
         for target in TARGETS:
             for direction in ("discharge", "charge"):
@@ -147,12 +155,14 @@ def summarize(rows: list[dict]) -> list[str]:
                 ratio = np.array([r["limit_a"] / r["true_a"] if r["true_a"] > 0 else 1.0
                                   for r in sel])
                 err = max(abs(r["soc"] - r["soc_true"]) for r in sel)
-                ends = (f"{1e3 * margin[volt].mean():7.1f} / {1e3 * margin[volt].max():6.1f}"
-                        if volt.any() else "   (current-limited)")
+                z = max(abs(r["soc"] - r["soc_true"]) / r["soc_std"] for r in sel)
+                inside = volt & (margin >= 0.0)
+                ends = (f"{1e3 * margin[inside].mean():7.1f} / {1e3 * margin[inside].max():6.1f}"
+                        if inside.any() else "   (current-limited)")
                 lines.append(f"{cap:<5} {100 * target:>3.0f}% {direction:<9} {len(sel):>4} "
                              f"{100 * np.mean(margin < 0):6.1f}% {np.sum(~volt):>5} "
                              f"{ends:>23} {ratio.min():9.3f} / {ratio.mean():5.3f} "
-                             f"{100 * err:10.2f}%")
+                             f"{100 * err:10.2f}% {z:9.2f}")
     n = len(rows)
     crossed = sum(r["margin_v"] < 0 for r in rows)
     lines.append(f"all: {n} trials, {crossed} crossed ({100 * crossed / max(n, 1):.2f} %)")
@@ -166,6 +176,7 @@ def main() -> None:
     parser.add_argument("--cell", default=str(ROOT / "config/cells/lfp-8ah.yaml"))
     parser.add_argument("--moments", type=int, default=6, help="trials per SOC per seed")
     parser.add_argument("--spacing-s", type=float, default=30.0)
+    parser.add_argument("--start", choices=("voltage", "prior"), default="voltage")
     parser.add_argument("--wide-c", type=float, default=10.0,
                         help="current cap of the voltage-limit rows (C-rate)")
     args = parser.parse_args()
@@ -174,11 +185,11 @@ def main() -> None:
     rows: list[dict] = []
     for seed in seeds(args.seeds):
         rows += run_seed(seed, args.config, cell, plant, args.moments, args.spacing_s,
-                         args.wide_c)
+                         args.wide_c, args.start)
     print(f"# benchmarks/sop.py at {code_version(ROOT)}: config {args.config}, cell "
           f"{cell.name}, plant {plant.name}, seeds {args.seeds}, {args.moments} moments "
-          f"{args.spacing_s:g} s apart per SOC, horizon {HORIZON_S:g} s, 25 °C (0 °C pending: "
-          f"no temperature axis yet), {time.time() - start:.0f} s")
+          f"{args.spacing_s:g} s apart per SOC, start {args.start}, horizon {HORIZON_S:g} s, "
+          f"25 °C (0 °C pending: no temperature axis yet), {time.time() - start:.0f} s")
     print("\n".join(summarize(rows)))
 
 

@@ -12,10 +12,12 @@ OCV and Rb at each t)::
 Rp is the larger of the DPR law's two ends over the horizon (wp falls to 0 at a step and
 rises at most by Eq. 6's rise rate; a larger Rp moves Up further). Its σ at each t is
 
-    σ² = g·Σ·gᵀ + σ_model² + σ_fast²,   g = [dUocv/dSOC + I·dRb/dSOC·f_b, e^(−t/τ)]
+    σ² = g·Σ·gᵀ + σ_model² + σ_fast²,   g = [ΔV_SOC / (z·σ_SOC), e^(−t/τ)]
 
 with Σ the filter's mixture covariance of (SOC, Up) (SOC variance at least the estimate's
-``soc_std``², which includes any model-mismatch widening), σ_model the cell file's
+``soc_std``², which includes any model-mismatch widening), ΔV_SOC the change of
+Uocv + I·Rb·f_b over z·σ_SOC toward the limit (a secant: a knee of the OCV a few σ away
+counts), σ_model the cell file's
 identified slow model error (``model_error``) at the predicted SOC and the larger of the
 effective current and the pulse's own C-rate (the filter's constant ``bias_std_v`` for a
 file without one), σ_fast its fast part (the filter's measurement σ without one). The
@@ -206,14 +208,28 @@ def predict(cell: CellParams, view: FilterView, current_a: np.ndarray, horizon_s
     up = gain * view.up_v + (1.0 - gain) * current * rp
     soc_t = np.minimum(np.maximum(view.soc + soc_rate * t, 0.0), 1.0)
     rb_gain = current * view.rb_factor
-    mean = (lookup.ocv(cell, soc_t) + rb_gain * lookup.rb(cell, soc_t) + up
-            + slow_at(cell, view, current, t))
-    g_soc = lookup.docv_dsoc(cell, soc_t) + rb_gain * lookup.drb_dsoc(cell, soc_t)
+
+    def soc_part(soc: np.ndarray) -> np.ndarray:
+        """The SOC-dependent part of V (V): Uocv + I·Rb."""
+        return lookup.ocv(cell, soc) + rb_gain * lookup.rb(cell, soc)
+
+    at = soc_part(soc_t)
+    mean = at + up + slow_at(cell, view, current, t)
+    # the SOC's effect through secants over z·σ toward each limit (the OCV's knees are not
+    # linear on that scale: a tangent on the plateau would miss the knee a σ away)
+    step = np.maximum(z * view.soc_std, 1e-6)
+    g_up = (soc_part(np.minimum(soc_t + step, 1.0)) - at) / step
+    g_down = (at - soc_part(np.maximum(soc_t - step, 0.0))) / step
     c_rate = np.maximum(view.effective_current_c, np.abs(current) / cell.capacity_ah)
-    var = (g_soc * g_soc * view.soc_std**2 + 2.0 * g_soc * gain * view.soc_up_cov
-           + gain * gain * view.up_std_v**2 + model_var(cell, view, soc_t, c_rate))
-    spread = z * np.sqrt(np.maximum(var, 0.0))
-    return (mean - spread).min(axis=0), (mean + spread).max(axis=0), mean[-1]
+    rest = gain * gain * view.up_std_v**2 + model_var(cell, view, soc_t, c_rate)
+    var_soc = view.soc_std**2
+
+    def spread(g: np.ndarray) -> np.ndarray:
+        var = g * g * var_soc + 2.0 * g * gain * view.soc_up_cov + rest
+        return z * np.sqrt(np.maximum(var, 0.0))
+
+    return ((mean - spread(g_down)).min(axis=0), (mean + spread(g_up)).max(axis=0),
+            mean[-1])
 
 
 def slow_at(cell: CellParams, view: FilterView, current_a: np.ndarray,

@@ -1,7 +1,8 @@
 """State of power, closed loop on the simulated cell (issue 25).
 
-Per seed: the simulated cell (``sim/cells/lfp-8ah-sim.yaml``), parked for 10 min, drives
-three UDDS cycles from 97 % down to 6 % SOC (10 Hz, sensor noise of that seed); the filter
+Per seed: the simulated cell (``sim/cells/lfp-8ah-sim.yaml``), parked (``--park-s``,
+10 min), drives three UDDS cycles (from a point of the cycle drawn by the seed) from a start
+SOC between 92 and 97 % (drawn by the seed) down to 6 % SOC (10 Hz, sensor noise of that seed); the filter
 (``--config``, the shipped cell file ``lfp-8ah``) runs on the measured samples, started as
 the daemon starts without ``initial_soc`` (``--start voltage``: from the first voltage, the
 parked cell's) or from the configuration's prior (``--start prior``: 50 ± 30 % for
@@ -47,7 +48,8 @@ TARGETS = (0.9, 0.5, 0.1)
 HORIZON_S = 10.0
 DT_S = 0.1
 START_SOC, END_SOC = 0.97, 0.06  # the drive: three UDDS cycles between them ...
-PARK_S = 600.0  # ... after this long parked (the filter's rest check reads the OCV)
+START_SPREAD = 0.05  # ... from a start SOC up to this much lower (per seed) ...
+PARK_S = 600.0  # ... after this long parked (default; the filter's rest check reads the OCV)
 
 
 def seeds(text: str) -> list[int]:
@@ -87,11 +89,17 @@ def true_limit(plant: SimCellParams, cell: CellParams, state: _State, sign: floa
 
 
 def run_seed(seed: int, config: str, cell: CellParams, plant: SimCellParams,
-             moments: int, spacing_s: float, wide_c: float, start: str) -> list[dict]:
+             moments: int, spacing_s: float, wide_c: float, start: str,
+             park_s: float) -> list[dict]:
     """All trials of one seed (module docstring)."""
-    drive = profiles.drive_cycle("udds", plant.capacity_ah, (START_SOC - END_SOC) / 3)
-    profile = profiles.concatenate([profiles.rest(PARK_S), drive, drive, drive])
-    truth = simulate(profile, START_SOC, plant)
+    rng = np.random.default_rng(seed)  # each seed: its own start SOC and drive phase
+    soc0 = START_SOC - START_SPREAD * rng.random()
+    udds = profiles.drive_cycle("udds", plant.capacity_ah, (soc0 - END_SOC) / 3)
+    phase = np.roll(udds.current_a, int(rng.integers(len(udds.current_a))))
+    drive = profiles.Segment(phase, "udds")
+    parked = [profiles.rest(park_s)] if park_s > 0 else []
+    profile = profiles.concatenate([*parked, drive, drive, drive])
+    truth = simulate(profile, soc0, plant)
     measured = Sensor(seed=seed).apply(truth)
     soc_true = np.asarray(truth.soc_true)
     stop = len(soc_true)
@@ -115,7 +123,7 @@ def run_seed(seed: int, config: str, cell: CellParams, plant: SimCellParams,
         if k not in picks:
             continue
         _, state = _integrate(plant, t[:k + 1], true_current[:k + 1],
-                              _State(START_SOC, 0.0, (0.0,) * len(plant.branches)))
+                              _State(soc0, 0.0, (0.0,) * len(plant.branches)))
         view = est.power_view()
         for cap_name, low, high in (("file", None, None),
                                     ("wide", -wide_c * cell.capacity_ah,
@@ -177,6 +185,8 @@ def main() -> None:
     parser.add_argument("--moments", type=int, default=6, help="trials per SOC per seed")
     parser.add_argument("--spacing-s", type=float, default=30.0)
     parser.add_argument("--start", choices=("voltage", "prior"), default="voltage")
+    parser.add_argument("--park-s", type=float, default=PARK_S,
+                        help="parked before the drive (s; 0: the filter starts under load)")
     parser.add_argument("--wide-c", type=float, default=10.0,
                         help="current cap of the voltage-limit rows (C-rate)")
     args = parser.parse_args()
@@ -185,11 +195,11 @@ def main() -> None:
     rows: list[dict] = []
     for seed in seeds(args.seeds):
         rows += run_seed(seed, args.config, cell, plant, args.moments, args.spacing_s,
-                         args.wide_c, args.start)
+                         args.wide_c, args.start, args.park_s)
     print(f"# benchmarks/sop.py at {code_version(ROOT)}: config {args.config}, cell "
           f"{cell.name}, plant {plant.name}, seeds {args.seeds}, {args.moments} moments "
-          f"{args.spacing_s:g} s apart per SOC, start {args.start}, horizon {HORIZON_S:g} s, "
-          f"25 °C (0 °C pending: no temperature axis yet), {time.time() - start:.0f} s")
+          f"{args.spacing_s:g} s apart per SOC, park {args.park_s:g} s, start {args.start}, "
+          f"horizon {HORIZON_S:g} s, 25 °C (0 °C pending: no temperature axis yet), {time.time() - start:.0f} s")
     print("\n".join(summarize(rows)))
 
 

@@ -17,12 +17,11 @@ rises at most by Eq. 6's rise rate; a larger Rp moves Up further). Its σ at eac
 with Σ the filter's mixture covariance of (SOC, Up) (SOC variance at least the estimate's
 ``soc_std``², which includes any model-mismatch widening), ΔV_SOC the change of
 Uocv + I·Rb·f_b over z·σ_SOC toward the limit (a secant: a knee of the OCV a few σ away
-counts), σ_model the cell file's
-identified slow model error (``model_error``) at the predicted SOC and the larger of the
-effective current and the pulse's own C-rate (the filter's constant ``bias_std_v`` for a
-file without one), σ_fast its fast part (the filter's measurement σ without one). The
-voltage-bias state is not added: the identified error is the residual of the model
-without it. The current is accepted where
+counts), σ_model the cell file's identified slow model error (``model_error``) at the
+predicted SOC and the larger of the effective current and the pulse's own C-rate (the
+filter's constant ``bias_std_v`` for a file without one), σ_fast its fast part (the
+filter's measurement σ without one). The voltage-bias state is not added: the identified
+error is the residual of the model without it. The current is accepted where
 V − z·σ ≥ ``voltage_min_v`` (discharge) or V + z·σ ≤ ``voltage_max_v`` (charge) at every
 grid point, z the one-sided normal quantile of ``confidence``; the limit is the largest such
 |I| up to the current limit (regula falsi, from the side that holds). A series pack

@@ -2,10 +2,10 @@
 
 Per seed: the simulated cell (``sim/cells/lfp-8ah-sim.yaml``), parked (``--park-s``,
 10 min), drives three UDDS cycles (from a point of the cycle drawn by the seed) from a start
-SOC between 92 and 97 % (drawn by the seed) down to 6 % SOC (10 Hz, sensor noise of that seed); the filter
-(``--config``, the shipped cell file ``lfp-8ah``) runs on the measured samples, started as
-the daemon starts without ``initial_soc`` (``--start voltage``: from the first voltage, the
-parked cell's) or from the configuration's prior (``--start prior``: 50 ± 30 % for
+SOC between 92 and 97 % (drawn by the seed) down to 6 % SOC (10 Hz, sensor noise of that
+seed). The filter (``--config``, the shipped cell file ``lfp-8ah``) runs on the measured
+samples, started as the daemon starts without ``initial_soc`` (``--start voltage``: from
+the first voltage) or from the configuration's prior (``--start prior``: 50 ± 30 % for
 ``ekpf-dpr``). At ``--moments`` instants spaced ``--spacing-s`` apart around each of
 90/50/10 % true SOC, the filter's 10 s charge and discharge limits
 (:mod:`bms_node.estimation.power`) are applied to a copy of the plant for 10 s (a constant
@@ -199,7 +199,8 @@ def main() -> None:
     print(f"# benchmarks/sop.py at {code_version(ROOT)}: config {args.config}, cell "
           f"{cell.name}, plant {plant.name}, seeds {args.seeds}, {args.moments} moments "
           f"{args.spacing_s:g} s apart per SOC, park {args.park_s:g} s, start {args.start}, "
-          f"horizon {HORIZON_S:g} s, 25 °C (0 °C pending: no temperature axis yet), {time.time() - start:.0f} s")
+          f"horizon {HORIZON_S:g} s, 25 °C (0 °C pending: no temperature axis yet), "
+          f"{time.time() - start:.0f} s")
     print("\n".join(summarize(rows)))
 
 

@@ -302,11 +302,11 @@ class PackEstimator:
         effective = (self._noise.current_c if self._noise.started
                      else np.full(c, abs(self._previous_current_a or 0.0) / self.cell.capacity_ah))
         return power.view_of(
-            self.cell, self._state.reshape(ROWS, c, m), self._w, soc_std, self.capacity_ah,
+            self._state.reshape(ROWS, c, m), self._w, soc_std, self.capacity_ah,
             self._factors[1] * self._rb_scale, self._factors[1],
             np.broadcast_to(self._slow_v * self._slow_scale, (c,)), effective,
-            0.0 if self._tracker is None else self._tracker.wp,
-            self._previous_current_a or 0.0, self.config.voltage_std_v, self.config.bias_std_v)
+            0.0 if self._tracker is None else self._tracker.wp, self.config.voltage_std_v,
+            self.config.bias_std_v)
 
     def snapshot(self) -> dict[str, Any]:
         """JSON-serializable state that :meth:`restore` resumes exactly. Per-cell entries

@@ -89,7 +89,6 @@ class FilterView:
     :param slow_v: the slow branch voltage Us (V; 0 without a slow branch).
     :param effective_current_c: the low-passed |I| the model error is banded by (C-rate).
     :param wp: the pack's DPR weight wp now (0 for Thevenin).
-    :param current_a: the last sample's current (A, charge > 0).
     :param fast_std_v: σ of the fast model error and sensor (V).
     :param model_std_v: the slow model error σ (V) for a cell file without ``model_error``.
     """
@@ -105,7 +104,6 @@ class FilterView:
     slow_v: np.ndarray
     effective_current_c: np.ndarray
     wp: float
-    current_a: float
     fast_std_v: float
     model_std_v: float
 
@@ -155,10 +153,10 @@ def of(estimator: PowerSource) -> PowerLimits:
     return limits(estimator.cell, estimator.power_view(), estimator.config.power)
 
 
-def view_of(cell: CellParams, state: np.ndarray, weights: np.ndarray, soc_std: np.ndarray,
+def view_of(state: np.ndarray, weights: np.ndarray, soc_std: np.ndarray,
             capacity_ah: np.ndarray, rb_factor: np.ndarray, rp_factor: np.ndarray,
             slow_v: np.ndarray, effective_current_c: np.ndarray, wp: float,
-            current_a: float, fast_std_v: float, model_std_v: float) -> FilterView:
+            fast_std_v: float, model_std_v: float) -> FilterView:
     """:class:`FilterView` from the kernel's particles: ``state`` (ROWS, C, M) in the
     layout of :mod:`.gaussian`, ``weights`` (C, M) normalized; the mixture moments of SOC
     and Up (particle covariances plus spread) per cell, the SOC variance at least
@@ -177,8 +175,7 @@ def view_of(cell: CellParams, state: np.ndarray, weights: np.ndarray, soc_std: n
         capacity_ah=np.asarray(capacity_ah, float), rb_factor=np.asarray(rb_factor, float),
         rp_factor=np.asarray(rp_factor, float), slow_v=np.asarray(slow_v, float),
         effective_current_c=np.asarray(effective_current_c, float), wp=float(wp),
-        current_a=float(current_a), fast_std_v=float(fast_std_v),
-        model_std_v=float(model_std_v))
+        fast_std_v=float(fast_std_v), model_std_v=float(model_std_v))
 
 
 def predict(cell: CellParams, view: FilterView, current_a: np.ndarray, horizon_s: np.ndarray,

@@ -22,7 +22,7 @@ def limits() -> power.PowerLimits:
         soc=soc, soc_std=np.full(c, 0.01), up_v=np.zeros(c), up_std_v=np.full(c, 0.002),
         soc_up_cov=np.zeros(c), capacity_ah=np.full(c, cell.capacity_ah), rb_factor=np.ones(c),
         rp_factor=np.ones(c), slow_v=np.zeros(c), effective_current_c=np.zeros(c), wp=0.0,
-        current_a=0.0, fast_std_v=0.01, model_std_v=0.04)
+        fast_std_v=0.01, model_std_v=0.04)
     return power.limits(cell, view, power.PowerSettings())
 
 

@@ -33,8 +33,8 @@ def view(cell: CellParams, soc: np.ndarray | float, soc_std: float = 0.01,
         soc=soc, soc_std=np.full(c, soc_std), up_v=np.full(c, up_v),
         up_std_v=np.full(c, up_std_v), soc_up_cov=np.zeros(c),
         capacity_ah=np.full(c, cell.capacity_ah), rb_factor=np.ones(c), rp_factor=np.ones(c),
-        slow_v=np.zeros(c), effective_current_c=np.zeros(c), wp=wp, current_a=0.0,
-        fast_std_v=0.01, model_std_v=0.04)
+        slow_v=np.zeros(c), effective_current_c=np.zeros(c), wp=wp, fast_std_v=0.01,
+        model_std_v=0.04)
 
 
 def flat_impedance(cell: CellParams) -> CellParams:
@@ -147,7 +147,7 @@ def test_kernel_view_of_a_pack(cell: CellParams) -> None:
     assert v.soc.shape == (3,) and np.allclose(v.soc, est.last.soc)
     assert np.all(v.soc_std >= est.last.soc_std - 1e-12)
     assert np.allclose(v.capacity_ah, cell.capacity_ah * np.array([1.0, 0.9, 1.1]))
-    assert np.allclose(v.rp_factor, [1.0, 1.2, 1.0]) and v.current_a == -8.0
+    assert np.allclose(v.rp_factor, [1.0, 1.2, 1.0])
     assert np.allclose(v.up_v, est.last.up_v) and np.all(v.up_std_v > 0)
     lim = power.limits(cell, v, est.config.power)
     assert lim.charge_current_a.shape == (3, 3)

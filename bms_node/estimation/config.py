@@ -8,13 +8,19 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from bms_node import resources
 from bms_node.estimation.capacity import CapacitySettings
 from bms_node.estimation.ohmic import OhmicSettings
+from bms_node.estimation.power import (
+    CONFIDENCE_BOUNDS,
+    HORIZON_BOUNDS_S,
+    MAX_HORIZONS,
+    PowerSettings,
+)
 from bms_node.estimation.rest import RestSettings
 from bms_node.yamlfile import KeyChecker, YamlFileError, read_yaml, short
 
@@ -108,6 +114,8 @@ class EstimatorConfig:
     ``capacity`` (section ``capacity_learning``, optional, needs ``rest_check``) learns
     each cell's capacity from its rested SOC against the charge counted between rests and
     steps the SOC with it (:mod:`bms_node.estimation.capacity`); None: the cell file's.
+    ``power`` (section ``state_of_power``, optional; absent: 2, 10 and 30 s at 97.5 %): the
+    horizons and confidence of the current limits (:mod:`bms_node.estimation.power`).
     """
 
     name: str
@@ -144,6 +152,7 @@ class EstimatorConfig:
     rest: RestSettings | None = None
     noise_source: str = "config"
     capacity: CapacitySettings | None = None
+    power: PowerSettings = field(default_factory=PowerSettings)
 
 
 SCHEMA: dict[str, tuple[str, ...]] = {
@@ -161,6 +170,7 @@ SCHEMA: dict[str, tuple[str, ...]] = {
     "rest_check": ("current_c", "check_s", "voltage_tolerance_v", "relaxation_tau_s",
                    "sigmas"),
     "capacity_learning": ("prior_std", "gate_sigma", "memory_fec", "min_soc_change"),
+    "state_of_power": ("horizons_s", "confidence"),
 }
 #: Accepted ranges of the rest_check keys (C-rate, s, V, s, σ, SOC fraction; hysteresis_soc is
 #: optional, 0 = off); a rest shorter than 10 s cannot tell a rate of relaxation from the
@@ -215,7 +225,7 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
     c = _Checker(source)
     top = c.section(data, "", optional=("particles", "description", "ohmic_tracking",
                                         "rest_check", "noise_source",
-                                        "capacity_learning"))
+                                        "capacity_learning", "state_of_power"))
     if top["format_version"] != FORMAT_VERSION or isinstance(top["format_version"], bool):
         raise c.fail("format_version",
                      f"expected {FORMAT_VERSION}, got {short(top['format_version'])}")
@@ -279,6 +289,7 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
                                                      high=hi)
                                        for key, (lo, hi) in CAPACITY_BOUNDS.items()})
     return EstimatorConfig(
+        power=_power(c, top["state_of_power"]) if "state_of_power" in top else PowerSettings(),
         name=top["name"], source=source, filter=kind, model=model,
         soc0=c.number(init, "initial", "soc", high=1.0),
         soc0_std=c.number(init, "initial", "soc_std", low_open=True, high=1.0),
@@ -317,6 +328,26 @@ def config_from_dict(data: Any, source: str = "<memory>") -> EstimatorConfig:
                       if "noise_source" in top else "config"),
         capacity=capacity,
     )
+
+
+def _power(c: _Checker, data: Any) -> PowerSettings:
+    """The ``state_of_power`` section: 1 to :data:`MAX_HORIZONS` distinct horizons (s, in
+    :data:`HORIZON_BOUNDS_S`, whole seconds: the frame carries them so) and a confidence
+    in :data:`CONFIDENCE_BOUNDS`."""
+    sec = c.section(data, "state_of_power")
+    horizons = sec["horizons_s"]
+    if not isinstance(horizons, list) or not 1 <= len(horizons) <= MAX_HORIZONS:
+        raise c.fail("state_of_power.horizons_s",
+                     f"expected a list of 1 to {MAX_HORIZONS} horizons (s), got {short(horizons)}")
+    low, high = HORIZON_BOUNDS_S
+    values = tuple(c.number({f"horizons_s[{i}]": h}, "state_of_power", f"horizons_s[{i}]",
+                            low, high) for i, h in enumerate(horizons))
+    if any(v != round(v) for v in values) or len(set(values)) != len(values):
+        raise c.fail("state_of_power.horizons_s",
+                     f"expected distinct whole seconds, got {short(horizons)}")
+    return PowerSettings(horizons_s=values,
+                         confidence=c.number(sec, "state_of_power", "confidence",
+                                             *CONFIDENCE_BOUNDS))
 
 
 def resolve_config_path(config: str | Path) -> Path:

@@ -2,10 +2,11 @@
 
 CSV form (header row, comma separated, one row per sample, 10 Hz by convention)::
 
-    time_s,current_a,voltage_v[,soc_true][,up_true_v][,segment]
+    time_s,current_a,voltage_v[,soc_true][,up_true_v][,segment][,temperature_c]
 
 ``current_a`` is positive for charge. ``soc_true`` is a fraction in [0, 1]. ``segment``
-is a free-text label (e.g. ``udds``, ``cc_charge``, ``rest``).
+is a free-text label (e.g. ``udds``, ``cc_charge``, ``rest``). ``temperature_c`` is the
+measured cell temperature (°C).
 """
 
 from __future__ import annotations
@@ -20,12 +21,12 @@ from typing import TextIO
 import numpy as np
 
 REQUIRED = ("time_s", "current_a", "voltage_v")
-OPTIONAL_FLOAT = ("soc_true", "up_true_v")
+OPTIONAL_FLOAT = ("soc_true", "up_true_v", "temperature_c")
 #: What :func:`read_csv` accepts: values outside are refused naming file, row and column (a
 #: 1e308 current or a 1e300 s time step would otherwise overflow or never end downstream).
 MAX_LINE_CHARS = 1 << 20
 LIMITS = {"time_s": (-1e9, 1e10), "current_a": (-1e5, 1e5), "voltage_v": (0.0, 1e3),
-          "soc_true": (-0.01, 1.01), "up_true_v": (-1e3, 1e3)}
+          "soc_true": (-0.01, 1.01), "up_true_v": (-1e3, 1e3), "temperature_c": (-60.0, 100.0)}
 MAX_TIME_STEP_S = 86400.0  # one day; the model sub-steps at 1 s, so a step costs its length
 #: rows parsed at a time by :func:`read_csv` (its text is what it holds besides the arrays)
 CHUNK_ROWS = 1 << 14
@@ -46,6 +47,7 @@ class Recording:
     up_true_v: np.ndarray | None = None
     segment: np.ndarray | None = None
     source: str = field(default="<memory>", compare=False)
+    temperature_c: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.time_s)
@@ -78,6 +80,7 @@ class Recording:
         return Recording(
             self.time_s[start:stop], self.current_a[start:stop], self.voltage_v[start:stop],
             cut(self.soc_true), cut(self.up_true_v), cut(self.segment), self.source,
+            cut(self.temperature_c),
         )
 
 
@@ -255,6 +258,7 @@ def read_csv(path: str | Path, columns: Mapping[str, str] | None = None,
     return Recording(
         v["time_s"][:n], v["current_a"][:n], v["voltage_v"][:n], cut("soc_true"),
         cut("up_true_v"), None if table.segment is None else table.segment[:n], str(path),
+        cut("temperature_c"),
     )
 
 
@@ -283,7 +287,7 @@ def write_csv(recording: Recording, path: str | Path) -> None:
         writer = csv.writer(fh)
         writer.writerow([name for name, _ in cols])
         fmt = {"time_s": "{:.3f}", "current_a": "{:.4f}", "voltage_v": "{:.5f}",
-               "soc_true": "{:.6f}", "up_true_v": "{:.6f}"}
+               "soc_true": "{:.6f}", "up_true_v": "{:.6f}", "temperature_c": "{:.2f}"}
         for r in range(len(recording)):
             writer.writerow(
                 [fmt[name].format(a[r]) if name in fmt else a[r] for name, a in cols]

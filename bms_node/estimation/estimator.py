@@ -88,19 +88,23 @@ class Estimator:
         """How many times the particle cloud was resampled."""
         return self._kernel.resample_count
 
-    def step(self, current_a: float, voltage_v: float, dt_s: float) -> Estimate:
+    def step(self, current_a: float, voltage_v: float, dt_s: float,
+             temperature_c: float | None = None) -> Estimate:
         """Time update over ``dt_s`` to this sample, then correct with its voltage (after
-        the rest check, if one is due)."""
+        the rest check, if one is due); ``temperature_c``: the cell's (°C; None: as at the
+        last step), used where the cell file has a temperature axis."""
         current_a, dt_s = check_inputs(current_a, dt_s)
         voltage_v = float(voltage_v)
         if not math.isfinite(voltage_v):
             raise ValueError(f"voltage_v must be finite, got {voltage_v!r}")
-        self.last = cell_estimate(self._kernel.correct(current_a, np.array([voltage_v]), dt_s))
+        self.last = cell_estimate(self._kernel.correct(current_a, np.array([voltage_v]), dt_s,
+                                                       temperatures_c=temperature_c))
         return self.last
 
-    def predict_only(self, current_a: float, dt_s: float) -> Estimate:
+    def predict_only(self, current_a: float, dt_s: float,
+                     temperature_c: float | None = None) -> Estimate:
         """Time update without a measurement (stale or invalid voltage): σ grows."""
-        self.last = cell_estimate(self._kernel.predict_only(current_a, dt_s))
+        self.last = cell_estimate(self._kernel.predict_only(current_a, dt_s, temperature_c))
         return self.last
 
     def init_from_voltage(self, voltage_v: float) -> Estimate:

@@ -42,6 +42,7 @@ SOC, UP, BIAS, P00, P01, P02, P11, P12, P22 = range(9)
 ROWS = 9
 VAR_FLOOR = 1e-14  # smallest SOC and Up variance kept (keeps P positive definite)
 CORR_MAX = 0.999999
+Factor = float | np.ndarray  # one number for every row, or one per row
 
 
 def _lines(axis: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -82,6 +83,10 @@ class ModelTables:
         # × resistance_factor, Cp ÷ it (the time constant is kept)
         self.capacity_factor: float | np.ndarray = 1.0
         self.resistance_factor: float | np.ndarray = 1.0
+        # × Rb, × Rp, × Cp at each cell's temperature, set every step by the estimator
+        # from the cell file's temperature axis: floats for one cell, else one per row;
+        # None: the tables' own (reference) temperature
+        self.thermal: tuple[Factor, Factor, Factor] | None = None
         self._soc_max = float(axis[-1])
         self._full_axis = float(axis[0]) <= 0.0 and self._soc_max >= 1.0
         # output tables, rows: intercept, slope of the (clamped) value, slope for C
@@ -117,6 +122,9 @@ class ModelTables:
             value = getattr(self, name)
             if isinstance(value, np.ndarray):
                 setattr(part, name, value[rows])
+        if self.thermal is not None:
+            rb, rp, cp = (v[rows] if isinstance(v, np.ndarray) else v for v in self.thermal)
+            part.thermal = rb, rp, cp
         return part
 
     def _output_lines(self, values: np.ndarray) -> np.ndarray:
@@ -193,24 +201,26 @@ class ModelTables:
         that does not span [0, 1] the slope is 0. With :attr:`impedance_soc` set, Rb is
         taken there for every row (and contributes no slope)."""
         at = self.impedance_soc
+        rb_scale: Factor = (self.rb_scale if self.thermal is None
+                            else self.rb_scale * self.thermal[0])
         rb_v: float | np.ndarray | None = None
         if isinstance(at, float):
-            rb_v = current_a * self.rb_scale * self.rb_at(at)
+            rb_v = current_a * rb_scale * self.rb_at(at)
         elif at is not None:  # one SOC per row; a (rows, points) grid takes its row's Rb
-            rb = np.interp(at, self.soc_axis, self.rb) * self.resistance_factor * self.rb_scale
+            rb = np.interp(at, self.soc_axis, self.rb) * self.resistance_factor * rb_scale
             rb_v = current_a * (rb[:, None] if np.ndim(soc) == 2 else rb)
         segment = self.soc_axis.searchsorted(soc, "right")
         if rb_v is not None:
             lines = self._ocv_lines
             intercept, value_slope, slope = lines.take(segment, axis=1)
-        elif isinstance(self.resistance_factor, float):
-            lines = self._rb_lines * (current_a * self.rb_scale)
+        elif isinstance(self.resistance_factor, float) and isinstance(rb_scale, float):
+            lines = self._rb_lines * (current_a * rb_scale)
             lines += self._ocv_lines
             intercept, value_slope, slope = lines.take(segment, axis=1)
         else:  # Rb at each row's SOC, scaled per row: OCV and Rb lines taken apart
             lines = self._ocv_lines
             rows = self._rb_lines.take(segment, axis=1)
-            scale = current_a * self.rb_scale * self.resistance_factor
+            scale = cast(np.ndarray, current_a * rb_scale * self.resistance_factor)
             rows *= scale[:, None] if np.ndim(soc) == 2 else scale
             rows += lines.take(segment, axis=1)
             intercept, value_slope, slope = rows
@@ -246,6 +256,8 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
         at = float(state[SOC, 0])
     if isinstance(at, float):  # one impedance for all rows: scalar factors, two numpy calls
         rp, cp = tables.dynamics_at(at, current_a, wp)
+        if tables.thermal is not None:
+            rp, cp = rp * float(tables.thermal[1]), cp * float(tables.thermal[2])
         a = dt_s / (cp * rp)
         phi = 1.0 - a + 0.5 * a * a  # Heun's Up transition, = ((A + F)/2)[1, 1]
         drive = (dt_s * 0.5) * ((current_a + next_current_a) - a * current_a) / cp
@@ -266,6 +278,8 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
         factor = tables.resistance_factor
         if not isinstance(factor, float):
             rp, cp = rp * factor, cp / factor
+        if tables.thermal is not None:
+            rp, cp = rp * tables.thermal[1], cp * tables.thermal[2]
         if not isinstance(tables.capacity_factor, float):
             state[SOC] += d_soc / tables.capacity_factor
             d_soc = 0.0

@@ -161,6 +161,9 @@ class PackEstimator:
         self._rb_moved = False  # some cell's Rb scale is not 1
         self._resamples = 0
         self._rest = RestCheck(config.rest, cell, cells) if config.rest is not None else None
+        self.temperature_c: np.ndarray | None = None  # each cell's, as last used (°C)
+        if cell.temperature is not None:
+            self._at_temperature(cell.temperature.reference_c)
         start = per_cell(soc0, cells, config.soc0, "soc0")
         if np.any((start < 0.0) | (start > 1.0)):
             raise ValueError(f"initial SOC outside [0, 1]: {start.tolist()}")
@@ -179,22 +182,28 @@ class PackEstimator:
         """How many times some cell's particle cloud was resampled."""
         return self._resamples
 
-    def step(self, current_a: float, voltages_v: Values, dt_s: float) -> PackEstimate:
+    def step(self, current_a: float, voltages_v: Values, dt_s: float,
+             temperatures_c: Values | None = None) -> PackEstimate:
         """Time update over ``dt_s`` (s) with the pack current (A, charge > 0), then correct
         each cell with its voltage (V, C values; NaN: that cell's voltage is missing in
-        this sample, its cell is only predicted), after the rest check if one is due."""
+        this sample, its cell is only predicted), after the rest check if one is due.
+        ``temperatures_c``: each cell's temperature (°C, one for all or C finite values;
+        None: as at the last step) where the cell file has a temperature axis."""
         current_a, dt_s = check_inputs(current_a, dt_s)
         voltages = np.asarray(voltages_v, dtype=float)
         if voltages.shape != (self.cells,) or np.any(np.isinf(voltages)):
             raise ValueError(f"voltages_v: expected {self.cells} finite values or NaN, got "
                              f"{voltages.tolist() if voltages.size <= 8 else voltages.shape}")
         missing = np.isnan(voltages)
-        return self.correct(current_a, voltages, dt_s, missing if missing.any() else None)
+        return self.correct(current_a, voltages, dt_s, missing if missing.any() else None,
+                            temperatures_c)
 
     def correct(self, current_a: float, voltages: np.ndarray, dt_s: float,
-                missing: np.ndarray | None = None) -> PackEstimate:
+                missing: np.ndarray | None = None,
+                temperatures_c: Values | None = None) -> PackEstimate:
         """:meth:`step` for inputs already checked (:func:`check_inputs`; ``voltages`` C
         floats, ``missing`` the cells without one, None: every cell has its voltage)."""
+        self._at_temperature(temperatures_c)
         slow_v = slow_after(self.cell, self._slow_v, self._previous_current_a, current_a, dt_s)
         if slow_v:  # the rest of the model sees the cells without their slow branch
             voltages = voltages - slow_v * self._slow_scale
@@ -212,9 +221,12 @@ class PackEstimator:
         self._slow_v = slow_v
         return out
 
-    def predict_only(self, current_a: float, dt_s: float) -> PackEstimate:
-        """Time update without a measurement (stale or invalid voltages): σ grows."""
+    def predict_only(self, current_a: float, dt_s: float,
+                     temperatures_c: Values | None = None) -> PackEstimate:
+        """Time update without a measurement (stale or invalid voltages): σ grows
+        (``temperatures_c`` as in :meth:`step`)."""
         current_a, dt_s = check_inputs(current_a, dt_s)
+        self._at_temperature(temperatures_c)
         slow_v = slow_after(self.cell, self._slow_v, self._previous_current_a, current_a, dt_s)
         if self._rest is not None:
             self._rest.follow(current_a, dt_s)
@@ -423,8 +435,26 @@ class PackEstimator:
         self._rest = rest
         if ohmic is not None:
             self._set_rb_scale()
+        if self.temperature_c is not None:  # the new slow error at the cells' temperatures
+            self._noise.at_temperature(self.temperature_c)
 
     # -- internals ------------------------------------------------------------------------
+
+    def _at_temperature(self, temperatures_c: Values | None) -> None:
+        """The per-cell parameters of the next step at each cell's temperature (°C; None:
+        the last ones, at first the axis's reference): the Rb, Rp and Cp factors of the
+        cell file's temperature axis into the tables, its model error's σ table into the
+        slow error. A cell file without a temperature axis: nothing (today's filter)."""
+        axis = self.cell.temperature
+        if axis is None or temperatures_c is None:
+            return
+        temperature = per_cell(temperatures_c, self.cells, axis.reference_c, "temperatures_c")
+        self.temperature_c = temperature
+        if self._one:
+            self._tables.thermal = axis.factors_at(float(temperature[0]))
+        else:
+            self._tables.thermal = tuple(np.repeat(axis.factors(temperature), self._m, axis=1))
+        self._noise.at_temperature(temperature)
 
     def _spread(self) -> float:
         """Share of the SOC and Up variance the particle cloud carries (0 for the EKF)."""
@@ -577,6 +607,8 @@ class PackEstimator:
             return
         rb = np.interp(self._mean(self._w, self._state[SOC]), t.soc_axis, t.rb)
         rb *= self._factors[1]
+        if t.thermal is not None:  # at each cell's temperature
+            rb *= np.asarray(t.thermal[0]).reshape(-1)[::m]
         for k, (tracker, rb_ohm, voltage_v) in enumerate(zip(self._ohmic, rb.tolist(),
                                                              voltages.tolist(), strict=True)):
             if missing is not None and missing[k]:
@@ -695,6 +727,10 @@ def cell_fingerprint(cell: CellParams) -> str:
     digest.update(repr(cell.wp_law).encode())
     if cell.slow_branch is not None:
         digest.update(repr(cell.slow_branch).encode())
+    if cell.temperature is not None:
+        axis = cell.temperature
+        for value in (axis.axis_c, axis.rb_factor, axis.rp_factor, axis.tau_factor):
+            digest.update(np.asarray(value, dtype=float).tobytes())
     return digest.hexdigest()[:16]
 
 

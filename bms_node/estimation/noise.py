@@ -17,12 +17,12 @@ the table's at its own SOC and the first sample's current, in place of the confi
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
 from bms_node.estimation.config import EstimatorConfig
-from bms_node.model.error import bias_std_at, effective_current_step
+from bms_node.model.error import bias_band, bias_std_at, effective_current_step
 from bms_node.model.params import CellParams, ModelError
 
 CELL = "cell"
@@ -73,6 +73,12 @@ class SlowError:
     def __init__(self, config: EstimatorConfig, cell: CellParams, cells: int = 1) -> None:
         self._error = model_error(config, cell)
         self._table_max_v = None if self._error is None else float(self._error.bias_std_v.max())
+        axis = cell.temperature if self._error is not None else None
+        self._axis = axis if axis is not None and axis.bias_std_v else None
+        if self._axis is not None:
+            self._table_max_v = max(float(t.max()) for t in self._axis.bias_std_v)
+        self._tables: np.ndarray | None = None  # (C, rows, columns) at each cell's temperature
+        self._index = np.arange(cells)
         self._capacity_ah = cell.capacity_ah
         self._sigmas = config.mismatch_bias_sigma
         self.current_c = np.zeros(cells)  # effective current (C-rate)
@@ -104,11 +110,32 @@ class SlowError:
         """A new start (the filter was drawn again): the next step begins afresh."""
         self._started = False
 
-    def start_std(self, soc: np.ndarray, current_a: float) -> np.ndarray:
-        """The bias σ (V) of rows at SOC ``soc`` (fractions) at a start with a first sample
-        of ``current_a`` (A): the table's at each row's SOC (only where :attr:`varies`)."""
+    def at_temperature(self, temperature_c: np.ndarray) -> None:
+        """Take the σ table at each cell's temperature (°C, C values) from the cell file's
+        temperature axis for the next steps (nothing without one)."""
+        if self._axis is None:
+            return
+        axis = self._axis
+        tables = np.stack([cast(np.ndarray, axis.bias_table(t)) for t in temperature_c.tolist()])
+        self._tables = tables
+        assert self._table_max_v is not None
+        self._table_max_v = max(self._table_max_v, float(tables.max()))
+
+    def _lookup(self, soc: np.ndarray | float, current_c: np.ndarray | float,
+                cell: np.ndarray) -> np.ndarray:
+        """σ (V) at each (SOC, effective current) of cells ``cell`` (indices)."""
         assert self._error is not None
-        return bias_std_at(self._error, soc, abs(current_a) / self._capacity_ah)
+        if self._tables is None:
+            return bias_std_at(self._error, soc, current_c)
+        rows, cols = bias_band(self._error, soc, current_c)
+        return np.asarray(self._tables[cell, rows, cols], dtype=float)
+
+    def start_std(self, soc: np.ndarray, current_a: float) -> np.ndarray:
+        """The bias σ (V) of rows at SOC ``soc`` (fractions; C·M rows, cell by cell) at a
+        start with a first sample of ``current_a`` (A): the table's at each row's SOC
+        (only where :attr:`varies`)."""
+        cell = np.arange(len(soc)) * len(self._index) // len(soc)
+        return self._lookup(soc, abs(current_a) / self._capacity_ah, cell)
 
     def step(self, current_a: float, dt_s: float, soc: float | np.ndarray,
              bias_v: float | np.ndarray = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -125,7 +152,7 @@ class SlowError:
                 self.current_c, current_a, self._capacity_ah, dt_s, error.current_tau_s))
         else:
             self.current_c = np.full_like(self.current_c, abs(current_a) / self._capacity_ah)
-        self.table_std_v = bias_std_at(error, soc, self.current_c)
+        self.table_std_v = self._lookup(soc, self.current_c, self._index)
         std = self.table_std_v
         if self._sigmas > 0.0:
             std = np.maximum(std, np.abs(bias_v) / self._sigmas)

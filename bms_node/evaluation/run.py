@@ -47,7 +47,7 @@ def step_lengths(t: np.ndarray) -> np.ndarray:
 
 def run(estimator: Estimator, recording: Recording) -> Trace:
     """Feed every sample of ``recording`` to ``estimator.step`` with Δt from
-    :func:`step_lengths`."""
+    :func:`step_lengths` (and its ``temperature_c`` where it has one)."""
     t = recording.time_s
     dt = step_lengths(t)
     long = np.flatnonzero(dt > MAX_DT_S)
@@ -60,9 +60,12 @@ def run(estimator: Estimator, recording: Recording) -> Trace:
     out = np.empty((7, n))
     rest = np.zeros(n, dtype=np.int8)
     step = estimator.step
-    for k, (i, v, d) in enumerate(zip(recording.current_a.tolist(),
-                                      recording.voltage_v.tolist(), dt.tolist(), strict=True)):
-        e = step(i, v, d)
+    temperature = (recording.temperature_c.tolist() if recording.temperature_c is not None
+                   else [None] * n)
+    for k, (i, v, d, c) in enumerate(zip(recording.current_a.tolist(),
+                                         recording.voltage_v.tolist(), dt.tolist(), temperature,
+                                         strict=True)):
+        e = step(i, v, d, c)
         out[:, k] = (e.soc, e.soc_std, e.up_v, e.wp, e.innovation_v, e.model_mismatch_v,
                      e.rb_scale)
         if e.rest is not None:

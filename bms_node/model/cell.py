@@ -13,6 +13,7 @@ import numpy as np
 import yaml
 
 from bms_node.model.params import CellParams, Limits, ModelError, SlowBranch, WpLaw
+from bms_node.model.temperature import AXIS_RANGE_C, TemperatureAxis, check_error_tables
 from bms_node.yamlfile import KeyChecker, YamlFileError, read_yaml, short
 
 __all__ = ["CellFileError", "CellParams", "Limits", "SlowBranch", "WpLaw", "dump_cell",
@@ -22,7 +23,10 @@ FORMAT_VERSION = 1
 TOP_KEYS = ("format_version", "name", "source", "capacity_ah", "coulombic_efficiency",
             "limits", "soc_axis", "ocv_v", "rb_ohm", "rpt_ohm", "cp_f", "rpc", "wp_law")
 LIMIT_KEYS = ("voltage_min_v", "voltage_max_v", "current_min_a", "current_max_a")
-OPTIONAL_KEYS = ("rb_step_ratio", "ocv_hysteresis_v", "slow_branch", "model_error")
+OPTIONAL_KEYS = ("rb_step_ratio", "ocv_hysteresis_v", "slow_branch", "model_error",
+                 "temperature")
+TEMPERATURE_KEYS = ("axis_c", "reference_c", "rb_factor", "rp_factor", "tau_factor")
+TEMPERATURE_OPTIONAL = ("bias_std_v",)
 ERROR_KEYS = ("window_s", "bias_tau_s", "bias_soc_length", "current_tau_s",
               "voltage_std_v", "soc_edges", "current_edges_c", "bias_std_v", "scored")
 SLOW_KEYS = ("r_ohm", "tau_s")
@@ -158,6 +162,7 @@ def from_dict(data: Any, source: str = "<memory>") -> CellParams:
                                               f"{slow.tau_s!r}")
 
     error = _model_error(c, top["model_error"]) if "model_error" in top else None
+    thermal = _temperature(c, top["temperature"], error) if "temperature" in top else None
 
     wp = c.mapping(top["wp_law"], "wp_law", WP_KEYS)
     poly = c.vector(wp["rise_poly"], "wp_law.rise_poly")
@@ -190,8 +195,53 @@ def from_dict(data: Any, source: str = "<memory>") -> CellParams:
         soc_axis=soc_axis, ocv_v=ocv_v, rb_ohm=tables["rb_ohm"], rpt_ohm=tables["rpt_ohm"],
         cp_f=tables["cp_f"], rpc_current_axis_a=current_axis, rpc_ohm=rpc_ohm, wp_law=law,
         rb_step_ratio=step_ratio, ocv_hysteresis_v=hysteresis, slow_branch=slow,
-        model_error=error,
+        model_error=error, temperature=thermal,
     )
+
+
+def _temperature(c: _Checker, value: Any, error: ModelError | None) -> TemperatureAxis:
+    """The ``temperature`` section (:class:`TemperatureAxis`), checked."""
+    m = c.mapping(value, "temperature", TEMPERATURE_KEYS, TEMPERATURE_OPTIONAL)
+    axis = c.vector(m["axis_c"], "temperature.axis_c")
+    if len(axis) < 2:
+        raise c.fail("temperature.axis_c", f"needs at least 2 temperatures, got {len(axis)}")
+    c.increasing(axis, "temperature.axis_c")
+    low, high = AXIS_RANGE_C
+    if axis[0] < low or axis[-1] > high:
+        raise c.fail("temperature.axis_c", f"outside [{low:g}, {high:g}] °C: "
+                                           f"[{axis[0]!r}, {axis[-1]!r}]")
+    reference = c.number(m["reference_c"], "temperature.reference_c")
+    if reference not in axis.tolist():
+        raise c.fail("temperature.reference_c", f"{reference!r} is not a point of "
+                                                f"temperature.axis_c {axis.tolist()}")
+    factors = {}
+    for key in ("rb_factor", "rp_factor", "tau_factor"):
+        factors[key] = c.vector(m[key], f"temperature.{key}", len(axis), "len(axis_c)")
+        c.positive(factors[key], f"temperature.{key}")
+        at_reference = factors[key][axis.tolist().index(reference)]
+        if at_reference != 1.0:
+            raise c.fail(f"temperature.{key}", f"must be 1 at reference_c, got "
+                                               f"{at_reference!r}")
+    tables: tuple[np.ndarray, ...] = ()
+    if "bias_std_v" in m:
+        rows = m["bias_std_v"]
+        if not isinstance(rows, list):
+            raise c.fail("temperature.bias_std_v", "expected one table per axis point")
+        for k, t in enumerate(rows):
+            if not isinstance(t, list):
+                raise c.fail(f"temperature.bias_std_v[{k}]", "expected a table (rows of "
+                                                             "numbers, as model_error.bias_std_v)")
+        tables = tuple(np.array([c.vector(r, f"temperature.bias_std_v[{k}][{i}]")
+                                 for i, r in enumerate(t)]) for k, t in enumerate(rows))
+        for k, t in enumerate(tables):
+            c.positive(t.ravel(), f"temperature.bias_std_v[{k}]")
+    out = TemperatureAxis(axis, reference, factors["rb_factor"], factors["rp_factor"],
+                          factors["tau_factor"], tables)
+    problem = check_error_tables(out, error)
+    if problem is not None:
+        key, _, why = problem.partition(": ")
+        raise c.fail(key, why)
+    return out
 
 
 def _model_error(c: _Checker, value: Any) -> ModelError:
@@ -263,6 +313,14 @@ def to_dict(cell: CellParams) -> dict[str, Any]:
         "current_edges_c": floats(error.current_edges_c),
         "bias_std_v": floats(error.bias_std_v), "scored": list(error.scored)}}
         if error is not None else {})
+    thermal = cell.temperature
+    temperatures = ({"temperature": {
+        "axis_c": floats(thermal.axis_c), "reference_c": float(thermal.reference_c),
+        "rb_factor": floats(thermal.rb_factor), "rp_factor": floats(thermal.rp_factor),
+        "tau_factor": floats(thermal.tau_factor),
+        **({"bias_std_v": [floats(t) for t in thermal.bias_std_v]}
+           if thermal.bias_std_v else {})}}
+        if thermal is not None else {})
     return {
         "format_version": FORMAT_VERSION,
         "name": cell.name,
@@ -284,6 +342,7 @@ def to_dict(cell: CellParams) -> dict[str, Any]:
                              else floats(cell.ocv_hysteresis_v)),
         **slow,
         **errors,
+        **temperatures,
     }
 
 

@@ -38,12 +38,20 @@ def effective_current_c(time_s: np.ndarray, current_a: np.ndarray, capacity_ah: 
     return np.array(out)
 
 
-def bias_std_at(error: ModelError, soc: float | np.ndarray,
-                current_c: float | np.ndarray) -> np.ndarray:
-    """The slow-error σ (V) of ``error``'s band holding each (SOC fraction, effective
-    current in C) pair; SOC outside the edges takes the end band."""
+def bias_band(error: ModelError, soc: float | np.ndarray,
+              current_c: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(row, column) of ``error``'s σ table for each (SOC fraction, effective current in C)
+    pair; SOC outside the edges takes the end band."""
     rows = np.clip(np.searchsorted(error.soc_edges, soc, side="right") - 1, 0,
                    len(error.soc_edges) - 2)
     cols = np.clip(np.searchsorted(error.current_edges_c, current_c, side="right") - 1, 0,
                    len(error.current_edges_c) - 1)
+    return rows, cols
+
+
+def bias_std_at(error: ModelError, soc: float | np.ndarray,
+                current_c: float | np.ndarray) -> np.ndarray:
+    """The slow-error σ (V) of ``error``'s band holding each (SOC fraction, effective
+    current in C) pair; SOC outside the edges takes the end band."""
+    rows, cols = bias_band(error, soc, current_c)
     return np.asarray(error.bias_std_v[rows, cols], dtype=float)

@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from bms_node.model.temperature import TemperatureAxis
 
 
 @dataclass(frozen=True)
@@ -96,7 +100,9 @@ class CellParams:
     from ``ocv_v``. ``slow_branch``: an optional slow RC branch (diffusion) in series, driven
     by the measured current alone (:mod:`bms_node.model.slow`); None: the paper's model.
     ``model_error``: the identified voltage error (:class:`ModelError`); None: not measured
-    (the estimator configuration's own noise figures apply).
+    (the estimator configuration's own noise figures apply). ``temperature``: the
+    parameters over temperature (:class:`~bms_node.model.temperature.TemperatureAxis`,
+    factors on these tables, which are at its ``reference_c``); None: one temperature.
     """
 
     name: str
@@ -116,6 +122,7 @@ class CellParams:
     ocv_hysteresis_v: float | np.ndarray = 0.0
     slow_branch: SlowBranch | None = None
     model_error: ModelError | None = None
+    temperature: TemperatureAxis | None = None
 
     def __post_init__(self) -> None:
         if np.ndim(self.ocv_hysteresis_v):

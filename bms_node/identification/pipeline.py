@@ -326,11 +326,23 @@ def identify(pulse_recs: list[Recording], cc_recs: list[Recording],
             f"{rest_a * 1e3:.0f} mA; a larger current-sensor offset hides the "
             "rests: give a low-rate OCV run (--ocv) so that it is measured and removed)")
     groups = pulse_mod.group_by_soc(all_windows, o.soc_group_gap)
-    try:
-        fits = [pulse_mod.fit_group(g, curve) for g in groups]
-        singles = [pulse_mod.fit_group([w], curve) for w in all_windows]
-    except IdentificationError as exc:
-        raise IdentificationError(f"{_names(pulse_recs)}: {exc}") from None
+    fits, dropped = [], []
+    for group in groups:  # a point whose fit is unphysical is left to its neighbours
+        try:
+            fits.append(pulse_mod.fit_group(group, curve))
+        except IdentificationError as exc:
+            dropped.append(str(exc))
+    if groups and not fits:
+        raise IdentificationError(f"{_names(pulse_recs)}: {dropped[0]}")
+    notes += [f"{_names(pulse_recs)}: {why}: SOC point left out (the tables interpolate "
+              "its neighbours; on a steep OCV end the OCV change during the pulse can "
+              "outweigh a small Rp,t)" for why in dropped]
+    singles = []
+    for window in all_windows:  # each pulse alone: shown in the report where it fits
+        try:
+            singles.append(pulse_mod.fit_group([window], curve))
+        except IdentificationError:
+            continue
     fit_soc = np.array([f.soc for f in fits])
 
     def table(values: list[float]) -> np.ndarray:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,10 +15,12 @@ from bms_node.can.codec import DbcError
 from bms_node.can.signal_map import SignalMap, SignalMapError, load_signal_map
 from bms_node.cli import add_can_log_arguments, output_problem
 from bms_node.evaluation.inputs import is_python_can_csv, load_recording
+from bms_node.identification import thermal
 from bms_node.identification.pipeline import Options, identify
 from bms_node.identification.report import format_report
 from bms_node.identification.segments import IdentificationError
 from bms_node.model import CellFileError, dump_cell
+from bms_node.model.temperature import AXIS_RANGE_C
 from bms_node.recording import Recording, RecordingError, is_csv, read_csv
 
 COLUMN_KEYS = ("time_s", "current_a", "voltage_v", "soc_true", "segment")
@@ -74,6 +77,10 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--column", action="append", default=[], metavar="OURS=THEIRS",
                    help="column name mapping, e.g. --column current_a=I_A (repeatable)")
     add_can_log_arguments(p)
+    p.add_argument("--temperature-c", type=float, metavar="T",
+                   help="cell temperature (°C) of every recording without a temperature_c "
+                        "column; tests at two or more temperatures (the column's median per "
+                        "file) give one cell file with a temperature axis")
     p.add_argument("--soc-step", type=float, default=0.025,
                    help="spacing of the cell file's SOC axis (default 0.025)")
     p.add_argument("--relax-s", type=float, default=Options.relax_s,
@@ -109,7 +116,8 @@ def run(args: argparse.Namespace) -> int:
     for flag, value, lo, hi in (("--soc0", args.soc0, 0.0, 1.0),
                                 ("--capacity-ah", args.capacity_ah, 1e-6, 1e6),
                                 ("--relax-s", args.relax_s, 0.0, 1e6),
-                                ("--settle-s", args.settle_s, 0.0, 1e6)):
+                                ("--settle-s", args.settle_s, 0.0, 1e6),
+                                ("--temperature-c", args.temperature_c, *AXIS_RANGE_C)):
         if value is not None and not lo <= value <= hi:  # also NaN and infinities
             return _fail(f"{flag} {value} must be in [{lo:g}, {hi:g}]", 2)
     for flag, out in (("-o", args.output), ("--plot", args.plot)):
@@ -135,7 +143,16 @@ def run(args: argparse.Namespace) -> int:
         return _fail(str(exc), 78)
     except RecordingError as exc:  # an input file is unreadable or malformed: data error
         return _fail(str(exc), 2)
+    if args.temperature_c is not None:
+        load = [[with_temperature(r, args.temperature_c) for r in recs] for recs in load]
     try:
+        grouped = thermal.groups({"pulse": load[0], "cc": load[1], "drive": load[4]})
+        if len(grouped) >= 2:
+            over = thermal.identify_over_temperature(grouped, load[2], options)
+            dump_cell(over.cell, args.output, header)
+            print(thermal.format_thermal_report(over))
+            print(f"wrote {args.output}")
+            return 0
         result = identify(load[0], load[1], load[2], options, check_recs=load[3],
                           report=not args.no_report, drive_recs=load[4])
         dump_cell(result.cell, args.output, header)
@@ -157,6 +174,13 @@ def run(args: argparse.Namespace) -> int:
         plot_identification(result, args.plot)
         print(f"wrote {args.plot}")
     return 0
+
+
+def with_temperature(rec: Recording, temperature_c: float) -> Recording:
+    """``rec`` with a constant ``temperature_c`` column (°C) if it has none."""
+    if rec.temperature_c is not None:
+        return rec
+    return replace(rec, temperature_c=np.full(len(rec), temperature_c))
 
 
 def _read(path: Path, columns: dict[str, str], dbc: Path | None,

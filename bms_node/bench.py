@@ -192,14 +192,30 @@ class LoopEKPF:
         return mean, math.sqrt(var)
 
 
-def _steps_us(step, recording: Recording, start: int, count: int) -> float:
-    """Wall time per step in µs over ``count`` samples from ``start``."""
+def _steps_us(step, recording: Recording, start: int, count: int,
+              temperature_c: np.ndarray | None = None) -> float:
+    """Wall time per step in µs over ``count`` samples from ``start`` (with each sample's
+    ``temperature_c`` where given)."""
     current = recording.current_a[start:start + count].tolist()
     voltage = recording.voltage_v[start:start + count].tolist()
+    if temperature_c is not None:
+        temps = temperature_c[start:start + count].tolist()
+        began = time.perf_counter()
+        for i, v, t in zip(current, voltage, temps, strict=True):
+            step(i, v, 0.1, t)
+        return (time.perf_counter() - began) / count * 1e6
     began = time.perf_counter()
     for i, v in zip(current, voltage, strict=True):
         step(i, v, 0.1)
     return (time.perf_counter() - began) / count * 1e6
+
+
+def sensor_temperature(temperature_c: float | None, samples: int, seed: int
+                       ) -> np.ndarray | None:
+    """``temperature_c`` (°C) with a sensor's 0.3 K white noise per sample (None: None)."""
+    if temperature_c is None:
+        return None
+    return temperature_c + 0.3 * np.random.default_rng(seed).standard_normal(samples)
 
 
 def _numpy_add_us() -> float:
@@ -223,11 +239,14 @@ def _particle_config(config: EstimatorConfig, particles: int) -> EstimatorConfig
 
 
 def bench(cell: CellParams, steps: int = 2000, repeats: int = 5, particles: int = 200,
-          reference_steps: int = 100, full_run: bool = True, seed: int = 0) -> dict:
-    """Measure and return the figures (see module docstring)."""
+          reference_steps: int = 100, full_run: bool = True, seed: int = 0,
+          temperature_c: float | None = None) -> dict:
+    """Measure and return the figures (see module docstring); with ``temperature_c`` the
+    filters get a measured temperature every step (:func:`sensor_temperature`)."""
     from sim.scenario import make_recording
 
     recording = make_recording("validation", soc0=0.1, seed=seed)
+    temps = sensor_temperature(temperature_c, len(recording), seed)
     ekf_cfg = load_config("ekf-dpr")
     ekpf_cfg = _particle_config(load_config("ekpf-dpr"), particles)
     start = 3000  # skip the first 5 minutes (convergence), time a steady stretch
@@ -237,8 +256,8 @@ def bench(cell: CellParams, steps: int = 2000, repeats: int = 5, particles: int 
         times = []
         for _ in range(repeats):
             est = make_estimator(cfg, cell, soc0=0.5, seed=seed)
-            _steps_us(est.step, recording, 0, start)  # warm up and converge
-            times.append(_steps_us(est.step, recording, start, steps))
+            _steps_us(est.step, recording, 0, start, temps)  # warm up and converge
+            times.append(_steps_us(est.step, recording, start, steps, temps))
         out[f"{label}_us_per_step"] = statistics.median(times)
     ref_times = []
     loop = None
@@ -269,7 +288,7 @@ def bench(cell: CellParams, steps: int = 2000, repeats: int = 5, particles: int 
 
 
 def bench_pack(cell: CellParams, counts: list[int], steps: int = 300, particles: int = 200,
-               seed: int = 0) -> list[dict]:
+               seed: int = 0, temperature_c: float | None = None) -> list[dict]:
     """µs per batched step of C cells × EKPF-M (:class:`PackEstimator`) for each C in
     ``counts``, on a simulated pack (``sim.pack``: UDDS from 90 %, default spread) whose
     factors the estimator does not know; timed after 300 warm-up steps."""
@@ -279,15 +298,18 @@ def bench_pack(cell: CellParams, counts: list[int], steps: int = 300, particles:
     warm = 300
     pack = simulate_pack("udds", draw_cells(max(counts), 0.9, seed), seed)
     current = pack.current_a[:warm + steps].tolist()
+    spread = sensor_temperature(temperature_c, (warm + steps) * max(counts), seed)
+    temps = None if spread is None else spread.reshape(warm + steps, max(counts))
     out = []
     for n in counts:
         est = PackEstimator(config, cell, n, soc0=0.5, seed=seed)
         voltages = pack.voltage_v[:warm + steps, :n]
+        cell_temps = [None] * (warm + steps) if temps is None else temps[:, :n]
         for k in range(warm):
-            est.step(current[k], voltages[k], 0.1)
+            est.step(current[k], voltages[k], 0.1, cell_temps[k])
         began = time.perf_counter()
         for k in range(warm, warm + steps):
-            est.step(current[k], voltages[k], 0.1)
+            est.step(current[k], voltages[k], 0.1, cell_temps[k])
         step_us = (time.perf_counter() - began) / steps * 1e6
         out.append({"cells": n, "us_per_step": step_us, "us_per_cell_step": step_us / n,
                     "core_share_at_10hz": step_us * 10.0 / 1e6})
@@ -339,6 +361,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cells", type=int, nargs="+", metavar="N",
                    help="also time a pack of N cells (one batched step; e.g. 1 16 96 200)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--temperature-c", type=float, metavar="T",
+                   help="feed every step a measured temperature: T °C with 0.3 K sensor "
+                        "noise (for a cell file with a temperature axis; default: none)")
     p.add_argument("--quick", action="store_true",
                    help="a few-second check that it runs: 200 steps, 1 repeat, 10 reference "
                    "steps, no full run (replaces those options)")
@@ -354,9 +379,10 @@ def run_from_args(args: argparse.Namespace) -> int:
     if args.quick:
         args.steps, args.repeats, args.reference_steps, args.no_full_run = 200, 1, 10, True
     result = bench(cell, args.steps, args.repeats, args.particles, args.reference_steps,
-                   not args.no_full_run, args.seed)
+                   not args.no_full_run, args.seed, args.temperature_c)
     if args.cells:
-        result["pack"] = bench_pack(cell, args.cells, particles=args.particles, seed=args.seed)
+        result["pack"] = bench_pack(cell, args.cells, particles=args.particles, seed=args.seed,
+                                    temperature_c=args.temperature_c)
     print(json.dumps(result, indent=2) if args.json else format_report(result))
     return 0
 

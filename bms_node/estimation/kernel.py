@@ -436,7 +436,7 @@ class PackEstimator:
         if ohmic is not None:
             self._set_rb_scale()
         if self.temperature_c is not None:  # the new slow error at the cells' temperatures
-            self._noise.at_temperature(self.temperature_c)
+            self._noise.at_temperature(self.temperature_c.tolist())
 
     # -- internals ------------------------------------------------------------------------
 
@@ -448,13 +448,21 @@ class PackEstimator:
         axis = self.cell.temperature
         if axis is None or temperatures_c is None:
             return
+        if self._one and isinstance(temperatures_c, float | int):  # no numpy for one cell
+            one = float(temperatures_c)
+            if not math.isfinite(one):
+                raise ValueError(f"temperatures_c must be finite, got {one!r}")
+            self.temperature_c = np.array([one])
+            self._tables.thermal = axis.factors_at(one)
+            self._noise.at_temperature([one])
+            return
         temperature = per_cell(temperatures_c, self.cells, axis.reference_c, "temperatures_c")
         self.temperature_c = temperature
         if self._one:
             self._tables.thermal = axis.factors_at(float(temperature[0]))
         else:
             self._tables.thermal = tuple(np.repeat(axis.factors(temperature), self._m, axis=1))
-        self._noise.at_temperature(temperature)
+        self._noise.at_temperature(temperature.tolist())
 
     def _spread(self) -> float:
         """Share of the SOC and Up variance the particle cloud carries (0 for the EKF)."""

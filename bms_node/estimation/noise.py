@@ -26,6 +26,7 @@ from bms_node.model.error import bias_band, bias_std_at, effective_current_step
 from bms_node.model.params import CellParams, ModelError
 
 CELL = "cell"
+TABLE_STEP_K = 0.5  # the σ table's temperature resolution
 
 
 def model_error(config: EstimatorConfig, cell: CellParams) -> ModelError | None:
@@ -78,6 +79,7 @@ class SlowError:
         if self._axis is not None:
             self._table_max_v = max(float(t.max()) for t in self._axis.bias_std_v)
         self._tables: np.ndarray | None = None  # (C, rows, columns) at each cell's temperature
+        self._key: list[float] = []  # the temperatures (°C) they are at
         self._index = np.arange(cells)
         self._capacity_ah = cell.capacity_ah
         self._sigmas = config.mismatch_bias_sigma
@@ -110,14 +112,18 @@ class SlowError:
         """A new start (the filter was drawn again): the next step begins afresh."""
         self._started = False
 
-    def at_temperature(self, temperature_c: np.ndarray) -> None:
-        """Take the σ table at each cell's temperature (°C, C values) from the cell file's
+    def at_temperature(self, temperature_c: list[float]) -> None:
+        """Take the σ table at each cell's temperature (°C, C values, rounded to
+        :data:`TABLE_STEP_K`: the axis points lie tens of K apart) from the cell file's
         temperature axis for the next steps (nothing without one)."""
         if self._axis is None:
             return
+        key = [round(t / TABLE_STEP_K) * TABLE_STEP_K for t in temperature_c]
+        if key == self._key:
+            return
         axis = self._axis
-        tables = np.stack([cast(np.ndarray, axis.bias_table(t)) for t in temperature_c.tolist()])
-        self._tables = tables
+        tables = np.stack([cast(np.ndarray, axis.bias_table(t)) for t in key])
+        self._tables, self._key = tables, key
         assert self._table_max_v is not None
         self._table_max_v = max(self._table_max_v, float(tables.max()))
 

@@ -13,7 +13,7 @@ final error. Targets (issue 24): after convergence mean ≤ 1.0 %, max ≤ 2.5 %
 95 % of the whole run, for the file with the axis. Run from the repository root::
 
     nice python benchmarks/thermal.py [--cell PATH] [--blind-cell PATH] [--config NAME ...]
-        [--jobs 2] [--data DIR]
+        [--skip-blind] [--jobs 2] [--data DIR]
 """
 
 from __future__ import annotations
@@ -92,6 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--blind-cell", type=Path, help="the 25 °C file (default: identify it)")
     p.add_argument("--config", action="append", help="estimator configuration (default "
                                                      "ekpf-dpr; repeatable)")
+    p.add_argument("--skip-blind", action="store_true", help="run the file with the axis only")
     p.add_argument("--jobs", type=int, default=1)
     args = p.parse_args(argv)
     configs = args.config or ["ekpf-dpr"]
@@ -100,6 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     cells = {}
     for label, given, temps in (("axis", args.cell, TEMPS), ("blind-25C", args.blind_cell,
                                                               ("T25",))):
+        if label != "axis" and args.skip_blind:
+            continue
         if given is not None:
             cells[label] = given
             continue

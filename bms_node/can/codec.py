@@ -41,7 +41,12 @@ E2E_SIGNALS = {MEASUREMENT: ("Meas_CRC", "Meas_Counter"), TRUTH: ("Truth_CRC", "
                "SIM_CellTruth": ("CellTruth_CRC", "CellTruth_Counter"),
                "BMS_PackSOC": ("PackSOC_CRC", "PackSOC_Counter"),
                "BMS_PackLimits": ("PackLim_CRC", "PackLim_Counter"),
-               "BMS_CellSOC": ("CellSOC_CRC", "CellSOC_Counter")}
+               "BMS_CellSOC": ("CellSOC_CRC", "CellSOC_Counter"),
+               # temperature frames (bms_node.can.temperature)
+               "PACK_Temperature": ("PackT_CRC", "PackT_Counter"),
+               "PACK_CellTemperature": ("CellT_CRC", "CellT_Counter"),
+               "BMS_Temperature": ("BmsT_CRC", "BmsT_Counter"),
+               "SIM_ThermalTruth": ("ThermTruth_CRC", "ThermTruth_Counter")}
 #: The signals this code reads or writes, per message (besides the E2E ones).
 REQUIRED_SIGNALS = {
     MEASUREMENT: ("Current", "Voltage"), TRUTH: ("SOC_True", "Up_True"),
@@ -51,6 +56,10 @@ REQUIRED_SIGNALS = {
     "BMS_PackSOC": ("PackStatus", "PackSOC", "PackSOC_Std", "CellCount"),
     "BMS_PackLimits": ("MinCellSOC", "MaxCellSOC", "MinCell", "MaxCell"),
     "BMS_CellSOC": ("CellSOC_Group",),
+    "PACK_Temperature": ("PackT_Min", "PackT_Max", "PackT_Ambient", "PackT_Sensors"),
+    "PACK_CellTemperature": ("CellT_Group",),
+    "BMS_Temperature": ("BmsT_UsedMin", "BmsT_UsedMax", "BmsT_Status", "BmsT_Substituted"),
+    "SIM_ThermalTruth": ("ThermTruth_Group",),
 }
 
 

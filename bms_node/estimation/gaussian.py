@@ -83,10 +83,11 @@ class ModelTables:
         # × resistance_factor, Cp ÷ it (the time constant is kept)
         self.capacity_factor: float | np.ndarray = 1.0
         self.resistance_factor: float | np.ndarray = 1.0
-        # × Rb, × Rp, × Cp at each cell's temperature, set every step by the estimator
-        # from the cell file's temperature axis: floats for one cell, else one per row;
+        # at each cell's temperature, set every step by the estimator from the cell file's
+        # temperature axis: (× Rb, × each Rp row of Eq. 4 [Rp,c rows..., Rp,t], × Cp);
+        # floats and a vector for one cell, else one per row (the Rp rows (rows, N));
         # None: the tables' own (reference) temperature
-        self.thermal: tuple[Factor, Factor, Factor] | None = None
+        self.thermal: tuple[Factor, np.ndarray, Factor] | None = None
         self._soc_max = float(axis[-1])
         self._full_axis = float(axis[0]) <= 0.0 and self._soc_max >= 1.0
         # output tables, rows: intercept, slope of the (clamped) value, slope for C
@@ -123,8 +124,10 @@ class ModelTables:
             if isinstance(value, np.ndarray):
                 setattr(part, name, value[rows])
         if self.thermal is not None:
-            rb, rp, cp = (v[rows] if isinstance(v, np.ndarray) else v for v in self.thermal)
-            part.thermal = rb, rp, cp
+            rb, rp, cp = self.thermal
+            part.thermal = (rb[rows] if isinstance(rb, np.ndarray) else rb,
+                            rp[:, rows] if rp.ndim == 2 else rp,
+                            cp[rows] if isinstance(cp, np.ndarray) else cp)
         return part
 
     def _output_lines(self, values: np.ndarray) -> np.ndarray:
@@ -165,7 +168,13 @@ class ModelTables:
         return self._rp_weights(current_a, wp) @ self._rp_rows
 
     def _dynamics_table(self, current_a: float, wp: float) -> np.ndarray:
-        """(4, n + 1) Rp and Cp lines (intercept, slope) per segment at this current and wp."""
+        """(4, n + 1) Rp and Cp lines (intercept, slope) per segment at this current and wp
+        (and one cell's temperature)."""
+        if self.thermal is not None:  # each Rp row times its factor at the temperature
+            weights = self._rp_weights(current_a, wp if self.dpr else 0.0)
+            weights *= self.thermal[1]
+            np.dot(weights, self._rp_row_lines, out=self._dynamics_rp_flat)
+            return self._dynamics
         if not (self.dpr and wp != 0.0):
             return self._dynamics_rpt
         np.dot(self._rp_weights(current_a, wp), self._rp_row_lines, out=self._dynamics_rp_flat)
@@ -173,6 +182,16 @@ class ModelTables:
 
     def dynamics(self, soc: np.ndarray, current_a: float, wp: float) -> np.ndarray:
         """(2, N) array: Rp (Ω, Eq. 4 at this current in A and wp) and Cp (F) at each SOC."""
+        if self.thermal is not None and np.ndim(self.thermal[1]) == 2:  # a pack's cells
+            segment = self.soc_axis.searchsorted(soc, "right")
+            k = len(self._rp_rows)
+            rows = self._rp_row_lines.reshape(k, 2, -1).take(segment, axis=2)  # (K, 2, N)
+            weights = self._rp_weights(current_a, wp if self.dpr else 0.0)[:, None] * cast(
+                np.ndarray, self.thermal[1])
+            values = rows[:, 1] * soc
+            values += rows[:, 0]
+            cp = self._dynamics[2:].take(segment, axis=1)
+            return np.stack((np.einsum("kn,kn->n", weights, values), cp[1] * soc + cp[0]))
         lines = self._dynamics_table(current_a, wp).take(
             self.soc_axis.searchsorted(soc, "right"), axis=1)
         values = lines[1::2] * soc
@@ -256,8 +275,8 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
         at = float(state[SOC, 0])
     if isinstance(at, float):  # one impedance for all rows: scalar factors, two numpy calls
         rp, cp = tables.dynamics_at(at, current_a, wp)
-        if tables.thermal is not None:
-            rp, cp = rp * float(tables.thermal[1]), cp * float(tables.thermal[2])
+        if tables.thermal is not None:  # Rp at the temperature already
+            cp = cp * float(tables.thermal[2])
         a = dt_s / (cp * rp)
         phi = 1.0 - a + 0.5 * a * a  # Heun's Up transition, = ((A + F)/2)[1, 1]
         drive = (dt_s * 0.5) * ((current_a + next_current_a) - a * current_a) / cp
@@ -278,8 +297,8 @@ def time_update(state: np.ndarray, tables: ModelTables, current_a: float,
         factor = tables.resistance_factor
         if not isinstance(factor, float):
             rp, cp = rp * factor, cp / factor
-        if tables.thermal is not None:
-            rp, cp = rp * tables.thermal[1], cp * tables.thermal[2]
+        if tables.thermal is not None:  # Rp at the temperature already
+            cp = cp * tables.thermal[2]
         if not isinstance(tables.capacity_factor, float):
             state[SOC] += d_soc / tables.capacity_factor
             d_soc = 0.0

@@ -48,6 +48,7 @@ from bms_node.estimation.ohmic import OhmicTracker
 from bms_node.estimation.rest import NARROW, RESTART, RestCheck, RestVerdicts
 from bms_node.model import slow
 from bms_node.model.params import CellParams
+from bms_node.model.temperature import CP, RB, RP, RPC
 from bms_node.model.wp import WpTracker
 
 SNAPSHOT_VERSION = 1
@@ -453,15 +454,19 @@ class PackEstimator:
             if not math.isfinite(one):
                 raise ValueError(f"temperatures_c must be finite, got {one!r}")
             self.temperature_c = np.array([one])
-            self._tables.thermal = axis.factors_at(one)
+            rb, rpt, cp, *rpc = axis.factors_at(one)
+            self._tables.thermal = rb, np.array((*rpc, rpt)), cp
             self._noise.at_temperature([one])
             return
         temperature = per_cell(temperatures_c, self.cells, axis.reference_c, "temperatures_c")
         self.temperature_c = temperature
+        f = axis.factors(temperature)
         if self._one:
-            self._tables.thermal = axis.factors_at(float(temperature[0]))
+            self._tables.thermal = float(f[RB, 0]), np.append(f[RPC:, 0], f[RP, 0]), float(
+                f[CP, 0])
         else:
-            self._tables.thermal = tuple(np.repeat(axis.factors(temperature), self._m, axis=1))
+            rows = np.repeat(f, self._m, axis=1)
+            self._tables.thermal = rows[RB], np.vstack((rows[RPC:], rows[RP])), rows[CP]
         self._noise.at_temperature(temperature.tolist())
 
     def _spread(self) -> float:
@@ -737,7 +742,8 @@ def cell_fingerprint(cell: CellParams) -> str:
         digest.update(repr(cell.slow_branch).encode())
     if cell.temperature is not None:
         axis = cell.temperature
-        for value in (axis.axis_c, axis.rb_factor, axis.rp_factor, axis.tau_factor):
+        for value in (axis.axis_c, axis.rb_factor, axis.rp_factor, axis.tau_factor,
+                      axis.rpc_factor):
             digest.update(np.asarray(value, dtype=float).tobytes())
     return digest.hexdigest()[:16]
 

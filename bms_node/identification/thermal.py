@@ -77,7 +77,8 @@ class TemperaturePoint:
 
     temperature_c: float
     identification: Identification
-    factors: tuple[float, float, float]  # Rb, Rp, τ
+    factors: tuple[float, float, float]  # Rb, Rp,t, τ
+    rpc_factors: tuple[float, ...]  # each Rp,c row
     pulse_resistance_data_ohm: float  # the data's 10 s pulse resistance (NaN: no pulse)
     pulse_resistance_model_ohm: float  # the axis cell's, on the same pulse
     model_error: ModelError
@@ -98,6 +99,15 @@ def _factor(table: np.ndarray, reference: np.ndarray, axis: np.ndarray) -> float
     return float(np.median(table[inner] / reference[inner]))
 
 
+def _rpc_factors(cell: CellParams, reference: CellParams, rp_factor: float) -> np.ndarray:
+    """Each Rp,c row's factor (median over :data:`FACTOR_SOC` of the row ratio); the Rp,t
+    factor for every row where the two cells' Rp,c current axes differ in length."""
+    if cell.rpc_ohm.shape != reference.rpc_ohm.shape:
+        return np.full(len(reference.rpc_ohm), rp_factor)
+    return np.array([_factor(row, ref, reference.soc_axis)
+                     for row, ref in zip(cell.rpc_ohm, reference.rpc_ohm, strict=True)])
+
+
 def _pulse_resistance(windows: Sequence[PulseWindow], capacity_ah: float,
                       cell: CellParams | None) -> float:
     """ΔV/ΔI (Ω) :data:`PULSE_RESISTANCE_S` into the 1C discharge pulse nearest
@@ -114,25 +124,28 @@ def _pulse_resistance(windows: Sequence[PulseWindow], capacity_ah: float,
     return float((volts[start - 1] - volts[at]) / (w.current_a[start - 1] - w.current_a[at]))
 
 
-def _extrapolation(temps: np.ndarray, factors: np.ndarray, reference_c: float) -> list[str]:
-    """Leave each end point out: its Rb and Rp factors predicted from the others by the
-    axis's outside rule (Arrhenius continuation) and by clamping (held at the nearest
+def _extrapolation(temps: np.ndarray, factors: np.ndarray, rpc: np.ndarray,
+                   reference_c: float) -> list[str]:
+    """Leave each end point out: its Rb, Rp,t and Rp,c factors predicted from the others by
+    the axis's outside rule (Arrhenius continuation) and by clamping (held at the nearest
     point), against what was identified there (% error)."""
     lines = []
     if len(temps) < 3:
         return ["outside rule: not measured (needs 3 or more temperatures)"]
+    every = np.vstack((factors, rpc.T))  # rows Rb, Rp,t, τ, Rp,c...
+    names = ((0, "Rb"), (1, "Rp,t"), *((3 + j, f"Rp,c[{j}]") for j in range(rpc.shape[1])))
     for end in (0, len(temps) - 1):
         keep = [k for k in range(len(temps)) if k != end]
         ref = reference_c if reference_c in temps[keep] else float(temps[keep][0])
-        scale = factors[:, temps.tolist().index(ref)]
-        axis = TemperatureAxis(temps[keep], ref, *(factors[i, keep] / scale[i] for i in range(3)))
-        got = axis.factors(np.array([temps[end]]))[:, 0] * scale
-        held = factors[:, keep[0] if end == 0 else keep[-1]]
-        parts = []
-        for i, name in ((0, "Rb"), (1, "Rp")):
-            truth = factors[i, end]
-            parts.append(f"{name} Arrhenius {100 * (got[i] / truth - 1):+.1f} %, clamped "
-                         f"{100 * (held[i] / truth - 1):+.1f} %")
+        scale = every[:, temps.tolist().index(ref)]
+        part = every[:, keep] / scale[:, None]
+        axis = TemperatureAxis(temps[keep], ref, part[0], part[1], part[2], part[3:].T)
+        got = axis.factors(np.array([temps[end]]))[:, 0]
+        got[2] *= got[1]  # the lookup's third row is Cp = τ/Rp: back to τ
+        got *= scale
+        held = every[:, keep[0] if end == 0 else keep[-1]]
+        parts = [f"{name} Arrhenius {100 * (got[i] / every[i, end] - 1):+.1f} %, clamped "
+                 f"{100 * (held[i] / every[i, end] - 1):+.1f} %" for i, name in names]
         lines.append(f"{temps[end]:g} °C left out, from {', '.join(f'{t:g}' for t in temps[keep])}"
                      f" °C: " + "; ".join(parts))
     return lines
@@ -160,7 +173,11 @@ def identify_over_temperature(grouped: list[tuple[float, dict[str, list[Recordin
                          _factor(r.cell.rpt_ohm * r.cell.cp_f, reference.rpt_ohm * reference.cp_f,
                                  axis)] for r in results]).T
     factors[:, ref_index] = 1.0
-    thermal = TemperatureAxis(temps, float(temps[ref_index]), *factors)
+    rpc = np.array([_rpc_factors(r.cell, reference, factors[1, k])
+                    for k, r in enumerate(results)])
+    rpc[ref_index] = 1.0
+    thermal = TemperatureAxis(temps, float(temps[ref_index]), factors[0], factors[1],
+                              factors[2], rpc)
     cell = replace(reference, temperature=thermal)
     errors, points = [], []
     for k, ((temperature, recs), result) in enumerate(zip(grouped, results, strict=True)):
@@ -178,13 +195,13 @@ def identify_over_temperature(grouped: list[tuple[float, dict[str, list[Recordin
         errors.append(error)
         points.append(TemperaturePoint(
             float(temperature), result, (float(factors[0, k]), float(factors[1, k]),
-                                         float(factors[2, k])),
+                                         float(factors[2, k])), tuple(rpc[k].tolist()),
             _pulse_resistance(result.pulse_windows, result.capacity_ah, None),
             _pulse_resistance(result.pulse_windows, result.capacity_ah, at), error))
     thermal = replace(thermal, bias_std_v=tuple(e.bias_std_v for e in errors))
     cell = replace(reference, temperature=thermal, model_error=errors[ref_index])
-    return ThermalIdentification(cell, float(temps[ref_index]), tuple(points),
-                                 tuple(_extrapolation(temps, factors, float(temps[ref_index]))))
+    outside = _extrapolation(temps, factors, rpc, float(temps[ref_index]))
+    return ThermalIdentification(cell, float(temps[ref_index]), tuple(points), tuple(outside))
 
 
 def format_thermal_report(result: ThermalIdentification) -> str:
@@ -197,7 +214,8 @@ def format_thermal_report(result: ThermalIdentification) -> str:
              "temperature's own table / the reference's",
              "each parameter's fitted value per temperature (own identification, SOC 0.5):",
              "      T °C   Rb mΩ  Rp,t mΩ     τ s   Rp,c(-1C) mΩ  wp rise c 1/s   Rb ×   Rp ×"
-             "    τ ×  R10 data mΩ  R10 model mΩ  R10/ref data  model  slow-error RMS mV"]
+             "    τ ×  Rp,c × (rows)  R10 data mΩ  R10 model mΩ  R10/ref data  model  "
+             "slow-error RMS mV"]
     for p in result.points:
         c = p.identification.cell
         at = [float(np.interp(0.5, c.soc_axis, v)) for v in (c.rb_ohm, c.rpt_ohm, c.cp_f)]
@@ -208,6 +226,7 @@ def format_thermal_report(result: ThermalIdentification) -> str:
             f"  {p.temperature_c:8.1f} {1e3 * at[0]:7.2f} {1e3 * at[1]:8.2f} "
             f"{at[1] * at[2]:7.1f} {1e3 * rpc:14.2f} {c.wp_law.rise_poly[2]:14.3e} "
             f"{p.factors[0]:6.3f} {p.factors[1]:6.3f} {p.factors[2]:6.3f} "
+            f"{'/'.join(f'{v:.2f}' for v in p.rpc_factors):>14s} "
             f"{1e3 * p.pulse_resistance_data_ohm:12.2f} {1e3 * p.pulse_resistance_model_ohm:13.2f}"
             f" {p.pulse_resistance_data_ohm / ref_data:13.3f} "
             f"{p.pulse_resistance_model_ohm / ref_model:6.3f} {1e3 * rms:18.2f}")

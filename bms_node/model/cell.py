@@ -25,7 +25,8 @@ TOP_KEYS = ("format_version", "name", "source", "capacity_ah", "coulombic_effici
 LIMIT_KEYS = ("voltage_min_v", "voltage_max_v", "current_min_a", "current_max_a")
 OPTIONAL_KEYS = ("rb_step_ratio", "ocv_hysteresis_v", "slow_branch", "model_error",
                  "temperature")
-TEMPERATURE_KEYS = ("axis_c", "reference_c", "rb_factor", "rp_factor", "tau_factor")
+TEMPERATURE_KEYS = ("axis_c", "reference_c", "rb_factor", "rp_factor", "tau_factor",
+                    "rpc_factor")
 TEMPERATURE_OPTIONAL = ("bias_std_v",)
 ERROR_KEYS = ("window_s", "bias_tau_s", "bias_soc_length", "current_tau_s",
               "voltage_std_v", "soc_edges", "current_edges_c", "bias_std_v", "scored")
@@ -162,7 +163,8 @@ def from_dict(data: Any, source: str = "<memory>") -> CellParams:
                                               f"{slow.tau_s!r}")
 
     error = _model_error(c, top["model_error"]) if "model_error" in top else None
-    thermal = _temperature(c, top["temperature"], error) if "temperature" in top else None
+    thermal = (_temperature(c, top["temperature"], error, len(current_axis))
+               if "temperature" in top else None)
 
     wp = c.mapping(top["wp_law"], "wp_law", WP_KEYS)
     poly = c.vector(wp["rise_poly"], "wp_law.rise_poly")
@@ -199,7 +201,8 @@ def from_dict(data: Any, source: str = "<memory>") -> CellParams:
     )
 
 
-def _temperature(c: _Checker, value: Any, error: ModelError | None) -> TemperatureAxis:
+def _temperature(c: _Checker, value: Any, error: ModelError | None,
+                 rpc_rows: int) -> TemperatureAxis:
     """The ``temperature`` section (:class:`TemperatureAxis`), checked."""
     m = c.mapping(value, "temperature", TEMPERATURE_KEYS, TEMPERATURE_OPTIONAL)
     axis = c.vector(m["axis_c"], "temperature.axis_c")
@@ -222,6 +225,16 @@ def _temperature(c: _Checker, value: Any, error: ModelError | None) -> Temperatu
         if at_reference != 1.0:
             raise c.fail(f"temperature.{key}", f"must be 1 at reference_c, got "
                                                f"{at_reference!r}")
+    rows = m["rpc_factor"]
+    if not isinstance(rows, list) or len(rows) != len(axis):
+        raise c.fail("temperature.rpc_factor", f"expected {len(axis)} rows (one per axis_c "
+                                               "point)")
+    rpc = np.array([c.vector(r, f"temperature.rpc_factor[{k}]", rpc_rows,
+                             "len(rpc.current_axis_a)") for k, r in enumerate(rows)])
+    for k, row in enumerate(rpc):
+        c.positive(row, f"temperature.rpc_factor[{k}]")
+    if np.any(rpc[axis.tolist().index(reference)] != 1.0):
+        raise c.fail("temperature.rpc_factor", "must be 1 at reference_c")
     tables: tuple[np.ndarray, ...] = ()
     if "bias_std_v" in m:
         rows = m["bias_std_v"]
@@ -236,7 +249,7 @@ def _temperature(c: _Checker, value: Any, error: ModelError | None) -> Temperatu
         for k, t in enumerate(tables):
             c.positive(t.ravel(), f"temperature.bias_std_v[{k}]")
     out = TemperatureAxis(axis, reference, factors["rb_factor"], factors["rp_factor"],
-                          factors["tau_factor"], tables)
+                          factors["tau_factor"], rpc, tables)
     problem = check_error_tables(out, error)
     if problem is not None:
         key, _, why = problem.partition(": ")
@@ -317,7 +330,7 @@ def to_dict(cell: CellParams) -> dict[str, Any]:
     temperatures = ({"temperature": {
         "axis_c": floats(thermal.axis_c), "reference_c": float(thermal.reference_c),
         "rb_factor": floats(thermal.rb_factor), "rp_factor": floats(thermal.rp_factor),
-        "tau_factor": floats(thermal.tau_factor),
+        "tau_factor": floats(thermal.tau_factor), "rpc_factor": floats(thermal.rpc_factor),
         **({"bias_std_v": [floats(t) for t in thermal.bias_std_v]}
            if thermal.bias_std_v else {})}}
         if thermal is not None else {})

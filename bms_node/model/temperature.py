@@ -1,9 +1,10 @@
 """Cell parameters over temperature: per-point factors on the cell file's reference tables.
 
 A cell file's ``temperature`` section (:class:`TemperatureAxis`) holds, at each point of a
-temperature axis (°C), the factor on the reference temperature's Rb, Rp (Rp,t and every
-Rp,c row) and polarization time constant τ = Rp·Cp (factor 1 at ``reference_c``), and the
-slow-error σ table of the model error identified there. Between points each factor is a
+temperature axis (°C), the factor on the reference temperature's Rb, Rp,t, each Rp,c row
+(the polarization under a sustained current, diffusion-limited: it grows with cold far more
+than Rp,t) and the polarization time constant τ = Rp,t·Cp (factor 1 at ``reference_c``),
+and the slow-error σ table of the model error identified there. Between points each factor is a
 monotone cubic Hermite interpolant (PCHIP) of its logarithm in 1/T (K): Arrhenius
 kinetics are a straight line there, so three points of a thermally activated resistance are
 followed exactly and the curve never overshoots between points. Outside the axis the end
@@ -29,8 +30,9 @@ KELVIN = 273.15
 EXTRAPOLATE_K = 25.0
 #: Spacing (K) of the table the lookups interpolate linearly (the PCHIP sampled on it).
 GRID_STEP_K = 0.05
-#: Rows of :meth:`TemperatureAxis.factors`: multipliers on Rb, Rp, Cp.
-RB, RP, CP = range(3)
+#: Rows of :meth:`TemperatureAxis.factors`: multipliers on Rb, Rp,t, Cp, then one per
+#: Rp,c row.
+RB, RP, CP, RPC = range(4)
 #: Accepted cell temperatures (°C) of a temperature axis and of the lookups' input.
 AXIS_RANGE_C = (-60.0, 100.0)
 
@@ -61,6 +63,7 @@ class TemperatureAxis:
     :param rb_factor: × Rb at each axis point (> 0; 1 at the reference).
     :param rp_factor: × Rp,t and every Rp,c row (> 0; 1 at the reference).
     :param tau_factor: × τ = Rp·Cp (> 0; 1 at the reference): Cp × tau/rp factor.
+    :param rpc_factor: (axis points, Rp,c rows) × each Rp,c row (> 0; 1 at the reference).
     :param bias_std_v: per axis point the model error's slow-error σ table (V; the cell
         file's ``model_error`` bands), or () where the file has no model error.
     """
@@ -70,13 +73,14 @@ class TemperatureAxis:
     rb_factor: np.ndarray
     rp_factor: np.ndarray
     tau_factor: np.ndarray
+    rpc_factor: np.ndarray
     bias_std_v: tuple[np.ndarray, ...] = ()
     _grid: np.ndarray = field(init=False, repr=False, compare=False)
     _low_c: float = field(init=False, repr=False, compare=False)
     _last: int = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        for name in ("axis_c", "rb_factor", "rp_factor", "tau_factor"):
+        for name in ("axis_c", "rb_factor", "rp_factor", "tau_factor", "rpc_factor"):
             array = np.array(getattr(self, name), dtype=float)
             array.flags.writeable = False
             object.__setattr__(self, name, array)
@@ -88,18 +92,18 @@ class TemperatureAxis:
         n = round((high - low) / GRID_STEP_K) + 1
         grid_c = np.linspace(low, high, n)
         logs = [_log_curve(self.axis_c, f, grid_c)
-                for f in (self.rb_factor, self.rp_factor, self.tau_factor)]
-        rb, rp, tau = np.exp(logs)
-        grid = np.stack((rb, rp, tau / rp))  # rows RB, RP, CP
+                for f in (self.rb_factor, self.rp_factor, self.tau_factor, *self.rpc_factor.T)]
+        rb, rp, tau, *rpc = np.exp(logs)
+        grid = np.stack((rb, rp, tau / rp, *rpc))  # rows RB, RP, CP, RPC...
         grid.flags.writeable = False
         object.__setattr__(self, "_grid", grid)
         object.__setattr__(self, "_low_c", float(low))
         object.__setattr__(self, "_last", n - 1)
 
     def factors(self, temperature_c: np.ndarray) -> np.ndarray:
-        """(3, C) multipliers on Rb, Rp, Cp (rows :data:`RB`, :data:`RP`, :data:`CP`) at
-        each temperature (°C, C finite values; held beyond :data:`EXTRAPOLATE_K` outside
-        the axis)."""
+        """(3 + Rp,c rows, C) multipliers on Rb, Rp,t, Cp and each Rp,c row (rows
+        :data:`RB`, :data:`RP`, :data:`CP`, :data:`RPC` …) at each temperature (°C, C
+        finite values; held beyond :data:`EXTRAPOLATE_K` outside the axis)."""
         position = (np.asarray(temperature_c, dtype=float) - self._low_c) / GRID_STEP_K
         np.clip(position, 0.0, self._last - 1e-9, out=position)
         index = position.astype(np.intp)
@@ -108,15 +112,14 @@ class TemperatureAxis:
         low += (self._grid.take(index + 1, axis=1) - low) * frac
         return low
 
-    def factors_at(self, temperature_c: float) -> tuple[float, float, float]:
+    def factors_at(self, temperature_c: float) -> list[float]:
         """:meth:`factors` at one temperature, as Python floats (the one-cell path)."""
         position = (temperature_c - self._low_c) / GRID_STEP_K
         position = min(max(position, 0.0), self._last - 1e-9)
         index = int(position)
         frac = position - index
         a, b = self._grid[:, index].tolist(), self._grid[:, index + 1].tolist()
-        return (a[0] + (b[0] - a[0]) * frac, a[1] + (b[1] - a[1]) * frac,
-                a[2] + (b[2] - a[2]) * frac)
+        return [x + (y - x) * frac for x, y in zip(a, b, strict=True)]
 
     def bias_table(self, temperature_c: float) -> np.ndarray | None:
         """The slow-error σ table (V) at one temperature (°C): linear between axis
@@ -140,13 +143,14 @@ def cell_at(cell: CellParams, temperature_c: float) -> CellParams:
     axis = cell.temperature
     if axis is None:
         return cell
-    rb, rp, cp = axis.factors_at(float(temperature_c))
+    rb, rp, cp, *rpc = axis.factors_at(float(temperature_c))
     error = cell.model_error
     table = axis.bias_table(float(temperature_c))
     if error is not None and table is not None:
         error = replace(error, bias_std_v=table)
     return replace(cell, rb_ohm=cell.rb_ohm * rb, rpt_ohm=cell.rpt_ohm * rp,
-                   rpc_ohm=cell.rpc_ohm * rp, cp_f=cell.cp_f * cp, model_error=error,
+                   rpc_ohm=cell.rpc_ohm * np.array(rpc)[:, None], cp_f=cell.cp_f * cp,
+                   model_error=error,
                    temperature=None)
 
 

@@ -14,6 +14,10 @@ import pytest
 from bms_node.can import codec
 from bms_node.can.codec import Status, default_dbc_path
 from bms_node.can.pack_codec import PackCodec
+from bms_node.can.temperature import TemperatureCodec
+
+TEMPERATURE_MESSAGES = ("PACK_Temperature", "PACK_CellTemperature", "BMS_Temperature",
+                        "SIM_ThermalTruth")
 
 EXPECTED_SIGNALS = {
     codec.MEASUREMENT: {"Meas_CRC", "Meas_Counter", "Current", "Voltage"},
@@ -34,6 +38,15 @@ EXPECTED_SIGNALS = {
                        "MaxCell"},
     "BMS_CellSOC": {"CellSOC_CRC", "CellSOC_Counter", "CellSOC_Group",
                     *(f"Cell{n}_SOC{s}" for n in range(1, 201) for s in ("", "_Std"))},
+    # temperature frames (tools/pack-dbc, bms_node.can.temperature)
+    "PACK_Temperature": {"PackT_CRC", "PackT_Counter", "PackT_Min", "PackT_Max",
+                         "PackT_Ambient", "PackT_Sensors"},
+    "PACK_CellTemperature": {"CellT_CRC", "CellT_Counter", "CellT_Group",
+                             *(f"Cell{n}_T" for n in range(1, 201))},
+    "BMS_Temperature": {"BmsT_CRC", "BmsT_Counter", "BmsT_UsedMin", "BmsT_UsedMax",
+                        "BmsT_Status", "BmsT_Substituted"},
+    "SIM_ThermalTruth": {"ThermTruth_CRC", "ThermTruth_Counter", "ThermTruth_Group",
+                         *(f"Cell{n}_T_True" for n in range(1, 201))},
 }
 CELL_SIGNAL = re.compile(r"Cell\d+_")  # one per cell: the multiplexer's comment covers them
 
@@ -65,8 +78,9 @@ def test_canmatrix_loads_without_warnings(caplog):
 def test_messages_and_signals_match_code(db):
     assert {m.name: {s.name for s in m.signals} for m in db.messages} == EXPECTED_SIGNALS
     ids = {m.name: m.frame_id for m in db.messages}
-    c = PackCodec(200)
-    assert {name: c.frame_id(name) for name in EXPECTED_SIGNALS} == ids
+    c, t = PackCodec(200), TemperatureCodec(200)
+    assert {name: (t if name in TEMPERATURE_MESSAGES else c).frame_id(name)
+            for name in EXPECTED_SIGNALS} == ids
     assert len(set(ids.values())) == len(ids)
 
 
@@ -145,6 +159,6 @@ def test_arxml_export_loads_back_into_cantools(db, tmp_path):
         assert _layout(back) == _layout(db)
         with pytest.raises(cantools.database.UnsupportedDatabaseFormatError, match="overlapping"):
             cantools.database.load_file(str(out))
-        assert len(multiplexed) == 3
+        assert len(multiplexed) == 5
         assert {m.frame_id: m.name for m in back.messages} == {
             m.frame_id: f"FRAME_{m.name}" for m in db.messages}

@@ -19,7 +19,7 @@ from bms_node.model.temperature import TemperatureAxis, cell_at
 from bms_node.recording import Recording
 
 TEMPS = (0.0, 25.0, 45.0)
-RB, RP, TAU = (2.2, 1.0, 0.45), (3.0, 1.0, 0.4), (1.3, 1.0, 0.85)
+RB, RP, TAU, RPC = (2.2, 1.0, 0.45), (3.0, 1.0, 0.4), (1.3, 1.0, 0.85), (6.0, 1.0, 0.3)
 
 
 def at(rec: Recording, temperature_c: float) -> Recording:
@@ -41,7 +41,8 @@ def test_groups_by_median_temperature_and_refuses_a_mix(model_data):
 @pytest.fixture(scope="module")
 def over(true_cell, make_model_recording):
     truth = replace(true_cell, temperature=TemperatureAxis(
-        np.array(TEMPS), 25.0, np.array(RB), np.array(RP), np.array(TAU)))
+        np.array(TEMPS), 25.0, np.array(RB), np.array(RP), np.array(TAU),
+        np.repeat(np.array(RPC)[:, None], len(true_cell.rpc_ohm), axis=1)))
     grouped_recs = {}
     for t in TEMPS:
         cell = cell_at(truth, t)
@@ -58,6 +59,9 @@ def test_the_factors_of_a_known_cell_are_recovered(over):
     np.testing.assert_allclose(axis.rb_factor, RB, rtol=0.03)
     np.testing.assert_allclose(axis.rp_factor, RP, rtol=0.05)
     np.testing.assert_allclose(axis.tau_factor, TAU, rtol=0.05)
+    np.testing.assert_allclose(axis.rpc_factor, np.repeat(np.array(RPC)[:, None],
+                                                          axis.rpc_factor.shape[1], axis=1),
+                               rtol=0.05)
     assert len(axis.bias_std_v) == 3 and over.cell.model_error is not None
     ratio = [p.pulse_resistance_model_ohm / p.pulse_resistance_data_ohm for p in over.points]
     np.testing.assert_allclose(ratio, 1.0, rtol=0.03)

@@ -24,7 +24,8 @@ REPO = Path(__file__).resolve().parents[2]
 def axis(**overrides) -> TemperatureAxis:
     fields = dict(axis_c=np.array([0.0, 25.0, 45.0]), reference_c=25.0,
                   rb_factor=np.array([2.2, 1.0, 0.45]), rp_factor=np.array([3.0, 1.0, 0.4]),
-                  tau_factor=np.array([1.3, 1.0, 0.9]))
+                  tau_factor=np.array([1.3, 1.0, 0.9]),
+                  rpc_factor=np.array([[5.0, 2.5, 4.0, 3.0], [1.0] * 4, [0.3, 0.5, 0.4, 0.6]]))
     fields.update(overrides)
     return TemperatureAxis(**fields)
 
@@ -51,7 +52,7 @@ def test_two_points_follow_the_arrhenius_line_and_extrapolate_it_then_hold():
     temps = np.array([10.0, 40.0])
     factor = np.exp(ea_over_r * (1 / (temps + KELVIN) - 1 / (40.0 + KELVIN)))
     a = axis(axis_c=temps, reference_c=40.0, rb_factor=factor, rp_factor=factor,
-             tau_factor=np.ones(2))
+             tau_factor=np.ones(2), rpc_factor=np.ones((2, 4)))
     probe = np.array([-10.0, 0.0, 25.0, 55.0])
     want = np.exp(ea_over_r * (1 / (probe + KELVIN) - 1 / (40.0 + KELVIN)))
     np.testing.assert_allclose(a.factors(probe)[0], want, rtol=1e-4)
@@ -68,7 +69,9 @@ def test_axis_round_trips_and_cell_at_scales_the_tables(tmp_path):
     cold = cell_at(back, 0.0)
     assert cold.temperature is None
     np.testing.assert_allclose(cold.rb_ohm, cell.rb_ohm * 2.2, rtol=1e-6)
-    np.testing.assert_allclose(cold.rpc_ohm, cell.rpc_ohm * 3.0, rtol=1e-6)
+    np.testing.assert_allclose(cold.rpc_ohm, cell.rpc_ohm * np.array([[5.0], [2.5], [4.0],
+                                                                       [3.0]]), rtol=1e-6)
+    np.testing.assert_allclose(cold.rpt_ohm, cell.rpt_ohm * 3.0, rtol=1e-6)
     np.testing.assert_allclose(cold.rpt_ohm * cold.cp_f, cell.rpt_ohm * cell.cp_f * 1.3,
                                rtol=1e-6)
 
@@ -83,7 +86,8 @@ def bad(tmp_path, edit) -> Path:
 
 CASES = [
     (lambda t: t.update(axis_c=[0.0, 45.0, 25.0]), "'temperature.axis_c': axis not strictly"),
-    (lambda t: t.update(axis_c=[25.0], rb_factor=[1.0], rp_factor=[1.0], tau_factor=[1.0]),
+    (lambda t: t.update(axis_c=[25.0], rb_factor=[1.0], rp_factor=[1.0], tau_factor=[1.0],
+                        rpc_factor=[[1.0] * 4]),
      "'temperature.axis_c': needs at least 2"),
     (lambda t: t.update(reference_c=20.0), "'temperature.reference_c': 20.0 is not a point"),
     (lambda t: t.update(rb_factor=[2.0, 1.1, 0.5]), "'temperature.rb_factor': must be 1"),
@@ -91,6 +95,8 @@ CASES = [
     (lambda t: t.update(tau_factor=[0.0, 1.0, 1.0]), "'temperature.tau_factor[0]': zero"),
     (lambda t: t.update(axis_c=[-80.0, 25.0, 45.0]), "'temperature.axis_c': outside"),
     (lambda t: t.pop("rp_factor"), "'temperature.rp_factor': missing"),
+    (lambda t: t["rpc_factor"][1].__setitem__(0, 1.5), "'temperature.rpc_factor': must be 1"),
+    (lambda t: t["rpc_factor"][0].pop(), "'temperature.rpc_factor[0]': expected 4"),
     (lambda t: t.update(bias_std_v=[[[0.01]], [[0.01]], [[0.01]]]), "needs a model_error"),
 ]
 
@@ -133,7 +139,8 @@ def run_filter(cell, temperature_c, particles: bool, steps: int = 400):
 def test_factors_of_one_run_the_filter_bit_for_bit(particles):
     plain = make_cell()
     ones = np.ones(3)
-    flat = make_cell(temperature=axis(rb_factor=ones, rp_factor=ones, tau_factor=ones))
+    flat = make_cell(temperature=axis(rb_factor=ones, rp_factor=ones, tau_factor=ones,
+                                      rpc_factor=np.ones((3, 4))))
     np.testing.assert_array_equal(run_filter(plain, None, particles),
                                   run_filter(flat, 3.0, particles))
 

@@ -7,7 +7,7 @@ fleet's figures are a single run's figures by construction.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +28,8 @@ from bms_node.recording import Recording
 @dataclass(frozen=True)
 class Settings:
     """How ``evaluate`` scores an input: cell file, estimator start SOC (fraction), seed,
-    current-sensor calibration, convergence band (SOC %) and hold time (s)."""
+    current-sensor calibration, convergence band (SOC %), hold time (s) and the cell
+    temperature (°C) of a recording without one."""
 
     cell: Path
     soc0_est: float = 0.5
@@ -36,6 +37,7 @@ class Settings:
     sensor: CurrentSensor = field(default_factory=CurrentSensor)
     band_pct: float = metrics.BAND_PCT
     hold_s: float = metrics.HOLD_S
+    temperature_c: float | None = None  # °C for a recording without a temperature_c column
 
 
 def evaluate_source(source: str | Path, configs: Sequence[str | EstimatorConfig],
@@ -52,6 +54,9 @@ def evaluate_source(source: str | Path, configs: Sequence[str | EstimatorConfig]
     recording = load_recording(source, soc0_true=soc0_true, seed=settings.seed, noise=noise,
                                dbc=dbc, signal_map=smap)
     cell = load_cell(settings.cell)
+    if settings.temperature_c is not None and recording.temperature_c is None:
+        recording = replace(recording, temperature_c=np.full(len(recording),
+                                                             settings.temperature_c))
     results = evaluate(configs, cell, settings.sensor.apply(recording), settings.soc0_est,
                        seed=settings.seed, band_pct=settings.band_pct, hold_s=settings.hold_s)
     return recording, results

@@ -64,6 +64,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                    help="simulated cell's initial SOC for --profile (default 0.1)")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the sensor noise and of the particle filter (default 0)")
+    p.add_argument("--temperature-c", type=float, metavar="T",
+                   help="cell temperature (°C) for a recording without a temperature_c "
+                        "column (used where the cell file has a temperature axis)")
     p.add_argument("--no-noise", action="store_true",
                    help="simulate without sensor noise, offset and quantization")
     p.add_argument("--current-offset-a", type=float, default=0.0, metavar="A",
@@ -115,9 +118,13 @@ def main(args: argparse.Namespace) -> int:
         print("bms-node evaluate: --signal-map and --dbc decode a CAN log: give the log "
               "(LOG or --csv), not a --profile", file=sys.stderr)
         return 2
+    if args.temperature_c is not None and not -60.0 <= args.temperature_c <= 100.0:
+        print(f"bms-node evaluate: --temperature-c {args.temperature_c} must be in [-60, 100]",
+              file=sys.stderr)
+        return 2
     settings = Settings(args.cell, args.soc0_est, args.seed,
                         CurrentSensor(args.current_offset_a, args.current_gain), args.band,
-                        args.hold)
+                        args.hold, temperature_c=args.temperature_c)
     source = recorded if recorded is not None else PROFILE_PREFIX + args.profile
     try:
         recording, results = evaluate_source(

@@ -170,3 +170,33 @@ def test_a_pack_takes_each_cells_temperature():
             assert e.rp_ohm[c] == pytest.approx(s.rp_ohm, rel=1e-9)
     with pytest.raises(ValueError, match="temperatures_c"):
         pack.step(-1.0, np.full(3, 3.3), 1.0, [0.0, np.nan, 1.0])
+
+
+def test_evaluate_temperature_flag_runs_the_axis_at_that_temperature(tmp_path):
+    import json
+
+    from bms_node.model import coulomb_count, simulate_voltage_given_soc
+    from bms_node.recording import Recording, write_csv
+
+    cell = make_cell(temperature=axis())
+    cold = cell_at(cell, 0.0)
+    t = np.arange(0.0, 600.0, 1.0)
+    current = np.where((t // 60) % 2 == 0, -8.0, 2.0)
+    soc = coulomb_count(cold, t, current, 0.7)
+    volts = simulate_voltage_given_soc(cold, t, current, soc, "thevenin").voltage_v
+    csv = tmp_path / "cold.csv"
+    write_csv(Recording(t, current, volts, soc), csv)
+    dump_cell(cell, tmp_path / "axis.yaml")
+    dump_cell(cold, tmp_path / "cold.yaml")
+    exe = str(Path(sys.executable).with_name("bms-node"))
+
+    def final_soc(*extra: str) -> float:
+        done = subprocess.run([exe, "evaluate", "--config", "ekf-dpr", "--json", str(csv),
+                               *extra], capture_output=True, text=True, timeout=300, check=True)
+        return json.loads(done.stdout)["results"][0]["final_soc"]
+
+    with_flag = final_soc("--cell", str(tmp_path / "axis.yaml"), "--temperature-c", "0")
+    plain = final_soc("--cell", str(tmp_path / "cold.yaml"))
+    blind = final_soc("--cell", str(tmp_path / "axis.yaml"))
+    assert with_flag == pytest.approx(plain, abs=1e-6)
+    assert abs(blind - plain) > 1e-4  # the reference temperature's parameters differ

@@ -151,6 +151,9 @@ def run(args: argparse.Namespace) -> int:
             over = thermal.identify_over_temperature(grouped, load[2], options)
             dump_cell(over.cell, args.output, header)
             print(thermal.format_thermal_report(over))
+            if load[3]:
+                print("note: --check recordings are not scored in an identification over "
+                      "temperature (evaluate them with the written file)")
             print(f"wrote {args.output}")
             return 0
         result = identify(load[0], load[1], load[2], options, check_recs=load[3],

@@ -44,7 +44,12 @@ E2E_SIGNALS = {MEASUREMENT: ("Meas_CRC", "Meas_Counter"), TRUTH: ("Truth_CRC", "
                "BMS_CellSOC": ("CellSOC_CRC", "CellSOC_Counter"),
                # state of power (bms_node.can.power)
                "BMS_PowerLimits": ("PowLim_CRC", "PowLim_Counter"),
-               "BMS_PowerLimitsW": ("PowLimW_CRC", "PowLimW_Counter")}
+               "BMS_PowerLimitsW": ("PowLimW_CRC", "PowLimW_Counter"),
+               # temperature frames (bms_node.can.temperature)
+               "PACK_Temperature": ("PackT_CRC", "PackT_Counter"),
+               "PACK_CellTemperature": ("CellT_CRC", "CellT_Counter"),
+               "BMS_Temperature": ("BmsT_CRC", "BmsT_Counter"),
+               "SIM_ThermalTruth": ("ThermTruth_CRC", "ThermTruth_Counter")}
 #: The signals this code reads or writes, per message (besides the E2E ones).
 REQUIRED_SIGNALS = {
     MEASUREMENT: ("Current", "Voltage"), TRUTH: ("SOC_True", "Up_True"),
@@ -57,6 +62,10 @@ REQUIRED_SIGNALS = {
     "BMS_PowerLimits": ("PowLim_Horizon", "ChargeCurrentLimit", "DischargeCurrentLimit",
                         "ChargeLimitCell", "DischargeLimitCell"),
     "BMS_PowerLimitsW": ("PowLimW_Horizon", "ChargePowerLimit", "DischargePowerLimit"),
+    "PACK_Temperature": ("PackT_Min", "PackT_Max", "PackT_Ambient", "PackT_Sensors"),
+    "PACK_CellTemperature": ("CellT_Group",),
+    "BMS_Temperature": ("BmsT_UsedMin", "BmsT_UsedMax", "BmsT_Status", "BmsT_Substituted"),
+    "SIM_ThermalTruth": ("ThermTruth_Group",),
 }
 
 

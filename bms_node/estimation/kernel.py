@@ -510,8 +510,11 @@ class PackEstimator:
             r_v2 = measurement_variance(cfg, current_a, transient, dt_s)
             rows = None if missing is None else np.repeat(missing, m)
             volts: float | np.ndarray
-            if missing is not None:
-                volts = np.repeat(np.where(missing, 0.0, voltages), m)
+            if missing is not None:  # those rows' update is undone: give them their own
+                # prediction, so it costs what a consistent voltage costs (no split passes)
+                own, _ = tables.output(state[SOC], current_a)
+                volts = np.where(np.repeat(missing, m), own + state[UP] + state[BIAS],
+                                 np.repeat(voltages, m))
             else:
                 volts = float(voltages[0]) if c == 1 else np.repeat(voltages, m)
             prior = state.copy() if rows is not None else state

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import can
+import cantools
 import numpy as np
 
 from bms_node.can.codec import (
@@ -143,7 +144,11 @@ class PackCodec(BmsCodec):
 
     def _decode_group(self, frame: can.Message, name: str, per_frame: int, suffix: str,
                       scale: float) -> CellGroup:
-        got, s = self.decode(frame)
+        try:
+            got, s = self.decode(frame)
+        except cantools.database.DecodeError as exc:  # a multiplexer value the DBC lacks
+            raise FrameError("range", f"{name} (0x{frame.arbitration_id:X}): undecodable "
+                             f"({exc}; data {bytes(frame.data).hex()})") from None
         if got != name:
             raise FrameError("dlc", f"frame 0x{frame.arbitration_id:X} is {got}, not {name}")
         g = int(s[_GROUP[name]])

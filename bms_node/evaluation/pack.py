@@ -1,7 +1,7 @@
 """Score the pack estimator on a CAN log of a pack (``bms-node evaluate --cells N LOG``).
 
 The log's PACK_Measurement and PACK_CellVoltage frames go through the daemon's own
-:class:`~bms_node.service.pack_node.PackEstimatorNode` (the same sample assembly, checks
+:class:`~bms_node.service.node.Node` (the same sample assembly, checks
 and steps as ``bms-node run`` with ``pack.cells``), so evaluating a recorded pack and
 running the daemon on a ``canplayer`` replay of it give the same estimates. Each stepped
 sample's estimate is matched by alive counter to the truth frames that follow it in the
@@ -27,7 +27,7 @@ from bms_node.io.canlog import log_frames
 from bms_node.model.params import CellParams
 from bms_node.recording import RecordingError
 from bms_node.service.config import NodeConfig, PackConfig
-from bms_node.service.pack_node import PackEstimatorNode
+from bms_node.service.node import Node
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,7 @@ def evaluate_pack_log(path: Path, config: EstimatorConfig, cell: CellParams, cel
     codec = PackCodec(cells, dbc)
     cfg = dataclasses.replace(node_cfg, pack=PackConfig(cells))
     estimator = PackEstimator(config, cell, cells, soc0=soc0, seed=seed)
-    node = PackEstimatorNode(estimator, codec, cfg, 0.0)
+    node = Node(estimator, codec, cfg, 0.0)
     inputs = {codec.input_frame_id, codec.frame_id(CELL_VOLTAGE)}
     truth_ids = {codec.frame_id(CELL_TRUTH): CELL_TRUTH, codec.frame_id(TRUTH): TRUTH}
     period = cfg.timing.sample_period_s
@@ -96,10 +96,11 @@ def evaluate_pack_log(path: Path, config: EstimatorConfig, cell: CellParams, cel
             stepped_before = node.diag.rx_accepted
             if node.on_frame(frame, frame.timestamp) and node.diag.rx_accepted > stepped_before:
                 index += node.last_periods
-                e, p = node.last_estimate, node.last_pack
+                e, p = node.estimate, node.last_pack
                 rows.append([node.last_counter, index, e.soc.copy(), e.soc_std.copy(), p.soc,
                              p.soc_std, p.min_cell, np.full(cells, np.nan), np.nan])
-                measured |= ~np.isnan(e.innovation_v)
+                if node.last_estimate is not None:  # NaN: no voltage of that cell used
+                    measured |= ~np.isnan(node.last_estimate.innovation_v)
         elif frame.arbitration_id in truth_ids:
             _match_truth(codec, frame, truth_ids[frame.arbitration_id], rows)
     if not rows:

@@ -120,7 +120,7 @@ class StatusConfig:
 @dataclass(frozen=True)
 class PackConfig:
     """A pack of ``cells`` series cells (PACK_CellVoltage frames, one estimate per cell,
-    :mod:`bms_node.service.pack_node`), all of the one cell file; per cell optionally a
+    :mod:`bms_node.service.samples`), all of the one cell file; per cell optionally a
     capacity and a resistance factor (× the file's capacity; × Rb and Rp)."""
 
     cells: int
@@ -323,11 +323,9 @@ def validate(cfg: NodeConfig) -> NodeConfig:
         problem = None if p is None else _file_problem(p)
         if problem is not None:
             raise _fail(src, key, f"{problem}: {p}")
-    if cfg.pack is not None:  # what a pack does not have yet, named rather than ignored
-        for key, value in (("signal_map", cfg.signal_map), ("state_file", cfg.state_file)):
-            if value is not None:
-                raise _fail(src, key, f"not supported with a pack (pack.cells "
-                            f"{cfg.pack.cells}) yet; remove it or the pack section")
+    if cfg.pack is not None and cfg.signal_map is not None:  # named rather than ignored
+        raise _fail(src, "signal_map", f"not supported with a pack (pack.cells "
+                    f"{cfg.pack.cells}) yet; remove it or the pack section")
     if cfg.initial_soc is not None and not 0.0 <= cfg.initial_soc <= 1.0:
         raise _fail(src, "initial_soc", f"must be in [0, 1], got {cfg.initial_soc}")
     if cfg.log_level not in LOG_LEVELS:

@@ -1,8 +1,8 @@
-"""The ``bms-node run`` daemon: bus ↔ :class:`EstimatorNode` on one asyncio event loop.
+"""The ``bms-node run`` daemon: bus ↔ :class:`.node.Node` on one asyncio event loop.
 
 Receive is event-driven: the bus's file descriptor is watched by the loop
 (``loop.add_reader``, no reader thread, no polling); each wake-up drains up to
-``MAX_FRAMES_PER_WAKE`` frames into :meth:`EstimatorNode.on_frame`, each with the time it
+``MAX_FRAMES_PER_WAKE`` frames into :meth:`Node.on_frame`, each with the time it
 *arrived* (monotonic: now less the frame's age by its receive timestamp, held to
 [0, ``MAX_FRAME_AGE_S``] and never before the frame before it). A frame that waited in the
 socket while the loop was busy is fresh input at its own time: timing a batch from the
@@ -19,7 +19,7 @@ the first frame that goes out again ends the outage. Any other receive error (de
 ``bus.reopen_max_backoff_s``. Sends that fail meanwhile are logged rate-limited, and the
 estimator keeps its state.
 
-A cycle coroutine on absolute monotonic deadlines calls :meth:`EstimatorNode.on_tick`
+A cycle coroutine on absolute monotonic deadlines calls :meth:`Node.on_tick`
 every ``watchdog_period_s`` and feeds the systemd watchdog from there (only the cycle
 feeds it, so a stalled loop stops feeding). Everything runs on the loop's thread, so the
 node needs no locks. With a state file, the file is claimed first (an exclusive lock beside
@@ -28,7 +28,8 @@ restored if its numbers pass :func:`bms_node.persistence.check_resumable` agains
 :func:`resume_limits`, saved at most every
 ``state_save_interval_s`` of *measurement* time on a worker thread, and once more at exit
 (stamped with the wall time of the last accepted sample: the next start widens the SOC σ for
-the time since, see :meth:`EstimatorNode.restore`).
+the time since, see :meth:`Node.restore`). One cell and a pack run the same path: the
+node's sample assembler is the only difference, and a pack's state file holds every cell.
 SIGINT/SIGTERM stop the loop. Given an :class:`IdleCollector`, Python's cyclic garbage
 collector runs only when the socket has been drained after a sample (or, without samples,
 once a second from the cycle), never while a frame waits.
@@ -61,8 +62,7 @@ from bms_node.estimation.kernel import PackEstimator
 from bms_node.service.collector import IdleCollector
 from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog
-from bms_node.service.node import Estimator, EstimatorNode
-from bms_node.service.pack_node import PackEstimatorNode
+from bms_node.service.node import Node
 
 log = logging.getLogger(__name__)
 
@@ -98,7 +98,7 @@ def input_decoder(cfg: NodeConfig, codec: BmsCodec) -> MeasurementDecoder:
     return decoder
 
 
-def resume_limits(cfg: NodeConfig, estimator: Estimator) -> persistence.ResumeLimits:
+def resume_limits(cfg: NodeConfig, estimator: PackEstimator) -> persistence.ResumeLimits:
     """The ranges a resumed state's numbers must lie in: currents within the cell file's
     limits or the input limits (through the current sensor's calibration), whichever is
     wider; voltages up to the cell's highest; a transient of at most a full swing per
@@ -124,14 +124,17 @@ class Daemon:
         automatic collection, as for daemons run inside a test process).
     """
 
-    def __init__(self, cfg: NodeConfig, make_estimator: Callable[[], Estimator | PackEstimator],
+    def __init__(self, cfg: NodeConfig, make_estimator: Callable[[], PackEstimator],
                  collector: IdleCollector | None = None) -> None:
         self.cfg = cfg
         self.codec = BmsCodec(cfg.dbc) if cfg.pack is None else PackCodec(cfg.pack.cells,
                                                                            cfg.dbc)
+        #: a pack's cell frames, read besides the measurement (none for one cell)
+        self._cell_ids = ([self.codec.frame_id(CELL_VOLTAGE)]
+                          if isinstance(self.codec, PackCodec) else [])
         self.decoder = input_decoder(cfg, self.codec)
         self.estimator = make_estimator()
-        self.node: EstimatorNode | PackEstimatorNode | None = None
+        self.node: Node | None = None
         self.bus: can.BusABC | None = None
         self._send_log = RateLimitedLog(log)
         self._bus_log = RateLimitedLog(log)
@@ -175,9 +178,8 @@ class Daemon:
             if self._store is not None:
                 self._store.release()
             raise
-        pack = ("" if not isinstance(self.codec, PackCodec) else
-                f" and {CELL_VOLTAGE} (0x{self.codec.frame_id(CELL_VOLTAGE):X}), a pack of "
-                f"{self.codec.cells} cells")
+        pack = "".join(f" and {CELL_VOLTAGE} (0x{i:X}), a pack of {self.estimator.cells} cells"
+                       for i in self._cell_ids)
         log.info("listening on %s %s for %s (0x%X)%s; estimator %s, cell %s; configuration %s",
                  bus_cfg.interface, bus_cfg.channel,
                  self.decoder.input_name, self.decoder.input_frame_id, pack,
@@ -194,8 +196,7 @@ class Daemon:
                 self.bus.shutdown()
             if self._saver is not None:
                 node = self.node
-                # (a pack has no state file: the config refuses one, so no saver either)
-                if isinstance(node, EstimatorNode) and node.initialized and node.diag.rx_accepted:
+                if node is not None and node.initialized and node.diag.rx_accepted:
                     # stamped with the last sample's wall time: a pack left without input
                     # may have been charged since, and the next start widens SOC for it
                     last_sample = time.time() - (time.monotonic() - node.last_sample_s)
@@ -211,10 +212,8 @@ class Daemon:
     # --- start-up ---------------------------------------------------------------------
     def _open_bus(self) -> can.BusABC:
         bus_cfg = self.cfg.bus
-        inputs = [self.decoder.input_frame_id]
-        if isinstance(self.codec, PackCodec):
-            inputs.append(self.codec.frame_id(CELL_VOLTAGE))
-        bus = open_bus(bus_cfg.interface, bus_cfg.channel, inputs)
+        bus = open_bus(bus_cfg.interface, bus_cfg.channel,
+                       [self.decoder.input_frame_id, *self._cell_ids])
         sock = getattr(bus, "socket", None)
         wanted = bus_cfg.receive_buffer_bytes
         if wanted and isinstance(sock, socket.socket):
@@ -225,7 +224,7 @@ class Daemon:
                       sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
         return bus
 
-    def _restore(self, node: EstimatorNode) -> None:
+    def _restore(self, node: Node) -> None:
         """Resume from the state file; any problem is logged and the node starts fresh."""
         if self._store is None:
             return
@@ -242,9 +241,11 @@ class Daemon:
         except (persistence.StateFileError, ValueError) as exc:
             log.error("cannot resume: %s; starting %s", exc, start)
         else:
+            pack = node.last_pack
             log.info("resumed from state file %s saved %.1f s ago: SOC %.2f %% ± %.2f %% "
-                     "(1σ widened by %.2f %% for the time off)", self._store.path, off_s,
-                     100 * node.estimate.soc, 100 * node.estimate.soc_std, 100 * widened)
+                     "(1σ widened by %.2f %% for the time off)%s", self._store.path, off_s,
+                     100 * pack.soc, 100 * pack.soc_std, 100 * widened,
+                     f", {node.cells} cells" if node.cells > 1 else "")
 
     async def _serve(self) -> None:
         loop = self._loop = asyncio.get_running_loop()
@@ -255,15 +256,8 @@ class Daemon:
         if handle_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, self.stop)
-        if isinstance(self.codec, PackCodec):
-            assert isinstance(self.estimator, PackEstimator)
-            self.node = PackEstimatorNode(self.estimator, self.codec, self.cfg,
-                                          time.monotonic())
-        else:
-            assert not isinstance(self.estimator, PackEstimator)
-            self.node = EstimatorNode(self.estimator, self.codec, self.cfg, time.monotonic(),
-                                      self.decoder)
-            self._restore(self.node)
+        self.node = Node(self.estimator, self.codec, self.cfg, time.monotonic(), self.decoder)
+        self._restore(self.node)
         self._send(self.node.publish_now(time.monotonic()))
         self._watch()
         if self._collector is not None:
@@ -352,7 +346,7 @@ class Daemon:
     def _readable(self) -> None:
         """Read what waits (up to ``MAX_FRAMES_PER_WAKE`` frames), then handle it in order;
         all but the last are marked as not the newest (near the end of the pace budget the
-        node keeps a sample's worth of it for the newest, see :meth:`EstimatorNode.on_frame`)."""
+        node keeps a sample's worth of it for the newest, see :meth:`Node.on_frame`)."""
         batch: list[can.Message] = []
         failure: Exception | None = None
         drained = False
@@ -447,8 +441,7 @@ class Daemon:
         try:
             accepted = node.diag.rx_accepted
             self._send(node.on_frame(frame, self._arrival_s(frame, now_s), newest))
-            if (self._saver is not None and isinstance(node, EstimatorNode)  # no pack saver
-                    and node.diag.rx_accepted != accepted
+            if (self._saver is not None and node.diag.rx_accepted != accepted
                     and node.initialized and self._saver.store.take_due(node.sample_time_s)):
                 self._saver.submit(node.snapshot())
         except Exception:  # never let one frame stop the receive path

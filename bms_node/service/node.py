@@ -1,35 +1,43 @@
-"""The estimator node's logic: measurement frames in, estimator steps, output frames out.
+"""The node's logic: input frames in, one kernel step per sample, output frames out.
 
-No bus and no clock of its own: :meth:`EstimatorNode.on_frame` and
-:meth:`EstimatorNode.on_tick` take the frame and the monotonic time and return the frames
-to send, so the same object runs under the daemon's event loop and in unit tests.
+One node for one cell and for a pack of C series cells: the filter kernel
+(:class:`~bms_node.estimation.kernel.PackEstimator`, C cells) behind a sample assembler
+(:mod:`.samples`: one PACK_Measurement frame, or a measurement plus its PACK_CellVoltage
+groups). No bus and no clock of its own: :meth:`Node.on_frame` and :meth:`Node.on_tick`
+take the frame and the monotonic time and return the frames to send, so the same object
+runs under the daemon's event loop, in ``bms-node evaluate --cells`` and in unit tests.
+One cell publishes BMS_SOC, BMS_Model, BMS_Diag and BMS_DiagRx; a pack BMS_PackSOC,
+BMS_PackLimits, the BMS_CellSOC frames, BMS_Diag and BMS_DiagRx (status from the pack
+SOC σ).
 
-Timing model: one estimator step per accepted measurement sample, with Δt taken from the
-measurement's own time base (alive-counter steps × ``sample_period_s``), never from the
-wall clock. The wall clock only drives the watchdog (stale input, publishing while no
-samples arrive) and bounds how much measurement time the estimator *corrects* with the
-voltage: over any stretch of wall time at most ``timing.max_pace`` × that time +
-``timing.pace_burst_s`` of it (a token bucket, refilled at ``max_pace`` per wall second,
-capped at ``pace_burst_s``). A sample beyond the budget is "shed": counted as accepted and
-as a missed cycle, nothing published, its voltage unused, but its time and its charge
-kept: the shed samples since the last step are integrated by a time update without a
-measurement (their charge at their mean current over their span, at most
-``SHED_SPAN_MAX_S`` at a time, σ growing by the process noise over it) before the next
-step, tick or snapshot. A frame with more waiting behind it (``newest`` False) leaves one
-sample's budget for the newest, so a backlog steps its newest sample; once the backlog is
-gone, only the budget decides, and shedding stops with it. Shedding and a second sender on
-the ID (interleaved or repeated alive counters, see :mod:`bms_node.service.rx`) set the
-status input conflict for ``CONFLICT_HOLD_S``; while a second sender is reported, a shed
-frame is a duplicate and is dropped without its charge (each accepted sample counts one
-period at most at real time).
+Timing model: one kernel step per accepted sample, with Δt taken from the measurement's
+own time base (alive-counter steps × ``sample_period_s``), never from the wall clock. The
+wall clock only drives the watchdog (stale input, publishing while no samples arrive) and
+bounds how much measurement time the kernel *corrects* with the voltages: over any stretch
+of wall time at most ``timing.max_pace`` × that time + ``timing.pace_burst_s`` of it (a
+token bucket, refilled at ``max_pace`` per wall second, capped at ``pace_burst_s``). A
+sample beyond the budget is "shed": counted as accepted and as a missed cycle, nothing
+published, its voltages unused, but its time and its charge kept: the shed samples since
+the last step are integrated by a time update without a measurement (their charge at their
+mean current over their span, at most ``SHED_SPAN_MAX_S`` at a time, σ growing by the
+process noise over it) before the next step, tick or snapshot. A sample with more frames
+waiting behind it (``newest`` False) leaves one sample's budget for the newest, so a
+backlog steps its newest sample. Shedding and a second sender on the measurement ID
+(interleaved or repeated alive counters, :mod:`.rx`; a cell group repeated within one
+sample) set the status input conflict for ``CONFLICT_HOLD_S``; while a second sender is
+reported, a shed sample is a duplicate and is dropped without its charge (each accepted
+sample counts one period at most at real time). A sample whose cell voltages fail the
+assembler's checks (:mod:`.samples`) is counted in BMS_DiagRx and sets input invalid for
+``CONFLICT_HOLD_S``; a sample left without any voltage keeps its charge as a shed one.
+A cell without a voltage for ``DEAD_CELL_S`` of wall time is reported (its number, once,
+and input invalid while it lasts); the other cells go on at the sample rate.
 
-Starts: a resumed state's SOC σ is widened by what the time off could have done (the cell's
-largest current over that time: a pack can be charged or driven while the daemon is off); a
-state so old that this reaches knowing nothing is not resumed. The estimator checks its SOC
-against the rested voltage at every rest (its ``rest_check``,
-:mod:`bms_node.estimation.rest`) and restarts or narrows it where that voltage says so;
-the node logs each outcome that changes the SOC, and the first full check after a start
-(of a resumed state, an estimate from the first voltage, a configured SOC) in any case.
+Starts: a resumed state's SOC σ is widened by what the time off could have done (the
+cell file's largest current over that time: a pack can be charged or driven while the
+daemon is off); a state so old that this reaches knowing nothing is not resumed. The
+kernel checks its SOC against the rested voltages at every rest (``rest_check``,
+:mod:`bms_node.estimation.rest`); the node logs each outcome that changes a SOC, and the
+first full check after a start in any case.
 """
 
 from __future__ import annotations
@@ -39,9 +47,9 @@ import math
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import can
+import numpy as np
 
 from bms_node.can.bus import describe_error_frame
 from bms_node.can.codec import (
@@ -50,22 +58,23 @@ from bms_node.can.codec import (
     DiagnosticsOut,
     EstimateOut,
     FrameError,
-    Measurement,
     MeasurementDecoder,
     Status,
 )
-from bms_node.estimation.config import EstimatorConfig
-from bms_node.estimation.rest import RestVerdict
-from bms_node.model.params import CellParams
+from bms_node.can.pack_codec import PackCodec, PackOut
+from bms_node.estimation.kernel import PackEstimate, PackEstimator
+from bms_node.estimation.pack import PackSoc, pack_soc
+from bms_node.estimation.rest import NARROW, RESTART, RestVerdicts
 from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog
-from bms_node.service.rx import InputValidator
+from bms_node.service.rx import InputValidator, pack_limits
+from bms_node.service.samples import CellGroups, OneCell, Sample, cell_numbers
 from bms_node.service.status import StatusLogic
 from bms_node.service.watchdog import InputWatch
 
 log = logging.getLogger(__name__)
 
-#: a conflict (second sender, shedding) keeps the status input conflict this long (s)
+#: a conflict (second sender, shedding) or rejected cells keep their status this long (s)
 CONFLICT_HOLD_S = 2.0
 #: this many frames that look like a second sender's within SECOND_SENDER_WINDOW_S (wall
 #: time) are reported as one (a single replayed frame or counter glitch is not)
@@ -79,58 +88,11 @@ SECOND_SENDER_SLACK_S = 0.3
 #: SOC σ of knowing nothing (uniform on [0, 1]): a resumed state widened to this is dropped
 UNIFORM_SOC_STD = math.sqrt(1.0 / 12.0)
 #: shed samples are integrated in spans of at most this much measurement time (s; one
-#: substep of the estimator's time update)
+#: substep of the kernel's time update)
 SHED_SPAN_MAX_S = 1.0
-
-
-class Estimate(Protocol):
-    """What an estimator step returns (SI units, SOC a fraction; read-only: a frozen
-    dataclass fits)."""
-
-    @property
-    def soc(self) -> float: ...
-    @property
-    def soc_std(self) -> float: ...
-    @property
-    def up_v(self) -> float: ...
-    @property
-    def wp(self) -> float: ...
-    @property
-    def rp_ohm(self) -> float: ...
-    @property
-    def innovation_v(self) -> float: ...
-    @property
-    def model_mismatch_v(self) -> float:
-        """V beyond the model error the model allows for; 0: consistent."""
-        ...
-    @property
-    def rb_scale(self) -> float:
-        """Factor on the cell file's Rb from online ohmic tracking (1: none)."""
-        ...
-    @property
-    def rest(self) -> RestVerdict | None:
-        """The rest check made before this step's update (None: none was due)."""
-        ...
-
-
-class Estimator(Protocol):
-    """The part of :func:`bms_node.estimation.make_estimator`'s result the node (and the
-    daemon's resume check) uses."""
-
-    cell: CellParams
-    config: EstimatorConfig
-
-    def step(self, current_a: float, voltage_v: float, dt_s: float) -> Estimate: ...
-
-    def predict_only(self, current_a: float, dt_s: float) -> Estimate: ...
-
-    def init_from_voltage(self, voltage_v: float) -> object: ...
-
-    def widen_soc(self, extra_std: float) -> None: ...
-
-    def snapshot(self) -> dict: ...
-
-    def restore(self, snapshot: dict) -> None: ...
+#: a cell without a voltage for this long (wall time, s) is reported as dead
+DEAD_CELL_S = 0.5
+ESTIMATE_KEYS = ("soc", "soc_std", "up_v", "rp_ohm")
 
 
 @dataclass
@@ -142,6 +104,7 @@ class Diagnostics:
     missed_cycles: int = 0
     shed: int = 0  # accepted samples dropped beyond timing.max_pace (also missed cycles)
     second_sender_frames: int = 0  # frames rejected as "counter" that look like a 2nd sender's
+    incomplete_samples: int = 0  # stepped with some cell without a voltage
     step_time_s: float = 0.0
     rejected: Counter = field(default_factory=Counter)
 
@@ -151,61 +114,106 @@ class Diagnostics:
                               {r: self.rejected[r] for r in REJECT_REASONS})
 
 
-class EstimatorNode:
-    """Turns PACK_Measurement frames into BMS output frames.
+@dataclass
+class CellsEstimate:
+    """What the node publishes, per cell (arrays of C; SOC fractions, V, Ω)."""
 
-    :param estimator: a fresh estimator, made with ``cfg.initial_soc``. If that is None, the
-        first accepted sample initializes it from its voltage (OCV) before the first step.
+    soc: np.ndarray
+    soc_std: np.ndarray
+    up_v: np.ndarray
+    rp_ohm: np.ndarray
+    innovation_v: np.ndarray
+    wp: float = 0.0
+
+    @classmethod
+    def of(cls, e: PackEstimate, innovation: bool = True) -> CellsEstimate:
+        """The kernel's estimate (``innovation`` False: a time update, innovation 0)."""
+        return cls(e.soc.copy(), e.soc_std.copy(), e.up_v.copy(), e.rp_ohm.copy(),
+                   e.innovation_v.copy() if innovation else np.zeros(e.soc.size), e.wp)
+
+    def finite(self) -> bool:
+        """All numbers finite (a failed step is not published)."""
+        return bool(all(np.all(np.isfinite(getattr(self, k))) for k in ESTIMATE_KEYS)
+                    and math.isfinite(self.wp))
+
+
+class Node:
+    """Turns input frames into BMS output frames for one cell or a pack (module docstring).
+
+    :param estimator: a fresh kernel for ``estimator.cells`` cells, made with
+        ``cfg.initial_soc``; if that is None, the first accepted sample with every cell's
+        voltage initializes it from them (OCV) before the first step.
+    :param codec: a :class:`PackCodec` for a pack (cell frames in, pack frames out), else
+        one cell.
     :param start_s: monotonic time at start (the watchdog counts staleness from it).
-    :param decoder: where input samples come from (default ``codec``: PACK_Measurement; a
-        signal map's :class:`~bms_node.can.signal_map.MappedInput` gives one cell's values).
+    :param decoder: where measurements come from (default ``codec``: PACK_Measurement; a
+        signal map's :class:`~bms_node.can.signal_map.MappedInput` for one cell).
     """
 
-    def __init__(self, estimator: Estimator, codec: BmsCodec, cfg: NodeConfig,
+    def __init__(self, estimator: PackEstimator, codec: BmsCodec, cfg: NodeConfig,
                  start_s: float, decoder: MeasurementDecoder | None = None) -> None:
         self.estimator = estimator
         self.codec = codec
         self.cfg = cfg
-        self.validator = InputValidator(decoder or codec, cfg.input_limits,
-                                        cfg.timing.max_counter_jump, cfg.timing.sample_period_s)
+        self.cells = c = estimator.cells
+        timing = cfg.timing
+        self.samples: OneCell | CellGroups
+        if isinstance(codec, PackCodec):
+            if codec.cells != c:
+                raise ValueError(f"a {codec.cells}-cell codec for a {c}-cell estimator")
+            self.samples = CellGroups(codec, cfg.input_limits, timing.sample_period_s)
+            limits = pack_limits(cfg.input_limits, c)
+        else:
+            if c != 1:
+                raise ValueError(f"a {c}-cell estimator needs a pack codec")
+            self.samples, limits = OneCell(), cfg.input_limits
+        self.validator = InputValidator(decoder or codec, limits, timing.max_counter_jump,
+                                        timing.sample_period_s)
         self.diag = Diagnostics()
         self.status_logic = StatusLogic(cfg.status.tracking_soc_std)
         self.status = Status.INITIALIZING
         self.initialized = False
         self.fault = False
         self.mismatch = False
-        self.estimate = EstimateOut(Status.INITIALIZING,
-                                    cfg.initial_soc if cfg.initial_soc is not None else 0.0,
-                                    1.0, 0.0, 0.0, 0.0, 0.0)
+        soc0 = cfg.initial_soc if cfg.initial_soc is not None else 0.0
+        self.estimate = CellsEstimate(np.full(c, soc0), np.ones(c), np.zeros(c), np.zeros(c),
+                                      np.zeros(c))
+        #: the kernel's estimate of the last stepped sample (None before one)
+        self.last_estimate: PackEstimate | None = None
+        #: the last stepped sample: its alive counter and sample periods (for offline use)
+        self.last_counter = -1
+        self.last_periods = 0
         self._needs_voltage_init = cfg.initial_soc is None
-        # the estimator as made: a re-initialization after a failed step starts from it,
-        # so nothing the failure (or a resumed state) left behind survives it
+        # the kernel as made: a re-initialization after a failed step starts from it
         self._fresh = estimator.snapshot()
-        # what the first full rest check after the start checks (for its log line), or
-        # None once it is done
+        # what the first full rest check after the start checks (for its log line)
         self._rest_check: str | None = ("estimate from the first voltage"
                                         if cfg.initial_soc is None else "configured SOC")
         self._sample_index = -1  # of the last accepted sample, counted in sample periods
-        self._watch = InputWatch(cfg.timing, start_s, log)
-        self._credit_s = cfg.timing.pace_burst_s  # measurement time the pace still allows
+        self._watch = InputWatch(timing, start_s, log)
+        self._credit_s = timing.pace_burst_s  # measurement time the pace still allows
         self._credit_at_s = start_s
         self._conflict_until_s = -math.inf
+        self._invalid_until_s = -math.inf
         self._second_sender_until_s = -math.inf
         self._foreign_seen = 0  # validator.foreign_frames already looked at
         self._foreign_times: list[float] = []  # the last SECOND_SENDER_FRAMES of them
         self._shedding_until_s = -math.inf
-        self._shed_span_s = 0.0  # measurement time of the shed samples not yet integrated
+        self._shed_span_s = 0.0  # measurement time of the samples not stepped, to integrate
         self._shed_charge_c = 0.0  # their charge (A·s, calibrated current)
+        self._missing_since_s = np.full(c, math.inf)  # wall time each cell lost its voltage
+        self._dead = np.zeros(c, dtype=bool)  # reported as dead
         self._log = RateLimitedLog(log)  # rejections, bus errors, model mismatch
 
     # --- events -----------------------------------------------------------------------
     def on_frame(self, frame: can.Message, now_s: float,
                  newest: bool = True) -> list[can.Message]:
-        """Handle a frame from the bus; returns the frames to publish (empty if rejected).
+        """Handle a frame from the bus; returns the frames to publish (empty unless a sample
+        was stepped).
 
         :param newest: False if more frames already wait behind this one (the daemon's
-            receive batch): such a frame is stepped only if the pace budget still holds one
-            more sample after it (for the newest), else shed.
+            receive batch): a sample it completes is stepped only if the pace budget still
+            holds one more sample after it (for the newest), else shed.
 
         A SocketCAN error frame (the controller's report of bus-off, error passive, ...) is
         not an input frame: it is counted in ``diag.bus_errors`` and logged (rate-limited).
@@ -216,53 +224,19 @@ class EstimatorNode:
                               now_s)
             return []
         try:
-            sample, periods = self.validator.accept(frame)
+            if frame.arbitration_id == self.samples.cell_frame_id:
+                done = self.samples.on_cells(frame)
+            else:
+                measurement, periods = self.validator.accept(frame)
+                self._watch.valid(now_s)
+                done = self.samples.on_measurement(measurement, periods)
         except FrameError as exc:
-            self.diag.rejected[exc.reason] += 1
-            self._watch.rejected_since_valid = True
-            if self.validator.foreign_frames != self._foreign_seen:
-                self._second_sender(now_s, str(exc))
-            self._log.warning(exc.reason, f"rejected input frame ({exc.reason}): {exc}", now_s)
+            self._reject(exc.reason, str(exc), now_s)
             return []
-        self._watch.valid(now_s)
-        timing = self.cfg.timing
-        # the pace budget: measurement time may not run ahead of wall time × max_pace
-        pace, burst_s = timing.max_pace, timing.pace_burst_s
-        second_sender = now_s < self._second_sender_until_s
-        if second_sender:
-            periods = 1
-            pace, burst_s = min(pace, 1.0), min(burst_s, SECOND_SENDER_SLACK_S)
-        self.diag.rx_accepted += 1
-        self.diag.missed_cycles += periods - 1
-        period = timing.sample_period_s
-        credit = min(self._credit_s + pace * (now_s - self._credit_at_s), burst_s)
-        self._credit_at_s = now_s
-        dt_budget = periods * period
-        if dt_budget + (0.0 if newest else period) > credit + 1e-9:
-            self._credit_s = credit
-            self._shed(now_s, pace)
-            if not second_sender:  # a real sample: its time and charge still count
-                dt_s = self._advance(periods)
-                current_a = self.cfg.current_sensor.true_current_a(sample.current_a)
-                self._shed_span_s += dt_s
-                self._shed_charge_c += current_a * dt_s
-                if self._shed_span_s >= SHED_SPAN_MAX_S - 1e-9:
-                    self._integrate_shed()
-            return []
-        self._credit_s = credit - dt_budget
-        self._integrate_shed()
-        self._step(sample, self._advance(periods), now_s)
-        self._watch.tick_publishing = False
-        return self._publish(now_s, stale=False)
-
-    def _advance(self, periods: int) -> float:
-        """Count ``periods`` more sample periods; the Δt (s) to the previous sample."""
-        # sample time t = (sample index) × period, Δt = t_k − t_(k−1): the same floats as
-        # a recording's time_s = k × period gives bms-node evaluate, so both agree exactly
-        period = self.cfg.timing.sample_period_s
-        previous = self._sample_index
-        self._sample_index += periods
-        return (self._sample_index * period - previous * period) if previous >= 0 else period
+        out: list[can.Message] = []
+        for i, sample in enumerate(done):
+            out += self._take(sample, now_s, newest and i == len(done) - 1)
+        return out
 
     def on_tick(self, now_s: float, publish: bool = True) -> list[can.Message]:
         """Watchdog, every ``watchdog_period_s``: publish if the sample-driven publication
@@ -276,10 +250,11 @@ class EstimatorNode:
         stale = self._watch.tick(now_s)
         if stale is None:
             return []
-        if stale:
+        if stale:  # an open pack sample stays open: its frames may wait in the socket
             if self.initialized:  # before the first sample no cycle is expected
                 self.diag.missed_cycles += 1
             self.validator.resync()
+            self.samples.resync()
         if not publish:
             return []
         self._watch.tick_publishing = True
@@ -295,56 +270,69 @@ class EstimatorNode:
         """Monotonic time (s) the last sample was accepted (the start time before one)."""
         return self._watch.last_valid_s
 
+    @property
+    def last_pack(self) -> PackSoc:
+        """The pack SOC of the current estimate (one cell: its own)."""
+        e = self.estimate
+        return pack_soc(e.soc, e.soc_std, self.estimator.capacity_ah)
+
     def publish_now(self, now_s: float) -> list[can.Message]:
         """This cycle's frames with the current estimate (e.g. the restored one at start)."""
         return self._publish(now_s, stale=self._watch.stale)
 
     def snapshot(self) -> dict:
-        """JSON-able state to resume from (estimator snapshot + last estimate), up to the
-        last accepted sample (shed ones integrated first)."""
+        """JSON-able state to resume from (kernel snapshot + the estimate, per cell), up to
+        the last accepted sample (samples not stepped integrated first)."""
         self._integrate_shed()
         e = self.estimate
-        return {"estimator": self.estimator.snapshot(),
-                "estimate": {"soc": e.soc, "soc_std": e.soc_std, "wp": e.wp, "up_v": e.up_v,
-                             "rp_ohm": e.rp_ohm}}
+        estimate: dict = {k: getattr(e, k).tolist() for k in ESTIMATE_KEYS}
+        estimate["wp"] = e.wp
+        return {"estimator": self.estimator.snapshot(), "estimate": estimate}
 
     def restore(self, payload: dict, off_s: float) -> float:
         """Resume from :meth:`snapshot` output saved ``off_s`` wall seconds ago (negative:
         the clock went back, the time off is unknown). Returns the SOC σ added for it.
 
         While the daemon is off the pack may be charged or driven at up to the cell file's
-        largest current |I|max: the SOC may have moved by up to a = |I|max × ``off_s`` /
-        capacity, taken as uniform on ±a, so σ² grows by a²/3. A state whose σ would reach
-        that of knowing nothing (1/√12: after about 7.5 min at 32 A on 8 Ah) is not resumed.
+        largest current |I|max: a cell's SOC may have moved by up to a = |I|max × ``off_s``
+        / its capacity (the smallest cell's, for all), taken as uniform on ±a, so σ² grows
+        by a²/3. A state whose σ would reach that of knowing nothing (1/√12: after about
+        7.5 min at 32 A on 8 Ah) is not resumed.
 
-        :raises ValueError: it does not fit or is too old (the node is unchanged then).
+        :raises ValueError: it does not fit (cell count, cell file, configuration) or is
+            too old (the node is unchanged then).
         """
+        c = self.cells
         try:
             e = payload["estimate"]
-            values = [float(e[k]) for k in ("soc", "soc_std", "wp", "up_v", "rp_ohm")]
+            values = {k: np.broadcast_to(np.asarray(e[k], dtype=float), (c,)).copy()
+                      for k in ESTIMATE_KEYS}
+            wp = float(e["wp"])
             snapshot = payload["estimator"]
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"node snapshot malformed ({exc!r})") from None
-        if not all(math.isfinite(v) for v in values) or not 0.0 <= values[0] <= 1.0:
-            raise ValueError(f"node snapshot: implausible estimate {values}")
+        if not (all(np.all(np.isfinite(v)) for v in values.values()) and math.isfinite(wp)
+                and np.all((values["soc"] >= 0.0) & (values["soc"] <= 1.0))):
+            raise ValueError(f"node snapshot: implausible estimate {e}")
         cell = self.estimator.cell
         current_a = max(-cell.limits.current_min_a, cell.limits.current_max_a)
         if not 0.0 <= off_s < math.inf:
             raise ValueError(f"node snapshot: saved {-off_s:.0f} s in the future by the wall "
                              "clock: the time off is unknown, the pack may have been charged "
                              "or discharged since")
-        moved = min(1.0, current_a * off_s / cell.capacity_c)
+        capacity_c = 3600.0 * float(np.min(self.estimator.capacity_ah))
+        moved = min(1.0, current_a * off_s / capacity_c)
         extra = moved / math.sqrt(3.0)
-        soc_std = math.hypot(values[1], extra)
-        if soc_std >= UNIFORM_SOC_STD:
+        soc_std = np.hypot(values["soc_std"], extra)
+        if float(soc_std.max()) >= UNIFORM_SOC_STD:
             raise ValueError(f"node snapshot: saved {off_s:.0f} s ago; at up to "
                              f"{current_a:.3g} A the pack may have been charged or "
                              f"discharged by {100 * moved:.0f} % since")
         self.estimator.restore(snapshot)
         if extra > 0.0:
             self.estimator.widen_soc(extra)
-        soc, _, wp, up_v, rp_ohm = values  # the saved estimate with the widened SOC σ
-        self.estimate = EstimateOut(Status.TRACKING, soc, soc_std, wp, up_v, rp_ohm, 0.0)
+        self.estimate = CellsEstimate(values["soc"], soc_std, values["up_v"],
+                                      values["rp_ohm"], np.zeros(c), wp)
         self.initialized = True
         self._needs_voltage_init = False
         self._rest_check = "resumed state"
@@ -354,16 +342,155 @@ class EstimatorNode:
         """One line of the counters, for the log at exit."""
         d = self.diag
         rejected = ", ".join(f"{r} {d.rejected[r]}" for r in REJECT_REASONS)
-        return (f"accepted {d.rx_accepted}, rejected: {rejected}; missed cycles "
+        cells = (f"{self.cells} cells, {d.incomplete_samples} samples with cells missing; "
+                 if self.cells > 1 else "")
+        return (f"{cells}accepted {d.rx_accepted}, rejected: {rejected}; missed cycles "
                 f"{d.missed_cycles} (shed beyond the pace {d.shed}); second-sender frames "
                 f"{d.second_sender_frames}; bus error frames {d.bus_errors}; measurement "
                 f"time {max(0.0, self.sample_time_s):.1f} s; last SOC "
-                f"{100 * self.estimate.soc:.2f} % ({self.status.name})")
+                f"{100 * self.last_pack.soc:.2f} % ({self.status.name})")
 
-    # --- internals --------------------------------------------------------------------
+    # --- a sample ---------------------------------------------------------------------
+    def _take(self, sample: Sample, now_s: float, newest: bool) -> list[can.Message]:
+        """Count a complete sample, check its cells, and step, shed or integrate it."""
+        for reason, what in sample.rejected:
+            self._reject(reason, what, now_s, sample_level=True)
+        periods = sample.periods
+        timing = self.cfg.timing
+        pace, burst_s = timing.max_pace, timing.pace_burst_s
+        second_sender = now_s < self._second_sender_until_s
+        if second_sender:
+            periods = 1
+            pace, burst_s = min(pace, 1.0), min(burst_s, SECOND_SENDER_SLACK_S)
+        self.diag.rx_accepted += 1
+        self.diag.missed_cycles += periods - 1
+        self._follow_cells(sample.cells_v, now_s)
+        period = timing.sample_period_s
+        credit = min(self._credit_s + pace * (now_s - self._credit_at_s), burst_s)
+        self._credit_at_s = now_s
+        dt_budget = periods * period
+        if dt_budget + (0.0 if newest else period) > credit + 1e-9:
+            self._credit_s = credit
+            self._shed(now_s, pace)
+            if not second_sender:  # a real sample: its time and charge still count
+                self._keep_charge(sample, self._advance(periods))
+            return []
+        self._credit_s = credit - dt_budget
+        dt_s = self._advance(periods)
+        if sample.voltage_rejected or (self._needs_voltage_init and not self.initialized
+                                       and np.isnan(sample.cells_v).any()):
+            self._keep_charge(sample, dt_s)  # nothing to correct (or to start) with
+            self._integrate_shed()
+        else:
+            self._integrate_shed()
+            self._step(sample, dt_s, now_s)
+        self.last_counter, self.last_periods = sample.measurement.counter, periods
+        self._watch.tick_publishing = False
+        return self._publish(now_s, stale=False)
+
+    def _advance(self, periods: int) -> float:
+        """Count ``periods`` more sample periods; the Δt (s) to the previous sample."""
+        # sample time t = (sample index) × period, Δt = t_k − t_(k−1): the same floats as
+        # a recording's time_s = k × period gives bms-node evaluate, so both agree exactly
+        period = self.cfg.timing.sample_period_s
+        previous = self._sample_index
+        self._sample_index += periods
+        return (self._sample_index * period - previous * period) if previous >= 0 else period
+
+    def _keep_charge(self, sample: Sample, dt_s: float) -> None:
+        """A sample not corrected with: its time and charge go to the next time update."""
+        current_a = self.cfg.current_sensor.true_current_a(sample.measurement.current_a)
+        self._shed_span_s += dt_s
+        self._shed_charge_c += current_a * dt_s
+        if self._shed_span_s >= SHED_SPAN_MAX_S - 1e-9:
+            self._integrate_shed()
+
+    def _step(self, sample: Sample, dt_s: float, now_s: float) -> None:
+        est = self.estimator
+        cells_v = sample.cells_v
+        current_a = self.cfg.current_sensor.true_current_a(sample.measurement.current_a)
+        if np.isnan(cells_v).any():
+            self.diag.incomplete_samples += 1
+        start = time.perf_counter()
+        try:
+            if not self.initialized and self._needs_voltage_init:
+                if self.fault:
+                    est.restore(self._fresh)
+                est.init_from_voltage(cells_v)
+            out = est.step(current_a, cells_v, dt_s)
+            estimate = CellsEstimate.of(out)
+            if not estimate.finite():
+                raise FloatingPointError(f"non-finite estimate {out}")
+        except Exception as exc:  # the daemon must survive a failing step: FAULT, re-init
+            log.error("estimator step failed on sample %s: %s", sample.measurement, exc)
+            self.fault = True
+            self.initialized = False
+            self._needs_voltage_init = True
+            return
+        finally:
+            self.diag.step_time_s = time.perf_counter() - start
+        if self.fault:
+            log.info("estimator re-initialized from the cell voltages")
+        self.fault = False
+        if out.rest is not None:
+            self._log_rest(out.rest)
+        worst = int(np.argmax(out.model_mismatch_v))
+        mismatch = bool(out.model_mismatch_v[worst] > 0.0)
+        if mismatch and not self.mismatch:
+            where = f" (cell {worst + 1})" if self.cells > 1 else ""
+            rb = float(out.rb_scale[worst])
+            self._log.warning(
+                "mismatch", f"model mismatch{where}: the voltage is "
+                f"{1000 * out.model_mismatch_v[worst]:.0f} mV further from the cell model than "
+                "it allows for (aged cell, wrong cell file?); "
+                + (f"ohmic resistance {rb:.2f}x the cell file's; " if rb != 1.0 else "")
+                + f"SOC 1σ widened to {100 * out.soc_std[worst]:.1f} %", now_s)
+        self.mismatch = mismatch
+        self.initialized = True
+        self.last_estimate = out
+        self.estimate = estimate
+
+    def _integrate_shed(self) -> None:
+        """Advance the kernel over the samples not yet integrated: a time update without a
+        measurement at their mean (calibrated) current over their span, so their charge
+        counts and the SOC σ grows by the process noise over it. Before the kernel has a
+        SOC (a start from the voltages still to come) there is nothing to advance."""
+        span_s, charge_c = self._shed_span_s, self._shed_charge_c
+        self._shed_span_s = self._shed_charge_c = 0.0
+        if span_s <= 0.0 or (not self.initialized and self._needs_voltage_init):
+            return
+        try:
+            out = self.estimator.predict_only(charge_c / span_s, span_s)
+            estimate = CellsEstimate.of(out, innovation=False)
+            if not estimate.finite():
+                raise FloatingPointError(f"non-finite estimate {out}")
+        except Exception as exc:  # as for a failing step: FAULT, re-init from the voltage
+            log.error("estimator time update over %.2f s without voltages failed: %s",
+                      span_s, exc)
+            self.fault = True
+            self.initialized = False
+            self._needs_voltage_init = True
+            return
+        self.last_estimate = out
+        self.estimate = estimate
+
+    # --- reports ----------------------------------------------------------------------
+    def _reject(self, reason: str, what: str, now_s: float, sample_level: bool = False) -> None:
+        """Count a rejected frame (or a sample's cells); a second sender's look is a conflict,
+        a sample's rejected cells input invalid for a while."""
+        self.diag.rejected[reason] += 1
+        foreign = self.validator.foreign_frames + self.samples.foreign_frames
+        if sample_level:
+            self._invalid_until_s = now_s + CONFLICT_HOLD_S
+        else:
+            self._watch.rejected_since_valid = True
+        if foreign != self._foreign_seen:
+            self._foreign_seen = foreign
+            self._second_sender(now_s, what)
+        self._log.warning(reason, f"rejected input ({reason}): {what}", now_s)
+
     def _second_sender(self, now_s: float, what: str) -> None:
         """A frame looked like another sender's; several within a second are a conflict."""
-        self._foreign_seen = self.validator.foreign_frames
         self.diag.second_sender_frames += 1
         times = self._foreign_times
         times.append(now_s)
@@ -372,8 +499,8 @@ class EstimatorNode:
         if len(times) == SECOND_SENDER_FRAMES and now_s - times[0] <= SECOND_SENDER_WINDOW_S:
             if now_s >= self._conflict_until_s:
                 log.warning("input conflict: %d frames in %.2f s look like a second sender on "
-                            "PACK_Measurement (last: %s); using the first counter sequence "
-                            "only, one period per sample, at most real time", SECOND_SENDER_FRAMES,
+                            "the input (last: %s); using the first counter sequence only, one "
+                            "period per sample, at most real time", SECOND_SENDER_FRAMES,
                             now_s - times[0], what)
             self._conflict_until_s = max(self._conflict_until_s, now_s + CONFLICT_HOLD_S)
             self._second_sender_until_s = now_s + CONFLICT_HOLD_S
@@ -392,94 +519,65 @@ class EstimatorNode:
         self._shedding_until_s = now_s + CONFLICT_HOLD_S
         self._conflict_until_s = max(self._conflict_until_s, now_s + CONFLICT_HOLD_S)
 
-    def _integrate_shed(self) -> None:
-        """Advance the estimator over the shed samples not yet integrated: a time update
-        without a measurement at their mean (calibrated) current over their span, so their
-        charge counts and the SOC σ grows by the process noise over it. Before the
-        estimator has a SOC (a start or re-initialization from the voltage still to come)
-        there is nothing to advance."""
-        span_s, charge_c = self._shed_span_s, self._shed_charge_c
-        self._shed_span_s = self._shed_charge_c = 0.0
-        if span_s <= 0.0 or (not self.initialized and self._needs_voltage_init):
-            return
-        try:
-            out = self.estimator.predict_only(charge_c / span_s, span_s)
-            values = (out.soc, out.soc_std, out.wp, out.up_v, out.rp_ohm)
-            if not all(math.isfinite(v) for v in values):
-                raise FloatingPointError(f"non-finite estimate {values}")
-        except Exception as exc:  # as for a failing step: FAULT, re-init from the voltage
-            log.error("estimator time update over %.2f s of shed samples failed: %s",
-                      span_s, exc)
-            self.fault = True
-            self.initialized = False
-            self._needs_voltage_init = True
-            return
-        self.estimate = EstimateOut(self.estimate.status, *values, 0.0)
+    def _follow_cells(self, cells_v: np.ndarray, now_s: float) -> None:
+        """Track which cells have no voltage; report one gone for ``DEAD_CELL_S`` (once)
+        and its return."""
+        missing = np.isnan(cells_v)
+        since = self._missing_since_s
+        back = ~missing & self._dead
+        if back.any():
+            log.info("cell voltage back: cells %s", cell_numbers(np.flatnonzero(back)))
+            self._dead &= missing
+        since[~missing] = math.inf
+        since[missing] = np.minimum(since[missing], now_s)
+        dead = missing & ~self._dead & (now_s - since >= DEAD_CELL_S)
+        if dead.any():
+            self._dead |= dead
+            log.warning("no voltage from cells %s for %.1f s (dead cell sensor or wiring?): "
+                        "those cells predicted only, status input invalid while it lasts",
+                        cell_numbers(np.flatnonzero(dead)), DEAD_CELL_S)
 
-    def _step(self, sample: Measurement, dt_s: float, now_s: float) -> None:
-        est = self.estimator
-        current_a = self.cfg.current_sensor.true_current_a(sample.current_a)
-        start = time.perf_counter()
-        try:
-            if not self.initialized and self._needs_voltage_init:
-                if self.fault:
-                    est.restore(self._fresh)
-                est.init_from_voltage(sample.voltage_v)
-            out = est.step(current_a, sample.voltage_v, dt_s)
-            values = (out.soc, out.soc_std, out.wp, out.up_v, out.rp_ohm, out.innovation_v)
-            if not all(math.isfinite(v) for v in values):
-                raise FloatingPointError(f"non-finite estimate {values}")
-        except Exception as exc:  # the daemon must survive a failing step: FAULT, re-init
-            log.error("estimator step failed on sample %s: %s", sample, exc)
-            self.fault = True
-            self.initialized = False
-            self._needs_voltage_init = True
-            return
-        finally:
-            self.diag.step_time_s = time.perf_counter() - start
-        if self.fault:
-            log.info("estimator re-initialized from voltage %.3f V", sample.voltage_v)
-        self.fault = False
-        if out.rest is not None:
-            self._log_rest(out.rest)
-        mismatch = out.model_mismatch_v > 0.0
-        if mismatch and not self.mismatch:
-            self._log.warning(
-                "mismatch", f"model mismatch: the voltage is {1000 * out.model_mismatch_v:.0f} mV "
-                "further from the cell model than it allows for (aged cell, wrong cell file?); "
-                + (f"ohmic resistance {out.rb_scale:.2f}x the cell file's; "
-                   if out.rb_scale != 1.0 else "")
-                + f"SOC 1σ widened to {100 * out.soc_std:.1f} %", now_s)
-        self.mismatch = mismatch
-        self.initialized = True
-        self.estimate = EstimateOut(Status.TRACKING, *values)
+    @property
+    def dead_cells(self) -> list[int]:
+        """The cells (numbered from 1) reported without a voltage."""
+        return [int(c) + 1 for c in np.flatnonzero(self._dead)]
 
-    def _log_rest(self, verdict: RestVerdict) -> None:
-        """Log a rest check: a restart as a warning, a narrowing, and the first full check
-        after a start, as info (later agreements at debug level)."""
+    def _log_rest(self, verdicts: RestVerdicts) -> None:
+        """Log a rest check's restarts (warning) and narrowings (info) with the cells' numbers,
+        and the first full check after a start in any case (later agreements: debug)."""
         what = self._rest_check or "the estimate"
-        detail = verdict.describe()
-        if verdict.outcome == "restart":
-            log.warning("%s contradicts the rested voltage: %s; restarting the SOC on that "
-                        "range", what, detail)
-        elif verdict.outcome == "narrow":
-            log.info("%s agrees with the rested voltage, which narrows it: %s; SOC now within "
-                     "%.1f-%.1f %%", what, detail, 100 * verdict.soc_band[0],
-                     100 * verdict.soc_band[1])
-        else:
+        for code, level, outcome in (
+                (RESTART, logging.WARNING, "contradicts the rested voltage: SOC restarted on the "
+                                           "range it allows"),
+                (NARROW, logging.INFO, "is narrowed by the rested voltage")):
+            cells = np.flatnonzero(verdicts.outcome == code)
+            if cells.size:
+                where = f" of cells {cell_numbers(cells)}" if self.cells > 1 else ""
+                log.log(level, "rest check after %.0f s at rest: %s%s %s", verdicts.rested_s,
+                        what, where, outcome)
+        if not np.isin(verdicts.outcome, (RESTART, NARROW)).any():
             (log.info if self._rest_check else log.debug)(
-                "%s agrees with the rested voltage: %s", what, detail)
-        if verdict.final:
+                "rest check after %.0f s at rest: %s agrees with the rested voltage",
+                verdicts.rested_s, what)
+        if verdicts.final:
             self._rest_check = None
 
     def _publish(self, now_s: float, stale: bool) -> list[can.Message]:
+        pack = self.last_pack
+        soc_std = pack.soc_std if math.isfinite(pack.soc_std) else 1.0
         self.status = self.status_logic.update(
             fault=self.fault, stale=stale,
             rejected_while_stale=self._watch.rejected_since_valid,
-            initialized=self.initialized, soc_std=self.estimate.soc_std,
-            mismatch=self.mismatch, conflict=now_s < self._conflict_until_s)
+            initialized=self.initialized, soc_std=soc_std, mismatch=self.mismatch,
+            conflict=now_s < self._conflict_until_s,
+            invalid=now_s < self._invalid_until_s or bool(self._dead.any()))
         self._watch.last_publish_s = now_s
-        est = self.estimate
-        out = EstimateOut(self.status, est.soc, est.soc_std, est.wp, est.up_v, est.rp_ohm,
-                          est.innovation_v)
+        e = self.estimate
+        if isinstance(self.codec, PackCodec):
+            return self.codec.encode_pack_outputs(
+                PackOut(self.status, pack.soc, soc_std, pack.min_cell, pack.max_cell, e.soc,
+                        e.soc_std), self.diag.snapshot())
+        out = EstimateOut(self.status, float(e.soc[0]), float(e.soc_std[0]), e.wp,
+                          float(e.up_v[0]), float(e.rp_ohm[0]), float(e.innovation_v[0]))
         return self.codec.encode_outputs(out, self.diag.snapshot())
+

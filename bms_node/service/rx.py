@@ -30,11 +30,25 @@ forgets all references, so a real change during a gap is accepted.
 
 from __future__ import annotations
 
+import dataclasses
+
 import can
 
 from bms_node.can import e2e
 from bms_node.can.codec import FrameError, Measurement, MeasurementDecoder
 from bms_node.service.config import InputLimits
+
+
+def pack_limits(limits: InputLimits, cells: int) -> InputLimits:
+    """Per-cell ``limits`` for the pack voltage of ``cells`` series cells (× the count)."""
+    n = cells
+    return dataclasses.replace(
+        limits, voltage_min_v=n * limits.voltage_min_v, voltage_max_v=n * limits.voltage_max_v,
+        voltage_step_v=n * limits.voltage_step_v,
+        step_resistance_ohm=n * limits.step_resistance_ohm,
+        current_step_min_ohm=n * limits.current_step_min_ohm,
+        current_step_tolerance_v=n * limits.current_step_tolerance_v,
+        voltage_drift_v_per_s=n * limits.voltage_drift_v_per_s)
 
 
 class InputValidator:

@@ -20,6 +20,8 @@ class StatusLogic:
     - ``INPUT_INVALID``: no valid sample for ``stale_timeout_s`` but frames on the
       input ID arrived and were rejected in that time.
     - ``INPUT_STALE``: no valid sample for ``stale_timeout_s`` and nothing else arrived.
+    - ``INPUT_INVALID`` too (``invalid``): samples come, but some of their cell voltages
+      were recently rejected or a cell has none (a pack's checks, :mod:`.samples`).
     - ``INPUT_CONFLICT``: recently more frames on the input ID than one pack sends (a
       second sender, or faster than ``timing.max_pace``); samples are still used.
     - ``INITIALIZING``: no sample accepted yet.
@@ -34,12 +36,14 @@ class StatusLogic:
 
     def update(self, *, fault: bool, stale: bool, rejected_while_stale: bool,
                initialized: bool, soc_std: float, mismatch: bool = False,
-               conflict: bool = False) -> Status:
+               conflict: bool = False, invalid: bool = False) -> Status:
         """Return this cycle's status."""
         if fault:
             return Status.FAULT
         if stale:
             return Status.INPUT_INVALID if rejected_while_stale else Status.INPUT_STALE
+        if invalid:
+            return Status.INPUT_INVALID
         if conflict:
             return Status.INPUT_CONFLICT
         if not initialized:

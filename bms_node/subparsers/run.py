@@ -25,7 +25,6 @@ from bms_node.service.logs import setup_logging
 
 if TYPE_CHECKING:  # imported where used, in _run
     from bms_node.estimation.kernel import PackEstimator
-    from bms_node.service.node import Estimator
 
 log = logging.getLogger("bms_node.run")
 EXIT_CONFIG = 78  # EX_CONFIG (sysexits.h); the unit's RestartPreventExitStatus= names it
@@ -45,7 +44,8 @@ def _run(args: argparse.Namespace) -> int:
         return EXIT_CONFIG
     setup_logging(cfg.log_level)
 
-    from bms_node.estimation import make_estimator
+    from bms_node.estimation import load_config as load_estimator
+    from bms_node.estimation.kernel import PackEstimator
     from bms_node.model.cell import CellFileError, load_cell
     from bms_node.service.collector import IdleCollector
     from bms_node.service.daemon import Daemon
@@ -53,19 +53,14 @@ def _run(args: argparse.Namespace) -> int:
     try:
         cell = load_cell(cfg.cell)
         pack = cfg.pack
-        if pack is None:
-            def build() -> Estimator | PackEstimator:
-                return make_estimator(cfg.estimator, cell, soc0=cfg.initial_soc,
-                                      seed=cfg.seed)
-        else:
-            from bms_node.estimation import load_config as load_estimator
-            from bms_node.estimation.kernel import PackEstimator
 
-            def build() -> Estimator | PackEstimator:
-                return PackEstimator(load_estimator(cfg.estimator), cell, pack.cells,
-                                     soc0=cfg.initial_soc, seed=cfg.seed,
-                                     capacity_factors=pack.capacity_factors,
-                                     resistance_factors=pack.resistance_factors)
+        def build() -> PackEstimator:  # one cell: a pack of one
+            return PackEstimator(load_estimator(cfg.estimator), cell,
+                                 1 if pack is None else pack.cells, soc0=cfg.initial_soc,
+                                 seed=cfg.seed,
+                                 capacity_factors=None if pack is None else pack.capacity_factors,
+                                 resistance_factors=None if pack is None
+                                 else pack.resistance_factors)
         daemon = Daemon(cfg, build, IdleCollector())
     except DbcError as exc:
         log.error("%s: key 'dbc' (--dbc): %s", cfg.source, exc)

@@ -1,9 +1,8 @@
-"""EstimatorNode logic with a recording test double in place of the estimator (the real
-estimator runs in tests/service/test_daemon.py)."""
+"""Node logic for one cell with a recording test double in place of the kernel (the real
+kernel runs in tests/service/test_daemon.py and the pack tests)."""
 
 import dataclasses
 from pathlib import Path
-from types import SimpleNamespace
 
 import can
 import numpy as np
@@ -13,49 +12,53 @@ from bms_node.calibration import CurrentSensor
 from bms_node.can.codec import BmsCodec, Measurement, Status
 from bms_node.model.cell import load_cell
 from bms_node.service.config import load_config
-from bms_node.service.node import SHED_SPAN_MAX_S, EstimatorNode
+from bms_node.estimation.kernel import PackEstimate, PackEstimator
+from bms_node.service.node import SHED_SPAN_MAX_S, Node
 
 NODE_YAML = Path(__file__).resolve().parents[2] / "config" / "node.yaml"
 
 
+def estimate(soc, std, innovation_v, mismatch_v=0.0):
+    """The kernel's output for one cell."""
+    one = np.ones(1)
+    return PackEstimate(soc=soc * one, soc_std=std * one, up_v=0.001 * one,
+                        innovation_v=innovation_v * one, model_mismatch_v=mismatch_v * one,
+                        wp=0.2, rp_ohm=0.003 * one, voltage_pred_v=3.3 * one, rb_scale=one)
+
+
 class RecordingEstimator:
-    """Coulomb counter that records its calls; fails on demand."""
+    """Coulomb counter for one cell that records its calls (the kernel's interface);
+    fails on demand."""
 
     cell = load_cell(load_config(NODE_YAML).cell)
+    cells = 1
+    capacity_ah = np.array([cell.capacity_ah])
 
     def __init__(self, soc=0.5):
         self.soc, self.calls, self.fail_next = soc, [], None
         self.mismatch_v = 0.0
 
-    def init_from_voltage(self, voltage_v):
-        self.calls.append(("init", voltage_v))
-        self.soc = voltage_v - 3.0
+    def init_from_voltage(self, voltages_v):
+        self.calls.append(("init", float(voltages_v[0])))
+        self.soc = float(voltages_v[0]) - 3.0
 
     def widen_soc(self, extra_std):
         self.calls.append(("widen", extra_std))
 
-    def restrict_soc(self, soc_low, soc_high):
-        self.calls.append(("restrict", soc_low, soc_high))
-        self.soc = 0.5 * (soc_low + soc_high)
-
-    def step(self, current_a, voltage_v, dt_s):
-        self.calls.append(("step", current_a, voltage_v, dt_s))
+    def step(self, current_a, voltages_v, dt_s):
+        self.calls.append(("step", current_a, float(voltages_v[0]), dt_s))
         if self.fail_next == "raise":
             self.fail_next = None
             raise ValueError("boom")
         self.soc += current_a * dt_s / 28800.0
         std = float("nan") if self.fail_next == "nan" else 0.01
         self.fail_next = None
-        return SimpleNamespace(soc=self.soc, soc_std=std, up_v=0.001, wp=0.2, rp_ohm=0.003,
-                               innovation_v=0.0005, model_mismatch_v=self.mismatch_v,
-                               rb_scale=1.0, rest=None)
+        return estimate(self.soc, std, 0.0005, self.mismatch_v)
 
     def predict_only(self, current_a, dt_s):
         self.calls.append(("predict", current_a, dt_s))
         self.soc += current_a * dt_s / 28800.0
-        return SimpleNamespace(soc=self.soc, soc_std=0.01, up_v=0.001, wp=0.2, rp_ohm=0.003,
-                               innovation_v=float("nan"), model_mismatch_v=0.0,
-                               rb_scale=1.0, rest=None)
+        return estimate(self.soc, 0.01, float("nan"))
 
     def snapshot(self):
         return {"soc": self.soc}
@@ -74,7 +77,7 @@ def codec():
 def make(codec, initial_soc=None):
     cfg = dataclasses.replace(load_config(NODE_YAML), initial_soc=initial_soc)
     est = RecordingEstimator()
-    return EstimatorNode(est, codec, cfg, start_s=0.0), est
+    return Node(est, codec, cfg, start_s=0.0), est
 
 
 def meas(codec, counter, current_a=8.0, voltage_v=3.3):
@@ -247,7 +250,7 @@ def test_the_estimator_gets_the_calibrated_current(codec):
     cfg = dataclasses.replace(cfg, initial_soc=0.5,
                               current_sensor=CurrentSensor(offset_a=0.25, gain=1.02))
     est = RecordingEstimator()
-    node = EstimatorNode(est, codec, cfg, start_s=0.0)
+    node = Node(est, codec, cfg, start_s=0.0)
     for k, reading in enumerate((10.25, -20.15, 0.25)):  # the voltage follows (10 mΩ)
         node.on_frame(meas(codec, k, current_a=reading, voltage_v=3.3 + 0.01 * reading),
                       0.05 + 0.1 * k)
@@ -415,10 +418,10 @@ def test_time_scaled_replays_are_not_shed(codec, period_s, stall_every, stall_s)
 
 @pytest.fixture(scope="module")
 def udds_glitch_runs():
-    """ekf-dpr (the estimator with online ohmic tracking) through EstimatorNode on a noisy
+    """ekf-dpr (the estimator with online ohmic tracking) through the node on a noisy
     simulated UDDS: final SOC of the clean run, and a function running it with one current
     sample (−11.8 A, about a minute in) replaced by ``factor`` × the reading."""
-    from bms_node.estimation import make_estimator
+    from bms_node.estimation import load_config as load_estimator
     from bms_node.model.cell import load_cell
     from sim import scenario
     codec = BmsCodec()
@@ -432,13 +435,13 @@ def udds_glitch_runs():
                   dataclasses.replace(base.input_limits, current_step_min_ohm=0.0))
         cfg = dataclasses.replace(base, initial_soc=0.5, estimator="ekf-dpr",
                                   input_limits=limits)
-        node = EstimatorNode(make_estimator("ekf-dpr", cell, soc0=0.5, seed=1), codec, cfg,
-                             0.0)
+        node = Node(PackEstimator(load_estimator("ekf-dpr"), cell, soc0=0.5, seed=1), codec,
+                    cfg, 0.0)
         for k, (i, u) in enumerate(zip(rec.current_a, rec.voltage_v, strict=True)):
             reading = i * factor if k == k_glitch else i
             node.on_frame(codec.encode_measurement(Measurement(k % 15, float(reading),
                                                                float(u))), 0.1 * k)
-        return node.estimate.soc
+        return float(node.estimate.soc[0])
 
     return run(1.0), run
 

@@ -1,0 +1,215 @@
+"""Sample assembly: which frames make one estimator sample, and the checks across them.
+
+A sample is one accepted measurement (pack current and voltage, :mod:`.rx`) and one
+voltage per cell (V, NaN: that cell has none in this sample). :class:`OneCell`: the
+measurement's voltage is the cell's, every measurement is a sample. :class:`CellGroups`: a
+pack of C series cells, the measurement plus its PACK_CellVoltage frames (three cells
+each, the measurement's alive counter); a sample closes once its groups are in, or when
+the next measurement opens the next one (the cells it lacks then missing: an instant is
+never mixed with another). A group missing from the last sample is not waited for (a dead
+cell sensor does not hold back the others; one late frame of it brings it back).
+
+Checks of a pack sample, each counted as a rejection (:data:`REJECT_REASONS`) and listed
+in :attr:`Sample.rejected` for the node's status:
+
+- a group whose multiplexer the DBC does not know, or beyond the pack's cells ("range"),
+  or a cell voltage outside ``input_limits`` ("range": that cell missing);
+- a group twice within one sample ("counter", like a repeated alive counter: a second
+  sender's frame); if its cells differ, nobody can tell which is the pack's, so that
+  group's cells are missing in this sample;
+- the pack voltage more than ``PACK_SUM_TOLERANCE_V`` + 1 % from the sum of the cells
+  ("range": no cell voltage of the sample is used; its current and time still count);
+- a cell's step from its last accepted voltage beyond ``input_limits``' plausibility
+  bound, ``voltage_step_v`` + ``step_resistance_ohm`` × |ΔI|, widened by
+  ``voltage_drift_v_per_s`` per second of gap, as for the pack voltage of one cell
+  ("range": that cell missing; its reference is kept).
+
+The node, not this module, counts and reports; nothing here knows the clock.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from bms_node.can.codec import FrameError, Measurement
+from bms_node.can.pack_codec import CELL_VOLTAGE, VOLTAGE_CELLS, PackCodec, groups
+from bms_node.service.config import InputLimits
+
+PACK_SUM_TOLERANCE_V = 0.05  # |pack voltage − Σ cells| allowed besides 1 % of the pack's
+
+
+@dataclass
+class Sample:
+    """One sample: its measurement, the sample periods it covers (from the alive counter),
+    each cell's voltage (V; NaN: none), and the checks it failed (reason, what) that the
+    node counts."""
+
+    measurement: Measurement
+    periods: int
+    cells_v: np.ndarray
+    rejected: list[tuple[str, str]] = field(default_factory=list)
+    #: the checks left no cell voltage to use (only the current and time count)
+    voltage_rejected: bool = False
+
+
+class OneCell:
+    """One cell: the measurement's voltage is the cell's; every measurement a sample."""
+
+    cells = 1
+    cell_frame_id: int | None = None
+    foreign_frames = 0
+
+    def on_measurement(self, m: Measurement, periods: int) -> list[Sample]:
+        """The samples this measurement completes: itself."""
+        return [Sample(m, periods, np.array([m.voltage_v]))]
+
+    def on_cells(self, frame: can.Message) -> list[Sample]:  # pragma: no cover - not routed
+        raise FrameError("dlc", f"frame 0x{frame.arbitration_id:X}: no cell frames for one cell")
+
+    def resync(self) -> None:
+        """Forget the references (after a stale period)."""
+
+
+@dataclass
+class _Pending:
+    counter: int
+    sample: Sample
+    seen: dict[int, tuple[float, ...]] = field(default_factory=dict)  # group -> values
+    conflicted: set[int] = field(default_factory=set)
+
+
+class CellGroups:
+    """A pack's measurement plus PACK_CellVoltage groups (module docstring).
+
+    :param limits: per-cell input limits (V, A, Ω).
+    :param sample_period_s: one alive-counter step (s), for the drift allowance.
+    """
+
+    def __init__(self, codec: PackCodec, limits: InputLimits, sample_period_s: float) -> None:
+        self.codec = codec
+        self.cells = codec.cells
+        self.cell_frame_id: int | None = codec.frame_id(CELL_VOLTAGE)
+        self.limits = limits
+        self._groups = groups(self.cells, VOLTAGE_CELLS)
+        self._drift_per_step_v = limits.voltage_drift_v_per_s * sample_period_s
+        self._pending: _Pending | None = None
+        self._live = np.ones(self._groups, dtype=bool)  # groups waited for
+        self._last_closed = -1  # alive counter of the last closed sample
+        self._index = 0  # sample periods counted so far
+        self._ref_v = np.full(self.cells, np.nan)  # each cell's last accepted voltage
+        self._ref_i = np.zeros(self.cells)  # the pack current then (A)
+        self._ref_index = np.zeros(self.cells, dtype=int)
+        #: groups repeated within one sample (a second sender's look; cumulative)
+        self.foreign_frames = 0
+
+    def resync(self) -> None:
+        """Forget the cells' references (after a stale period the gap is unknown)."""
+        self._ref_v[:] = np.nan
+
+    def on_measurement(self, m: Measurement, periods: int) -> list[Sample]:
+        """Open the next sample; returns the previous one if it was still open."""
+        out = self._close()
+        cells_v = np.full(self.cells, np.nan)
+        self._pending = _Pending(m.counter, Sample(m, periods, cells_v))
+        return out + self._close_if_complete()
+
+    def on_cells(self, frame: can.Message) -> list[Sample]:
+        """Take one PACK_CellVoltage frame; returns the sample it completes, if any.
+
+        :raises FrameError: undecodable, beyond the pack, without its measurement, or a
+            group repeated within the sample (reason "counter")."""
+        group = self.codec.decode_cell_voltages(frame)
+        g = group.first // VOLTAGE_CELLS
+        pending = self._pending
+        if pending is None or pending.counter != group.counter:
+            if group.counter == self._last_closed:  # late, not dead: wait for it again
+                self._live[g] = True
+            raise FrameError("counter", f"{CELL_VOLTAGE} group {g} of counter {group.counter} "
+                             "without its open PACK_Measurement sample: dropped")
+        cells = slice(group.first, group.first + len(group.values))
+        sample = pending.sample
+        if g in pending.seen:
+            self.foreign_frames += 1
+            if pending.seen[g] != group.values and g not in pending.conflicted:
+                pending.conflicted.add(g)
+                sample.cells_v[cells] = np.nan
+                sample.rejected.append(("counter", f"{CELL_VOLTAGE} group {g} twice in sample "
+                                        f"{group.counter} with other voltages (cells "
+                                        f"{cells.start + 1}-{cells.stop}: not used in it)"))
+            raise FrameError("counter", f"{CELL_VOLTAGE} group {g} repeated in sample "
+                             f"{group.counter}: a second sender?")
+        pending.seen[g] = group.values
+        self._live[g] = True
+        if g not in pending.conflicted:
+            values = np.array(group.values)
+            lim = self.limits
+            bad = (values < lim.voltage_min_v) | (values > lim.voltage_max_v)
+            if bad.any():
+                where = cell_numbers(cells.start + np.flatnonzero(bad))
+                sample.rejected.append(("range", f"cell voltages {values[bad].tolist()} V "
+                                        f"outside [{lim.voltage_min_v}, {lim.voltage_max_v}] V "
+                                        f"(cells {where})"))
+                values[bad] = np.nan
+            sample.cells_v[cells] = values
+        return self._close_if_complete()
+
+    # --- internals --------------------------------------------------------------------
+    def _close_if_complete(self) -> list[Sample]:
+        pending = self._pending
+        if pending is not None and all(g in pending.seen or not self._live[g]
+                                       for g in range(self._groups)):
+            return self._close()
+        return []
+
+    def _close(self) -> list[Sample]:
+        pending, self._pending = self._pending, None
+        if pending is None:
+            return []
+        for g in range(self._groups):
+            self._live[g] = g in pending.seen
+        self._last_closed = pending.counter
+        sample = pending.sample
+        self._index += sample.periods
+        self._check(sample)
+        return [sample]
+
+    def _check(self, sample: Sample) -> None:
+        """The pack-sum and per-cell step checks (module docstring)."""
+        m, cells = sample.measurement, sample.cells_v
+        if not np.isnan(cells).any():
+            total = float(cells.sum())
+            if abs(m.voltage_v - total) > PACK_SUM_TOLERANCE_V + 0.01 * abs(total):
+                sample.rejected.append(("range", f"pack voltage {m.voltage_v:.3f} V, its cells "
+                                        f"sum to {total:.3f} V: no cell voltage of the sample "
+                                        "used"))
+                sample.voltage_rejected = True
+                cells[:] = np.nan
+                return
+        lim = self.limits
+        known = ~np.isnan(cells) & ~np.isnan(self._ref_v)
+        gap = self._index - self._ref_index
+        allowed = (lim.voltage_step_v + self._drift_per_step_v * np.maximum(gap - 1, 0)
+                   + lim.step_resistance_ohm * np.abs(m.current_a - self._ref_i))
+        jumped = known & (np.abs(cells - self._ref_v) > allowed)
+        if jumped.any():
+            where = np.flatnonzero(jumped)
+            sample.rejected.append(("range", f"implausible cell voltage step (cells "
+                                    f"{cell_numbers(where)}: {self._ref_v[where].round(3).tolist()}"
+                                    f" -> {cells[where].round(3).tolist()} V, max "
+                                    f"{allowed[where].max():.3f} V): those cells not used"))
+            cells[jumped] = np.nan
+        fresh = ~np.isnan(cells)
+        self._ref_v[fresh] = cells[fresh]
+        self._ref_i[fresh] = m.current_a
+        self._ref_index[fresh] = self._index
+        if np.isnan(cells).all():
+            sample.voltage_rejected = True
+
+
+def cell_numbers(cells: np.ndarray, most: int = 20) -> str:
+    """0-based cell indices as the bus numbers them (from 1), at most ``most`` listed."""
+    listed = ", ".join(str(int(c) + 1) for c in cells[:most])
+    return listed + (f" and {len(cells) - most} more" if len(cells) > most else "")

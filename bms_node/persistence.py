@@ -204,7 +204,12 @@ def check_resumable(path: Path, payload: Mapping[str, Any], limits: ResumeLimits
         for key, bounds, unit in (("soc", (0.0, 1.0), ""), ("soc_std", (0.0, 1.0), ""),
                                   ("wp", (0.0, 1.0), ""), ("up_v", volt, " V"),
                                   ("rp_ohm", (0.0, limits.rp_max_ohm), " Ω")):
-            check(f"estimate.{key}", estimate.get(key), bounds, unit)
+            value = estimate.get(key)
+            if isinstance(value, list):  # one number per cell
+                for c, v in enumerate(value):
+                    check(f"estimate.{key}[{c}]", v, bounds, unit)
+            else:
+                check(f"estimate.{key}", value, bounds, unit)
     est = payload.get("estimator")
     if not isinstance(est, Mapping):
         return

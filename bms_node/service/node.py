@@ -64,7 +64,7 @@ from bms_node.can.codec import (
 from bms_node.can.pack_codec import PackCodec, PackOut
 from bms_node.estimation.kernel import PackEstimate, PackEstimator
 from bms_node.estimation.pack import PackSoc, pack_soc
-from bms_node.estimation.rest import NARROW, RESTART, RestVerdicts
+from bms_node.estimation.rest import AGREE, NARROW, RESTART, RestVerdicts
 from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog
 from bms_node.service.rx import InputValidator, pack_limits
@@ -92,6 +92,7 @@ UNIFORM_SOC_STD = math.sqrt(1.0 / 12.0)
 SHED_SPAN_MAX_S = 1.0
 #: a cell without a voltage for this long (wall time, s) is reported as dead
 DEAD_CELL_S = 0.5
+DETAILED_CELLS = 3  # a rest check logs each cell with one outcome up to this many
 ESTIMATE_KEYS = ("soc", "soc_std", "up_v", "rp_ohm")
 
 
@@ -305,11 +306,17 @@ class Node:
         c = self.cells
         try:
             e = payload["estimate"]
+            saved = payload["estimator"].get("cells", 1)  # absent in single-cell state files
+            if saved != c:
+                raise ValueError(f"node snapshot: made for {saved!r} cells, this node has {c} "
+                                 "(pack.cells changed?)")
             values = {k: np.broadcast_to(np.asarray(e[k], dtype=float), (c,)).copy()
                       for k in ESTIMATE_KEYS}
             wp = float(e["wp"])
             snapshot = payload["estimator"]
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, AttributeError, ValueError) as exc:
+            if str(exc).startswith("node snapshot"):
+                raise
             raise ValueError(f"node snapshot malformed ({exc!r})") from None
         if not (all(np.all(np.isfinite(v)) for v in values.values()) and math.isfinite(wp)
                 and np.all((values["soc"] >= 0.0) & (values["soc"] <= 1.0))):
@@ -353,8 +360,8 @@ class Node:
     # --- a sample ---------------------------------------------------------------------
     def _take(self, sample: Sample, now_s: float, newest: bool) -> list[can.Message]:
         """Count a complete sample, check its cells, and step, shed or integrate it."""
-        for reason, what in sample.rejected:
-            self._reject(reason, what, now_s, sample_level=True)
+        for reason, check, what in sample.rejected:
+            self._reject(reason, what, now_s, check)
         periods = sample.periods
         timing = self.cfg.timing
         pace, burst_s = timing.max_pace, timing.pace_burst_s
@@ -364,7 +371,9 @@ class Node:
             pace, burst_s = min(pace, 1.0), min(burst_s, SECOND_SENDER_SLACK_S)
         self.diag.rx_accepted += 1
         self.diag.missed_cycles += periods - 1
-        self._follow_cells(sample.cells_v, now_s)
+        if np.isnan(sample.cells_v).any():
+            self.diag.incomplete_samples += 1
+        self._follow_cells(sample.absent, now_s)
         period = timing.sample_period_s
         credit = min(self._credit_s + pace * (now_s - self._credit_at_s), burst_s)
         self._credit_at_s = now_s
@@ -409,8 +418,6 @@ class Node:
         est = self.estimator
         cells_v = sample.cells_v
         current_a = self.cfg.current_sensor.true_current_a(sample.measurement.current_a)
-        if np.isnan(cells_v).any():
-            self.diag.incomplete_samples += 1
         start = time.perf_counter()
         try:
             if not self.initialized and self._needs_voltage_init:
@@ -475,19 +482,19 @@ class Node:
         self.estimate = estimate
 
     # --- reports ----------------------------------------------------------------------
-    def _reject(self, reason: str, what: str, now_s: float, sample_level: bool = False) -> None:
-        """Count a rejected frame (or a sample's cells); a second sender's look is a conflict,
-        a sample's rejected cells input invalid for a while."""
+    def _reject(self, reason: str, what: str, now_s: float, check: str | None = None) -> None:
+        """Count a rejected frame, or a sample's cells that failed ``check``; a second
+        sender's look is a conflict, a sample's rejected cells input invalid for a while."""
         self.diag.rejected[reason] += 1
         foreign = self.validator.foreign_frames + self.samples.foreign_frames
-        if sample_level:
+        if check is not None:
             self._invalid_until_s = now_s + CONFLICT_HOLD_S
         else:
             self._watch.rejected_since_valid = True
         if foreign != self._foreign_seen:
             self._foreign_seen = foreign
             self._second_sender(now_s, what)
-        self._log.warning(reason, f"rejected input ({reason}): {what}", now_s)
+        self._log.warning(check or reason, f"rejected input ({reason}): {what}", now_s)
 
     def _second_sender(self, now_s: float, what: str) -> None:
         """A frame looked like another sender's; several within a second are a conflict."""
@@ -519,10 +526,13 @@ class Node:
         self._shedding_until_s = now_s + CONFLICT_HOLD_S
         self._conflict_until_s = max(self._conflict_until_s, now_s + CONFLICT_HOLD_S)
 
-    def _follow_cells(self, cells_v: np.ndarray, now_s: float) -> None:
-        """Track which cells have no voltage; report one gone for ``DEAD_CELL_S`` (once)
-        and its return."""
-        missing = np.isnan(cells_v)
+    def _follow_cells(self, absent: np.ndarray | None, now_s: float) -> None:
+        """Track which cells' frames do not come (``absent``, None: all came); report one
+        gone for ``DEAD_CELL_S`` (once) and its return."""
+        if absent is None and not self._dead.any():
+            self._missing_since_s[:] = math.inf
+            return
+        missing = np.zeros(self.cells, dtype=bool) if absent is None else absent
         since = self._missing_since_s
         back = ~missing & self._dead
         if back.any():
@@ -543,22 +553,35 @@ class Node:
         return [int(c) + 1 for c in np.flatnonzero(self._dead)]
 
     def _log_rest(self, verdicts: RestVerdicts) -> None:
-        """Log a rest check's restarts (warning) and narrowings (info) with the cells' numbers,
-        and the first full check after a start in any case (later agreements: debug)."""
+        """Log a rest check: a restart as a warning, a narrowing, and the first full check
+        after a start, as info (later agreements at debug level); each cell with its
+        verdict, or, beyond ``DETAILED_CELLS`` cells with one outcome, one line naming them."""
         what = self._rest_check or "the estimate"
         for code, level, outcome in (
-                (RESTART, logging.WARNING, "contradicts the rested voltage: SOC restarted on the "
-                                           "range it allows"),
-                (NARROW, logging.INFO, "is narrowed by the rested voltage")):
+                (RESTART, logging.WARNING, "contradict the rested voltage: SOC restarted on "
+                                           "the range it allows"),
+                (NARROW, logging.INFO, "are narrowed by the rested voltage"),
+                (AGREE, logging.INFO if self._rest_check else logging.DEBUG,
+                 "agree with the rested voltage")):
             cells = np.flatnonzero(verdicts.outcome == code)
-            if cells.size:
-                where = f" of cells {cell_numbers(cells)}" if self.cells > 1 else ""
-                log.log(level, "rest check after %.0f s at rest: %s%s %s", verdicts.rested_s,
-                        what, where, outcome)
-        if not np.isin(verdicts.outcome, (RESTART, NARROW)).any():
-            (log.info if self._rest_check else log.debug)(
-                "rest check after %.0f s at rest: %s agrees with the rested voltage",
-                verdicts.rested_s, what)
+            if cells.size > DETAILED_CELLS:
+                log.log(level, "rest check after %.0f s at rest: cells %s %s",
+                        verdicts.rested_s, cell_numbers(cells), outcome)
+                continue
+            for c in cells:
+                v = verdicts.cell(int(c))
+                assert v is not None
+                where = f" of cell {c + 1}" if self.cells > 1 else ""
+                if code == RESTART:
+                    log.warning("%s%s contradicts the rested voltage: %s; restarting the SOC "
+                                "on that range", what, where, v.describe())
+                elif code == NARROW:
+                    log.info("%s%s agrees with the rested voltage, which narrows it: %s; SOC "
+                             "now within %.1f-%.1f %%", what, where, v.describe(),
+                             100 * v.soc_band[0], 100 * v.soc_band[1])
+                else:
+                    log.log(level, "%s%s agrees with the rested voltage: %s", what, where,
+                            v.describe())
         if verdicts.final:
             self._rest_check = None
 

@@ -6,8 +6,9 @@ measurement's voltage is the cell's, every measurement is a sample. :class:`Cell
 pack of C series cells, the measurement plus its PACK_CellVoltage frames (three cells
 each, the measurement's alive counter); a sample closes once its groups are in, or when
 the next measurement opens the next one (the cells it lacks then missing: an instant is
-never mixed with another). A group missing from the last sample is not waited for (a dead
-cell sensor does not hold back the others; one late frame of it brings it back).
+never mixed with another). A group missing from the last ``DEAD_AFTER_SAMPLES`` samples
+is not waited for (a dead cell sensor does not hold back the others; a frame of it in
+time, or one late frame, brings it back).
 
 Checks of a pack sample, each counted as a rejection (:data:`REJECT_REASONS`) and listed
 in :attr:`Sample.rejected` for the node's status:
@@ -39,20 +40,23 @@ from bms_node.can.pack_codec import CELL_VOLTAGE, VOLTAGE_CELLS, PackCodec, grou
 from bms_node.service.config import InputLimits
 
 PACK_SUM_TOLERANCE_V = 0.05  # |pack voltage − Σ cells| allowed besides 1 % of the pack's
+DEAD_AFTER_SAMPLES = 2  # a group missing from this many samples in a row is not waited for
 
 
 @dataclass
 class Sample:
     """One sample: its measurement, the sample periods it covers (from the alive counter),
-    each cell's voltage (V; NaN: none), and the checks it failed (reason, what) that the
-    node counts."""
+    each cell's voltage (V; NaN: none), and the checks it failed that the node counts
+    (reject reason, the check's name, what)."""
 
     measurement: Measurement
     periods: int
     cells_v: np.ndarray
-    rejected: list[tuple[str, str]] = field(default_factory=list)
+    rejected: list[tuple[str, str, str]] = field(default_factory=list)
     #: the checks left no cell voltage to use (only the current and time count)
     voltage_rejected: bool = False
+    #: the cells whose frame did not come (None: all came)
+    absent: np.ndarray | None = None
 
 
 class OneCell:
@@ -96,7 +100,7 @@ class CellGroups:
         self._groups = groups(self.cells, VOLTAGE_CELLS)
         self._drift_per_step_v = limits.voltage_drift_v_per_s * sample_period_s
         self._pending: _Pending | None = None
-        self._live = np.ones(self._groups, dtype=bool)  # groups waited for
+        self._missed = np.zeros(self._groups, dtype=int)  # samples in a row without it
         self._last_closed = -1  # alive counter of the last closed sample
         self._index = 0  # sample periods counted so far
         self._ref_v = np.full(self.cells, np.nan)  # each cell's last accepted voltage
@@ -120,37 +124,39 @@ class CellGroups:
         """Take one PACK_CellVoltage frame; returns the sample it completes, if any.
 
         :raises FrameError: undecodable, beyond the pack, without its measurement, or a
-            group repeated within the sample (reason "counter")."""
+            group repeated as it was within the sample (reason "counter"; repeated with
+            other voltages: :attr:`Sample.rejected`)."""
         group = self.codec.decode_cell_voltages(frame)
         g = group.first // VOLTAGE_CELLS
         pending = self._pending
         if pending is None or pending.counter != group.counter:
             if group.counter == self._last_closed:  # late, not dead: wait for it again
-                self._live[g] = True
+                self._missed[g] = 0
             raise FrameError("counter", f"{CELL_VOLTAGE} group {g} of counter {group.counter} "
                              "without its open PACK_Measurement sample: dropped")
         cells = slice(group.first, group.first + len(group.values))
         sample = pending.sample
         if g in pending.seen:
             self.foreign_frames += 1
-            if pending.seen[g] != group.values and g not in pending.conflicted:
-                pending.conflicted.add(g)
-                sample.cells_v[cells] = np.nan
-                sample.rejected.append(("counter", f"{CELL_VOLTAGE} group {g} twice in sample "
-                                        f"{group.counter} with other voltages (cells "
-                                        f"{cells.start + 1}-{cells.stop}: not used in it)"))
-            raise FrameError("counter", f"{CELL_VOLTAGE} group {g} repeated in sample "
-                             f"{group.counter}: a second sender?")
+            if pending.seen[g] == group.values or g in pending.conflicted:
+                raise FrameError("counter", f"{CELL_VOLTAGE} group {g} repeated in sample "
+                                 f"{group.counter}: a second sender?")
+            pending.conflicted.add(g)
+            sample.cells_v[cells] = np.nan
+            sample.rejected.append(("counter", "group", f"{CELL_VOLTAGE} group {g} twice in sample "
+                                    f"{group.counter} with other voltages: a second sender? "
+                                    f"(cells {cells.start + 1}-{cells.stop} not used in it)"))
+            return []
         pending.seen[g] = group.values
-        self._live[g] = True
         if g not in pending.conflicted:
             values = np.array(group.values)
             lim = self.limits
             bad = (values < lim.voltage_min_v) | (values > lim.voltage_max_v)
             if bad.any():
                 where = cell_numbers(cells.start + np.flatnonzero(bad))
-                sample.rejected.append(("range", f"cell voltages {values[bad].tolist()} V "
-                                        f"outside [{lim.voltage_min_v}, {lim.voltage_max_v}] V "
+                sample.rejected.append(("range", "cell-range", f"cell voltages "
+                                        f"{values[bad].tolist()} V outside "
+                                        f"[{lim.voltage_min_v}, {lim.voltage_max_v}] V "
                                         f"(cells {where})"))
                 values[bad] = np.nan
             sample.cells_v[cells] = values
@@ -159,7 +165,7 @@ class CellGroups:
     # --- internals --------------------------------------------------------------------
     def _close_if_complete(self) -> list[Sample]:
         pending = self._pending
-        if pending is not None and all(g in pending.seen or not self._live[g]
+        if pending is not None and all(g in pending.seen or self._missed[g] >= DEAD_AFTER_SAMPLES
                                        for g in range(self._groups)):
             return self._close()
         return []
@@ -168,10 +174,15 @@ class CellGroups:
         pending, self._pending = self._pending, None
         if pending is None:
             return []
-        for g in range(self._groups):
-            self._live[g] = g in pending.seen
-        self._last_closed = pending.counter
         sample = pending.sample
+        for g in range(self._groups):
+            self._missed[g] = 0 if g in pending.seen else self._missed[g] + 1
+        if len(pending.seen) < self._groups:
+            absent = np.ones(self.cells, dtype=bool)
+            for g in pending.seen:
+                absent[VOLTAGE_CELLS * g:VOLTAGE_CELLS * (g + 1)] = False
+            sample.absent = absent
+        self._last_closed = pending.counter
         self._index += sample.periods
         self._check(sample)
         return [sample]
@@ -182,9 +193,9 @@ class CellGroups:
         if not np.isnan(cells).any():
             total = float(cells.sum())
             if abs(m.voltage_v - total) > PACK_SUM_TOLERANCE_V + 0.01 * abs(total):
-                sample.rejected.append(("range", f"pack voltage {m.voltage_v:.3f} V, its cells "
-                                        f"sum to {total:.3f} V: no cell voltage of the sample "
-                                        "used"))
+                sample.rejected.append(("range", "pack-sum", f"pack voltage {m.voltage_v:.3f} "
+                                        f"V, its cells sum to {total:.3f} V: no cell voltage "
+                                        "of the sample used"))
                 sample.voltage_rejected = True
                 cells[:] = np.nan
                 return
@@ -196,7 +207,7 @@ class CellGroups:
         jumped = known & (np.abs(cells - self._ref_v) > allowed)
         if jumped.any():
             where = np.flatnonzero(jumped)
-            sample.rejected.append(("range", f"implausible cell voltage step (cells "
+            sample.rejected.append(("range", "cell-step", f"implausible cell voltage step (cells "
                                     f"{cell_numbers(where)}: {self._ref_v[where].round(3).tolist()}"
                                     f" -> {cells[where].round(3).tolist()} V, max "
                                     f"{allowed[where].max():.3f} V): those cells not used"))

@@ -8,6 +8,7 @@ import can
 import cantools
 import numpy as np
 import pytest
+from kernels import kernel
 
 from bms_node.can import e2e
 from bms_node.can.codec import BmsCodec, FrameError, Measurement
@@ -16,7 +17,7 @@ from bms_node.cli import main
 from bms_node.io.canlog import read_log
 from bms_node.service.config import NodeConfig, TimingConfig
 from bms_node.service.daemon import input_decoder
-from bms_node.service.node import EstimatorNode
+from bms_node.service.node import Node
 
 DATA_ID = 0x5A1
 DBC = """VERSION ""
@@ -202,7 +203,6 @@ def node_config(signal_map: Path | None, period: float = 0.1) -> NodeConfig:
 def test_daemon_node_on_a_signal_map_steps_as_on_pack_measurement(dbc, tmp_path):
     """The node fed the foreign pack's frames publishes what it publishes for the same
     cell samples on PACK_Measurement."""
-    from bms_node.estimation import make_estimator
     from bms_node.model import load_cell
 
     smap = tmp_path / "m.yaml"
@@ -212,8 +212,8 @@ def test_daemon_node_on_a_signal_map_steps_as_on_pack_measurement(dbc, tmp_path)
     for mapped in (False, True):
         codec = BmsCodec()  # each run's output counters from 0
         cfg = node_config(smap if mapped else None)
-        node = EstimatorNode(make_estimator("ekf-dpr", cell, soc0=0.5, seed=0), codec, cfg,
-                             0.0, input_decoder(cfg, codec))
+        node = Node(kernel("ekf-dpr", cell, soc0=0.5, seed=0), codec, cfg, 0.0,
+                    input_decoder(cfg, codec))
         published = []
         for k in range(40):
             i = -8.0 if k % 20 < 10 else 4.0

@@ -15,6 +15,7 @@ import can
 import cantools
 import numpy as np
 import pytest
+from kernels import kernel
 
 from bms_node.can.codec import BmsCodec, Status
 from bms_node.can.cycles import CycleAssembler
@@ -52,7 +53,7 @@ def virtual_daemon(channel: str, estimator: str = "ekf-dpr", **overrides):
                          estimator=estimator, initial_soc=0.5, seed=3, **overrides)
     cfg = dataclasses.replace(cfg, log_level="warning")
     cell = load_cell(cfg.cell)
-    daemon = Daemon(cfg, lambda: make_estimator(estimator, cell, soc0=0.5, seed=3))
+    daemon = Daemon(cfg, lambda: kernel(estimator, cell, soc0=0.5, seed=3))
     monitor = can.Bus(interface="virtual", channel=channel)
     pack = can.Bus(interface="virtual", channel=channel)
     thread = threading.Thread(target=daemon.run)
@@ -107,7 +108,7 @@ def test_collector_owns_gc_while_the_daemon_runs(channel):
     cfg = dataclasses.replace(cfg, log_level="warning")
     cell = load_cell(cfg.cell)
     collector = CountingCollector()
-    daemon = Daemon(cfg, lambda: make_estimator("ekf-dpr", cell, soc0=0.5, seed=3), collector)
+    daemon = Daemon(cfg, lambda: kernel("ekf-dpr", cell, soc0=0.5, seed=3), collector)
     thread = threading.Thread(target=daemon.run)
     thread.start()
     time.sleep(2.5)

@@ -11,10 +11,10 @@ import uuid
 from pathlib import Path
 
 import can
+from kernels import kernel
 
 from bms_node import systemd
 from bms_node.can.codec import BmsCodec, Measurement
-from bms_node.estimation import make_estimator
 from bms_node.model.cell import load_cell
 from bms_node.service.config import load_config, with_overrides
 from bms_node.service.daemon import Daemon
@@ -51,7 +51,7 @@ def test_ready_watchdog_from_the_cycle_and_silence_while_stalled(monkeypatch, tm
                                              channel=channel, estimator="ekf-dpr",
                                              initial_soc=0.5), log_level="warning")
     cell = load_cell(cfg.cell)
-    slow = SlowOnce(make_estimator("ekf-dpr", cell, soc0=0.5), stall_at=3, stall_s=1.0)
+    slow = SlowOnce(kernel("ekf-dpr", cell, soc0=0.5), stall_at=3, stall_s=1.0)
     daemon = Daemon(cfg, lambda: slow)
     pack = can.Bus(interface="virtual", channel=channel)
     thread = threading.Thread(target=daemon.run)

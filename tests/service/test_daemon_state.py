@@ -12,12 +12,12 @@ from pathlib import Path
 
 import can
 import pytest
+from kernels import kernel
 
 from bms_node import persistence
 from bms_node.can.codec import BmsCodec, Status
 from bms_node.can.cycles import CycleAssembler
 from bms_node.cli import main
-from bms_node.estimation import make_estimator
 from bms_node.model.cell import load_cell
 from bms_node.service.config import load_config, with_overrides
 from bms_node.service.daemon import Daemon
@@ -35,7 +35,7 @@ class Running:
                              estimator="ekf-dpr", initial_soc=initial_soc, state_file=state)
         self.cfg = dataclasses.replace(cfg, log_level="warning")
         cell = load_cell(cfg.cell)
-        self.daemon = Daemon(self.cfg, lambda: make_estimator("ekf-dpr", cell,
+        self.daemon = Daemon(self.cfg, lambda: kernel("ekf-dpr", cell,
                                                               soc0=initial_soc))
         self.monitor = can.Bus(interface="virtual", channel=channel)
         self.pack = can.Bus(interface="virtual", channel=channel)
@@ -79,7 +79,7 @@ def test_resume_corrupt_and_save_at_exit(channel, tmp_path, caplog):
         first.stop()
     last = first.cycles[-1]
     saved = persistence.StateStore(state).load()  # written at exit (and while running)
-    assert saved["estimate"]["soc"] == pytest.approx(last.soc, abs=1e-4)
+    assert saved["estimate"]["soc"] == [pytest.approx(last.soc, abs=1e-4)]  # one per cell
 
     second = Running(channel, state, initial_soc=None)
     try:
@@ -121,7 +121,7 @@ def test_resume_widens_for_the_time_off_and_refuses_an_old_state(channel, tmp_pa
     store = persistence.StateStore(state)
     saved = store.read()
     assert time.time() - saved.saved_at_unix_s >= 1.0
-    std = saved.payload["estimate"]["soc_std"]
+    std = saved.payload["estimate"]["soc_std"][0]
     for age_s, words in ((2.0, "resumed from state file"), (3600.0, "cannot resume")):
         store.save(saved.payload, time.time() - age_s)
         caplog.clear()
@@ -176,8 +176,8 @@ def test_a_second_daemon_on_the_same_state_file_refuses(channel, tmp_path, capsy
     assert len(err) == 1, captured
     assert (f"state file {state}: is in use by another process (pid {os.getpid()}; lock "
             f"{tmp_path / '.state.json.lock'}): refused") in err[0]
-    assert persistence.StateStore(state).load()["estimate"]["soc"] == pytest.approx(
-        first.cycles[-1].soc, abs=1e-4)  # saved at exit by the first daemon
+    assert persistence.StateStore(state).load()["estimate"]["soc"] == [pytest.approx(
+        first.cycles[-1].soc, abs=1e-4)]  # saved at exit by the first daemon
 
 
 def test_a_hand_edited_state_with_a_recomputed_checksum_is_not_resumed(channel, tmp_path,

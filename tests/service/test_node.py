@@ -10,9 +10,9 @@ import pytest
 
 from bms_node.calibration import CurrentSensor
 from bms_node.can.codec import BmsCodec, Measurement, Status
+from bms_node.estimation.kernel import PackEstimate, PackEstimator
 from bms_node.model.cell import load_cell
 from bms_node.service.config import load_config
-from bms_node.estimation.kernel import PackEstimate, PackEstimator
 from bms_node.service.node import SHED_SPAN_MAX_S, Node
 
 NODE_YAML = Path(__file__).resolve().parents[2] / "config" / "node.yaml"

@@ -1,4 +1,4 @@
-"""Shed samples keep their charge (issue 23), with the real estimator through EstimatorNode:
+"""Shed samples keep their charge (issue 23), with the real estimator through Node:
 a simulated UDDS delivered in bursts at 50x real time against ``timing.max_pace: 60`` (the
 soak of the issue: 12 % shed, SOC 17-25 points off with σ 5 %), then smoothly at 50x in
 batches of two frames (the daemon's receive batches)."""
@@ -10,12 +10,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from kernels import kernel
 
 from bms_node.can.codec import BmsCodec, Measurement
-from bms_node.estimation import make_estimator
 from bms_node.model.cell import load_cell
 from bms_node.service.config import load_config
-from bms_node.service.node import EstimatorNode
+from bms_node.service.node import Node
 from sim.scenario import make_recording
 
 NODE_YAML = Path(__file__).resolve().parents[2] / "config" / "node.yaml"
@@ -45,7 +45,7 @@ def _run(bursts: bool) -> Run:
     codec = BmsCodec()
     rec = make_recording("udds", seed=1)
     n, half = len(rec.time_s), len(rec.time_s) // 2
-    node = EstimatorNode(make_estimator("ekf-dpr", load_cell(cfg.cell), soc0=0.9, seed=0),
+    node = Node(kernel("ekf-dpr", load_cell(cfg.cell), soc0=0.9, seed=0),
                          codec, cfg, 0.0)
     soc, std = np.full(n, np.nan), np.full(n, np.nan)
     shed_at, flood_end = [], 1.0 + 0.05 * (half // BURST)
@@ -60,11 +60,11 @@ def _run(bursts: bool) -> Run:
         frame = codec.encode_measurement(Measurement(k % 15, float(rec.current_a[k]),
                                                      float(rec.voltage_v[k])))
         if node.on_frame(frame, now, newest):
-            soc[k], std[k] = node.estimate.soc, node.estimate.soc_std
+            soc[k], std[k] = node.estimate.soc[0], node.estimate.soc_std[0]
         if node.diag.shed != shed:
             shed_at.append(now)
     node.on_tick(now)
-    return Run(soc, std, shed_at, flood_end, node.estimate.soc, node.estimate.soc_std,
+    return Run(soc, std, shed_at, flood_end, node.estimate.soc[0], node.estimate.soc_std[0],
                node.diag.shed)
 
 

@@ -1,4 +1,4 @@
-"""Starts through EstimatorNode with the shipped estimator (ekpf-dpr) on the simulated cell
+"""Starts through Node with the shipped estimator (ekpf-dpr) on the simulated cell
 (issue 11, items 2 and 3): a start under load, a state saved before the pack was charged
 with the daemon off, and a fresh state."""
 
@@ -8,14 +8,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from kernels import kernel
 
 from bms_node.can.codec import BmsCodec, Measurement, Status
 from bms_node.estimation import load_config as load_estimator_config
-from bms_node.estimation import make_estimator
 from bms_node.model.cell import load_cell
 from bms_node.recording import Recording
 from bms_node.service.config import load_config
-from bms_node.service.node import EstimatorNode
+from bms_node.service.node import Node
 from sim import profiles
 from sim.scenario import make_recording
 
@@ -25,15 +25,15 @@ CELL = load_cell(CFG.cell)
 CODEC = BmsCodec()
 
 
-def feed(node: EstimatorNode, rec: Recording) -> tuple[np.ndarray, ...]:
+def feed(node: Node, rec: Recording) -> tuple[np.ndarray, ...]:
     """Every sample of ``rec`` at 10 Hz; returns the published SOC, σ and status per sample
     (index 0: before the first sample)."""
-    soc, std, status = [node.estimate.soc], [node.estimate.soc_std], [node.status]
+    soc, std, status = [node.estimate.soc[0]], [node.estimate.soc_std[0]], [node.status]
     for k, (i, u) in enumerate(zip(rec.current_a, rec.voltage_v, strict=True)):
         node.on_frame(CODEC.encode_measurement(Measurement(k % 15, float(i), float(u))),
                       0.1 * k)
-        soc.append(node.estimate.soc)
-        std.append(node.estimate.soc_std)
+        soc.append(node.estimate.soc[0])
+        std.append(node.estimate.soc_std[0])
         status.append(node.status)
     return np.array(soc), np.array(std), np.array(status)
 
@@ -48,15 +48,15 @@ def saved_state(soc: float) -> dict:
     config = load_estimator_config(CFG.estimator)
     narrow = dataclasses.replace(config, soc0_std=0.01, particles=dataclasses.replace(
         config.particles, initial_uniform=0.0))
-    node = EstimatorNode(make_estimator(narrow, CELL, soc0=soc, seed=4), CODEC,
-                         dataclasses.replace(CFG, initial_soc=soc), 0.0)
+    node = Node(kernel(narrow, CELL, soc0=soc, seed=4), CODEC,
+                dataclasses.replace(CFG, initial_soc=soc), 0.0)
     feed(node, make_recording(profiles.concatenate([profiles.rest(10.0)]), soc0=soc, seed=2))
-    assert abs(node.estimate.soc - soc) < 0.005 and node.estimate.soc_std < 0.012
+    assert abs(node.estimate.soc[0] - soc) < 0.005 and node.estimate.soc_std[0] < 0.012
     return node.snapshot()
 
 
-def fresh_node() -> EstimatorNode:
-    return EstimatorNode(make_estimator(CFG.estimator, CELL, seed=0), CODEC, CFG, 0.0)
+def fresh_node() -> Node:
+    return Node(kernel(CFG.estimator, CELL, seed=0), CODEC, CFG, 0.0)
 
 
 @pytest.fixture(scope="module")
@@ -129,8 +129,8 @@ def test_a_fresh_state_resumes_with_its_sigma(caplog):
     node = fresh_node()
     payload = saved_state(0.9)
     node.restore(payload, off_s=5.0)
-    saved_std = payload["estimate"]["soc_std"]
-    assert node.estimate.soc_std == pytest.approx(np.hypot(saved_std, 0.0032), rel=0.01)
+    saved_std = payload["estimate"]["soc_std"][0]
+    assert node.estimate.soc_std[0] == pytest.approx(np.hypot(saved_std, 0.0032), rel=0.01)
     calls: list = []
     node.estimator.init_from_voltage = calls.append
     with caplog.at_level(logging.INFO):

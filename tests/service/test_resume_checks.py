@@ -10,14 +10,15 @@ import logging
 from pathlib import Path
 
 import pytest
+from kernels import kernel
 
 from bms_node import persistence
 from bms_node.can.codec import BmsCodec, Measurement, Status
-from bms_node.estimation import gaussian, make_estimator
+from bms_node.estimation import gaussian
 from bms_node.model.cell import load_cell
 from bms_node.service.config import load_config
 from bms_node.service.daemon import resume_limits
-from bms_node.service.node import EstimatorNode
+from bms_node.service.node import Node
 from sim.scenario import make_recording
 
 NODE_YAML = Path(__file__).resolve().parents[2] / "config" / "node.yaml"
@@ -26,9 +27,9 @@ CELL = load_cell(CFG.cell)
 CODEC = BmsCodec()
 
 
-def _driven(name: str, samples: int = 3000) -> EstimatorNode:
+def _driven(name: str, samples: int = 3000) -> Node:
     """A node with a real estimator after ``samples`` UDDS samples (10 Hz)."""
-    node = EstimatorNode(make_estimator(name, CELL, soc0=0.8, seed=1), CODEC, CFG, 0.0)
+    node = Node(kernel(name, CELL, soc0=0.8, seed=1), CODEC, CFG, 0.0)
     rec = make_recording("udds", seed=1).slice(0, samples)
     for k in range(samples):
         frame = CODEC.encode_measurement(Measurement(k % 15, float(rec.current_a[k]),
@@ -51,7 +52,7 @@ def test_state_rows_checked_are_the_estimators():
 
 @pytest.mark.parametrize("name", ["ekpf-dpr", "ekf-dpr", "ekf-thevenin"])
 def test_states_of_real_runs_pass(payloads, name, tmp_path):
-    est = make_estimator(name, CELL)
+    est = kernel(name, CELL)
     persistence.check_resumable(tmp_path, payloads[name], resume_limits(CFG, est))
 
 
@@ -88,7 +89,7 @@ def _set(path: tuple, value):
 def test_absurd_values_are_refused_naming_the_field(payloads, edit, field, tmp_path):
     payload = copy.deepcopy(payloads["ekpf-dpr"])
     edit(payload)
-    est = make_estimator("ekpf-dpr", CELL)
+    est = kernel("ekpf-dpr", CELL)
     with pytest.raises(persistence.StatePayloadError) as info:
         persistence.check_resumable(tmp_path / "state.json", payload, resume_limits(CFG, est))
     message = str(info.value)
@@ -97,7 +98,7 @@ def test_absurd_values_are_refused_naming_the_field(payloads, edit, field, tmp_p
 
 
 def test_limits_come_from_the_cell_the_input_limits_and_the_sensor():
-    est = make_estimator("ekf-dpr", CELL)
+    est = kernel("ekf-dpr", CELL)
     limits = resume_limits(CFG, est)
     lim = CFG.input_limits
     assert limits.current_min_a == min(CELL.limits.current_min_a, lim.current_min_a)
@@ -114,7 +115,7 @@ def test_reinit_after_a_failed_step_resets_what_a_state_poisoned(payloads, caplo
     made, and every later step succeeds (on main bbd2446 every sample FAULTed)."""
     payload = copy.deepcopy(payloads["ekf-dpr"])
     payload["estimator"]["previous_current_a"] = 1e308
-    node = EstimatorNode(make_estimator("ekf-dpr", CELL, soc0=0.5), CODEC, CFG, 0.0)
+    node = Node(kernel("ekf-dpr", CELL, soc0=0.5), CODEC, CFG, 0.0)
     node.restore(payload, 0.0)
     statuses = []
     with caplog.at_level(logging.ERROR, logger="bms_node"):

@@ -7,6 +7,8 @@ shedding as for one cell; the pack configuration."""
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
 from pathlib import Path
 
 import can
@@ -402,3 +404,25 @@ def test_a_pack_state_of_another_cell_file_is_refused(pack):
     with pytest.raises(ValueError, match="made for another cell"):
         other.restore(saved, off_s=0.0)
     assert not other.initialized
+
+
+def test_evaluate_cells_on_a_log_with_undecodable_groups(pack, tmp_path):
+    """``bms-node evaluate --cells`` reads a log holding CRC-valid groups 67-255 (main
+    bbd2446: a cantools DecodeError traceback): they are dropped, every sample scored."""
+    cells, rec = pack
+    codec = PackCodec(CELLS)
+    node = SeriesPackNode(NoBus(), codec, rec, load_params().capacity_ah * cells.capacity_factor)
+    path = tmp_path / "pack.log"
+    with can.CanutilsLogWriter(str(path), channel="vcan0") as writer:
+        for k in range(300):
+            frames = node.frames(k)
+            frames.insert(2, forged(codec, k % 15, 67 + k % 189))
+            for j, frame in enumerate(frames):
+                frame.timestamp = 1e9 + 0.1 * k + 1e-5 * j
+                frame.channel = "vcan0"
+                writer.on_message_received(frame)
+    done = subprocess.run([str(Path(sys.executable).parent / "bms-node"), "evaluate",
+                           "--cells", str(CELLS), str(path)], capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+    assert f"{CELLS} cells" in done.stdout and "300 samples" in done.stdout, done.stdout

@@ -78,7 +78,7 @@ def test_sixteen_cell_pack_with_a_weak_cell(tmp_path):
     finally:
         watch.shutdown()
         procs.close()
-    assert f"pack of {CELLS} cells: accepted {SAMPLES} samples (0 with cells missing)" in err, err
+    assert f"{CELLS} cells, 0 samples with cells missing; accepted {SAMPLES}," in err, err
 
     # the live decode pipeline shows every cell's SOC and the pack frames
     text = decoded_path.read_text()

@@ -274,12 +274,12 @@ def _reject_constant(name: str) -> float:
 
 
 class StateStore:
-    """One state file: atomic :meth:`save`, checked :meth:`load`, throttled :meth:`save_if_due`.
+    """One state file: atomic :meth:`save`, checked :meth:`load`, throttled by :meth:`take_due`.
 
     :param path: the state file, e.g. ``/var/lib/bms-node/state.json``. Its directory must
         exist (systemd's ``StateDirectory=`` creates it); it is not created here, so a wrong
         path is reported instead of silently writing somewhere unexpected.
-    :param min_interval_s: smallest time between two saves by :meth:`save_if_due` (s).
+    :param min_interval_s: smallest time between two saves :meth:`take_due` allows (s).
     """
 
     def __init__(self, path: str | os.PathLike[str], min_interval_s: float = 1.0) -> None:
@@ -553,30 +553,17 @@ class StateStore:
     # -- throttling -------------------------------------------------------------------------
 
     def due(self, now_s: float) -> bool:
-        """Whether :meth:`save_if_due` would save at ``now_s`` (any monotonic clock, s)."""
+        """Whether a save is due at ``now_s`` (any monotonic clock, s; a clock that went
+        backwards: due)."""
         last = self._last_attempt_s
         return last is None or now_s - last >= self.min_interval_s or now_s < last
 
     def take_due(self, now_s: float) -> bool:
-        """If a save is due at ``now_s``, count ``now_s`` as the latest attempt; say whether."""
+        """If a save is due at ``now_s``, count ``now_s`` as the latest attempt; say whether.
+        A failed save counts as an attempt, so a full disk gives one error per interval."""
         if not self.due(now_s):
             return False
         self._last_attempt_s = now_s
-        return True
-
-    def save_if_due(
-        self, snapshot: Mapping[str, Any], now_s: float, saved_at_unix_s: float | None = None
-    ) -> bool:
-        """Save if ``min_interval_s`` has passed since the last attempt; return whether it did.
-
-        A failed attempt counts as an attempt (the error is raised, the next try waits
-        ``min_interval_s``), so a full disk gives one error per interval, not one per cycle.
-
-        :param now_s: the caller's monotonic clock (s); a clock that went backwards saves.
-        """
-        if not self.take_due(now_s):
-            return False
-        self.save(snapshot, saved_at_unix_s)
         return True
 
 
@@ -626,15 +613,6 @@ class BackgroundSaver:
                 raise RuntimeError(f"{self.store.path}: BackgroundSaver is closed")
             self._pending = (snapshot, saved_at_unix_s)
             self._wake.notify()
-
-    def save_if_due(
-        self, snapshot: Mapping[str, Any], now_s: float, saved_at_unix_s: float | None = None
-    ) -> bool:
-        """:meth:`StateStore.save_if_due`, with the write done on the worker."""
-        if not self.store.take_due(now_s):
-            return False
-        self.submit(snapshot, saved_at_unix_s)
-        return True
 
     def close(self, timeout_s: float | None = 10.0) -> bool:
         """Write the pending snapshot, stop the worker; return whether it finished in time."""

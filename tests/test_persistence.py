@@ -336,23 +336,11 @@ def test_readers_never_see_a_partial_file(store: StateStore) -> None:
     assert store.load() == snapshot(49)
 
 
-def test_save_if_due_throttles_on_passed_in_time(store: StateStore) -> None:
-    assert store.save_if_due({"soc": 0.1}, now_s=100.0)
-    assert not store.due(100.5)
-    assert not store.save_if_due({"soc": 0.2}, now_s=100.999)
-    assert store.load() == {"soc": 0.1}
-    assert store.save_if_due({"soc": 0.3}, now_s=101.0)
-    assert store.load() == {"soc": 0.3}
-    assert store.save_if_due({"soc": 0.4}, now_s=50.0)  # clock went backwards: save
-
-
-def test_failed_attempt_counts_for_throttling(tmp_path: Path) -> None:
-    store = StateStore(tmp_path / "gone" / "state.json", min_interval_s=2.0)
-    with pytest.raises(StateWriteError):
-        store.save_if_due({"soc": 0.1}, now_s=0.0)
-    assert not store.save_if_due({"soc": 0.1}, now_s=1.0)
-    with pytest.raises(StateWriteError):
-        store.save_if_due({"soc": 0.1}, now_s=2.0)
+def test_take_due_throttles_on_passed_in_time(store: StateStore) -> None:
+    assert store.take_due(100.0)
+    assert not store.due(100.5) and not store.take_due(100.999)
+    assert store.take_due(101.0)
+    assert store.take_due(50.0)  # clock went backwards: due
 
 
 def test_min_interval_must_be_non_negative(tmp_path: Path) -> None:
@@ -418,15 +406,6 @@ def test_background_saver_reports_errors_and_carries_on(tmp_path: Path) -> None:
     assert saver.close()
     assert all(isinstance(e, StatePayloadError | StateWriteError) for e in errors)
     assert store.load() == {"soc": 0.6}
-
-
-def test_background_saver_throttles_like_the_store(store: StateStore) -> None:
-    saver = BackgroundSaver(store, on_error=pytest.fail)
-    assert saver.save_if_due({"soc": 0.1}, now_s=0.0)
-    assert not saver.save_if_due({"soc": 0.2}, now_s=0.5)
-    assert saver.save_if_due({"soc": 0.3}, now_s=1.0)
-    assert saver.close()
-    assert store.load() == {"soc": 0.3}
 
 
 # --- hostile paths (issue 11 item 6): never followed, never replaced, never blocking --------

@@ -99,8 +99,7 @@ def evaluate_pack_log(path: Path, config: EstimatorConfig, cell: CellParams, cel
                 e, p = node.estimate, node.last_pack
                 rows.append([node.last_counter, index, e.soc.copy(), e.soc_std.copy(), p.soc,
                              p.soc_std, p.min_cell, np.full(cells, np.nan), np.nan])
-                if node.last_estimate is not None:  # NaN: no voltage of that cell used
-                    measured |= ~np.isnan(node.last_estimate.innovation_v)
+                measured |= ~np.isnan(e.innovation_v)  # NaN: no voltage of that cell used
         elif frame.arbitration_id in truth_ids:
             _match_truth(codec, frame, truth_ids[frame.arbitration_id], rows)
     if not rows:

@@ -115,35 +115,25 @@ class Diagnostics:
                               {r: self.rejected[r] for r in REJECT_REASONS})
 
 
-@dataclass
-class CellsEstimate:
-    """What the node publishes, per cell (arrays of C; SOC fractions, V, Ω)."""
+def _estimate(c: int, soc: np.ndarray, soc_std: np.ndarray, up_v: np.ndarray,
+              rp_ohm: np.ndarray, wp: float) -> PackEstimate:
+    """A kernel estimate of ``c`` cells not from a step (a start, a resumed state)."""
+    return PackEstimate(soc, soc_std, up_v, np.full(c, np.nan), np.zeros(c), wp, rp_ohm,
+                        np.full(c, np.nan), np.ones(c))
 
-    soc: np.ndarray
-    soc_std: np.ndarray
-    up_v: np.ndarray
-    rp_ohm: np.ndarray
-    innovation_v: np.ndarray
-    wp: float = 0.0
 
-    @classmethod
-    def of(cls, e: PackEstimate, innovation: bool = True) -> CellsEstimate:
-        """The kernel's estimate (``innovation`` False: a time update, innovation 0)."""
-        return cls(e.soc.copy(), e.soc_std.copy(), e.up_v.copy(), e.rp_ohm.copy(),
-                   e.innovation_v.copy() if innovation else np.zeros(e.soc.size), e.wp)
-
-    def finite(self) -> bool:
-        """All numbers finite (a failed step is not published)."""
-        return bool(all(np.all(np.isfinite(getattr(self, k))) for k in ESTIMATE_KEYS)
-                    and math.isfinite(self.wp))
+def _finite(e: PackEstimate) -> bool:
+    """All published numbers finite (a failed step is not published)."""
+    return bool(math.isfinite(e.wp) and all(np.all(np.isfinite(getattr(e, k)))
+                                            for k in ESTIMATE_KEYS))
 
 
 class Node:
     """Turns input frames into BMS output frames for one cell or a pack (module docstring).
 
     :param estimator: a fresh kernel for ``estimator.cells`` cells, made with
-        ``cfg.initial_soc``; if that is None, the first accepted sample with every cell's
-        voltage initializes it from them (OCV) before the first step.
+        ``cfg.initial_soc``; if that is None, the first stepped sample initializes it from
+        its cell voltages (OCV) before its step (a cell without one: the configured start).
     :param codec: a :class:`PackCodec` for a pack (cell frames in, pack frames out), else
         one cell.
     :param start_s: monotonic time at start (the watchdog counts staleness from it).
@@ -177,10 +167,9 @@ class Node:
         self.fault = False
         self.mismatch = False
         soc0 = cfg.initial_soc if cfg.initial_soc is not None else 0.0
-        self.estimate = CellsEstimate(np.full(c, soc0), np.ones(c), np.zeros(c), np.zeros(c),
-                                      np.zeros(c))
-        #: the kernel's estimate of the last stepped sample (None before one)
-        self.last_estimate: PackEstimate | None = None
+        #: the kernel's estimate after the last sample (innovation NaN: no voltage used)
+        self.estimate = _estimate(c, np.full(c, soc0), np.ones(c), np.zeros(c), np.zeros(c),
+                                  0.0)
         #: the last stepped sample: its alive counter and sample periods (for offline use)
         self.last_counter = -1
         self.last_periods = 0
@@ -338,8 +327,8 @@ class Node:
         self.estimator.restore(snapshot)
         if extra > 0.0:
             self.estimator.widen_soc(extra)
-        self.estimate = CellsEstimate(values["soc"], soc_std, values["up_v"],
-                                      values["rp_ohm"], np.zeros(c), wp)
+        self.estimate = _estimate(c, values["soc"], soc_std, values["up_v"], values["rp_ohm"],
+                                  wp)
         self.initialized = True
         self._needs_voltage_init = False
         self._rest_check = "resumed state"
@@ -386,9 +375,8 @@ class Node:
             return []
         self._credit_s = credit - dt_budget
         dt_s = self._advance(periods)
-        if sample.voltage_rejected or (self._needs_voltage_init and not self.initialized
-                                       and np.isnan(sample.cells_v).any()):
-            self._keep_charge(sample, dt_s)  # nothing to correct (or to start) with
+        if sample.voltage_rejected:
+            self._keep_charge(sample, dt_s)  # nothing to correct with
             self._integrate_shed()
         else:
             self._integrate_shed()
@@ -423,10 +411,10 @@ class Node:
             if not self.initialized and self._needs_voltage_init:
                 if self.fault:
                     est.restore(self._fresh)
-                est.init_from_voltage(cells_v)
+                if not np.isnan(cells_v).any():  # else the configured start, for every cell
+                    est.init_from_voltage(cells_v)
             out = est.step(current_a, cells_v, dt_s)
-            estimate = CellsEstimate.of(out)
-            if not estimate.finite():
+            if not _finite(out):
                 raise FloatingPointError(f"non-finite estimate {out}")
         except Exception as exc:  # the daemon must survive a failing step: FAULT, re-init
             log.error("estimator step failed on sample %s: %s", sample.measurement, exc)
@@ -454,8 +442,7 @@ class Node:
                 + f"SOC 1σ widened to {100 * out.soc_std[worst]:.1f} %", now_s)
         self.mismatch = mismatch
         self.initialized = True
-        self.last_estimate = out
-        self.estimate = estimate
+        self.estimate = out
 
     def _integrate_shed(self) -> None:
         """Advance the kernel over the samples not yet integrated: a time update without a
@@ -468,8 +455,7 @@ class Node:
             return
         try:
             out = self.estimator.predict_only(charge_c / span_s, span_s)
-            estimate = CellsEstimate.of(out, innovation=False)
-            if not estimate.finite():
+            if not _finite(out):
                 raise FloatingPointError(f"non-finite estimate {out}")
         except Exception as exc:  # as for a failing step: FAULT, re-init from the voltage
             log.error("estimator time update over %.2f s without voltages failed: %s",
@@ -478,8 +464,7 @@ class Node:
             self.initialized = False
             self._needs_voltage_init = True
             return
-        self.last_estimate = out
-        self.estimate = estimate
+        self.estimate = out
 
     # --- reports ----------------------------------------------------------------------
     def _reject(self, reason: str, what: str, now_s: float, check: str | None = None) -> None:
@@ -600,7 +585,8 @@ class Node:
             return self.codec.encode_pack_outputs(
                 PackOut(self.status, pack.soc, soc_std, pack.min_cell, pack.max_cell, e.soc,
                         e.soc_std), self.diag.snapshot())
+        innovation_v = float(np.nan_to_num(e.innovation_v[0]))  # none: 0
         out = EstimateOut(self.status, float(e.soc[0]), float(e.soc_std[0]), e.wp,
-                          float(e.up_v[0]), float(e.rp_ohm[0]), float(e.innovation_v[0]))
+                          float(e.up_v[0]), float(e.rp_ohm[0]), innovation_v)
         return self.codec.encode_outputs(out, self.diag.snapshot())
 

@@ -81,7 +81,7 @@ def test_every_sample_is_stepped_and_published_and_the_weak_cell_is_the_minimum(
     limits = db.decode_message(out[1].arbitration_id, out[1].data)
     assert limits["MinCell"] == 4  # 1-based: the weak cell
     truth = pack[1].soc_true[2999]
-    est = node.last_estimate
+    est = node.estimate
     assert np.all(np.abs(est.soc - truth) <= 2.0 * est.soc_std)
     assert node.status in (Status.CONVERGING, Status.TRACKING)
 
@@ -95,7 +95,7 @@ def test_a_missing_cell_frame_leaves_its_cells_predicted_only(pack):
             del frames[2]  # the second PACK_CellVoltage frame: cells 4-6
         node.on_frame(frames[0], 0.1 * k)
         if k == 151:  # sample 151's measurement closed sample 150 without its cells 4-6
-            est = node.last_estimate
+            est = node.estimate
             assert np.isnan(est.innovation_v[3:6]).all()
             assert not np.isnan(est.innovation_v[np.r_[0:3, 6]]).any()
         for frame in frames[1:]:
@@ -180,16 +180,16 @@ def test_a_parked_pack_is_rest_checked_cell_by_cell_and_logged(caplog):
         for k in range(len(parked[1].soc_true)):
             for frame in frames_of(k):
                 node.on_frame(frame, 0.1 * k)
-            rest = node.last_estimate.rest
+            rest = node.estimate.rest
             if rest is not None:
                 acted += int(np.count_nonzero(np.isin(rest.outcome, (RESTART, NARROW))))
     print(f"{acted} cell restarts/narrowings; end |e| "
-          f"{np.round(100 * np.abs(node.last_estimate.soc - parked[1].soc_true[-1]), 1)} %, "
-          f"σ {np.round(100 * node.last_estimate.soc_std, 1)} %")
+          f"{np.round(100 * np.abs(node.estimate.soc - parked[1].soc_true[-1]), 1)} %, "
+          f"σ {np.round(100 * node.estimate.soc_std, 1)} %")
     assert acted > 0
     assert "rest check after" in caplog.text or "rested voltage" in caplog.text
     assert " of cell " in caplog.text or "s at rest: cells " in caplog.text
-    est, truth = node.last_estimate, parked[1].soc_true[-1]
+    est, truth = node.estimate, parked[1].soc_true[-1]
     assert np.all(np.abs(est.soc - truth) <= 2.0 * est.soc_std)
 
 
@@ -299,7 +299,7 @@ def test_a_pack_sum_mismatch_rejects_the_samples_voltages(pack, caplog):
     assert node.diag.rejected["range"] >= 29 and node.status == Status.INPUT_INVALID
     assert not node.dead_cells  # their frames come
     assert "its cells sum to" in caplog.text
-    assert node.last_estimate is not None and np.isnan(node.last_estimate.innovation_v).all()
+    assert np.isnan(node.estimate.innovation_v).all()
     assert abs(node.last_pack.soc - before) < 0.01
 
 

@@ -221,6 +221,8 @@ class Node:
                 self._watch.valid(now_s)
                 done = self.samples.on_measurement(measurement, periods)
         except FrameError as exc:
+            if self.validator.off_sequence is not None:
+                self.samples.suspect(self.validator.off_sequence)
             self._reject(exc.reason, str(exc), now_s)
             return []
         out: list[can.Message] = []

@@ -24,7 +24,9 @@ reference and its frame is accepted (the periods since the jumped frame; the pla
 reference is kept). If frames of both sequences keep coming, a second sender shares the ID:
 the first sequence is kept, the other one's frames are rejected as "counter", and each of
 them (and each repeated counter) counts in :attr:`InputValidator.foreign_frames`, which the
-node turns into a reported fault. :meth:`InputValidator.resync` (after a stale period)
+node turns into a reported fault. A frame with implausible values whose counter does not
+follow the last frame seen is noted in :attr:`InputValidator.off_sequence` (noise, or a
+second sender with other values). :meth:`InputValidator.resync` (after a stale period)
 forgets all references, so a real change during a gap is accepted.
 """
 
@@ -68,6 +70,11 @@ class InputValidator:
         self._alt_counter: int | None = None  # a sequence that left the window (a jump)
         self._primary_since_alt = False  # a frame of the reference sequence came since
         self._last_sample: Measurement | None = None
+        self._last_seen: int | None = None  # the counter of the last decoded frame
+        #: the counter of the last frame if its values failed and it did not follow the
+        #: frame seen before it (one sender's bad sample does): noise, or a second sender
+        #: with other values, which a pack's cell frames of that counter tell apart
+        self.off_sequence: int | None = None
         #: frames that look like another sender's: repeated counters, frames continuing a
         #: second counter sequence while the first one goes on (cumulative)
         self.foreign_frames = 0
@@ -78,6 +85,7 @@ class InputValidator:
         self._last_counter = None
         self._alt_counter = None
         self._last_sample = None
+        self._last_seen = None
 
     def accept(self, frame: can.Message) -> tuple[Measurement, int]:
         """Check ``frame``; return (sample, sample periods since the previous accepted one).
@@ -85,7 +93,15 @@ class InputValidator:
         :raises FrameError: with ``reason`` dlc, crc, range or counter.
         """
         m = self.codec.decode_measurement(frame)
-        self._check_values(m)
+        seen, self._last_seen = self._last_seen, m.counter
+        self.off_sequence = None
+        try:
+            self._check_values(m)
+        except FrameError:
+            if seen is not None and not 1 <= e2e.counter_delta(seen, m.counter) <= \
+                    self.max_counter_jump:
+                self.off_sequence = m.counter
+            raise
         last_counter = self._last_counter
         if last_counter is None:
             periods = 1

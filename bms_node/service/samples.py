@@ -76,6 +76,9 @@ class OneCell:
     def resync(self) -> None:
         """Forget the references (after a stale period)."""
 
+    def suspect(self, counter: int) -> None:
+        """A measurement of ``counter`` off the sequence was rejected (nothing for one cell)."""
+
 
 @dataclass
 class _Pending:
@@ -106,12 +109,19 @@ class CellGroups:
         self._ref_v = np.full(self.cells, np.nan)  # each cell's last accepted voltage
         self._ref_i = np.zeros(self.cells)  # the pack current then (A)
         self._ref_index = np.zeros(self.cells, dtype=int)
-        #: groups repeated within one sample (a second sender's look; cumulative)
+        #: groups repeated within one sample, or of a rejected measurement off the sequence
+        #: (a second sender's look; cumulative)
         self.foreign_frames = 0
+        self._suspect: int | None = None  # the counter of such a measurement
 
     def resync(self) -> None:
         """Forget the cells' references (after a stale period the gap is unknown)."""
         self._ref_v[:] = np.nan
+
+    def suspect(self, counter: int) -> None:
+        """A measurement of ``counter`` off the sequence was rejected: if cell frames of it
+        come, a second pack sender sent it (noise on the measurement ID sends no cells)."""
+        self._suspect = counter
 
     def on_measurement(self, m: Measurement, periods: int) -> list[Sample]:
         """Open the next sample; returns the previous one if it was still open."""
@@ -132,6 +142,9 @@ class CellGroups:
         if pending is None or pending.counter != group.counter:
             if group.counter == self._last_closed:  # late, not dead: wait for it again
                 self._missed[g] = 0
+            elif group.counter == self._suspect:
+                self.foreign_frames += 1
+                self._suspect = None
             raise FrameError("counter", f"{CELL_VOLTAGE} group {g} of counter {group.counter} "
                              "without its open PACK_Measurement sample: dropped")
         cells = slice(group.first, group.first + len(group.values))

@@ -13,15 +13,16 @@ __all__ = ["Status", "StatusLogic"]
 class StatusLogic:
     """Chooses the status from what the service knows, with hysteresis on convergence.
 
-    Priority: fault > input invalid / input stale > input conflict > initializing > model
-    mismatch > tracking / converging.
+    Priority: fault > input invalid / input stale > input conflict > input invalid (cells)
+    > initializing > model mismatch > tracking / converging.
 
     - ``FAULT``: the last estimator step failed (exception or non-finite output).
     - ``INPUT_INVALID``: no valid sample for ``stale_timeout_s`` but frames on the
       input ID arrived and were rejected in that time.
     - ``INPUT_STALE``: no valid sample for ``stale_timeout_s`` and nothing else arrived.
     - ``INPUT_INVALID`` too (``invalid``): samples come, but some of their cell voltages
-      were recently rejected or a cell has none (a pack's checks, :mod:`.samples`).
+      were recently rejected or a cell has none (a pack's checks, :mod:`.samples`); a
+      conflict explains those, so it comes first.
     - ``INPUT_CONFLICT``: recently more frames on the input ID than one pack sends (a
       second sender, or faster than ``timing.max_pace``); samples are still used.
     - ``INITIALIZING``: no sample accepted yet.
@@ -42,10 +43,10 @@ class StatusLogic:
             return Status.FAULT
         if stale:
             return Status.INPUT_INVALID if rejected_while_stale else Status.INPUT_STALE
-        if invalid:
-            return Status.INPUT_INVALID
         if conflict:
             return Status.INPUT_CONFLICT
+        if invalid:
+            return Status.INPUT_INVALID
         if not initialized:
             return Status.INITIALIZING
         if mismatch:

@@ -1,43 +1,28 @@
 """The node's logic: input frames in, one kernel step per sample, output frames out.
 
-One node for one cell and for a pack of C series cells: the filter kernel
-(:class:`~bms_node.estimation.kernel.PackEstimator`, C cells) behind a sample assembler
-(:mod:`.samples`: one PACK_Measurement frame, or a measurement plus its PACK_CellVoltage
-groups). No bus and no clock of its own: :meth:`Node.on_frame` and :meth:`Node.on_tick`
-take the frame and the monotonic time and return the frames to send, so the same object
-runs under the daemon's event loop, in ``bms-node evaluate --cells`` and in unit tests.
-One cell publishes BMS_SOC, BMS_Model, BMS_Diag and BMS_DiagRx; a pack BMS_PackSOC,
-BMS_PackLimits, the BMS_CellSOC frames, BMS_Diag and BMS_DiagRx (status from the pack
-SOC σ).
+One node for one cell and a pack of C cells (docs/guide/pack.md): the kernel
+(:class:`~bms_node.estimation.kernel.PackEstimator`) behind a sample assembler
+(:mod:`.samples`). No bus and no clock of its own: :meth:`Node.on_frame` and
+:meth:`Node.on_tick` take the frame and the monotonic time and return the frames to send
+(one cell: BMS_SOC, BMS_Model; a pack: BMS_PackSOC, BMS_PackLimits, BMS_CellSOC; then
+BMS_Diag, BMS_DiagRx), for the daemon, ``bms-node evaluate --cells`` and tests alike.
 
-Timing model: one kernel step per accepted sample, with Δt taken from the measurement's
-own time base (alive-counter steps × ``sample_period_s``), never from the wall clock. The
-wall clock only drives the watchdog (stale input, publishing while no samples arrive) and
-bounds how much measurement time the kernel *corrects* with the voltages: over any stretch
-of wall time at most ``timing.max_pace`` × that time + ``timing.pace_burst_s`` of it (a
-token bucket, refilled at ``max_pace`` per wall second, capped at ``pace_burst_s``). A
-sample beyond the budget is "shed": counted as accepted and as a missed cycle, nothing
-published, its voltages unused, but its time and its charge kept: the shed samples since
-the last step are integrated by a time update without a measurement (their charge at their
-mean current over their span, at most ``SHED_SPAN_MAX_S`` at a time, σ growing by the
-process noise over it) before the next step, tick or snapshot. A sample with more frames
-waiting behind it (``newest`` False) leaves one sample's budget for the newest, so a
-backlog steps its newest sample. Shedding and a second sender on the measurement ID
-(interleaved or repeated alive counters, :mod:`.rx`; a cell group repeated within one
-sample) set the status input conflict for ``CONFLICT_HOLD_S``; while a second sender is
-reported, a shed sample is a duplicate and is dropped without its charge (each accepted
-sample counts one period at most at real time). A sample whose cell voltages fail the
-assembler's checks (:mod:`.samples`) is counted in BMS_DiagRx and sets input invalid for
-``CONFLICT_HOLD_S``; a sample left without any voltage keeps its charge as a shed one.
-A cell without a voltage for ``DEAD_CELL_S`` of wall time is reported (its number, once,
-and input invalid while it lasts); the other cells go on at the sample rate.
+Timing (docs/guide/daemon.md): one step per accepted sample, Δt from the alive counter ×
+``sample_period_s``. The wall clock drives the watchdog and a token bucket: at most
+``max_pace`` × wall time + ``pace_burst_s`` of measurement time is corrected with voltages;
+a sample beyond it is shed (accepted, a missed cycle, nothing published) but its time and
+charge are integrated by a time update (spans of at most ``SHED_SPAN_MAX_S``) before the
+next step, tick or snapshot; a sample with frames waiting behind it (``newest`` False)
+leaves budget for the newest. Shedding and a second sender (:mod:`.rx`; a cell group
+repeated within a sample) set input conflict for ``CONFLICT_HOLD_S``, and while a second
+sender is reported each sample counts one period at real time at most (its shed frames
+are dropped). Cells rejected by the assembler's checks set input invalid for
+``CONFLICT_HOLD_S``; a sample left without voltages keeps its charge as a shed one; a cell
+without a frame for ``DEAD_CELL_S`` is reported by number (input invalid while it lasts).
 
-Starts: a resumed state's SOC σ is widened by what the time off could have done (the
-cell file's largest current over that time: a pack can be charged or driven while the
-daemon is off); a state so old that this reaches knowing nothing is not resumed. The
-kernel checks its SOC against the rested voltages at every rest (``rest_check``,
-:mod:`bms_node.estimation.rest`); the node logs each outcome that changes a SOC, and the
-first full check after a start in any case.
+Starts: a resumed state's SOC σ widens by what the cell file's largest current could have
+done in the time off (too old: not resumed). Rest checks are the kernel's; the node logs
+each that changes a SOC, and the first full one after a start.
 """
 
 from __future__ import annotations

@@ -1,31 +1,14 @@
 """Sample assembly: which frames make one estimator sample, and the checks across them.
 
 A sample is one accepted measurement (pack current and voltage, :mod:`.rx`) and one
-voltage per cell (V, NaN: that cell has none in this sample). :class:`OneCell`: the
-measurement's voltage is the cell's, every measurement is a sample. :class:`CellGroups`: a
-pack of C series cells, the measurement plus its PACK_CellVoltage frames (three cells
-each, the measurement's alive counter); a sample closes once its groups are in, or when
-the next measurement opens the next one (the cells it lacks then missing: an instant is
-never mixed with another). A group missing from the last ``DEAD_AFTER_SAMPLES`` samples
-is not waited for (a dead cell sensor does not hold back the others; a frame of it in
-time, or one late frame, brings it back).
-
-Checks of a pack sample, each counted as a rejection (:data:`REJECT_REASONS`) and listed
-in :attr:`Sample.rejected` for the node's status:
-
-- a group whose multiplexer the DBC does not know, or beyond the pack's cells ("range"),
-  or a cell voltage outside ``input_limits`` ("range": that cell missing);
-- a group twice within one sample ("counter", like a repeated alive counter: a second
-  sender's frame); if its cells differ, nobody can tell which is the pack's, so that
-  group's cells are missing in this sample;
-- the pack voltage more than ``PACK_SUM_TOLERANCE_V`` + 1 % from the sum of the cells
-  ("range": no cell voltage of the sample is used; its current and time still count);
-- a cell's step from its last accepted voltage beyond ``input_limits``' plausibility
-  bound, ``voltage_step_v`` + ``step_resistance_ohm`` × |ΔI|, widened by
-  ``voltage_drift_v_per_s`` per second of gap, as for the pack voltage of one cell
-  ("range": that cell missing; its reference is kept).
-
-The node, not this module, counts and reports; nothing here knows the clock.
+voltage per cell (V, NaN: none in this sample). :class:`OneCell`: the measurement's voltage
+is the cell's. :class:`CellGroups`: a pack's measurement plus its PACK_CellVoltage groups
+(same alive counter); it closes once its groups are in, or when the next measurement comes
+(the cells it lacks missing: instants are never mixed). A group missing from
+``DEAD_AFTER_SAMPLES`` samples in a row is not waited for; one in time, or one late frame,
+brings it back. The pack checks (a cell's range, a group repeated within a sample, the pack
+sum, a cell's step; docs/guide/pack.md lists them) go into :attr:`Sample.rejected`, which
+the node counts and reports; nothing here knows the clock.
 """
 
 from __future__ import annotations
@@ -84,6 +67,7 @@ class OneCell:
 class _Pending:
     counter: int
     sample: Sample
+    waiting: set[int]  # the groups it waits for
     seen: dict[int, tuple[float, ...]] = field(default_factory=dict)  # group -> values
     conflicted: set[int] = field(default_factory=set)
 
@@ -127,7 +111,8 @@ class CellGroups:
         """Open the next sample; returns the previous one if it was still open."""
         out = self._close()
         cells_v = np.full(self.cells, np.nan)
-        self._pending = _Pending(m.counter, Sample(m, periods, cells_v))
+        waiting = set(np.flatnonzero(self._missed < DEAD_AFTER_SAMPLES).tolist())
+        self._pending = _Pending(m.counter, Sample(m, periods, cells_v), waiting)
         return out + self._close_if_complete()
 
     def on_cells(self, frame: can.Message) -> list[Sample]:
@@ -161,6 +146,7 @@ class CellGroups:
                                     f"(cells {cells.start + 1}-{cells.stop} not used in it)"))
             return []
         pending.seen[g] = group.values
+        pending.waiting.discard(g)
         if g not in pending.conflicted:
             values = np.array(group.values)
             lim = self.limits
@@ -178,8 +164,7 @@ class CellGroups:
     # --- internals --------------------------------------------------------------------
     def _close_if_complete(self) -> list[Sample]:
         pending = self._pending
-        if pending is not None and all(g in pending.seen or self._missed[g] >= DEAD_AFTER_SAMPLES
-                                       for g in range(self._groups)):
+        if pending is not None and not pending.waiting:
             return self._close()
         return []
 
@@ -188,13 +173,13 @@ class CellGroups:
         if pending is None:
             return []
         sample = pending.sample
-        for g in range(self._groups):
-            self._missed[g] = 0 if g in pending.seen else self._missed[g] + 1
         if len(pending.seen) < self._groups:
-            absent = np.ones(self.cells, dtype=bool)
-            for g in pending.seen:
-                absent[VOLTAGE_CELLS * g:VOLTAGE_CELLS * (g + 1)] = False
-            sample.absent = absent
+            seen = np.zeros(self._groups, dtype=bool)
+            seen[list(pending.seen)] = True
+            self._missed = np.where(seen, 0, self._missed + 1)
+            sample.absent = np.repeat(~seen, VOLTAGE_CELLS)[:self.cells]
+        else:
+            self._missed[:] = 0
         self._last_closed = pending.counter
         self._index += sample.periods
         self._check(sample)

@@ -1,38 +1,25 @@
 """The ``bms-node run`` daemon: bus ↔ :class:`.node.Node` on one asyncio event loop.
 
-Receive is event-driven: the bus's file descriptor is watched by the loop
-(``loop.add_reader``, no reader thread, no polling); each wake-up drains up to
-``MAX_FRAMES_PER_WAKE`` frames into :meth:`Node.on_frame`, each with the time it
-*arrived* (monotonic: now less the frame's age by its receive timestamp, held to
-[0, ``MAX_FRAME_AGE_S``] and never before the frame before it). A frame that waited in the
-socket while the loop was busy is fresh input at its own time: timing a batch from the
-wake-up made a busy loop look like stale input, and made a backlog from a 0.12 s stall of a
-14x replay look like a flood to the pace budget (samples were shed). On
-socketcan the socket is non-blocking; frames go in and out with one system call each
-(:func:`bms_node.can.bus.receive_nowait`, :func:`bms_node.can.bus.send`). This replaces
-python-can's :class:`can.Notifier`, whose loop mode lets a receive error escape into
-asyncio's exception handler (``on_error`` is only called in thread mode) and has no
-reconnect. Here the interface going down (``ENETDOWN``) keeps the socket: a raw CAN socket
-stays bound to its interface and works again once it is up, so the daemon just waits, and
-the first frame that goes out again ends the outage. Any other receive error (device gone,
-``ENODEV``) closes the bus and reopens it after 0.05 s, doubling up to
-``bus.reopen_max_backoff_s``. Sends that fail meanwhile are logged rate-limited, and the
-estimator keeps its state.
+Receive is event-driven (``loop.add_reader`` on the bus's file descriptor; socketcan
+non-blocking, one system call per frame in and out): each wake-up drains up to
+``MAX_FRAMES_PER_WAKE`` frames into :meth:`Node.on_frame`, each with the time it *arrived*
+(now less its age by the receive timestamp, held to [0, ``MAX_FRAME_AGE_S``], never before
+the frame before it), so a frame that waited while the loop was busy is input at its own
+time. The interface going down (``ENETDOWN``) keeps the socket, which works again once the
+link is up; any other receive error closes the bus and reopens it after 0.05 s, doubling up
+to ``bus.reopen_max_backoff_s``; failed sends are logged rate-limited and the estimate kept.
 
-A cycle coroutine on absolute monotonic deadlines calls :meth:`Node.on_tick`
-every ``watchdog_period_s`` and feeds the systemd watchdog from there (only the cycle
-feeds it, so a stalled loop stops feeding). Everything runs on the loop's thread, so the
-node needs no locks. With a state file, the file is claimed first (an exclusive lock beside
-it: a second daemon on it exits 78, as for a file that is not a state file), the state is
-restored if its numbers pass :func:`bms_node.persistence.check_resumable` against
-:func:`resume_limits`, saved at most every
-``state_save_interval_s`` of *measurement* time on a worker thread, and once more at exit
-(stamped with the wall time of the last accepted sample: the next start widens the SOC σ for
-the time since, see :meth:`Node.restore`). One cell and a pack run the same path: the
-node's sample assembler is the only difference, and a pack's state file holds every cell.
-SIGINT/SIGTERM stop the loop. Given an :class:`IdleCollector`, Python's cyclic garbage
-collector runs only when the socket has been drained after a sample (or, without samples,
-once a second from the cycle), never while a frame waits.
+A cycle coroutine on absolute monotonic deadlines calls :meth:`Node.on_tick` every
+``watchdog_period_s`` and feeds the systemd watchdog (a stalled loop stops feeding). All on
+the loop's thread: no locks. A state file is claimed first (an exclusive lock beside it: a
+second daemon exits 78), restored if its numbers pass
+:func:`bms_node.persistence.check_resumable` against :func:`resume_limits`, saved at most
+every ``state_save_interval_s`` of *measurement* time on a worker thread and once more at
+exit, stamped with the wall time of the last accepted sample (:meth:`Node.restore` widens
+the SOC σ for the time since). One cell and a pack take the same path (a pack's state holds
+every cell). SIGINT/SIGTERM stop the loop. Given an :class:`IdleCollector`, the cyclic
+garbage collector runs only once the socket is drained after a sample (or once a second
+without samples), never while a frame waits.
 """
 
 from __future__ import annotations

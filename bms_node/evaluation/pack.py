@@ -81,7 +81,8 @@ def evaluate_pack_log(path: Path, config: EstimatorConfig, cell: CellParams, cel
     :raises ValueError: a start SOC outside [0, 1].
     """
     codec = PackCodec(cells, dbc)
-    cfg = dataclasses.replace(node_cfg, pack=PackConfig(cells))
+    cfg = dataclasses.replace(node_cfg, pack=PackConfig(cells), initial_soc=node_cfg.initial_soc
+                              if soc0 is None else soc0)  # given: no start from the voltages
     estimator = PackEstimator(config, cell, cells, soc0=soc0, seed=seed)
     node = Node(estimator, codec, cfg, 0.0)
     inputs = {codec.input_frame_id, codec.frame_id(CELL_VOLTAGE)}

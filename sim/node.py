@@ -111,6 +111,8 @@ class PackNode:
         self.sent = 0
         self.max_late_s = 0.0
         self.on_idle = on_idle
+        #: applied to each frame before it is sent (``--key-file``: SecOC, sim.secoc)
+        self.secure: Callable[[can.Message], can.Message] | None = None
 
     def frames(self, k: int) -> list[can.Message]:
         """The frames of sample ``k``: measurement, then truth if the recording has it."""
@@ -136,7 +138,8 @@ class PackNode:
                 break
             self.max_late_s = max(self.max_late_s, time.monotonic() - deadline)
             for frame in self.frames(k):
-                send(self.bus, frame, timeout_s=1.0)
+                send(self.bus, frame if self.secure is None else self.secure(frame),
+                     timeout_s=1.0)
             self.sent = k + 1
             if self.on_idle is not None:
                 self.on_idle()
@@ -199,6 +202,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "resistance +-10 %%, start SOC +-3 points): cell voltage frames too")
     p.add_argument("--weak-cell", type=int, metavar="N",
                    help="with --cells: cell N (1-based) has 85 %% capacity, 130 %% resistance")
+    p.add_argument("--key-file", type=Path,
+                   help="send PACK_Measurement and PACK_CellVoltage SecOC-secured (CAN FD, "
+                   "AES-CMAC with the file's first key; docs/guide/security.md)")
+    p.add_argument("--freshness-file", type=Path,
+                   help="with --key-file: the sender's freshness counters (kept across runs)")
     p.add_argument("--version", action="version", version=f"bms-sim {__version__}")
     return p
 
@@ -253,9 +261,22 @@ def main(argv: list[str] | None = None) -> int:
     except (RecordingError, ValueError) as exc:  # DbcError is a ValueError
         log.error("%s", exc)
         return 2
+    if (args.key_file is None) != (args.freshness_file is None):
+        log.error("--key-file and --freshness-file go together")
+        return 2
+    secured = None
+    if args.key_file is not None:
+        from sim.secoc import SecuredSender
+
+        try:
+            secured = SecuredSender(codec, args.key_file, args.freshness_file)
+        except ValueError as exc:  # a key, freshness or DBC file problem, naming the file
+            log.error("%s", exc)
+            return 78
     samples = None if args.duration is None else round(args.duration / SAMPLE_PERIOD_S)
     try:
-        bus = open_bus(args.interface, args.channel, receive_ids=[])
+        bus = open_bus(args.interface, args.channel, receive_ids=[],
+                       **({"fd": True} if secured is not None else {}))
     except (can.CanError, OSError) as exc:
         log.error("bus %s %s: %s", args.interface, args.channel, exc)
         return 1
@@ -267,6 +288,8 @@ def main(argv: list[str] | None = None) -> int:
         rec = node.rec
     else:
         node = PackNode(bus, codec, rec, args.time_scale, on_idle=collector.collect)
+    if secured is not None:
+        node.secure = secured.secure
     signal.signal(signal.SIGINT, node.stop)
     signal.signal(signal.SIGTERM, node.stop)
     log.info("playing %s: %d samples (%.1f s) at %gx on %s %s", args.profile,
@@ -281,6 +304,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         collector.close()
         bus.shutdown()
+        if secured is not None:
+            secured.close()
     log.info("%s after %d samples; latest send %.1f ms behind schedule",
              "stopped" if node.stopped.is_set() else "done", sent, 1e3 * node.max_late_s)
     return 0

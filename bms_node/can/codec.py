@@ -41,7 +41,9 @@ E2E_SIGNALS = {MEASUREMENT: ("Meas_CRC", "Meas_Counter"), TRUTH: ("Truth_CRC", "
                "SIM_CellTruth": ("CellTruth_CRC", "CellTruth_Counter"),
                "BMS_PackSOC": ("PackSOC_CRC", "PackSOC_Counter"),
                "BMS_PackLimits": ("PackLim_CRC", "PackLim_Counter"),
-               "BMS_CellSOC": ("CellSOC_CRC", "CellSOC_Counter")}
+               "BMS_CellSOC": ("CellSOC_CRC", "CellSOC_Counter"),
+               # input authentication (bms_node.service.auth)
+               "BMS_DiagAuth": ("DiagAuth_CRC", "DiagAuth_Counter")}
 #: The signals this code reads or writes, per message (besides the E2E ones).
 REQUIRED_SIGNALS = {
     MEASUREMENT: ("Current", "Voltage"), TRUTH: ("SOC_True", "Up_True"),
@@ -51,6 +53,7 @@ REQUIRED_SIGNALS = {
     "BMS_PackSOC": ("PackStatus", "PackSOC", "PackSOC_Std", "CellCount"),
     "BMS_PackLimits": ("MinCellSOC", "MaxCellSOC", "MinCell", "MaxCell"),
     "BMS_CellSOC": ("CellSOC_Group",),
+    "BMS_DiagAuth": ("AuthKey", "RejUnauth", "RejMac", "RejStale", "RejWindow"),
 }
 
 
@@ -101,6 +104,7 @@ class Status(enum.IntEnum):
     FAULT = 5
     MODEL_MISMATCH = 6
     INPUT_CONFLICT = 7
+    AUTH_FAILURE = 8
 
 
 class FrameError(ValueError):

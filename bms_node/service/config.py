@@ -132,6 +132,32 @@ MAX_PACK_CELLS = 200  # the DBC's cell signals (tools/pack-dbc)
 
 
 @dataclass(frozen=True)
+class SecurityConfig:
+    """Input authentication (``security``; :mod:`bms_node.service.auth`). ``security: off``
+    (default): the pack's plain frames, E2E only, as on a bench without keys.
+    ``security: on`` (or a mapping with ``mode: on``): only SecOC-secured frames are stepped.
+
+    ``key_file``: the pack node's 128-bit key(s), 32 hex digits a line, one or two (a
+    rotation), mode 0600 or stricter; or ``key_credential``: the name of a systemd
+    credential (``LoadCredential=NAME:PATH``, read from ``$CREDENTIALS_DIRECTORY``).
+    ``freshness_file``: the latest accepted freshness per data ID (default: beside
+    ``state_file`` as ``<state_file>.freshness``; one of the two is needed).
+    ``freshness_window``: the largest forward jump of a sender's freshness counter
+    accepted (frames, 1..2**31 - 1).
+    """
+
+    enabled: bool = False
+    key_file: Path | None = None
+    key_credential: str | None = None
+    freshness_file: Path | None = None
+    freshness_window: int = 1 << 24
+
+
+SECURITY_KEYS = ("mode", "key_file", "key_credential", "freshness_file", "freshness_window")
+MAX_FRESHNESS_WINDOW = (1 << 31) - 1
+
+
+@dataclass(frozen=True)
 class NodeConfig:
     """Everything ``bms-node run`` needs."""
 
@@ -152,6 +178,8 @@ class NodeConfig:
     signal_map: Path | None = None
     #: a pack of series cells; None: one cell (PACK_Measurement's voltage is the cell's)
     pack: PackConfig | None = None
+    #: input authentication (SecOC-style); off: the plain frames, E2E only
+    security: SecurityConfig = field(default_factory=SecurityConfig)
     source: str = field(default="<memory>", compare=False)
 
 
@@ -266,7 +294,39 @@ def from_dict(data: Any, source: str = "<memory>", base: Path | None = None) -> 
                                                  data["state_save_interval_s"], float)
     if data.get("pack") is not None:
         kwargs["pack"] = _pack(source, data["pack"])
+    if data.get("security") is not None:
+        kwargs["security"] = _security(source, data["security"], base)
     return validate(NodeConfig(**kwargs))
+
+
+def _security(source: str, data: Any, base: Path) -> SecurityConfig:
+    """The ``security`` section: ``off``/``on``, or a mapping of :data:`SECURITY_KEYS`."""
+    if isinstance(data, bool):
+        data = {"mode": data}
+    if not isinstance(data, Mapping):
+        raise _fail(source, "security", f"expected off, on or a mapping, got {short(data)}")
+    for key in data:
+        if key not in SECURITY_KEYS:
+            raise _fail(source, f"security.{key}", f"unknown key (allowed: "
+                        f"{', '.join(SECURITY_KEYS)})")
+    mode = data.get("mode", False)
+    if not isinstance(mode, bool):
+        raise _fail(source, "security.mode", f"expected on or off, got {short(mode)}")
+    values: dict[str, Any] = {"enabled": mode}
+    for key in ("key_file", "freshness_file"):
+        if data.get(key) is not None:
+            p = Path(_typed(source, f"security.{key}", data[key], str)).expanduser()
+            values[key] = _absolute(base / p)
+    if data.get("key_credential") is not None:
+        name = _typed(source, "security.key_credential", data["key_credential"], str)
+        if "/" in name or name in (".", ".."):
+            raise _fail(source, "security.key_credential", f"a credential name, not a path: "
+                        f"{short(name)}")
+        values["key_credential"] = name
+    if "freshness_window" in data:
+        values["freshness_window"] = _typed(source, "security.freshness_window",
+                                            data["freshness_window"], int)
+    return SecurityConfig(**values)
 
 
 def _pack(source: str, data: Any) -> PackConfig:
@@ -390,7 +450,29 @@ def validate(cfg: NodeConfig) -> NodeConfig:
     if not 0 < cfg.status.tracking_soc_std < 1:
         raise _fail(src, "status.tracking_soc_std",
                     f"must be in (0, 1), got {cfg.status.tracking_soc_std}")
+    _validate_security(cfg)
     return cfg
+
+
+def _validate_security(cfg: NodeConfig) -> None:
+    sec, src = cfg.security, cfg.source
+    if not 1 <= sec.freshness_window <= MAX_FRESHNESS_WINDOW:
+        raise _fail(src, "security.freshness_window", f"must be in [1, "
+                    f"{MAX_FRESHNESS_WINDOW}] frames, got {sec.freshness_window}")
+    if sec.key_file is not None and sec.key_credential is not None:
+        raise _fail(src, "security.key_credential", "give key_file or key_credential, not "
+                    "both")
+    if not sec.enabled:
+        return
+    if sec.key_file is None and sec.key_credential is None:
+        raise _fail(src, "security.key_file", "missing: security on needs the pack node's "
+                    "key (key_file, or key_credential for a systemd credential)")
+    if sec.freshness_file is None and cfg.state_file is None:
+        raise _fail(src, "security.freshness_file", "missing: security on keeps the latest "
+                    "accepted freshness in freshness_file (or beside state_file)")
+    if cfg.signal_map is not None:
+        raise _fail(src, "signal_map", "not supported with security on yet (the secured "
+                    "frames are dbc/bms.dbc's); remove it or turn security off")
 
 
 MAX_CONFIG_BYTES = 1 << 20

@@ -58,6 +58,7 @@ from bms_node.can.pack_codec import CELL_VOLTAGE, PackCodec
 from bms_node.can.signal_map import MappedInput, SignalMapError, load_signal_map
 from bms_node.estimation import noise
 from bms_node.estimation.kernel import PackEstimator
+from bms_node.service import auth
 from bms_node.service.collector import IdleCollector
 from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog
@@ -130,6 +131,12 @@ class Daemon:
         self.codec = BmsCodec(cfg.dbc) if cfg.pack is None else PackCodec(cfg.pack.cells,
                                                                            cfg.dbc)
         self.decoder = input_decoder(cfg, self.codec)
+        inputs = {self.decoder.input_name: self.decoder.input_frame_id}
+        if isinstance(self.codec, PackCodec):
+            inputs[CELL_VOLTAGE] = self.codec.frame_id(CELL_VOLTAGE)
+        #: input authentication (security: on), in front of the node; None: off
+        self.auth = (auth.load_gate(cfg.dbc, cfg.security, cfg.state_file, inputs)
+                     if cfg.security.enabled else None)
         self.estimator = make_estimator()
         self.node: EstimatorNode | PackEstimatorNode | None = None
         self.bus: can.BusABC | None = None
@@ -183,6 +190,12 @@ class Daemon:
                  self.decoder.input_name, self.decoder.input_frame_id, pack,
                  self.cfg.estimator, self.cfg.cell, self.cfg.source)
         log.info("%s", noise.describe(self.estimator.config, self.estimator.cell))
+        if self.auth is None:
+            log.warning("security: off: input frames are not authenticated (E2E only); any "
+                        "node on the bus can send them")
+        else:
+            log.info("security: on: only SecOC-secured input frames (CAN FD, AES-CMAC) "
+                     "verified under %s are used", self.auth.key_source)
         if self._store is not None:
             self._saver = persistence.BackgroundSaver(self._store, self._on_save_error)
         try:
@@ -203,9 +216,13 @@ class Daemon:
                 self._saver.close()
             if self._store is not None:
                 self._store.release()
+            if self.auth is not None:
+                self.auth.close()
             systemd.stopping()
         if self.node is not None:
             log.info("stopped: %s", self.node.summary())
+        if self.auth is not None:
+            log.info("stopped: %s", self.auth.summary())
         return 0
 
     # --- start-up ---------------------------------------------------------------------
@@ -214,7 +231,10 @@ class Daemon:
         inputs = [self.decoder.input_frame_id]
         if isinstance(self.codec, PackCodec):
             inputs.append(self.codec.frame_id(CELL_VOLTAGE))
-        bus = open_bus(bus_cfg.interface, bus_cfg.channel, inputs)
+        if self.auth is not None:  # secured frames are CAN FD
+            bus = open_bus(bus_cfg.interface, bus_cfg.channel, self.auth.receive_ids, fd=True)
+        else:
+            bus = open_bus(bus_cfg.interface, bus_cfg.channel, inputs)
         sock = getattr(bus, "socket", None)
         wanted = bus_cfg.receive_buffer_bytes
         if wanted and isinstance(sock, socket.socket):
@@ -264,6 +284,8 @@ class Daemon:
             self.node = EstimatorNode(self.estimator, self.codec, self.cfg, time.monotonic(),
                                       self.decoder)
             self._restore(self.node)
+        if self.auth is not None:
+            self.auth.bind(self.node.status_logic)
         self._send(self.node.publish_now(time.monotonic()))
         self._watch()
         if self._collector is not None:
@@ -292,6 +314,8 @@ class Daemon:
                 await asyncio.wait_for(self._stop.wait(), max(0.0, deadline - time.monotonic()))
             now = time.monotonic()
             publish = self.bus is not None and now >= self._send_retry_at
+            if self.auth is not None:
+                self._send(self.auth.on_tick(now, publish=publish))
             self._send(self.node.on_tick(now, publish=publish))
             self._collect_if_idle(now, COLLECT_WITHOUT_SAMPLES_S)
             feeder.tick(now)
@@ -445,6 +469,11 @@ class Daemon:
         assert self.node is not None
         node = self.node
         try:
+            if self.auth is not None:  # only authenticated frames go on to the node
+                verified = self.auth.admit(frame, now_s)
+                if verified is None:
+                    return
+                frame = verified
             accepted = node.diag.rx_accepted
             self._send(node.on_frame(frame, self._arrival_s(frame, now_s), newest))
             if (self._saver is not None and isinstance(node, EstimatorNode)  # no pack saver

@@ -13,10 +13,12 @@ __all__ = ["Status", "StatusLogic"]
 class StatusLogic:
     """Chooses the status from what the service knows, with hysteresis on convergence.
 
-    Priority: fault > input invalid / input stale > input conflict > initializing > model
-    mismatch > tracking / converging.
+    Priority: fault > auth failure > input invalid / input stale > input conflict >
+    initializing > model mismatch > tracking / converging.
 
     - ``FAULT``: the last estimator step failed (exception or non-finite output).
+    - ``AUTH_FAILURE``: ``auth_failure`` is set (:class:`bms_node.service.auth.AuthGate`
+      sets it while a burst of unauthenticated, forged or replayed frames holds its alarm).
     - ``INPUT_INVALID``: no valid sample for ``stale_timeout_s`` but frames on the
       input ID arrived and were rejected in that time.
     - ``INPUT_STALE``: no valid sample for ``stale_timeout_s`` and nothing else arrived.
@@ -31,6 +33,7 @@ class StatusLogic:
 
     tracking_soc_std: float
     _tracking: bool = False
+    auth_failure: bool = False
 
     def update(self, *, fault: bool, stale: bool, rejected_while_stale: bool,
                initialized: bool, soc_std: float, mismatch: bool = False,
@@ -38,6 +41,8 @@ class StatusLogic:
         """Return this cycle's status."""
         if fault:
             return Status.FAULT
+        if self.auth_failure:
+            return Status.AUTH_FAILURE
         if stale:
             return Status.INPUT_INVALID if rejected_while_stale else Status.INPUT_STALE
         if conflict:

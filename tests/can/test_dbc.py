@@ -34,7 +34,14 @@ EXPECTED_SIGNALS = {
                        "MaxCell"},
     "BMS_CellSOC": {"CellSOC_CRC", "CellSOC_Counter", "CellSOC_Group",
                     *(f"Cell{n}_SOC{s}" for n in range(1, 201) for s in ("", "_Std"))},
+    # input authentication (bms_node.can.secoc, bms_node.service.auth)
+    "PACK_MeasurementSec": {"SecMeas_PDU", "SecMeas_Freshness", "SecMeas_MAC"},
+    "PACK_CellVoltageSec": {"SecCellV_PDU", "SecCellV_Freshness", "SecCellV_MAC"},
+    "BMS_DiagAuth": {"DiagAuth_CRC", "DiagAuth_Counter", "AuthKey", "RejUnauth", "RejMac",
+                     "RejStale", "RejWindow"},
 }
+#: secured CAN FD frames: the classic PDU inside carries the E2E header
+SECURED = {"PACK_MeasurementSec": "PACK_Measurement", "PACK_CellVoltageSec": "PACK_CellVoltage"}
 CELL_SIGNAL = re.compile(r"Cell\d+_")  # one per cell: the multiplexer's comment covers them
 
 
@@ -66,12 +73,26 @@ def test_messages_and_signals_match_code(db):
     assert {m.name: {s.name for s in m.signals} for m in db.messages} == EXPECTED_SIGNALS
     ids = {m.name: m.frame_id for m in db.messages}
     c = PackCodec(200)
-    assert {name: c.frame_id(name) for name in EXPECTED_SIGNALS} == ids
+    assert {name: c.frame_id(name) for name in set(EXPECTED_SIGNALS) - set(SECURED)
+            - {"BMS_DiagAuth"}} == {k: v for k, v in ids.items()
+                                    if k not in SECURED and k != "BMS_DiagAuth"}
     assert len(set(ids.values())) == len(ids)
+
+
+def test_secured_frames_are_can_fd_with_pdu_freshness_mac(db):
+    for name, authentic in SECURED.items():
+        m = db.get_message_by_name(name)
+        assert (m.is_fd, m.length, m.cycle_time, m.senders) == (True, 20, 100, ["PACK"])
+        assert int(m.dbc.attributes["SecOCDataID"].value) == m.frame_id
+        assert m.frame_id == db.get_message_by_name(authentic).frame_id + 1
+        assert sorted((s.start, s.length) for s in m.signals) == [(0, 64), (64, 32), (96, 64)]
+        assert m.comment and all(s.comment for s in m.signals)
 
 
 def test_every_message_is_cyclic_100ms_with_e2e_header(db):
     for m in db.messages:
+        if m.name in SECURED:
+            continue
         assert m.cycle_time == 100, m.name
         assert m.length == 8, m.name
         assert m.comment, m.name
@@ -128,13 +149,19 @@ def test_arxml_export_loads_back_into_cantools(db, tmp_path):
     # with path '/Cluster/CAN/CAN/CRC'". AUTOSAR 3.2.3: canmatrix's 4.1.0 export lacks the
     # BASE-TYPE-ENCODING cantools requires. Scaling, ranges and cycle times do not survive
     # either version (docs/guide/can-contract.md, E2E parameters).
+    # AUTOSAR 3.2.3 has no CAN FD: canmatrix writes the secured FD frames with two RX
+    # behaviours, which cantools refuses; they are left out of this export
     matrix = canmatrix.formats.loadp_flat(str(default_dbc_path()))
+    for name in SECURED:
+        matrix.del_frame(matrix.frame_by_name(name))
     api_out = tmp_path / "api.arxml"
     canmatrix.formats.dumpp({"": matrix}, str(api_out), arVersion="3.2.3")
     cli_out = tmp_path / "cli.arxml"
     canconvert = Path(sys.executable).with_name("canconvert")  # installed with canmatrix
-    subprocess.run([str(canconvert), "--arxmlExportVersion", "3.2.3", str(default_dbc_path()),
+    subprocess.run([str(canconvert), "--arxmlExportVersion", "3.2.3",
+                    f"--deleteFrame={','.join(SECURED)}", str(default_dbc_path()),
                     str(cli_out)], check=True, capture_output=True, timeout=120)
+    db = cantools.database.Database([m for m in db.messages if m.name not in SECURED])
     # canmatrix's export drops multiplexing: the pack frames' cell signals then overlap,
     # which strict loading refuses; every layout survives (docs/guide/can-contract.md, which
     # formats keep what)

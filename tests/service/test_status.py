@@ -42,4 +42,13 @@ def test_tracking_with_hysteresis():
 
 
 def test_status_values_are_the_dbc_enum():
-    assert [s.value for s in Status] == list(range(8))
+    assert [s.value for s in Status] == list(range(9))
+
+
+def test_auth_failure_outranks_everything_but_a_fault():
+    logic = StatusLogic(0.02)
+    logic.auth_failure = True
+    assert update(logic, stale=True, conflict=True) == Status.AUTH_FAILURE
+    assert update(logic, fault=True) == Status.FAULT
+    logic.auth_failure = False
+    assert update(logic, stale=True) == Status.INPUT_STALE

@@ -1,0 +1,121 @@
+"""bms_node.service.auth: the gate in front of the node (frames in, authentic frames or a
+counted rejection out), its alarm, its freshness file, BMS_DiagAuth, and the security
+section of node.yaml."""
+
+import os
+
+import can
+import pytest
+import yaml
+
+from bms_node.can.codec import BmsCodec, Measurement, Status, default_dbc_path
+from bms_node.can.secoc import Signer
+from bms_node.can.secoc_files import KeyFileError, read_freshness
+from bms_node.service import config as node_config
+from bms_node.service.auth import ALARM_HOLD_S, AuthGate, load_gate
+from bms_node.service.config import ConfigError, SecurityConfig
+from bms_node.service.status import StatusLogic
+
+KEY = bytes(range(16))
+
+
+@pytest.fixture
+def codec():
+    return BmsCodec()
+
+
+def _gate(tmp_path, latest=None, key=KEY):
+    key_file = tmp_path / "pack.key"
+    key_file.write_text(key.hex() + "\n")
+    key_file.chmod(0o600)
+    if latest is not None:
+        from bms_node.can.secoc_files import write_freshness
+        write_freshness(tmp_path / "daemon.freshness", latest)
+    sec = SecurityConfig(True, key_file, None, tmp_path / "daemon.freshness")
+    return load_gate(default_dbc_path(), sec, None, {"PACK_Measurement": 288})
+
+
+def _secured(signer, frame):
+    return can.Message(arbitration_id=289, is_extended_id=False, is_fd=True,
+                       data=signer.secure(289, frame.data), timestamp=12.5)
+
+
+def test_verified_frame_comes_out_as_the_authentic_frame(tmp_path, codec):
+    gate, signer = _gate(tmp_path), Signer(KEY)
+    plain = codec.encode_measurement(Measurement(3, -12.5, 3.3))
+    out = gate.admit(_secured(signer, plain), 1.0)
+    assert out is not None
+    assert (out.arbitration_id, bytes(out.data), out.is_fd, out.timestamp) == (
+        288, bytes(plain.data), False, 12.5)
+    assert codec.decode_measurement(out) == codec.decode_measurement(plain)
+    assert gate.receive_ids == [288, 289]
+    error = can.Message(is_error_frame=True, arbitration_id=0x40)
+    assert gate.admit(error, 1.0) is error  # bus errors are the node's business
+
+
+def test_plain_forged_and_replayed_frames_are_counted_and_raise_the_alarm(tmp_path, codec):
+    gate, signer = _gate(tmp_path), Signer(KEY)
+    status = StatusLogic(0.02)
+    gate.bind(status)
+    plain = codec.encode_measurement(Measurement(0, -100.0, 3.3))
+    good = _secured(signer, plain)
+    assert gate.admit(good, 0.0) is not None
+    assert gate.admit(plain, 0.1) is None  # the plain frame: unauthenticated
+    forged = _secured(Signer(os.urandom(16), {289: 2}), plain)
+    assert gate.admit(forged, 0.2) is None
+    assert not status.auth_failure  # two rejections: not yet a burst
+    assert gate.admit(good, 0.3) is None  # a replay
+    assert status.auth_failure and gate.alarmed(0.3)
+    assert dict(gate.rejected) == {"unauthenticated": 1, "mac": 1, "stale": 1}
+    gate.on_tick(0.3 + ALARM_HOLD_S + 0.01)
+    assert not status.auth_failure
+    assert status.update(fault=False, stale=True, rejected_while_stale=False,
+                         initialized=True, soc_std=0.1) == Status.INPUT_STALE
+    (diag,) = gate.on_tick(5.0)
+    name, values = BmsCodec(messages=("BMS_DiagAuth",)).decode(diag)
+    assert name == "BMS_DiagAuth"
+    assert (values["RejUnauth"], values["RejMac"], values["RejStale"], values["RejWindow"],
+            values["AuthKey"]) == (1, 1, 1, 0, 1)
+
+
+def test_freshness_survives_a_restart_of_the_gate(tmp_path, codec):
+    signer = Signer(KEY)
+    frames = [_secured(signer, codec.encode_measurement(Measurement(k, 1.0, 3.3)))
+              for k in range(4)]
+    gate = _gate(tmp_path)
+    for f in frames[:3]:
+        assert gate.admit(f, 0.0) is not None
+    gate.close()
+    assert read_freshness(tmp_path / "daemon.freshness") == {289: 3}
+    again = _gate(tmp_path)
+    assert [again.admit(f, 1.0) is not None for f in frames] == [False, False, False, True]
+    assert again.rejected["stale"] == 3
+
+
+def test_key_file_readable_by_others_is_refused(tmp_path):
+    key_file = tmp_path / "pack.key"
+    key_file.write_text(KEY.hex() + "\n")
+    key_file.chmod(0o644)
+    sec = SecurityConfig(True, key_file, None, tmp_path / "f")
+    with pytest.raises(KeyFileError, match="mode 0644"):
+        load_gate(default_dbc_path(), sec, None, {"PACK_Measurement": 288})
+
+
+def _cfg(text, tmp_path):
+    base = "{cell: lfp-8ah, estimator: ekpf-dpr, dbc: bms, "
+    return node_config.from_dict(yaml.safe_load(base + text + "}"), "node.yaml", tmp_path)
+
+
+def test_security_section(tmp_path):
+    assert _cfg("security: off", tmp_path).security == SecurityConfig()
+    cfg = _cfg("state_file: s.json, security: {mode: on, key_file: k}", tmp_path)
+    assert (cfg.security.enabled, cfg.security.key_file) == (True, tmp_path / "k")
+    for text, match in (
+            ("security: on", "security.key_file': missing"),
+            ("security: {mode: on, key_file: k}", "security.freshness_file': missing"),
+            ("security: {mode: yes please}", "security.mode': expected on or off"),
+            ("security: {mode: on, key_credential: a/b, state_file: s}", "unknown key"),
+            ("state_file: s, security: {mode: on, key_credential: ../k}", "not a path"),
+            ("security: {freshness_window: 0}", "freshness_window': must be in")):
+        with pytest.raises(ConfigError, match=match):
+            _cfg(text, tmp_path)

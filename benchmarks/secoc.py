@@ -19,6 +19,7 @@ samples after a warm-up, as a share of one core. Run from the repository root::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import signal
 import statistics
@@ -64,19 +65,15 @@ def frame_costs(frames: int, repeats: int) -> dict[str, float]:
         results["admit"].append(time.perf_counter() - t)
         t = time.perf_counter()
         for p in payloads:
-            try:
+            with contextlib.suppress(secoc.AuthError):
                 verifier.verify(289, p)
-            except secoc.AuthError:
-                pass
         results["replay"].append(time.perf_counter() - t)
         forged = [p[:12] + os.urandom(8) for p in payloads]
         t = time.perf_counter()
         for p in forged:
-            try:
+            with contextlib.suppress(secoc.AuthError):
                 verifier.verify(289, p[:8] + (r * frames + 2 * frames + 5).to_bytes(4, "little")
                                 + p[12:])
-            except secoc.AuthError:
-                pass
         results["forged"].append(time.perf_counter() - t)
     return {k: 1e6 * statistics.median(v) / frames for k, v in results.items()}
 

@@ -67,7 +67,7 @@ def test_wrong_key_and_key_rotation():
     rotating = Verifier([KEY, OTHER])
     assert rotating.verify(DATA_ID, old.secure(DATA_ID, PDU)).key_index == 0
     assert rotating.verify(DATA_ID, new.secure(DATA_ID, PDU)).key_index == 1
-    with pytest.raises(ValueError, match="1..2 keys"):
+    with pytest.raises(ValueError, match=r"1\.\.2 keys"):
         Verifier([KEY, OTHER, KEY])
 
 
@@ -131,7 +131,7 @@ def test_key_file_one_or_two_keys_owner_only(tmp_path):
 def test_credential_path_needs_systemd(tmp_path):
     assert credential_path("pack.key", {"CREDENTIALS_DIRECTORY": str(tmp_path)}) == (
         tmp_path / "pack.key")
-    with pytest.raises(KeyFileError, match="LoadCredential=pack.key:PATH"):
+    with pytest.raises(KeyFileError, match=r"LoadCredential=pack\.key:PATH"):
         credential_path("pack.key", {})
 
 

@@ -12,7 +12,7 @@ from bms_node.can.codec import BmsCodec, Measurement, Status, default_dbc_path
 from bms_node.can.secoc import Signer
 from bms_node.can.secoc_files import KeyFileError, read_freshness
 from bms_node.service import config as node_config
-from bms_node.service.auth import ALARM_HOLD_S, AuthGate, load_gate
+from bms_node.service.auth import ALARM_HOLD_S, load_gate
 from bms_node.service.config import ConfigError, SecurityConfig
 from bms_node.service.status import StatusLogic
 

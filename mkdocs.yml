@@ -70,6 +70,7 @@ nav:
       - Signal map: guide/signal-map.md
       - A pack of series cells: guide/pack.md
       - Robustness and statuses: guide/robustness.md
+      - Authenticated inputs: guide/security.md
       - Deployment with systemd: guide/deployment.md
       - Fleet back-testing on Dask: guide/fleet.md
   - Model and identification: model.md

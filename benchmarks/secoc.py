@@ -78,6 +78,35 @@ def frame_costs(frames: int, repeats: int) -> dict[str, float]:
     return {k: 1e6 * statistics.median(v) / frames for k, v in results.items()}
 
 
+def frame_bits(data_bytes: int, fd: bool) -> tuple[int, int]:
+    """Worst-case bits of an 11-bit-ID data frame (ISO 11898-1): (at the nominal rate, in a
+    CAN FD data phase). Classic: SOF, ID, RTR, IDE, r0, DLC, data, CRC-15 stuffed, then CRC
+    delimiter, ACK, EOF, IFS. CAN FD: SOF, ID, RRS, IDE, FDF, res, BRS stuffed (nominal);
+    ESI, DLC, data stuffed, stuff count and CRC-17/21 with fixed stuff bits (data phase);
+    then delimiter, ACK, EOF, IFS (nominal)."""
+    tail = 1 + 2 + 7 + 3
+    if not fd:
+        stuffed = 1 + 11 + 1 + 1 + 1 + 4 + 8 * data_bytes + 15
+        return stuffed + (stuffed - 1) // 4 + tail, 0
+    arbitration = 17 + 16 // 4
+    data = 1 + 4 + 8 * data_bytes
+    crc = 4 + (17 if data_bytes <= 16 else 21)
+    return arbitration + tail, data + data // 4 + crc + -(-crc // 4)
+
+
+def bus_times_ms(pdus: int, nominal_bps: float = 500e3, data_bps: float = 2e6
+                 ) -> dict[str, float]:
+    """Bus time (ms) of one sample of ``pdus`` 8-byte PDUs per scheme."""
+    def ms(bits: tuple[int, int], rate: float) -> float:
+        return 1e3 * (bits[0] / nominal_bps + bits[1] / rate)
+
+    classic = ms(frame_bits(8, False), data_bps)
+    secured = frame_bits(8 + 4 + 8, True)
+    return {"plain classic": pdus * classic, "classic + companion per PDU": 2 * pdus * classic,
+            "CAN FD 20 bytes, bit-rate switch": pdus * ms(secured, data_bps),
+            "CAN FD 20 bytes, no bit-rate switch": pdus * ms(secured, nominal_bps)}
+
+
 def _cpu_s(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
@@ -89,7 +118,7 @@ def daemon_cpu(cells: int, security: bool, seconds: float, work: Path) -> float:
     if not key.exists():
         key.write_text(os.urandom(16).hex() + "\n")
         key.chmod(0o600)
-    text = (ROOT / "config" / "node.yaml").read_text()
+    text = (ROOT / "config" / "node.yaml").read_text().split("\nsecurity:")[0] + "\n"
     if cells > 1:
         text += f"pack:\n  cells: {cells}\n"
     if security:
@@ -126,6 +155,7 @@ def main() -> int:
     f = sub.add_parser("frame", help="µs per secured frame")
     f.add_argument("--frames", type=int, default=20000)
     f.add_argument("--repeats", type=int, default=7)
+    sub.add_parser("bus", help="bus time per 96-cell sample, per scheme (computed)")
     c = sub.add_parser("cpu", help="daemon CPU share at 10 Hz (needs vcan0)")
     c.add_argument("--seconds", type=float, default=60.0)
     c.add_argument("--cells", type=int, nargs="+", default=[1, 96])
@@ -137,6 +167,12 @@ def main() -> int:
               f"{costs['admit']:.2f} µs (AuthGate.admit, frame in -> authentic frame out)")
         print(f"rejected replay: {costs['replay']:.2f} µs; forged frame (MAC computed, "
               f"rejected): {costs['forged']:.2f} µs")
+        return 0
+    if args.what == "bus":
+        pdus = 1 + 32  # PACK_Measurement and 32 PACK_CellVoltage groups of 96 cells
+        for scheme, ms in bus_times_ms(pdus).items():
+            print(f"{scheme:36s} {ms:5.1f} ms per sample = {ms:4.1f} % of the bus "
+                  "at 10 Hz (500 kbit/s, FD data 2 Mbit/s)")
         return 0
     with tempfile.TemporaryDirectory(prefix="secoc-bench-") as tmp:
         for cells in args.cells:

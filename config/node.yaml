@@ -37,3 +37,9 @@ current_sensor:                # calibration: the estimator gets (reading - offs
   gain: 1.0                    # reading / true current
 status:
   tracking_soc_std: 0.02       # SOC 1σ (fraction) at or below which status is tracking
+security:                      # input authentication, SecOC-style (docs/guide/security.md)
+  mode: off                    # on: only secured pack frames (CAN FD, AES-128-CMAC, freshness) are used
+  key_file: null               # the pack node's key(s): 32 hex digits a line, 1 or 2 (a rotation), mode 0600
+  key_credential: null         # or a systemd credential's name (LoadCredential=NAME:PATH in the unit)
+  freshness_file: null         # latest accepted freshness per data ID; null: beside state_file (.freshness)
+  freshness_window: 16777216   # largest forward jump of the pack's freshness counter accepted (frames)

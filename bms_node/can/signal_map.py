@@ -15,6 +15,7 @@ one cell and whether the frame is E2E protected::
     sample_period_s: 0.1              # default: the message's GenMsgCycleTime
     current_unit: A                   # default: the DBC signal's unit (A or mA)
     voltage_unit: V                   # default: the DBC signal's unit (V or mV)
+    secured_message: BMS_PackStatusSec  # security on: the SecOC-secured frame carrying it
 
 :class:`MappedInput` decodes such frames into one cell's :class:`Measurement` (A, positive =
 charge; V), so input limits, the current-sensor calibration and the estimator all work per
@@ -42,7 +43,8 @@ SIGNS = {"charge-positive": 1.0, "discharge-positive": -1.0}
 CURRENT_UNITS = {"A": 1.0, "mA": 1e-3}
 VOLTAGE_UNITS = {"V": 1.0, "mV": 1e-3}
 KEYS = ("dbc", "message", "current", "current_sign", "pack_voltage", "cell_voltage", "series",
-        "parallel", "e2e", "e2e_data_id", "sample_period_s", "current_unit", "voltage_unit")
+        "parallel", "e2e", "e2e_data_id", "sample_period_s", "current_unit", "voltage_unit",
+        "secured_message")
 MAX_CELLS = 1000  # series or parallel
 PERIOD_BOUNDS_S = (0.001, 60.0)  # as node.yaml's timing.sample_period_s
 MAX_MAP_BYTES = 1 << 16
@@ -70,6 +72,8 @@ class SignalMap:
     voltage_unit: str | None = None
     dbc: Path | None = None
     source: str = "<memory>"
+    #: the secured frame (layout of bms_node.can.secoc) carrying ``message``; None: none
+    secured_message: str | None = None
 
 
 def _fail(source: str, key: str, message: str) -> SignalMapError:
@@ -140,7 +144,8 @@ def from_dict(data: Any, source: str = "<memory>", base: Path | None = None) -> 
         voltage=text(voltages[0]), voltage_is_pack=voltages[0] == "pack_voltage",
         series=count("series"), parallel=count("parallel"), e2e=enabled, e2e_data_id=data_id,
         sample_period_s=period, current_unit=data.get("current_unit"),
-        voltage_unit=data.get("voltage_unit"), dbc=dbc_path, source=source)
+        voltage_unit=data.get("voltage_unit"), dbc=dbc_path, source=source,
+        secured_message=text("secured_message") if "secured_message" in data else None)
 
 
 def load_signal_map(path: str | Path) -> SignalMap:

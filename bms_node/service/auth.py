@@ -39,6 +39,7 @@ from bms_node.can.secoc_files import (
     read_freshness,
     write_freshness,
 )
+from bms_node.can.signal_map import SignalMap, SignalMapError
 from bms_node.service.config import SecurityConfig
 from bms_node.service.logs import RateLimitedLog
 from bms_node.service.status import StatusLogic
@@ -250,11 +251,29 @@ class AuthGate:
             log.error("%s", exc)
 
 
+def input_pdus(dbc: Path, inputs: Mapping[str, int], smap: SignalMap | None
+               ) -> list[SecuredPdu]:
+    """The secured messages for the input messages ``inputs`` (name -> ID): those of
+    :data:`SECURED_MESSAGES` in ``dbc``, or with a signal map its ``secured_message`` in
+    the map's DBC. :raises DbcError, SignalMapError: naming the file (and key)."""
+    if smap is None:
+        db = load_dbc(dbc)
+        return [secured_pdu(db, dbc, secured, inputs[authentic])
+                for secured, authentic in SECURED_MESSAGES.items() if authentic in inputs]
+    if smap.secured_message is None or smap.dbc is None:
+        raise SignalMapError(f"{smap.source}: key 'secured_message': missing: security on "
+                             f"needs the secured frame that carries {smap.message}")
+    db = load_dbc(smap.dbc, strict=False, database_format=None)
+    try:
+        return [secured_pdu(db, smap.dbc, smap.secured_message, inputs[smap.message])]
+    except DbcError as exc:
+        raise SignalMapError(f"{smap.source}: key 'secured_message': {exc}") from None
+
+
 def load_gate(dbc: Path, security: SecurityConfig, state_file: Path | None,
-              inputs: Mapping[str, int]) -> AuthGate:
-    """The gate for ``security`` (``enabled``): keys from its key file or credential,
-    freshness from its file, the secured messages of ``dbc`` for the authentic messages
-    ``inputs`` (name -> ID).
+              pdus: list[SecuredPdu]) -> AuthGate:
+    """The gate for ``security`` (``enabled``) over ``pdus``: keys from its key file or
+    credential, freshness from its file, BMS_DiagAuth from ``dbc``.
 
     :raises KeyFileError, FreshnessFileError, DbcError: one line naming the file.
     """
@@ -267,9 +286,6 @@ def load_gate(dbc: Path, security: SecurityConfig, state_file: Path | None,
         key_path = security.key_file
         source = str(key_path)
     keys = load_keys(key_path)
-    db = load_dbc(dbc)
-    pdus = [secured_pdu(db, dbc, secured, inputs[authentic])
-            for secured, authentic in SECURED_MESSAGES.items() if authentic in inputs]
     store = freshness_path(state_file, security.freshness_file)
     latest = read_freshness(store) if store is not None else {}
     return AuthGate(pdus, keys, source, latest, security.freshness_window, store,

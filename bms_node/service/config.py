@@ -301,7 +301,7 @@ def from_dict(data: Any, source: str = "<memory>", base: Path | None = None) -> 
 
 def _security(source: str, data: Any, base: Path) -> SecurityConfig:
     """The ``security`` section: ``off``/``on``, or a mapping of :data:`SECURITY_KEYS`."""
-    if isinstance(data, bool):
+    if isinstance(data, bool | str):
         data = {"mode": data}
     if not isinstance(data, Mapping):
         raise _fail(source, "security", f"expected off, on or a mapping, got {short(data)}")
@@ -310,6 +310,8 @@ def _security(source: str, data: Any, base: Path) -> SecurityConfig:
             raise _fail(source, f"security.{key}", f"unknown key (allowed: "
                         f"{', '.join(SECURITY_KEYS)})")
     mode = data.get("mode", False)
+    if isinstance(mode, str) and mode.lower() in ("on", "off"):  # quoted, or YAML 1.2
+        mode = mode.lower() == "on"
     if not isinstance(mode, bool):
         raise _fail(source, "security.mode", f"expected on or off, got {short(mode)}")
     values: dict[str, Any] = {"enabled": mode}
@@ -470,9 +472,6 @@ def _validate_security(cfg: NodeConfig) -> None:
     if sec.freshness_file is None and cfg.state_file is None:
         raise _fail(src, "security.freshness_file", "missing: security on keeps the latest "
                     "accepted freshness in freshness_file (or beside state_file)")
-    if cfg.signal_map is not None:
-        raise _fail(src, "signal_map", "not supported with security on yet (the secured "
-                    "frames are dbc/bms.dbc's); remove it or turn security off")
 
 
 MAX_CONFIG_BYTES = 1 << 20

@@ -135,7 +135,9 @@ class Daemon:
         if isinstance(self.codec, PackCodec):
             inputs[CELL_VOLTAGE] = self.codec.frame_id(CELL_VOLTAGE)
         #: input authentication (security: on), in front of the node; None: off
-        self.auth = (auth.load_gate(cfg.dbc, cfg.security, cfg.state_file, inputs)
+        smap = self.decoder.map if isinstance(self.decoder, MappedInput) else None
+        self.auth = (auth.load_gate(cfg.dbc, cfg.security, cfg.state_file,
+                                    auth.input_pdus(cfg.dbc, inputs, smap))
                      if cfg.security.enabled else None)
         self.estimator = make_estimator()
         self.node: EstimatorNode | PackEstimatorNode | None = None

@@ -12,7 +12,7 @@ from bms_node.can.codec import BmsCodec, Measurement, Status, default_dbc_path
 from bms_node.can.secoc import Signer
 from bms_node.can.secoc_files import KeyFileError, read_freshness
 from bms_node.service import config as node_config
-from bms_node.service.auth import ALARM_HOLD_S, load_gate
+from bms_node.service.auth import ALARM_HOLD_S, input_pdus, load_gate
 from bms_node.service.config import ConfigError, SecurityConfig
 from bms_node.service.status import StatusLogic
 
@@ -32,7 +32,8 @@ def _gate(tmp_path, latest=None, key=KEY):
         from bms_node.can.secoc_files import write_freshness
         write_freshness(tmp_path / "daemon.freshness", latest)
     sec = SecurityConfig(True, key_file, None, tmp_path / "daemon.freshness")
-    return load_gate(default_dbc_path(), sec, None, {"PACK_Measurement": 288})
+    return load_gate(default_dbc_path(), sec, None,
+                     input_pdus(default_dbc_path(), {"PACK_Measurement": 288}, None))
 
 
 def _secured(signer, frame):
@@ -98,7 +99,7 @@ def test_key_file_readable_by_others_is_refused(tmp_path):
     key_file.chmod(0o644)
     sec = SecurityConfig(True, key_file, None, tmp_path / "f")
     with pytest.raises(KeyFileError, match="mode 0644"):
-        load_gate(default_dbc_path(), sec, None, {"PACK_Measurement": 288})
+        load_gate(default_dbc_path(), sec, None, [])
 
 
 def _cfg(text, tmp_path):
@@ -119,3 +120,45 @@ def test_security_section(tmp_path):
             ("security: {freshness_window: 0}", "freshness_window': must be in")):
         with pytest.raises(ConfigError, match=match):
             _cfg(text, tmp_path)
+
+
+FD_ENUM = ",".join(['"StandardCAN"', '"ExtendedCAN"', '"reserved"', '"J1939PG"',
+                    *['"reserved"'] * 10, '"StandardCAN_FD"', '"ExtendedCAN_FD"'])
+VEHICLE_DBC = f'''VERSION ""
+NS_ :
+BS_:
+BU_: PACK BMS
+BO_ 420 PackStatus: 8 PACK
+ SG_ PackCurrent : 0|16@1- (0.1,0) [-3276.8|3276.7] "A" BMS
+ SG_ PackVoltage : 16|16@1+ (0.01,0) [0|655.35] "V" BMS
+BO_ 421 PackStatusSec: 20 PACK
+ SG_ Sec_PDU : 0|64@1+ (1,0) [0|18446744073709551615] "" BMS
+ SG_ Sec_Freshness : 64|32@1+ (1,0) [0|4294967295] "" BMS
+ SG_ Sec_MAC : 96|64@1+ (1,0) [0|18446744073709551615] "" BMS
+BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;
+BA_DEF_ BO_ "SecOCDataID" INT 0 65535;
+BA_DEF_ BO_ "VFrameFormat" ENUM {FD_ENUM};
+BA_DEF_DEF_ "GenMsgCycleTime" 0;
+BA_DEF_DEF_ "SecOCDataID" 0;
+BA_DEF_DEF_ "VFrameFormat" "StandardCAN";
+BA_ "GenMsgCycleTime" BO_ 420 100;
+BA_ "SecOCDataID" BO_ 421 4200;
+BA_ "VFrameFormat" BO_ 421 14;
+'''
+
+
+def test_a_vehicles_own_secured_frame_through_the_signal_map(tmp_path):
+    from bms_node.can.signal_map import SignalMapError, from_dict
+
+    (tmp_path / "vehicle.dbc").write_text(VEHICLE_DBC)
+    base = {"dbc": "vehicle.dbc", "message": "PackStatus", "current": "PackCurrent",
+            "current_sign": "charge-positive", "cell_voltage": "PackVoltage"}
+    smap = from_dict({**base, "secured_message": "PackStatusSec"}, "map.yaml", tmp_path)
+    (pdu,) = input_pdus(default_dbc_path(), {"PackStatus": 420}, smap)
+    assert (pdu.frame_id, pdu.data_id, pdu.authentic_id) == (421, 4200, 420)
+    with pytest.raises(SignalMapError, match=r"map\.yaml: key 'secured_message': missing"):
+        input_pdus(default_dbc_path(), {"PackStatus": 420}, from_dict(base, "map.yaml",
+                                                                        tmp_path))
+    wrong = from_dict({**base, "secured_message": "PackStatus"}, "map.yaml", tmp_path)
+    with pytest.raises(SignalMapError, match="expected a CAN FD frame of 20 bytes"):
+        input_pdus(default_dbc_path(), {"PackStatus": 420}, wrong)

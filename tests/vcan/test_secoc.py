@@ -122,7 +122,8 @@ def test_forged_replayed_and_wrongly_signed_frames_never_step(tmp_path, vcan_cha
     key, wrong = _key(tmp_path / "pack.key"), _key(tmp_path / "other.key")
     sim_fresh, daemon_fresh = tmp_path / "sim.freshness", tmp_path / "daemon.freshness"
     config = tmp_path / "node.yaml"
-    config.write_text((ROOT / "config" / "node.yaml").read_text() + f"pack:\n  cells: {CELLS}\n"
+    shipped = (ROOT / "config" / "node.yaml").read_text().split("\nsecurity:")[0]
+    config.write_text(shipped + f"\npack:\n  cells: {CELLS}\n"
                       f"security:\n  mode: on\n  key_file: {key}\n  freshness_file: "
                       f"{daemon_fresh}\n")
     earlier = tmp_path / "earlier.log"

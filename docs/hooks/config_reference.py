@@ -182,6 +182,17 @@ def node_section() -> str:
             _table(("key", "type", "default"), [(f"`{f.name}`", _type(f), _value(_default(f)))
                                                 for f in dataclasses.fields(node.PackConfig)]),
             "", f"`cells` is at most {node.MAX_PACK_CELLS}.", "",
+            "### `security`", "", _doc(node.SecurityConfig), ""]
+    security = shipped.get("security", {})
+    rows = []
+    for f in dataclasses.fields(node.SecurityConfig):
+        key = "mode" if f.name == "enabled" else f.name
+        rows.append((f"`{key}`", _type(f), _value(_default(f)),
+                     _value(security.get(key, "(absent)")),
+                     f"[1, {node.MAX_FRESHNESS_WINDOW}]" if key == "freshness_window" else "",
+                     comments.get(f"security.{key}", "")))
+    out += [_table(("key", "type", "default", "shipped", "accepted", "shipped file's comment"),
+                   rows), "",
             f"`log_level` is one of {', '.join(node.LOG_LEVELS)}. "
             f"`current_sensor`: {_doc(CurrentSensor)}", ""]
     return "\n".join(out)

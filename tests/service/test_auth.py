@@ -162,3 +162,29 @@ def test_a_vehicles_own_secured_frame_through_the_signal_map(tmp_path):
     wrong = from_dict({**base, "secured_message": "PackStatus"}, "map.yaml", tmp_path)
     with pytest.raises(SignalMapError, match="expected a CAN FD frame of 20 bytes"):
         input_pdus(default_dbc_path(), {"PackStatus": 420}, wrong)
+
+
+@pytest.mark.parametrize("case", ["mode 0644", "missing file", "no key configured"])
+def test_bms_node_run_refuses_a_bad_key_with_one_line_and_exit_78(tmp_path, case):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    key = tmp_path / "pack.key"
+    if case != "missing file":
+        key.write_text(KEY.hex() + "\n")
+        key.chmod(0o644 if case == "mode 0644" else 0o600)
+    security = ("security: on\n" if case == "no key configured" else
+                f"security:\n  mode: on\n  key_file: {key}\n  freshness_file: {tmp_path / 'f'}\n")
+    shipped = (Path(node_config.__file__).parents[2] / "config" / "node.yaml").read_text()
+    config = tmp_path / "node.yaml"
+    config.write_text(shipped.split("\nsecurity:")[0] + "\n" + security)
+    done = subprocess.run([str(Path(sys.executable).with_name("bms-node")), "run", "--config",
+                           str(config), "--interface", "virtual", "--channel", "secoc-test"],
+                          capture_output=True, text=True, timeout=120)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 78 and len(lines) == 1, done.stderr
+    expected = {"mode 0644": f"{key}: key file is accessible by group or others (mode 0644)",
+                "missing file": f"{key}: no such key file",
+                "no key configured": "key 'security.key_file': missing"}[case]
+    assert expected in lines[0]

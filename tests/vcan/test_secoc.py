@@ -181,19 +181,24 @@ def test_forged_replayed_and_wrongly_signed_frames_never_step(tmp_path, vcan_cha
         wait_for(lambda: watch.of("BMS_DiagAuth", time.time() - 0.3)[-1][1]["RejStale"]
                  == recorded, 5, "every replayed frame counted stale", [daemon])
 
-        # (c) the pack node restarts from its own freshness file
+        # (c) the pack node restarts from its own freshness file: its very first sample is
+        # accepted (and stepped: the first BMS_Diag after it counts 1), no frame rejected
+        rejected = {k: v for k, v in watch.of("BMS_DiagAuth")[-1][1].items()
+                    if k.startswith("Rej")}
         began = time.time()
         _sim(procs, key, sim_fresh, 5.0)
         time.sleep(0.3)
         first = watch.of("PACK_MeasurementSec", began)[0][0]
-        stepped = [t for t, s in watch.of("BMS_Diag", began) if s["RxAccepted"] >= 1]
-        print(f"(c) first sample of the restarted pack node stepped {stepped[0] - first:.3f} s "
-              "after its first frame")
-        assert stepped[0] - first <= ONE_CYCLE_S
+        t, diag = next((t, s) for t, s in watch.of("BMS_Diag", began) if s["RxAccepted"] >= 1)
+        print(f"(c) the restarted pack node's first sample published {t - first:.3f} s after "
+              f"its first frame (the daemon's first estimator step: {diag['StepTime']} µs)")
+        assert diag["RxAccepted"] == 1
         assert watch.of("BMS_Diag")[-1][1]["RxAccepted"] == 50
+        assert {k: v for k, v in watch.of("BMS_DiagAuth")[-1][1].items()
+                if k.startswith("Rej")} == rejected
 
         # (d) a pack node signing with another key
-        _sim(procs, wrong, tmp_path / "other.freshness", 3.0)
+        _sim(procs, wrong, sim_fresh, 3.0)  # the pack node, its counter, another key
         time.sleep(0.5)
         assert watch.of("BMS_Diag")[-1][1]["RxAccepted"] == 50
         log2 = _stop(daemon)

@@ -173,10 +173,11 @@ class AuthGate:
             self._reject(exc, pdu, now_s)
             return None
         self.accepted += 1
-        self.key_used = verified.key_index + 1
-        if verified.key_index and self.accepted == 1:
-            log.info("%s: verified under the second key of %s (a key rotation)", pdu.name,
+        key = verified.key_index + 1
+        if key != self.key_used:  # the first frame, or the sender switched keys (a rotation)
+            log.info("%s: verified under key %d of %d of %s", pdu.name, key, self._keys,
                      self.key_source)
+            self.key_used = key
         return can.Message(arbitration_id=pdu.authentic_id, is_extended_id=False,
                            data=verified.pdu, timestamp=frame.timestamp, check=False)
 

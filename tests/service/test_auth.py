@@ -188,3 +188,23 @@ def test_bms_node_run_refuses_a_bad_key_with_one_line_and_exit_78(tmp_path, case
                 "missing file": f"{key}: no such key file",
                 "no key configured": "key 'security.key_file': missing"}[case]
     assert expected in lines[0]
+
+
+def test_key_rotation_two_keys_valid_during_the_switch(tmp_path, codec, caplog):
+    new_key = os.urandom(16)
+    key_file = tmp_path / "pack.key"
+    key_file.write_text(f"{KEY.hex()}\n{new_key.hex()}  # the next key\n")
+    key_file.chmod(0o600)
+    sec = SecurityConfig(True, key_file, None, tmp_path / "daemon.freshness")
+    gate = load_gate(default_dbc_path(), sec, None,
+                     input_pdus(default_dbc_path(), {"PACK_Measurement": 288}, None))
+    plain = codec.encode_measurement(Measurement(1, 0.0, 3.3))
+    old, new = Signer(KEY), Signer(new_key, {289: 10})
+    with caplog.at_level("INFO", logger="bms_node.service.auth"):
+        assert gate.admit(_secured(old, plain), 0.0) is not None
+        assert gate.key_used == 1
+        assert gate.admit(_secured(new, plain), 0.1) is not None
+        assert gate.key_used == 2
+        assert gate.admit(_secured(old, plain), 0.2) is None  # the old sender's counter is behind
+    assert "verified under key 2 of 2" in caplog.text
+    assert gate.rejected["stale"] == 1

@@ -14,6 +14,10 @@ samples after a warm-up, as a share of one core. Run from the repository root::
 
     python benchmarks/secoc.py frame
     tools/vcan-sandbox .venv/bin/python benchmarks/secoc.py cpu --seconds 60
+    python benchmarks/secoc.py cpu --interface udp_multicast --channel 239.74.163.2
+
+(UDP multicast on the loopback carries the same CAN FD frames natively, where the kernel
+has no vcan: the User-Mode Linux sandbox's system calls cost 10-30x native ones.)
 """
 
 from __future__ import annotations
@@ -112,13 +116,16 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def daemon_cpu(cells: int, security: bool, seconds: float, work: Path) -> float:
+def daemon_cpu(cells: int, security: bool, seconds: float, work: Path,
+               interface: str = "socketcan", channel: str = "vcan0") -> float:
     """The daemon's CPU share (fraction of a core) at 10 Hz with ``cells`` cells."""
     key, config = work / "pack.key", work / f"node-{cells}-{security}.yaml"
     if not key.exists():
         key.write_text(os.urandom(16).hex() + "\n")
         key.chmod(0o600)
     text = (ROOT / "config" / "node.yaml").read_text().split("\nsecurity:")[0] + "\n"
+    text = text.replace("interface: socketcan", f"interface: {interface}").replace(
+        "channel: vcan0", f"channel: {channel}")
     if cells > 1:
         text += f"pack:\n  cells: {cells}\n"
     if security:
@@ -128,7 +135,8 @@ def daemon_cpu(cells: int, security: bool, seconds: float, work: Path) -> float:
     bindir = Path(sys.executable).parent
     daemon = subprocess.Popen([str(bindir / "bms-node"), "run", "--config", str(config),
                                "--log-level", "warning"], stderr=subprocess.DEVNULL)
-    sim_args = [str(bindir / "bms-sim"), "--profile", "udds", "--duration",
+    sim_args = [str(bindir / "bms-sim"), "--interface", interface, "--channel", channel,
+                "--profile", "udds", "--duration",
                 str(WARMUP_S + seconds + 5)]
     if cells > 1:
         sim_args += ["--cells", str(cells)]
@@ -159,6 +167,9 @@ def main() -> int:
     c = sub.add_parser("cpu", help="daemon CPU share at 10 Hz (needs vcan0)")
     c.add_argument("--seconds", type=float, default=60.0)
     c.add_argument("--cells", type=int, nargs="+", default=[1, 96])
+    c.add_argument("--interface", default="socketcan",
+                   help="python-can interface (udp_multicast: natively, without vcan)")
+    c.add_argument("--channel", default="vcan0", help="e.g. 239.74.163.2 for udp_multicast")
     args = p.parse_args()
     print(f"# benchmarks/secoc.py {args.what} at {code_version(ROOT)}")
     if args.what == "frame":
@@ -177,7 +188,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="secoc-bench-") as tmp:
         for cells in args.cells:
             for security in (False, True):
-                share = daemon_cpu(cells, security, args.seconds, Path(tmp))
+                share = daemon_cpu(cells, security, args.seconds, Path(tmp), args.interface,
+                                   args.channel)
                 print(f"cells {cells:3d}  security {'on ' if security else 'off'}  daemon CPU "
                       f"{100 * share:.2f} % of a core over {args.seconds:g} s at 10 Hz")
     return 0

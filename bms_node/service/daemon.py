@@ -134,8 +134,8 @@ class Daemon:
         inputs = {self.decoder.input_name: self.decoder.input_frame_id}
         if isinstance(self.codec, PackCodec):
             inputs[CELL_VOLTAGE] = self.codec.frame_id(CELL_VOLTAGE)
-        #: input authentication (security: on), in front of the node; None: off
         smap = self.decoder.map if isinstance(self.decoder, MappedInput) else None
+        #: input authentication (security: on), in front of the node; None: off
         self.auth = (auth.load_gate(cfg.dbc, cfg.security, cfg.state_file,
                                     auth.input_pdus(cfg.dbc, inputs, smap))
                      if cfg.security.enabled else None)

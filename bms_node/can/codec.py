@@ -49,7 +49,9 @@ E2E_SIGNALS = {MEASUREMENT: ("Meas_CRC", "Meas_Counter"), TRUTH: ("Truth_CRC", "
                "PACK_Temperature": ("PackT_CRC", "PackT_Counter"),
                "PACK_CellTemperature": ("CellT_CRC", "CellT_Counter"),
                "BMS_Temperature": ("BmsT_CRC", "BmsT_Counter"),
-               "SIM_ThermalTruth": ("ThermTruth_CRC", "ThermTruth_Counter")}
+               "SIM_ThermalTruth": ("ThermTruth_CRC", "ThermTruth_Counter"),
+               # input authentication (bms_node.service.auth)
+               "BMS_DiagAuth": ("DiagAuth_CRC", "DiagAuth_Counter")}
 #: The signals this code reads or writes, per message (besides the E2E ones).
 REQUIRED_SIGNALS = {
     MEASUREMENT: ("Current", "Voltage"), TRUTH: ("SOC_True", "Up_True"),
@@ -66,6 +68,7 @@ REQUIRED_SIGNALS = {
     "PACK_CellTemperature": ("CellT_Group",),
     "BMS_Temperature": ("BmsT_UsedMin", "BmsT_UsedMax", "BmsT_Status", "BmsT_Substituted"),
     "SIM_ThermalTruth": ("ThermTruth_Group",),
+    "BMS_DiagAuth": ("AuthKey", "RejUnauth", "RejMac", "RejStale", "RejWindow"),
 }
 
 
@@ -116,6 +119,7 @@ class Status(enum.IntEnum):
     FAULT = 5
     MODEL_MISMATCH = 6
     INPUT_CONFLICT = 7
+    AUTH_FAILURE = 8
 
 
 class FrameError(ValueError):

@@ -46,6 +46,7 @@ from bms_node.can.pack_codec import CELL_VOLTAGE, PackCodec
 from bms_node.can.signal_map import MappedInput, SignalMapError, load_signal_map
 from bms_node.estimation import noise
 from bms_node.estimation.kernel import PackEstimator
+from bms_node.service import auth
 from bms_node.service.collector import IdleCollector
 from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog
@@ -120,6 +121,14 @@ class Daemon:
         self._cell_ids = ([self.codec.frame_id(CELL_VOLTAGE)]
                           if isinstance(self.codec, PackCodec) else [])
         self.decoder = input_decoder(cfg, self.codec)
+        inputs = {self.decoder.input_name: self.decoder.input_frame_id}
+        if isinstance(self.codec, PackCodec):
+            inputs[CELL_VOLTAGE] = self.codec.frame_id(CELL_VOLTAGE)
+        smap = self.decoder.map if isinstance(self.decoder, MappedInput) else None
+        #: input authentication (security: on), in front of the node; None: off
+        self.auth = (auth.load_gate(cfg.dbc, cfg.security, cfg.state_file,
+                                    auth.input_pdus(cfg.dbc, inputs, smap))
+                     if cfg.security.enabled else None)
         self.estimator = make_estimator()
         self.node: Node | None = None
         self.bus: can.BusABC | None = None
@@ -172,6 +181,12 @@ class Daemon:
                  self.decoder.input_name, self.decoder.input_frame_id, pack,
                  self.cfg.estimator, self.cfg.cell, self.cfg.source)
         log.info("%s", noise.describe(self.estimator.config, self.estimator.cell))
+        if self.auth is None:
+            log.warning("security: off: input frames are not authenticated (E2E only); any "
+                        "node on the bus can send them")
+        else:
+            log.info("security: on: only SecOC-secured input frames (CAN FD, AES-CMAC) "
+                     "verified under %s are used", self.auth.key_source)
         if self._store is not None:
             self._saver = persistence.BackgroundSaver(self._store, self._on_save_error)
         try:
@@ -191,16 +206,23 @@ class Daemon:
                 self._saver.close()
             if self._store is not None:
                 self._store.release()
+            if self.auth is not None:
+                self.auth.close()
             systemd.stopping()
         if self.node is not None:
             log.info("stopped: %s", self.node.summary())
+        if self.auth is not None:
+            log.info("stopped: %s", self.auth.summary())
         return 0
 
     # --- start-up ---------------------------------------------------------------------
     def _open_bus(self) -> can.BusABC:
         bus_cfg = self.cfg.bus
-        bus = open_bus(bus_cfg.interface, bus_cfg.channel,
-                       [self.decoder.input_frame_id, *self._cell_ids])
+        inputs = [self.decoder.input_frame_id, *self._cell_ids]
+        if self.auth is not None:  # secured frames are CAN FD
+            bus = open_bus(bus_cfg.interface, bus_cfg.channel, self.auth.receive_ids, fd=True)
+        else:
+            bus = open_bus(bus_cfg.interface, bus_cfg.channel, inputs)
         sock = getattr(bus, "socket", None)
         wanted = bus_cfg.receive_buffer_bytes
         if wanted and isinstance(sock, socket.socket):
@@ -245,6 +267,8 @@ class Daemon:
                 loop.add_signal_handler(sig, self.stop)
         self.node = Node(self.estimator, self.codec, self.cfg, time.monotonic(), self.decoder)
         self._restore(self.node)
+        if self.auth is not None:
+            self.auth.bind(self.node.status_logic)
         self._send(self.node.publish_now(time.monotonic()))
         self._watch()
         if self._collector is not None:
@@ -273,6 +297,8 @@ class Daemon:
                 await asyncio.wait_for(self._stop.wait(), max(0.0, deadline - time.monotonic()))
             now = time.monotonic()
             publish = self.bus is not None and now >= self._send_retry_at
+            if self.auth is not None:
+                self._send(self.auth.on_tick(now, publish=publish))
             self._send(self.node.on_tick(now, publish=publish))
             self._collect_if_idle(now, COLLECT_WITHOUT_SAMPLES_S)
             feeder.tick(now)
@@ -426,6 +452,11 @@ class Daemon:
         assert self.node is not None
         node = self.node
         try:
+            if self.auth is not None:  # only authenticated frames go on to the node
+                verified = self.auth.admit(frame, now_s)
+                if verified is None:
+                    return
+                frame = verified
             accepted = node.diag.rx_accepted
             self._send(node.on_frame(frame, self._arrival_s(frame, now_s), newest))
             if (self._saver is not None and node.diag.rx_accepted != accepted

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
 import pkgutil
 import sys
 from pathlib import Path
 
-from bms_node import __version__, subparsers
+from bms_node import __version__, resources, subparsers
+from bms_node.evaluation.metrics import BAND_PCT, HOLD_S
 
 
 def output_problem(path: str | os.PathLike[str]) -> str | None:
@@ -36,6 +38,33 @@ def add_can_log_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--signal-map", type=Path, metavar="YAML",
                    help="which message/signals of the DBC are pack current and voltage, "
                         "sign, series/parallel count, E2E (docs/guide/signal-map.md)")
+
+
+def add_scoring_arguments(p: argparse.ArgumentParser) -> None:
+    """``--cell``, ``--soc0-est``, ``--seed``, ``--band``, ``--hold``: how ``evaluate`` and
+    ``fleet`` start the estimator and score its SOC (checked by :func:`scoring_problem`)."""
+    p.add_argument("--cell", type=Path, default=resources.cell_path(),
+                   help="cell parameter file (default: the shipped lfp-8ah)")
+    p.add_argument("--soc0-est", type=float, default=0.5,
+                   help="estimator's initial SOC (default 0.5, the paper's 50 %%)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the particle filter and of a simulated profile's sensor "
+                        "noise (default 0)")
+    p.add_argument("--band", type=float, default=BAND_PCT,
+                   help="convergence band in SOC %% (default %(default)s)")
+    p.add_argument("--hold", type=float, default=HOLD_S,
+                   help="time the error must stay in the band, s (default %(default)s)")
+
+
+def scoring_problem(args: argparse.Namespace) -> str | None:
+    """Why :func:`add_scoring_arguments`' values cannot be used, or None."""
+    if not 0.0 <= args.soc0_est <= 1.0:
+        return f"--soc0-est must be in [0, 1] (got {args.soc0_est})"
+    if not (math.isfinite(args.band) and args.band > 0) or not (
+            math.isfinite(args.hold) and args.hold >= 0):
+        return (f"--band must be finite and > 0 (got {args.band}) and --hold finite and "
+                f">= 0 (got {args.hold})")
+    return None
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import csv
 import gzip
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
@@ -60,12 +60,7 @@ class Recording:
             bad = np.flatnonzero(np.diff(block) <= 0)
             if bad.size:
                 r = start + int(bad[0])
-                raise RecordingError(
-                    f"{self.source}: time_s not strictly increasing at row {r + 3} "
-                    f"({self.time_s[r + 1]:g} s after {self.time_s[r]:g} s): time_s is each "
-                    "sample's own time; for a CAN log with bursty timestamps evaluate the "
-                    "log itself, which sequences its frames (docs/guide/signal-map.md, "
-                    "Reading CAN logs)")
+                raise not_increasing(self.source, r + 3, self.time_s[r], self.time_s[r + 1])
 
     def __len__(self) -> int:
         return len(self.time_s)
@@ -79,6 +74,16 @@ class Recording:
             self.time_s[start:stop], self.current_a[start:stop], self.voltage_v[start:stop],
             cut(self.soc_true), cut(self.up_true_v), cut(self.segment), self.source,
         )
+
+
+def not_increasing(source: str | Path, row: int, before_s: float,
+                   time_s: float) -> RecordingError:
+    """The error for a time at CSV row ``row`` that is not after the one before it."""
+    return RecordingError(
+        f"{source}: time_s not strictly increasing at row {row} ({time_s:g} s after "
+        f"{before_s:g} s): time_s is each sample's own time; for a CAN log with bursty "
+        "timestamps evaluate the log itself, which sequences its frames "
+        "(docs/guide/signal-map.md, Reading CAN logs)")
 
 
 def is_csv(path: str | Path) -> bool:
@@ -139,7 +144,9 @@ class _Columns:
         self.segment_at = index.get(names["segment"], -1)
         self.segment = np.empty(capacity, dtype=object) if self.segment_at >= 0 else None
         self._labels: dict[str, str] = {}  # one str object per distinct segment label
-        self.rows = 0
+        self.rows = 0  # rows held in the arrays
+        self.offset = 0  # rows of the file handed on by :meth:`take` before them
+        self.last_time_s: float | None = None  # time_s of the row before the arrays' first
 
     def add(self, chunk: list[list[str]]) -> None:
         """Parse and check rows ``chunk`` (the rows after the ones added so far)."""
@@ -147,12 +154,22 @@ class _Columns:
         if stop > len(self.values["time_s"]):
             raise RecordingError(f"{self.path}: changed while read (more rows than lines)")
         for key in self.keys:
-            self.values[key][start:stop] = self._parse(chunk, key, start)
+            self.values[key][start:stop] = self._parse(chunk, key, self.offset + start)
         time_s = self.values["time_s"]
-        steps = np.diff(time_s[max(0, start - 1):stop])
+        before = time_s[max(0, start - 1):start]
+        if not start and self.last_time_s is not None:
+            before = np.array([self.last_time_s])
+        first = self.offset + start - len(before)  # file row index of steps[0]'s start
+        steps = np.diff(np.concatenate((before, time_s[start:stop])))
+        back = np.flatnonzero(steps <= 0)
+        if back.size:
+            r = int(back[0])
+            earlier = before[r] if r < len(before) else time_s[start + r - len(before)]
+            raise not_increasing(self.path, first + r + 3, float(earlier),
+                                 float(time_s[start + r + 1 - len(before)]))
         big = np.flatnonzero(steps > MAX_TIME_STEP_S)
         if big.size:
-            r = max(0, start - 1) + int(big[0])
+            r = first + int(big[0])
             raise RecordingError(f"{self.path}: row {r + 3}, column {self.names['time_s']!r}: "
                                  f"time step {steps[big[0]]:g} s, more than "
                                  f"{MAX_TIME_STEP_S:g} s")
@@ -161,6 +178,28 @@ class _Columns:
             self.segment[start:stop] = [labels.setdefault(row[i], row[i]) if i < len(row)
                                         else "" for row in chunk]
         self.rows = stop
+
+    def take(self, more: bool = True) -> Recording:
+        """The rows held as a recording; the arrays then start again empty (new ones: the
+        recording keeps its own) if ``more`` rows may follow."""
+        n, v = self.rows, self.values
+
+        def cut(key: str) -> np.ndarray | None:
+            return v[key][:n] if key in v else None
+
+        recording = Recording(
+            v["time_s"][:n], v["current_a"][:n], v["voltage_v"][:n], cut("soc_true"),
+            cut("up_true_v"), None if self.segment is None else self.segment[:n],
+            str(self.path))
+        self.last_time_s = float(v["time_s"][n - 1])
+        self.offset += n
+        self.rows = 0
+        if not more:
+            return recording
+        self.values = {k: np.empty_like(a) for k, a in v.items()}
+        if self.segment is not None:
+            self.segment = np.empty_like(self.segment)
+        return recording
 
     def _parse(self, chunk: list[list[str]], key: str, start: int) -> np.ndarray:
         i, name = self.index[key], self.names[key]
@@ -204,35 +243,55 @@ def read_csv(path: str | Path, columns: Mapping[str, str] | None = None,
     """Read a recording CSV (gzip-compressed if the name ends in ``.gz``), streamed: the
     file is counted once, then parsed :data:`CHUNK_ROWS` rows at a time into arrays made
     for it (memory: 8 bytes per number, about 32 bytes a row for four columns; a 10 M-row
-    file once took 3.4 GB as rows of text).
+    file once took 3.4 GB as rows of text). :func:`iter_csv` reads it in pieces instead.
 
     :param columns: maps our column name (``time_s``, ``current_a``, ...) to the file's
         header name, for files that name their columns differently.
     :param limits: accepted (low, high) per column, default :data:`LIMITS`.
     """
+    [recording] = _pieces(Path(path), columns, limits, None)
+    return recording
+
+
+def iter_csv(path: str | Path, columns: Mapping[str, str] | None = None,
+             limits: Mapping[str, tuple[float, float]] | None = None,
+             piece_rows: int | None = None) -> Iterator[Recording]:
+    """:func:`read_csv`'s recording as consecutive pieces of at most ``piece_rows`` rows
+    (default :data:`CHUNK_ROWS`; each a :class:`Recording`; the same checks, errors
+    naming rows of the whole file): memory of one piece, whatever the file's length."""
+    return _pieces(Path(path), columns, limits, piece_rows or CHUNK_ROWS)
+
+
+def _pieces(path: Path, columns: Mapping[str, str] | None,
+            limits: Mapping[str, tuple[float, float]] | None,
+            piece_rows: int | None) -> Iterator[Recording]:
+    """The CSV as pieces of ``piece_rows`` rows, or whole (one piece) if None."""
     limits = LIMITS if limits is None else {**LIMITS, **limits}
-    path = Path(path)
     names = {key: key for key in (*REQUIRED, *OPTIONAL_FLOAT, "segment")}
     names.update(columns or {})
     blanks = 0  # blank rows since the last data row: trailing ones are dropped
+    chunk_rows = CHUNK_ROWS if piece_rows is None else min(CHUNK_ROWS, piece_rows)
     try:
         with open_text(path) as fh:
             reader = csv.reader(_lines(fh, path))
             header = [h.strip() for h in next(reader)]
             index = _header_index(path, header, names)
-            table = _Columns(path, index, names, limits, _count_lines(path))
+            table = _Columns(path, index, names, limits,
+                             _count_lines(path) if piece_rows is None else piece_rows)
             chunk: list[list[str]] = []
             for row in reader:
                 if not any(cell.strip() for cell in row):
                     blanks += 1
                     continue
                 if blanks:
-                    raise RecordingError(f"{path}: row {table.rows + len(chunk) + 2}: a blank "
-                                         "row between data rows")
+                    raise RecordingError(f"{path}: row {table.offset + table.rows + len(chunk) + 2}"
+                                         ": a blank row between data rows")
                 chunk.append(row)
-                if len(chunk) >= CHUNK_ROWS:
+                if len(chunk) >= chunk_rows:
                     table.add(chunk)
                     chunk = []
+                    if table.rows == piece_rows:
+                        yield table.take()
             table.add(chunk)
     except FileNotFoundError:
         raise RecordingError(f"{path}: no such file") from None
@@ -244,18 +303,10 @@ def read_csv(path: str | Path, columns: Mapping[str, str] | None = None,
         raise RecordingError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     except (OSError, EOFError, csv.Error) as exc:
         raise RecordingError(f"{path}: cannot read: {' '.join(str(exc).split())}") from None
-    n = table.rows
-    if not n:
+    if not table.offset + table.rows:
         raise RecordingError(f"{path}: header only, no data rows")
-    v = table.values
-
-    def cut(key: str) -> np.ndarray | None:
-        return v[key][:n] if key in v else None
-
-    return Recording(
-        v["time_s"][:n], v["current_a"][:n], v["voltage_v"][:n], cut("soc_true"),
-        cut("up_true_v"), None if table.segment is None else table.segment[:n], str(path),
-    )
+    if table.rows:
+        yield table.take(more=False)
 
 
 def _header_index(path: Path, header: list[str], names: Mapping[str, str]) -> dict[str, int]:

@@ -3,45 +3,104 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
 from bms_node.estimation import EstimatorConfig, load_config, make_estimator
+from bms_node.estimation.rest import OUTCOMES
 from bms_node.evaluation import metrics
-from bms_node.evaluation.run import Trace, run
+from bms_node.evaluation.run import Runner, Trace
 from bms_node.model.params import CellParams
-from bms_node.recording import Recording
+from bms_node.recording import Recording, RecordingError
 
 DEFAULT_CONFIGS = ("ekf-thevenin", "ekf-dpr", "ekpf-dpr")
+REST_OUTCOMES = OUTCOMES[1:]  # "restart", "narrow", "agree"
+
+
+@dataclass(frozen=True)
+class Summary:
+    """What a run leaves besides its trace: samples, the last estimate and its σ
+    (fractions), the share of samples flagged as model mismatch (0..1), and how many rest
+    checks had each outcome ("restart", "narrow", "agree")."""
+
+    samples: int
+    final_soc: float
+    final_soc_std: float
+    mismatch_share: float
+    rest_checks: dict[str, int]
+
+    def rest_count(self, outcome: str) -> int:
+        """How many rest checks had ``outcome``."""
+        return self.rest_checks[outcome]
 
 
 @dataclass(frozen=True)
 class Result:
-    """One configuration's run: its trace, metrics (None without a true SOC), wall time."""
+    """One configuration's run: its summary, metrics (None without a true SOC), wall time
+    of the estimator's steps (s), and the whole trace if it was kept (else None)."""
 
     config: EstimatorConfig
-    trace: Trace
+    summary: Summary
     metrics: metrics.Metrics | None
     elapsed_s: float
+    trace: Trace | None = None
+
+
+#: called with each configuration's trace of each piece and the piece itself
+PieceSink = Callable[[EstimatorConfig, Trace, Recording], None]
 
 
 def evaluate(configs: Sequence[str | EstimatorConfig], cell: CellParams, recording: Recording,
              soc0_est: float, seed: int | None = None, band_pct: float = metrics.BAND_PCT,
              hold_s: float = metrics.HOLD_S) -> list[Result]:
     """Run each configuration from ``soc0_est`` over ``recording``; score against
-    ``recording.soc_true`` where present."""
+    ``recording.soc_true`` where present. Each result keeps its trace."""
+    return evaluate_pieces(configs, cell, lambda: iter((recording,)), soc0_est, seed,
+                           band_pct, hold_s, keep=True)
+
+
+def evaluate_pieces(configs: Sequence[str | EstimatorConfig], cell: CellParams,
+                    pieces: Callable[[], Iterator[Recording]], soc0_est: float,
+                    seed: int | None = None, band_pct: float = metrics.BAND_PCT,
+                    hold_s: float = metrics.HOLD_S, on_piece: PieceSink | None = None,
+                    keep: bool = False) -> list[Result]:
+    """:func:`evaluate` over a recording given as consecutive pieces (``pieces()`` reads
+    them anew for each configuration), with figures equal to the bit: memory of a piece
+    and of the metrics' errors (:class:`~bms_node.evaluation.metrics.Scorer`), not of the
+    run. ``on_piece`` sees every piece's trace; ``keep`` keeps the whole trace."""
     results = []
     for config in configs:
         cfg = config if isinstance(config, EstimatorConfig) else load_config(config)
-        estimator = make_estimator(cfg, cell, soc0=soc0_est, seed=seed)
-        start = time.perf_counter()
-        trace = run(estimator, recording)
-        elapsed = time.perf_counter() - start
-        score = None
-        if recording.soc_true is not None:
-            score = metrics.compute(trace.time_s, trace.soc, recording.soc_true,
-                                    trace.soc_std, band_pct, hold_s)
-        results.append(Result(cfg, trace, score, elapsed))
+        runner = Runner(make_estimator(cfg, cell, soc0=soc0_est, seed=seed))
+        scorer = metrics.Scorer(band_pct, hold_s)
+        kept: list[Trace] = []
+        elapsed, scored, flagged = 0.0, True, 0
+        rests = np.zeros(len(OUTCOMES), dtype=np.int64)
+        last: Trace | None = None
+        for piece in pieces():
+            start = time.perf_counter()
+            trace = runner.step(piece)
+            elapsed += time.perf_counter() - start
+            if piece.soc_true is None:
+                scored = False
+            elif scored:
+                scorer.add(trace.time_s, trace.soc, piece.soc_true, trace.soc_std)
+            flagged += int(np.count_nonzero(trace.model_mismatch_v > 0.0))
+            rests += np.bincount(trace.rest_outcome, minlength=len(OUTCOMES))
+            if on_piece is not None:
+                on_piece(cfg, trace, piece)
+            if keep:
+                kept.append(trace)
+            last = trace
+        if last is None:
+            raise RecordingError("no samples to evaluate")
+        summary = Summary(runner.samples, float(last.soc[-1]), float(last.soc_std[-1]),
+                          flagged / runner.samples,
+                          {o: int(rests[OUTCOMES.index(o)]) for o in REST_OUTCOMES})
+        results.append(Result(cfg, summary, scorer.result() if scored else None, elapsed,
+                              Trace.join(kept) if keep else None))
     return results
 
 
@@ -74,14 +133,14 @@ def format_table(results: Sequence[Result], band_pct: float = metrics.BAND_PCT,
         "then on. z = e/σ",
         "(σ: the filter's 1σ) from then on: RMS z ≈ 1 and ~95 % of |z| <= 2 when σ is honest.",
     ]
-    flagged = [f"{r.config.name} {100 * r.trace.mismatch_share:.1f} %" for r in results
-               if r.trace.mismatch_share > 0.0]
+    flagged = [f"{r.config.name} {100 * r.summary.mismatch_share:.1f} %" for r in results
+               if r.summary.mismatch_share > 0.0]
     if flagged:
         lines.append("Model mismatch (the voltage disagrees with the cell model by more than it "
                      f"allows for) flagged on: {', '.join(flagged)} of the samples.")
-    rested = [f"{r.config.name} {r.trace.rest_count('restart')} / "
-              f"{r.trace.rest_count('narrow')}" for r in results
-              if r.trace.rest_count("restart") or r.trace.rest_count("narrow")]
+    rested = [f"{r.config.name} {r.summary.rest_count('restart')} / "
+              f"{r.summary.rest_count('narrow')}" for r in results
+              if r.summary.rest_count("restart") or r.summary.rest_count("narrow")]
     if rested:
         lines.append("Rest checks (the rested voltage against the SOC) restarted / narrowed the "
                      f"SOC: {', '.join(rested)} times.")
@@ -94,8 +153,8 @@ def to_json(results: Sequence[Result]) -> list[dict]:
         "config": r.config.name, "filter": r.config.filter, "model": r.config.model,
         "particles": r.config.particles.count if r.config.particles else 1,
         "elapsed_s": r.elapsed_s,
-        "final_soc": float(r.trace.soc[-1]), "final_soc_std": float(r.trace.soc_std[-1]),
-        "model_mismatch_share": r.trace.mismatch_share,
-        "rest_checks": {o: r.trace.rest_count(o) for o in ("restart", "narrow", "agree")},
+        "final_soc": r.summary.final_soc, "final_soc_std": r.summary.final_soc_std,
+        "model_mismatch_share": r.summary.mismatch_share,
+        "rest_checks": dict(r.summary.rest_checks),
         "metrics": None if r.metrics is None else r.metrics.to_dict(),
     } for r in results]

@@ -8,12 +8,24 @@ or any CAN log python-can reads (:mod:`bms_node.io.canlog`: ``.asc``, ``.blf``, 
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from bms_node.can.codec import BmsCodec
 from bms_node.can.signal_map import MappedInput, SignalMap
 from bms_node.io.canlog import LOG_SUFFIXES, log_suffix, read_log
-from bms_node.recording import Recording, RecordingError, is_csv, open_text, read_csv
+from bms_node.recording import (
+    Recording,
+    RecordingError,
+    is_csv,
+    iter_csv,
+    open_text,
+    read_csv,
+)
 
 PROFILE_PREFIX = "profile:"
 #: first header fields of python-can's CSV log (the project CSV starts with time_s)
@@ -50,11 +62,7 @@ def load_recording(source: str | Path, *, soc0_true: float | None = None, seed: 
         except (KeyError, ValueError) as exc:
             raise RecordingError(f"profile {name!r}: {exc}") from None
     path = Path(source)
-    if is_csv(path) and not is_python_can_csv(path):
-        if signal_map is not None:
-            raise RecordingError(f"{path}: a recording CSV (time_s,current_a,voltage_v: one "
-                                 "cell, charge-positive) takes no signal map; the map is for "
-                                 "CAN logs")
+    if _is_recording_csv(path, signal_map):
         return read_csv(path)
     if log_suffix(path) is None:
         raise RecordingError(f"{path}: unsupported input format {path.suffix!r} (supported: "
@@ -63,3 +71,57 @@ def load_recording(source: str | Path, *, soc0_true: float | None = None, seed: 
     if signal_map is not None:
         return read_log(path, decoder=MappedInput(signal_map, dbc))
     return read_log(path, BmsCodec(dbc))
+
+
+def _is_recording_csv(path: Path, signal_map: SignalMap | None) -> bool:
+    """True for the project's recording CSV (not python-can's).
+
+    :raises RecordingError: a recording CSV with a signal map.
+    """
+    if not is_csv(path) or is_python_can_csv(path):
+        return False
+    if signal_map is not None:
+        raise RecordingError(f"{path}: a recording CSV (time_s,current_a,voltage_v: one "
+                             "cell, charge-positive) takes no signal map; the map is for "
+                             "CAN logs")
+    return True
+
+
+class Pieces:
+    """A recording as consecutive pieces (each a :class:`Recording`), read anew each time
+    it is iterated."""
+
+    def __init__(self, read: Callable[[], Iterator[Recording]]) -> None:
+        self._read = read
+
+    def __iter__(self) -> Iterator[Recording]:
+        return self._read()
+
+    def whole(self) -> Recording:
+        """The pieces as one recording."""
+        pieces = list(self)
+        if len(pieces) == 1:
+            return pieces[0]
+        columns: dict[str, Any] = {
+            f.name: None if getattr(pieces[0], f.name) is None else
+            np.concatenate([getattr(p, f.name) for p in pieces])
+            for f in dataclasses.fields(Recording) if f.name != "source"}
+        return Recording(**columns, source=pieces[0].source)
+
+
+def open_recording(source: str | Path, *, soc0_true: float | None = None, seed: int = 0,
+                   noise: bool = True, dbc: str | Path | None = None,
+                   signal_map: SignalMap | None = None) -> Pieces:
+    """:func:`load_recording`'s recording as :class:`Pieces`: a recording CSV streamed
+    from its file (:func:`~bms_node.recording.iter_csv`: memory of a piece, whatever its
+    length), anything else loaded once (errors then, not on iteration) and given whole.
+
+    :raises RecordingError, SignalMapError, DbcError: as :func:`load_recording` (a
+    recording CSV's rows: while iterating).
+    """
+    text = str(source)
+    if not text.startswith(PROFILE_PREFIX) and _is_recording_csv(Path(source), signal_map):
+        return Pieces(lambda: iter_csv(source))
+    recording = load_recording(source, soc0_true=soc0_true, seed=seed, noise=noise, dbc=dbc,
+                               signal_map=signal_map)
+    return Pieces(lambda: iter((recording,)))

@@ -62,18 +62,101 @@ def compute(time_s: np.ndarray, soc_est: np.ndarray, soc_true: np.ndarray,
     error = 100.0 * (np.asarray(soc_est) - np.asarray(soc_true))
     k = convergence_index(np.asarray(time_s), np.abs(error), band_pct, hold_s)
     if k is None:
-        return Metrics(None, None, None, None, None, None, None, None, None)
-    e = error[k:]
-    z = e / np.maximum(100.0 * np.asarray(soc_std)[k:], 1e-12)
-    az = np.abs(z)
+        return NONE
+    return _figures(float(time_s[k] - time_s[0]), error[k:], np.asarray(soc_std)[k:])
+
+
+NONE = Metrics(None, None, None, None, None, None, None, None, None)
+
+
+def _figures(convergence_s: float, e: np.ndarray, soc_std: np.ndarray) -> Metrics:
+    """The metrics of the errors ``e`` (SOC %) and σ (fractions) from convergence on.
+    Temporaries are reused (``e`` is overwritten by z): at most four arrays as long."""
+    mean_error = float(np.mean(np.abs(e)))
+    max_error = float(np.max(np.abs(e)))
+    rms_error = float(np.sqrt(np.mean(e * e)))
+    sigma = 100.0 * soc_std
+    np.maximum(sigma, 1e-12, out=sigma)
+    z = np.divide(e, sigma, out=e)
+    del sigma
+    rms_z = float(np.sqrt(np.mean(z * z)))
+    az = np.abs(z, out=z)
     return Metrics(
-        convergence_s=float(time_s[k] - time_s[0]),
-        mean_error_pct=float(np.mean(np.abs(e))),
-        max_error_pct=float(np.max(np.abs(e))),
-        rms_error_pct=float(np.sqrt(np.mean(e * e))),
-        rms_z=float(np.sqrt(np.mean(z * z))),
+        convergence_s=convergence_s, mean_error_pct=mean_error, max_error_pct=max_error,
+        rms_error_pct=rms_error, rms_z=rms_z,
         within_1sigma=float(np.mean(az <= 1.0)),
         within_2sigma=float(np.mean(az <= 2.0)),
         within_3sigma=float(np.mean(az <= 3.0)),
-        mean_soc_std_pct=float(100.0 * np.mean(np.asarray(soc_std)[k:])),
+        mean_soc_std_pct=float(100.0 * np.mean(soc_std)),
     )
+
+
+class Scorer:
+    """:func:`compute` over a run given piece by piece (:meth:`add`, then :meth:`result`),
+    with the same figures to the bit. It keeps the error and σ from the convergence
+    candidate on (16 bytes a sample), not the run: before convergence only the samples
+    since the band was last left, at most ``hold_s`` of them."""
+
+    def __init__(self, band_pct: float = BAND_PCT, hold_s: float = HOLD_S) -> None:
+        self.band_pct, self.hold_s = band_pct, hold_s
+        self.first_time_s: float | None = None
+        self.converged_s: float | None = None  # time of the convergence sample once known
+        self.pending = (np.empty(0), np.empty(0), np.empty(0))  # t, e, σ since the candidate
+        self.errors: list[np.ndarray] = []
+        self.stds: list[np.ndarray] = []
+
+    def add(self, time_s: np.ndarray, soc_est: np.ndarray, soc_true: np.ndarray,
+            soc_std: np.ndarray) -> None:
+        """The next piece: times (s), estimates, truths and σ (fractions)."""
+        if not len(time_s):
+            return
+        if self.first_time_s is None:
+            self.first_time_s = float(time_s[0])
+        error = 100.0 * (np.asarray(soc_est) - np.asarray(soc_true))
+        if self.converged_s is not None:
+            self.errors.append(error)
+            self.stds.append(np.array(soc_std, dtype=float))
+            return
+        t, e, s = (np.concatenate((a, b)) for a, b in zip(
+            self.pending, (time_s, error, soc_std), strict=True))
+        inside = np.abs(e) < self.band_pct
+        exits = np.flatnonzero(~inside)
+        # as convergence_index, but a run still inside at the piece's end is known to last
+        # only to the last time seen: a candidate there is decided by later pieces
+        next_exit = np.full(len(t), t[-1])
+        if exits.size:
+            pos = np.searchsorted(exits, np.arange(len(t)), side="left")
+            valid = pos < exits.size
+            next_exit[valid] = t[exits[pos[valid]]]
+        hits = np.flatnonzero(inside & (next_exit - t >= self.hold_s))
+        if hits.size:
+            k = int(hits[0])
+            self.converged_s = float(t[k])
+            self.errors.append(e[k:])
+            self.stds.append(s[k:])
+            self.pending = (np.empty(0), np.empty(0), np.empty(0))
+            return
+        after = int(exits[-1]) + 1 if exits.size else 0
+        self.pending = (t[after:], e[after:], s[after:])
+
+    def result(self) -> Metrics:
+        """The metrics of the pieces added (:data:`NONE` if it never converged)."""
+        if self.converged_s is None and len(self.pending[0]):
+            # a run inside the band to the end counts (its next exit is never)
+            self.converged_s = float(self.pending[0][0])
+            self.errors, self.stds = [self.pending[1]], [self.pending[2]]
+        if self.converged_s is None or self.first_time_s is None:
+            return NONE
+        return _figures(self.converged_s - self.first_time_s, _join(self.errors),
+                        _join(self.stds))
+
+
+def _join(pieces: list[np.ndarray]) -> np.ndarray:
+    """The pieces as one array, each freed once copied (memory: the result and a piece)."""
+    out = np.empty(sum(len(p) for p in pieces))
+    at = 0
+    while pieces:
+        p = pieces.pop(0)
+        out[at:at + len(p)] = p
+        at += len(p)
+    return out

@@ -18,11 +18,10 @@ from bms_node.calibration import CurrentSensor
 from bms_node.can.signal_map import load_signal_map
 from bms_node.estimation import EstimatorConfig
 from bms_node.evaluation import metrics
-from bms_node.evaluation.evaluate import Result, evaluate, to_json
-from bms_node.evaluation.inputs import load_recording
+from bms_node.evaluation.evaluate import PieceSink, Result, evaluate_pieces, to_json
+from bms_node.evaluation.inputs import Pieces, open_recording
 from bms_node.evaluation.pack import PackEvaluation
 from bms_node.model import load_cell
-from bms_node.recording import Recording
 
 
 @dataclass(frozen=True)
@@ -40,21 +39,27 @@ class Settings:
 
 def evaluate_source(source: str | Path, configs: Sequence[str | EstimatorConfig],
                     settings: Settings, *, soc0_true: float | None = None, noise: bool = True,
-                    dbc: Path | None = None, signal_map: Path | None = None
-                    ) -> tuple[Recording, list[Result]]:
-    """Load ``source`` (a file or ``profile:NAME``; CAN logs decoded with ``signal_map``
-    and/or ``dbc``) and run every configuration over it.
+                    dbc: Path | None = None, signal_map: Path | None = None,
+                    on_piece: PieceSink | None = None, keep: bool = False
+                    ) -> tuple[Pieces, list[Result]]:
+    """Open ``source`` (a file or ``profile:NAME``; CAN logs decoded with ``signal_map``
+    and/or ``dbc``) and run every configuration over it, piece by piece (a recording CSV
+    streamed: memory of a piece and of the metrics, not of the file); ``on_piece`` sees
+    each piece's trace, ``keep`` keeps the whole traces in the results. Returns the
+    (calibrated) input's pieces and the results.
 
     :raises SignalMapError, DbcError: unusable map or DBC (configuration).
     :raises RecordingError, CellFileError, EstimatorConfigError: bad input or settings.
     """
     smap = load_signal_map(signal_map) if signal_map is not None else None
-    recording = load_recording(source, soc0_true=soc0_true, seed=settings.seed, noise=noise,
-                               dbc=dbc, signal_map=smap)
+    raw = open_recording(source, soc0_true=soc0_true, seed=settings.seed, noise=noise,
+                         dbc=dbc, signal_map=smap)
+    pieces = Pieces(lambda: (settings.sensor.apply(p) for p in raw))
     cell = load_cell(settings.cell)
-    results = evaluate(configs, cell, settings.sensor.apply(recording), settings.soc0_est,
-                       seed=settings.seed, band_pct=settings.band_pct, hold_s=settings.hold_s)
-    return recording, results
+    results = evaluate_pieces(configs, cell, lambda: iter(pieces), settings.soc0_est,
+                              seed=settings.seed, band_pct=settings.band_pct,
+                              hold_s=settings.hold_s, on_piece=on_piece, keep=keep)
+    return pieces, results
 
 
 def report(source: str | Path, settings: Settings, results: Sequence[Result],

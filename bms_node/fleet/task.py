@@ -21,6 +21,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from types import TracebackType
 from typing import Any
 
 import fsspec
@@ -33,9 +34,10 @@ import bms_node
 from bms_node import resources
 from bms_node.can.codec import DbcError, Status
 from bms_node.can.signal_map import SignalMapError
-from bms_node.estimation import EstimatorConfigError
+from bms_node.estimation import EstimatorConfig, EstimatorConfigError
 from bms_node.estimation.config import resolve_config_path
 from bms_node.evaluation.metrics import BAND_PCT, HOLD_S, Metrics
+from bms_node.evaluation.run import Trace
 from bms_node.evaluation.source import (
     Settings,
     evaluate_pack_source,
@@ -43,9 +45,9 @@ from bms_node.evaluation.source import (
     pack_report,
     report,
 )
-from bms_node.evaluation.trace import trace_columns
+from bms_node.evaluation.trace import Statuses, trace_columns
 from bms_node.model import CellFileError
-from bms_node.recording import RecordingError
+from bms_node.recording import Recording, RecordingError
 
 #: what makes a log fail (its row says why) rather than the fleet
 INPUT_ERRORS = (SignalMapError, DbcError, RecordingError, CellFileError, EstimatorConfigError,
@@ -161,13 +163,13 @@ def run_log(spec: LogSpec) -> dict[str, Any]:
             trace_path = spec.trace_path(input_sha256)
             if (done := previous_row(trace_path, row)) is not None:
                 return {**done, "input": spec.input, "reused": True}
-            columns, scored = evaluate_one(spec, path)
+            with TraceParquet(trace_path) as trace:
+                row.update(evaluate_one(spec, path, trace), status="ok",
+                           trace=trace_path.relative_to(spec.out).as_posix())
+                trace.row = row
     except INPUT_ERRORS as exc:
         return failed_row(spec, f"{type(exc).__name__}: {exc}", input_sha256=row["input_sha256"],
                           settings_sha256=row["settings_sha256"])
-    row.update(scored, status="ok",
-               trace=trace_path.relative_to(spec.out).as_posix())
-    write_trace_parquet(columns, row, trace_path)
     return row
 
 
@@ -194,7 +196,7 @@ def previous_row(trace_path: Path, row: dict[str, Any]) -> dict[str, Any] | None
     """The row a previous run stored with ``trace_path`` if its input hash, code version
     and settings are ``row``'s, else None."""
     try:
-        metadata = pq.read_schema(trace_path).metadata or {}
+        metadata = pq.read_metadata(trace_path).metadata or {}
         done = json.loads(metadata[META_KEY])
     except (OSError, KeyError, ValueError, pa.ArrowException):
         return None
@@ -203,9 +205,10 @@ def previous_row(trace_path: Path, row: dict[str, Any]) -> dict[str, Any] | None
     return done if same and done.get("status") == "ok" else None
 
 
-def evaluate_one(spec: LogSpec, path: Path) -> tuple[dict[str, np.ndarray | list], dict]:
-    """Run ``evaluate`` (one cell, or ``--cells N``) on the local file ``path``; returns
-    the trace columns and the row's figures, taken from ``evaluate --json``'s report."""
+def evaluate_one(spec: LogSpec, path: Path, trace: TraceParquet) -> dict[str, Any]:
+    """Run ``evaluate`` (one cell, or ``--cells N``) on the local file ``path``, its
+    per-sample trace written to ``trace`` as it goes; returns the row's figures, taken from
+    ``evaluate --json``'s report."""
     settings = spec.settings
     dbc = Path(spec.dbc) if spec.dbc is not None else None
     if spec.cells is not None:
@@ -218,43 +221,74 @@ def evaluate_one(spec: LogSpec, path: Path) -> tuple[dict[str, np.ndarray | list
             columns[f"soc_cell{c + 1}"] = pack.soc[:, c]
             columns[f"soc_std_cell{c + 1}"] = pack.soc_std[:, c]
             columns[f"soc_true_cell{c + 1}"] = pack.soc_true[:, c]
-        figures = {"has_truth": rep["pack_metrics"] is not None,
-                   "samples": rep["samples"], "final_soc": rep["final_pack_soc"],
-                   "final_soc_std": float(pack.pack_soc_std[-1]),
-                   "final_min_cell": rep["final_min_cell"], **(rep["pack_metrics"] or {})}
-    else:
-        signal_map = Path(spec.signal_map) if spec.signal_map is not None else None
-        recording, [result] = evaluate_source(path, [spec.config], settings, dbc=dbc,
-                                              signal_map=signal_map)
-        [res] = report(path, settings, [result], None)["results"]
-        columns = trace_columns(result, recording)
+        trace.write(columns)
+        return {"has_truth": rep["pack_metrics"] is not None,
+                "samples": rep["samples"], "final_soc": rep["final_pack_soc"],
+                "final_soc_std": float(pack.pack_soc_std[-1]),
+                "final_min_cell": rep["final_min_cell"], **(rep["pack_metrics"] or {}),
+                "duration_s": float(pack.time_s[-1] - pack.time_s[0])}
+    signal_map = Path(spec.signal_map) if spec.signal_map is not None else None
+    statuses = Statuses()
+    status_s = dict.fromkeys(STATUSES, 0.0)
+    times: list[float] = []
+
+    def write(_: EstimatorConfig, piece_trace: Trace, piece: Recording) -> None:
+        columns = trace_columns(piece_trace, piece, statuses)
         status = np.asarray(columns["status"])
-        figures = {"config": res["config"], "has_truth": recording.soc_true is not None,
-                   "samples": len(recording),
-                   "elapsed_s": res["elapsed_s"], "final_soc": res["final_soc"],
-                   "final_soc_std": res["final_soc_std"],
-                   "model_mismatch_share": res["model_mismatch_share"],
-                   **{f"rest_{k}": v for k, v in res["rest_checks"].items()},
-                   **(res["metrics"] or {}),
-                   **{key: float(np.sum(np.asarray(columns["dt_s"])[status == name]))
-                      for key, name in zip(STATUS_KEYS, STATUSES, strict=True)}}
-    t = np.asarray(columns["time_s"])
-    figures["duration_s"] = float(t[-1] - t[0])
-    return columns, figures
+        for name in STATUSES:
+            status_s[name] += float(np.sum(piece_trace.dt_s[status == name]))
+        times[:] = [times[0] if times else float(piece_trace.time_s[0]),
+                    float(piece_trace.time_s[-1])]
+        trace.write(columns)
+
+    _, [result] = evaluate_source(path, [spec.config], settings, dbc=dbc,
+                                  signal_map=signal_map, on_piece=write)
+    [res] = report(path, settings, [result], None)["results"]
+    return {"config": res["config"], "has_truth": result.metrics is not None,
+            "samples": result.summary.samples, "elapsed_s": res["elapsed_s"],
+            "final_soc": res["final_soc"], "final_soc_std": res["final_soc_std"],
+            "model_mismatch_share": res["model_mismatch_share"],
+            **{f"rest_{k}": v for k, v in res["rest_checks"].items()},
+            **(res["metrics"] or {}),
+            **{key: status_s[name] for key, name in zip(STATUS_KEYS, STATUSES, strict=True)},
+            "duration_s": times[1] - times[0]}
 
 
-def write_trace_parquet(columns: dict[str, np.ndarray | list], row: dict[str, Any],
-                        path: Path) -> None:
-    """Write the trace columns with ``row`` (JSON) in the file's metadata, atomically (a
-    temporary file renamed into place, so a killed task leaves no partial trace)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    table = pa.table(columns).replace_schema_metadata({META_KEY: json.dumps(row)})
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".", suffix=".parquet.tmp")
-    os.close(fd)
-    try:
-        pq.write_table(table, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+class TraceParquet:
+    """A context that writes a log's trace as Parquet, piece by piece (:meth:`write`: a
+    row group each), with :attr:`row` (JSON) in the file's key-value metadata; the file
+    appears under its name only when the context ends without an error (a temporary file
+    renamed into place, so a failed or killed task leaves no partial trace)."""
 
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.row: dict[str, Any] | None = None
+        self._tmp = ""
+        self._writer: pq.ParquetWriter | None = None
+
+    def __enter__(self) -> TraceParquet:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, self._tmp = tempfile.mkstemp(dir=self.path.parent, prefix=".",
+                                         suffix=".parquet.tmp")
+        os.close(fd)
+        return self
+
+    def write(self, columns: dict[str, np.ndarray | list]) -> None:
+        """Append a piece's columns (the first piece's fix the schema)."""
+        table = pa.table(columns)
+        if self._writer is None:
+            self._writer = pq.ParquetWriter(self._tmp, table.schema)
+        self._writer.write_table(table.cast(self._writer.schema))
+
+    def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        try:
+            if self._writer is not None:
+                if kind is None and self.row is not None:
+                    self._writer.add_key_value_metadata({META_KEY: json.dumps(self.row)})
+                self._writer.close()
+            if kind is None and self._writer is not None:
+                os.replace(self._tmp, self.path)
+        finally:
+            if os.path.exists(self._tmp):
+                os.unlink(self._tmp)

@@ -3,16 +3,21 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
 from pathlib import Path
 
-from bms_node import resources
 from bms_node.calibration import GAIN_MAX, GAIN_MIN, CurrentSensor
 from bms_node.can.codec import DbcError
 from bms_node.can.signal_map import SignalMapError
-from bms_node.cli import add_can_log_arguments, output_problem
+from bms_node.cli import (
+    add_can_log_arguments,
+    add_scoring_arguments,
+    output_problem,
+    scoring_problem,
+)
 from bms_node.estimation import EstimatorConfigError, available_configs
 from bms_node.evaluation import metrics
 from bms_node.evaluation.evaluate import DEFAULT_CONFIGS, format_table
@@ -24,7 +29,7 @@ from bms_node.evaluation.source import (
     pack_report,
     report,
 )
-from bms_node.evaluation.trace import write_trace
+from bms_node.evaluation.trace import TraceCsv
 from bms_node.io.canlog import log_suffix
 from bms_node.model import CellFileError
 from bms_node.recording import RecordingError
@@ -56,14 +61,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     source.add_argument("log", nargs="?", type=Path, metavar="LOG",
                         help="recorded input: a recording CSV or a CAN log")
     add_can_log_arguments(p)
-    p.add_argument("--cell", type=Path, default=resources.cell_path(),
-                   help="cell parameter file (default: the shipped lfp-8ah)")
-    p.add_argument("--soc0-est", type=float, default=0.5,
-                   help="estimator's initial SOC (default 0.5, the paper's 50 %%)")
+    add_scoring_arguments(p)
     p.add_argument("--soc0-true", type=float, default=0.1,
                    help="simulated cell's initial SOC for --profile (default 0.1)")
-    p.add_argument("--seed", type=int, default=0,
-                   help="seed of the sensor noise and of the particle filter (default 0)")
     p.add_argument("--no-noise", action="store_true",
                    help="simulate without sensor noise, offset and quantization")
     p.add_argument("--current-offset-a", type=float, default=0.0, metavar="A",
@@ -71,10 +71,6 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                         "(as current_sensor.offset_a in node.yaml; default 0)")
     p.add_argument("--current-gain", type=float, default=1.0, metavar="G",
                    help="current-sensor calibration: reading / true current (default 1)")
-    p.add_argument("--band", type=float, default=metrics.BAND_PCT,
-                   help="convergence band in SOC %% (default %(default)s)")
-    p.add_argument("--hold", type=float, default=metrics.HOLD_S,
-                   help="time the error must stay in the band, s (default %(default)s)")
     p.add_argument("--json", action="store_true", help="print JSON instead of the table")
     p.add_argument("--cells", type=int, metavar="N",
                    help="LOG is a CAN log of a pack of N series cells (PACK_Measurement + "
@@ -91,18 +87,16 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run ``evaluate``; returns the exit code."""
-    if not 0.0 <= args.soc0_est <= 1.0 or not 0.0 <= args.soc0_true <= 1.0:
+    if (problem := scoring_problem(args)) is not None:
+        print(f"bms-node evaluate: {problem}", file=sys.stderr)
+        return 2
+    if not 0.0 <= args.soc0_true <= 1.0:
         print("bms-node evaluate: --soc0-est and --soc0-true must be in [0, 1]",
               file=sys.stderr)
         return 2
     if not GAIN_MIN <= args.current_gain <= GAIN_MAX or not math.isfinite(args.current_offset_a):
         print(f"bms-node evaluate: --current-gain must be in [{GAIN_MIN}, {GAIN_MAX}] and "
               "--current-offset-a finite", file=sys.stderr)
-        return 2
-    if not (math.isfinite(args.band) and args.band > 0) or not (
-            math.isfinite(args.hold) and args.hold >= 0):
-        print(f"bms-node evaluate: --band must be finite and > 0 (got {args.band}) and --hold "
-              f"finite and >= 0 (got {args.hold})", file=sys.stderr)
         return 2
     for flag, out in (("--plot", args.plot), ("--trace", args.trace)):
         if out is not None and (problem := output_problem(out)) is not None:
@@ -120,22 +114,23 @@ def main(args: argparse.Namespace) -> int:
                         args.hold)
     source = recorded if recorded is not None else PROFILE_PREFIX + args.profile
     try:
-        recording, results = evaluate_source(
-            source, args.config or DEFAULT_CONFIGS, settings, soc0_true=args.soc0_true,
-            noise=not args.no_noise, dbc=args.dbc, signal_map=args.signal_map)
+        with contextlib.ExitStack() as stack:
+            sink = None if args.trace is None else stack.enter_context(TraceCsv(args.trace))
+            pieces, results = evaluate_source(
+                source, args.config or DEFAULT_CONFIGS, settings, soc0_true=args.soc0_true,
+                noise=not args.no_noise, dbc=args.dbc, signal_map=args.signal_map,
+                on_piece=None if sink is None else sink.add, keep=args.plot is not None)
     except (SignalMapError, DbcError) as exc:
         print(f"bms-node evaluate: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     except (RecordingError, CellFileError, EstimatorConfigError) as exc:
         print(f"bms-node evaluate: {exc}", file=sys.stderr)
         return 2
-    if args.trace is not None:
-        write_trace(results, recording, args.trace)
     if args.plot is not None:
         from bms_node.evaluation.plot import PlotUnavailableError, plot_results
 
         try:
-            plot_results(results, recording, args.plot,
+            plot_results(results, pieces.whole(), args.plot,
                          title=f"{source}: start {100 * args.soc0_est:.0f} % (estimate)")
         except PlotUnavailableError as exc:
             print(f"bms-node evaluate: {exc}", file=sys.stderr)
@@ -149,10 +144,10 @@ def main(args: argparse.Namespace) -> int:
               + ("" if settings.sensor.identity else
                  f"   current sensor: offset {settings.sensor.offset_a:+g} A,"
                  f" gain {settings.sensor.gain:g}"))
-        if recording.soc_true is None:
+        if all(r.metrics is None for r in results):
             print("(no soc_true column: accuracy cannot be scored) final SOC: " + ", ".join(
-                f"{r.config.name} {100 * r.trace.soc[-1]:.2f} % ± {100 * r.trace.soc_std[-1]:.2f}"
-                for r in results))
+                f"{r.config.name} {100 * r.summary.final_soc:.2f} % ± "
+                f"{100 * r.summary.final_soc_std:.2f}" for r in results))
         print(format_table(results, args.band, args.hold))
     return 0
 

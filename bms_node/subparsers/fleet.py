@@ -3,14 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path
 
-from bms_node import resources
-from bms_node.cli import add_can_log_arguments
-from bms_node.evaluation import metrics
+from bms_node.cli import add_can_log_arguments, add_scoring_arguments, scoring_problem
 from bms_node.service.config import MAX_PACK_CELLS
 
 EXTRA_HINT = "bms-node fleet needs the 'fleet' extra: pip install 'bms-node[fleet]'"
@@ -47,18 +44,10 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--config", default="ekpf-dpr", metavar="NAME|PATH",
                    help="estimator configuration (default ekpf-dpr, the daemon's)")
     add_can_log_arguments(p)
-    p.add_argument("--cell", type=Path, default=resources.cell_path(),
-                   help="cell parameter file (default: the shipped lfp-8ah)")
+    add_scoring_arguments(p)
     p.add_argument("--cells", type=int, metavar="N",
                    help="the logs are CAN logs of a pack of N series cells (as evaluate "
                         "--cells)")
-    p.add_argument("--soc0-est", type=float, default=0.5,
-                   help="estimator's initial SOC (default 0.5)")
-    p.add_argument("--seed", type=int, default=0, help="particle filter seed (default 0)")
-    p.add_argument("--band", type=float, default=metrics.BAND_PCT,
-                   help="convergence band in SOC %% (default %(default)s)")
-    p.add_argument("--hold", type=float, default=metrics.HOLD_S,
-                   help="time the error must stay in the band, s (default %(default)s)")
     p.set_defaults(func=main)
 
 
@@ -68,9 +57,8 @@ def _problem(args: argparse.Namespace) -> str | None:
         return "give INPUT logs or a --manifest"
     if (args.workers is not None and args.workers < 1) or args.progress_every < 1:
         return "--workers and --progress-every must be >= 1"
-    if not (math.isfinite(args.band) and args.band > 0) or not (
-            math.isfinite(args.hold) and args.hold >= 0):
-        return "--band must be finite and > 0, --hold finite and >= 0"
+    if (problem := scoring_problem(args)) is not None:
+        return problem
     if args.cells is not None and not 1 <= args.cells <= MAX_PACK_CELLS:
         return f"--cells must be in 1..{MAX_PACK_CELLS}"
     if args.out.exists() and not args.out.is_dir():

@@ -102,12 +102,13 @@ class Scorer:
         self.first_time_s: float | None = None
         self.converged_s: float | None = None  # time of the convergence sample once known
         self.pending = (np.empty(0), np.empty(0), np.empty(0))  # t, e, σ since the candidate
-        self.errors: list[np.ndarray] = []
-        self.stds: list[np.ndarray] = []
+        self.errors, self.stds = Column(), Column()
+        self._result: Metrics | None = None
 
     def add(self, time_s: np.ndarray, soc_est: np.ndarray, soc_true: np.ndarray,
             soc_std: np.ndarray) -> None:
         """The next piece: times (s), estimates, truths and σ (fractions)."""
+        assert self._result is None, "Scorer.add after result()"
         if not len(time_s):
             return
         if self.first_time_s is None:
@@ -115,7 +116,7 @@ class Scorer:
         error = 100.0 * (np.asarray(soc_est) - np.asarray(soc_true))
         if self.converged_s is not None:
             self.errors.append(error)
-            self.stds.append(np.array(soc_std, dtype=float))
+            self.stds.append(soc_std)
             return
         t, e, s = (np.concatenate((a, b)) for a, b in zip(
             self.pending, (time_s, error, soc_std), strict=True))
@@ -140,23 +141,43 @@ class Scorer:
         self.pending = (t[after:], e[after:], s[after:])
 
     def result(self) -> Metrics:
-        """The metrics of the pieces added (:data:`NONE` if it never converged)."""
+        """The metrics of the pieces added (:data:`NONE` if it never converged); the
+        scorer is then done (its errors are overwritten): later calls return the same."""
+        if self._result is None:
+            self._result = self._score()
+        return self._result
+
+    def _score(self) -> Metrics:
         if self.converged_s is None and len(self.pending[0]):
             # a run inside the band to the end counts (its next exit is never)
             self.converged_s = float(self.pending[0][0])
-            self.errors, self.stds = [self.pending[1]], [self.pending[2]]
+            self.errors.append(self.pending[1])
+            self.stds.append(self.pending[2])
         if self.converged_s is None or self.first_time_s is None:
             return NONE
-        return _figures(self.converged_s - self.first_time_s, _join(self.errors),
-                        _join(self.stds))
+        return _figures(self.converged_s - self.first_time_s, self.errors.values(),
+                        self.stds.values())
 
 
-def _join(pieces: list[np.ndarray]) -> np.ndarray:
-    """The pieces as one array, each freed once copied (memory: the result and a piece)."""
-    out = np.empty(sum(len(p) for p in pieces))
-    at = 0
-    while pieces:
-        p = pieces.pop(0)
-        out[at:at + len(p)] = p
-        at += len(p)
-    return out
+class Column:
+    """A float array appended to piece by piece, in one buffer that doubles when full (a
+    large buffer is its own mapping: the old one goes back to the system when replaced,
+    and the unwritten half is not resident)."""
+
+    def __init__(self) -> None:
+        self._buffer = np.empty(1 << 14)
+        self._size = 0
+
+    def append(self, values: np.ndarray) -> None:
+        """Add ``values`` at the end."""
+        end = self._size + len(values)
+        if end > len(self._buffer):
+            grown = np.empty(max(end, 2 * len(self._buffer)))
+            grown[:self._size] = self._buffer[:self._size]
+            self._buffer = grown
+        self._buffer[self._size:end] = values
+        self._size = end
+
+    def values(self) -> np.ndarray:
+        """The values so far (a view of the buffer)."""
+        return self._buffer[:self._size]

@@ -12,7 +12,6 @@ from __future__ import annotations
 import gzip
 import hashlib
 import json
-import socket
 import sys
 from pathlib import Path
 
@@ -33,7 +32,7 @@ from sim.cell import load_params
 from sim.node import SeriesPackNode
 from sim.scenario import make_recording
 
-from processes import wait_for
+from processes import free_port, wait_for
 
 SAMPLES = 4000  # 400 s at 10 Hz
 HOLD = "60"
@@ -207,12 +206,6 @@ def test_rerun_reuses_what_is_done_and_retries_the_failed(fleet_dir, local_run, 
         assert row["reused"] == (row["status"] == "ok")
         assert {**row, "reused": False} == {**before[name], "reused": False}
     assert {p: p.stat().st_mtime_ns for p in (out / "traces").rglob("*.parquet")} == stamps
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_external_scheduler_and_workers(fleet_dir, local_run, tmp_path, spawn_process,

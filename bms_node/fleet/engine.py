@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -43,12 +44,14 @@ def connect(scheduler: str | None, workers: int | None) -> Iterator[tuple[Client
 
 
 def run(client: Client, specs: Sequence[LogSpec], out: TextIO, every: int,
-        bar: bool) -> list[dict[str, Any]]:
+        bar: bool, rows_out: TextIO | None = None) -> list[dict[str, Any]]:
     """Run :func:`~bms_node.fleet.task.run_log` on every spec as pure tasks; return the
     rows in the specs' order. Progress: Dask's bar if ``bar``, else a line on ``out`` per
-    ``every`` logs done. A task that raised (a bug: input errors are already failed rows), or
-    whose workers kept dying (Dask reschedules it up to ``distributed.scheduler.allowed-failures``
-    times, then gives up with KilledWorker), is a failed row."""
+    ``every`` logs done. Each row is also written to ``rows_out`` (a JSON line, flushed)
+    as its log completes. A task that raised (a bug: input errors are already failed rows),
+    or whose workers kept dying (Dask reschedules it up to
+    ``distributed.scheduler.allowed-failures`` times, then gives up with KilledWorker), is a
+    failed row."""
     futures = client.map(run_log, specs, pure=True)
     index = {f.key: k for k, f in enumerate(futures)}
     rows: list[dict[str, Any]] = [{} for _ in specs]
@@ -63,6 +66,9 @@ def run(client: Client, specs: Sequence[LogSpec], out: TextIO, every: int,
         else:
             rows[k] = failed_row(specs[k], f"task error: {type(result).__name__}: {result}")
         failed += rows[k]["status"] != "ok"
+        if rows_out is not None:
+            rows_out.write(json.dumps(rows[k]) + "\n")
+            rows_out.flush()
         if not bar and (done % every == 0 or done == len(specs)):
             print(f"fleet: {done}/{len(specs)} logs done, {failed} failed", file=out,
                   flush=True)

@@ -10,6 +10,8 @@ from pathlib import Path
 from bms_node.cli import add_can_log_arguments, add_scoring_arguments, scoring_problem
 from bms_node.service.config import MAX_PACK_CELLS
 
+#: the rows of the logs done so far, a JSON line each, while a run goes (removed at its end)
+PARTIAL = "summary.partial.jsonl"
 EXTRA_HINT = "bms-node fleet needs the 'fleet' extra: pip install 'bms-node[fleet]'"
 
 
@@ -89,14 +91,23 @@ def main(args: argparse.Namespace) -> int:
         print(f"bms-node fleet: {exc}", file=sys.stderr)
         return 2
     out.mkdir(parents=True, exist_ok=True)
-    with engine.connect(args.scheduler, args.workers) as (client, where):
-        print(f"fleet: {len(specs)} logs on {engine.worker_count(client)} Dask workers of "
-              f"{where}", flush=True)
-        start = time.perf_counter()
-        rows = engine.run(client, specs, sys.stdout, args.progress_every,
-                          bar=sys.stdout.isatty())
-        wall = time.perf_counter() - start
+    partial = out / PARTIAL
+    try:
+        with engine.connect(args.scheduler, args.workers) as (client, where), \
+                partial.open("w") as rows_out:
+            print(f"fleet: {len(specs)} logs on {engine.worker_count(client)} Dask workers "
+                  f"of {where}", flush=True)
+            start = time.perf_counter()
+            rows = engine.run(client, specs, sys.stdout, args.progress_every,
+                              bar=sys.stdout.isatty(), rows_out=rows_out)
+            wall = time.perf_counter() - start
+    except KeyboardInterrupt:
+        done = len(partial.read_text().splitlines()) if partial.exists() else 0
+        print(f"bms-node fleet: interrupted with {done} of {len(specs)} logs done: their rows "
+              f"are in {partial}; a rerun reuses the scored ones", file=sys.stderr)
+        return 130
     report.write_summary(rows, out / "summary.parquet")
+    partial.unlink()
     written = report.write_report(rows, out, task.code_version())
     reused = sum(r["reused"] for r in rows)
     failed = [r for r in rows if r["status"] != "ok"]

@@ -8,7 +8,9 @@ run still ends."""
 
 from __future__ import annotations
 
+import json
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -92,3 +94,31 @@ def test_a_killed_worker_loses_no_log(fleet_root, tmp_path, spawn_process, allow
     traces = sorted((out / "traces").rglob("*.parquet"))
     assert len(traces) == LOGS - len(failed)
     assert f"fleet: {LOGS - len(failed)} ok, {len(failed)} failed" in printed.read_text()
+
+
+def test_an_interrupted_run_keeps_its_rows_and_a_rerun_resumes(fleet_root, tmp_path,
+                                                                spawn_process, run_process):
+    out = tmp_path / "out"
+    printed = tmp_path / "fleet.out"
+    argv = [sys.executable, "-m", "bms_node", "fleet", "--manifest",
+            str(fleet_root / "manifest.csv"), "--out", str(out), "--workers", "1",
+            "--hold", "30", "--progress-every", "1"]
+    with printed.open("w") as fh:
+        fleet = spawn_process(argv, stdout=fh, stderr=fh)
+    wait_for(lambda: "fleet: 4/20 logs done" in printed.read_text(), 120, "four logs done",
+             [fleet])
+    fleet.send_signal(signal.SIGINT)
+    assert fleet.wait(timeout=60) == 130, printed.read_text()
+    assert "interrupted with" in printed.read_text()
+    assert not (out / "summary.parquet").exists()
+    partial = [json.loads(line) for line in (out / "summary.partial.jsonl").read_text()
+               .splitlines()]
+    assert len(partial) >= 4 and all(r["status"] == "ok" for r in partial)
+    assert len({r["input"] for r in partial}) == len(partial)
+    rerun = run_process(argv, timeout_s=300)
+    reused = int(rerun.stdout.split(" reused from an earlier run")[0].split()[-1])
+    assert reused >= len(partial), rerun.stdout
+    rows = pq.read_table(out / "summary.parquet").to_pylist()
+    assert len({r["input"] for r in rows}) == LOGS and all(r["status"] == "ok" for r in rows)
+    assert {r["input"] for r in rows if r["reused"]} >= {r["input"] for r in partial}
+    assert not (out / "summary.partial.jsonl").exists()

@@ -16,6 +16,8 @@ from bms_node.fleet.task import METRIC_KEYS, STATUS_KEYS, STATUSES
 _STRINGS = ("input", "vehicle", "status", "reason", "input_sha256", "code_version",
             "settings_sha256")
 _INTS = ("cells", "samples", "final_min_cell", "rest_restart", "rest_narrow", "rest_agree")
+#: SOH (capacity) and SOP (state of power) figures join this list, with their units, when
+#: ``evaluate --json`` reports them: the fleet takes evaluate's keys, it computes none itself
 _FLOATS = ("duration_s", "elapsed_s", "final_soc", "final_soc_std", "model_mismatch_share",
            *METRIC_KEYS, *STATUS_KEYS)
 #: summary.parquet's columns (see docs/guide/fleet.md for their meaning and units)

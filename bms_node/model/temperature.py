@@ -21,7 +21,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.interpolate import PchipInterpolator
 
 from bms_node.model.params import CellParams, ModelError
 
@@ -40,6 +39,8 @@ AXIS_RANGE_C = (-60.0, 100.0)
 def _log_curve(axis_c: np.ndarray, factor: np.ndarray, grid_c: np.ndarray) -> np.ndarray:
     """ln(factor) on ``grid_c`` (°C): PCHIP in 1/T inside the axis, the end tangents
     outside (2 points: the straight Arrhenius line)."""
+    from scipy.interpolate import PchipInterpolator  # only for files with an axis: ~15 MB
+
     x = 1.0 / (axis_c + KELVIN)
     order = np.argsort(x)
     y = np.log(factor)

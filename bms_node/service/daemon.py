@@ -44,7 +44,7 @@ from bms_node.can.bus import open_bus, receive_nowait, send
 from bms_node.can.codec import BmsCodec, MeasurementDecoder
 from bms_node.can.pack_codec import CELL_VOLTAGE, PackCodec
 from bms_node.can.signal_map import MappedInput, SignalMapError, load_signal_map
-from bms_node.estimation import noise, power
+from bms_node.estimation import noise
 from bms_node.estimation.kernel import PackEstimator
 from bms_node.service import auth
 from bms_node.service.collector import IdleCollector
@@ -265,9 +265,7 @@ class Daemon:
         if handle_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, self.stop)
-        estimator = self.estimator
-        self.node = Node(estimator, self.codec, self.cfg, time.monotonic(), self.decoder,
-                         power_limits=lambda: power.of(estimator))
+        self.node = Node(self.estimator, self.codec, self.cfg, time.monotonic(), self.decoder)
         self._restore(self.node)
         if self.auth is not None:
             self.auth.bind(self.node.status_logic)

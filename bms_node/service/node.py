@@ -31,7 +31,6 @@ import logging
 import math
 import time
 from collections import Counter
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
@@ -135,8 +134,7 @@ class Node:
     """
 
     def __init__(self, estimator: PackEstimator, codec: BmsCodec, cfg: NodeConfig,
-                 start_s: float, decoder: MeasurementDecoder | None = None,
-                 power_limits: Callable[[], power.PowerLimits] | None = None) -> None:
+                 start_s: float, decoder: MeasurementDecoder | None = None) -> None:
         self.estimator = estimator
         self.codec = codec
         self.cfg = cfg
@@ -155,14 +153,11 @@ class Node:
         self.validator = InputValidator(decoder or codec, limits, timing.max_counter_jump,
                                         timing.sample_period_s)
         self.diag = Diagnostics()
-        #: the state of power now (None: none is published)
-        self._power_source = power_limits
-        self._power_codec: BmsCodec | None = None
-        if power_limits is not None:
-            try:  # the state-of-power frames, where the output DBC has them
-                self._power_codec = BmsCodec(codec.path, POWER_MESSAGES)
-            except DbcError as exc:
-                log.warning("no state of power on the bus: %s", exc)
+        try:  # the state-of-power frames, where the output DBC has them
+            self._power_codec: BmsCodec | None = BmsCodec(codec.path, POWER_MESSAGES)
+        except DbcError as exc:
+            log.warning("no state of power on the bus: %s", exc)
+            self._power_codec = None
         self._limits: power.PowerLimits | None = None
         self._power_due_s = start_s
         self.status_logic = StatusLogic(cfg.status.tracking_soc_std)
@@ -602,11 +597,10 @@ class Node:
         """The state-of-power frames of this cycle: the limits recomputed once per
         :data:`POWER_PERIOD_S` from the filter's state (none before its first sample or
         while it faults)."""
-        source = self._power_source
-        if source is None or self._power_codec is None or not self.initialized or self.fault:
+        if self._power_codec is None or not self.initialized or self.fault:
             return []
         if self._limits is None or now_s >= self._power_due_s:
-            self._limits = source()
+            self._limits = power.of(self.estimator)
             self._power_due_s = now_s + POWER_PERIOD_S
         return encode_power_limits(self._power_codec, self._limits, now_s)
 

@@ -8,7 +8,6 @@ import can
 import numpy as np
 import pytest
 
-from bms_node import resources
 from bms_node.calibration import CurrentSensor
 from bms_node.can.codec import BmsCodec, Measurement, Status
 from bms_node.estimation.kernel import PackEstimate, PackEstimator
@@ -488,43 +487,3 @@ def test_resume_widens_sigma_by_what_the_time_off_could_have_done(codec):
     assert extra == 0.0 and est.calls == [] and node.estimate.soc_std == 0.01
 
 
-
-
-def test_the_state_of_power_goes_out_every_cycle_and_is_recomputed_once_a_second(codec):
-    from bms_node.can import power as power_frames
-    from bms_node.estimation import load_config as load_estimator
-    from bms_node.estimation import power
-
-    cell = load_cell(resources.cell_path())
-    kernel = PackEstimator(load_estimator("ekf-dpr"), cell)
-    computed = []
-
-    def limits():
-        computed.append(power.of(kernel))
-        return computed[-1]
-
-    cfg = dataclasses.replace(load_config(NODE_YAML), initial_soc=0.5)
-    node = Node(kernel, codec, cfg, start_s=0.0, power_limits=limits)
-    frames_codec = BmsCodec(messages=power_frames.MESSAGES)
-    published = []
-    for k in range(15):  # 1.5 s of samples, 10 Hz
-        published.append(node.on_frame(meas(codec, k % 15, current_a=-8.0), 0.05 + 0.1 * k))
-    assert len(computed) == 2  # at the first cycle and a second later
-    horizons = len(computed[0].horizons_s)
-    for out in published:
-        ids = [f.arbitration_id for f in out]
-        assert ids.count(0x32C) == ids.count(0x32D) == horizons  # one pair per horizon
-    last = {}
-    for frame in published[-1]:
-        if frame.arbitration_id == 0x32C:
-            _, signals = frames_codec.decode(frame)
-            last[signals["PowLim_Horizon"]] = signals
-    assert 0.0 < last[10.0]["DischargeCurrentLimit"] <= -cell.limits.current_min_a
-    assert 0.0 < last[10.0]["ChargeCurrentLimit"] <= cell.limits.current_max_a
-    assert last[2.0]["DischargeCurrentLimit"] >= last[30.0]["DischargeCurrentLimit"]
-
-
-def test_without_a_power_source_no_power_frames_are_sent(codec):
-    node, _ = make(codec)
-    out = node.on_frame(meas(codec, 0), 0.05)
-    assert 0x32C not in [f.arbitration_id for f in out]

@@ -40,7 +40,6 @@ from bms_node.can.bus import describe_error_frame
 from bms_node.can.codec import (
     REJECT_REASONS,
     BmsCodec,
-    DbcError,
     DiagnosticsOut,
     EstimateOut,
     FrameError,
@@ -48,9 +47,6 @@ from bms_node.can.codec import (
     Status,
 )
 from bms_node.can.pack_codec import PackCodec, PackOut
-from bms_node.can.power import MESSAGES as POWER_MESSAGES
-from bms_node.can.power import encode_power_limits
-from bms_node.estimation import power
 from bms_node.estimation.kernel import PackEstimate, PackEstimator
 from bms_node.estimation.pack import PackSoc, pack_soc
 from bms_node.estimation.rest import AGREE, NARROW, RESTART, RestVerdicts
@@ -81,9 +77,6 @@ UNIFORM_SOC_STD = math.sqrt(1.0 / 12.0)
 SHED_SPAN_MAX_S = 1.0
 #: a cell without a voltage for this long (wall time, s) is reported as dead
 DEAD_CELL_S = 0.5
-#: the state of power is recomputed this often (s of wall time; one computation costs about
-#: 15-30 ms, a filter step well under 1 ms) and its latest limits sent with every cycle
-POWER_PERIOD_S = 1.0
 DETAILED_CELLS = 3  # a rest check logs each cell with one outcome up to this many
 ESTIMATE_KEYS = ("soc", "soc_std", "up_v", "rp_ohm")
 
@@ -153,13 +146,6 @@ class Node:
         self.validator = InputValidator(decoder or codec, limits, timing.max_counter_jump,
                                         timing.sample_period_s)
         self.diag = Diagnostics()
-        try:  # the state-of-power frames, where the output DBC has them
-            self._power_codec: BmsCodec | None = BmsCodec(codec.path, POWER_MESSAGES)
-        except DbcError as exc:
-            log.warning("no state of power on the bus: %s", exc)
-            self._power_codec = None
-        self._limits: power.PowerLimits | None = None
-        self._power_due_s = start_s
         self.status_logic = StatusLogic(cfg.status.tracking_soc_std)
         self.status = Status.INITIALIZING
         self.initialized = False
@@ -583,24 +569,11 @@ class Node:
         self._watch.last_publish_s = now_s
         e = self.estimate
         if isinstance(self.codec, PackCodec):
-            frames = self.codec.encode_pack_outputs(
+            return self.codec.encode_pack_outputs(
                 PackOut(self.status, pack.soc, soc_std, pack.min_cell, pack.max_cell, e.soc,
                         e.soc_std), self.diag.snapshot())
-        else:
-            innovation_v = float(np.nan_to_num(e.innovation_v[0]))  # none: 0
-            out = EstimateOut(self.status, float(e.soc[0]), float(e.soc_std[0]), e.wp,
-                              float(e.up_v[0]), float(e.rp_ohm[0]), innovation_v)
-            frames = self.codec.encode_outputs(out, self.diag.snapshot())
-        return frames + self._power_frames(now_s)
-
-    def _power_frames(self, now_s: float) -> list[can.Message]:
-        """The state-of-power frames of this cycle: the limits recomputed once per
-        :data:`POWER_PERIOD_S` from the filter's state (none before its first sample or
-        while it faults)."""
-        if self._power_codec is None or not self.initialized or self.fault:
-            return []
-        if self._limits is None or now_s >= self._power_due_s:
-            self._limits = power.of(self.estimator)
-            self._power_due_s = now_s + POWER_PERIOD_S
-        return encode_power_limits(self._power_codec, self._limits, now_s)
+        innovation_v = float(np.nan_to_num(e.innovation_v[0]))  # none: 0
+        out = EstimateOut(self.status, float(e.soc[0]), float(e.soc_std[0]), e.wp,
+                          float(e.up_v[0]), float(e.rp_ohm[0]), innovation_v)
+        return self.codec.encode_outputs(out, self.diag.snapshot())
 

@@ -290,7 +290,11 @@ class Daemon:
         """Tick on absolute deadlines (no drift); skip ticks missed while the loop was busy."""
         assert self._stop is not None and self.node is not None
         period = self.cfg.timing.watchdog_period_s
-        feeder = systemd.WatchdogFeeder(systemd.watchdog_interval_s())
+        # at most every half of systemd's recommended interval: a loop that ticks at that
+        # interval would otherwise skip each tick that comes a hair early and feed only at
+        # the full WatchdogSec
+        interval = systemd.watchdog_interval_s()
+        feeder = systemd.WatchdogFeeder(None if interval is None else interval / 2.0)
         deadline = time.monotonic() + period
         while not self._stop.is_set():
             with contextlib.suppress(TimeoutError):

@@ -29,6 +29,7 @@ from bms_node.fleet.task import METRIC_KEYS
 from bms_node.recording import write_csv
 from sim import pack as sim_pack
 from sim.cell import load_params
+from sim.fleet import BUSES
 from sim.node import SeriesPackNode
 from sim.scenario import make_recording
 
@@ -37,25 +38,8 @@ from processes import free_port, wait_for
 SAMPLES = 4000  # 400 s at 10 Hz
 HOLD = "60"
 PACK_CELLS = 3
-FOREIGN_DBC = """VERSION ""
-
-BS_:
-
-BU_: BATT VCU
-
-BO_ 2566869221 BATT_PackStatus: 8 BATT
- SG_ PackCurrent : 0|32@1- (1,0) [-2147483648|2147483647] "mA" VCU
- SG_ PackVoltage : 39|16@0+ (0.001,0) [0|65.535] "V" VCU
-"""
-SIGNAL_MAP = """message: BATT_PackStatus
-current: PackCurrent
-current_sign: discharge-positive
-pack_voltage: PackVoltage
-series: 4
-parallel: 2
-e2e: false
-sample_period_s: 0.1
-"""
+# a foreign bus layout of the synthetic fleet (a 4s2p pack, discharge-positive current)
+FOREIGN = BUSES["asc-4s2p"]
 SUMMARY_FIGURES = ("final_soc", "final_soc_std", "model_mismatch_share")
 
 
@@ -103,8 +87,8 @@ def fleet_dir(tmp_path_factory) -> Path:
     write_csv(make_recording("hwfet", soc0=0.55, seed=3).slice(0, SAMPLES), root / "b.csv")
     (logs / "v1/b.csv.gz").write_bytes(gzip.compress((root / "b.csv").read_bytes()))
     (logs / "v1/broken.csv").write_text("not,a,recording\n1,2,3\n")
-    (root / "vehicle.dbc").write_text(FOREIGN_DBC)
-    (root / "map.yaml").write_text(SIGNAL_MAP)
+    (root / "vehicle.dbc").write_text(FOREIGN.dbc)
+    (root / "map.yaml").write_text(FOREIGN.signal_map)
     write_foreign_asc(logs / "v2/foreign.asc", root / "vehicle.dbc")
     (logs / "v2/wrong.asc").write_bytes((logs / "v2/foreign.asc").read_bytes()[:-1])
     write_pack_log(logs / "v3/pack.log")

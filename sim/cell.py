@@ -149,8 +149,14 @@ class _State:
 
 
 def _integrate(p: SimCellParams, time_s: np.ndarray, current_a: np.ndarray,
-               state: _State, dt0_s: float = 0.0) -> tuple[dict[str, np.ndarray], _State]:
-    """Integrate from ``state``; sample 0's current flows for ``dt0_s`` before it."""
+               state: _State, dt0_s: float = 0.0,
+               factors: tuple[np.ndarray, np.ndarray] | None = None
+               ) -> tuple[dict[str, np.ndarray], _State]:
+    """Integrate from ``state``; sample 0's current flows for ``dt0_s`` before it.
+
+    ``factors``: per-sample multipliers on the ohmic and on every branch resistance
+    (:mod:`sim.thermal`); with them the arrays also hold ``heat_w``, the dissipation
+    R0·I² + Σ u_i²/R_i (W) of each sample."""
     dt = np.diff(time_s, prepend=time_s[0] - dt0_s)
     gain = np.where(current_a > 0, p.charge_efficiency, 1.0) / p.capacity_c
     soc = state.soc + np.cumsum(gain * current_a * dt)
@@ -169,16 +175,26 @@ def _integrate(p: SimCellParams, time_s: np.ndarray, current_a: np.ndarray,
 
     up = np.zeros_like(soc)
     u_end = []
+    heat_w = np.zeros_like(soc)
     for branch, u0 in zip(p.branches, state.u_v, strict=True):
         log_a = -dt / branch.tau_s
-        target = resistance_ohm(p, branch, soc_mid, current_a) * current_a
-        u = linear_recursion(log_a, -np.expm1(log_a) * target, u0)
+        r_ohm = resistance_ohm(p, branch, soc_mid, current_a)
+        if factors is not None:
+            r_ohm = r_ohm * factors[1]
+        u = linear_recursion(log_a, -np.expm1(log_a) * (r_ohm * current_a), u0)
         up += u
         u_end.append(float(u[-1]))
+        if factors is not None:
+            heat_w += u * u / r_ohm
     ocv = np.interp(soc, p.soc_axis, p.ocv_v)
-    ohmic = resistance_ohm(p, p.ohmic, soc, current_a) * current_a
+    r0_ohm = resistance_ohm(p, p.ohmic, soc, current_a)
+    if factors is not None:
+        r0_ohm = r0_ohm * factors[0]
+    ohmic = r0_ohm * current_a
     ocv_h = ocv + p.hysteresis_v * h
     arrays = {"soc": soc, "h": h, "ocv_v": ocv_h, "up_v": up, "voltage_v": ocv_h + up + ohmic}
+    if factors is not None:
+        arrays["heat_w"] = heat_w + ohmic * current_a
     return arrays, _State(float(soc[-1]), float(h[-1]), tuple(u_end))
 
 

@@ -8,6 +8,9 @@ or from a CSV file: ``time_s,current_a`` (a current profile, run through the sim
 or ``time_s,current_a,voltage_v[,soc_true][,up_true_v]`` (a recording, sent as it is).
 After a simulated profile the pack stays on the bus at 0 A for ``--park-s`` (600 s): the
 vehicle parked, its BMS awake, so a receiver sees the rest that follows a drive.
+A pack with ``--ambient-c T`` self-heats (:mod:`sim.thermal`) and each sample also carries
+PACK_Temperature, the PACK_CellTemperature frames and the SIM_ThermalTruth frames;
+``--sensor-fault`` breaks one cell's temperature sensor from a given time.
 
 Sending schedule: sample ``k`` leaves at ``t0 + k · 0.1 s / time_scale`` on the monotonic
 clock (absolute deadlines, so no drift accumulates; a late sample is sent at once and the
@@ -26,6 +29,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import can
@@ -35,11 +39,13 @@ from bms_node import __version__
 from bms_node.can.bus import open_bus, send
 from bms_node.can.codec import BmsCodec, Measurement, Truth
 from bms_node.can.pack_codec import PackCodec
+from bms_node.can.temperature import TEMPERATURE_CELLS, TemperatureCodec
 from bms_node.estimation.pack import pack_soc
 from bms_node.recording import LIMITS, Recording, RecordingError, is_csv, open_text, read_csv
 from bms_node.service.collector import IdleCollector
 from bms_node.service.logs import setup_logging
 from sim.pack import PackRecording
+from sim.thermal import AMBIENT_RANGE_C
 
 log = logging.getLogger("bms_node.sim")
 SAMPLE_PERIOD_S = 0.1
@@ -172,7 +178,66 @@ class SeriesPackNode(PackNode):
         counter = k % 15
         first, *truth = super().frames(k)
         return [first, *self.pack_codec.encode_cell_voltages(counter, self.pack.voltage_v[k]),
-                *truth, *self.pack_codec.encode_cell_truth(counter, self.pack.soc_true[k])]
+                *truth, *self.pack_codec.encode_cell_truth(counter, self.pack.soc_true[k]),
+                *self.temperature_frames(k)]
+
+    #: set with a thermal pack (``--ambient-c``): its temperature frames go out
+    temperature_codec: TemperatureCodec | None = None
+    sensor_fault: SensorFault | None = None
+
+    def temperature_frames(self, k: int) -> list[can.Message]:
+        """PACK_Temperature, PACK_CellTemperature and SIM_ThermalTruth of sample ``k`` (none
+        without temperatures); a :attr:`sensor_fault` applied to the measured ones."""
+        codec, pack = self.temperature_codec, self.pack
+        if codec is None or pack.temperature_c is None or pack.temperature_true_c is None:
+            return []
+        counter = k % 15
+        readings = pack.temperature_c[k].copy()
+        fault = self.sensor_fault
+        active = fault is not None and float(pack.time_s[k]) >= fault.from_s
+        if active and fault is not None and fault.kind == "open":
+            readings[fault.cell] = OPEN_SENSOR_C
+        cells = codec.encode_cell_temperatures(counter, readings)
+        if active and fault is not None and fault.kind == "stop":
+            del cells[fault.cell // TEMPERATURE_CELLS]
+        ambient = pack.ambient_c if pack.ambient_c is not None else float("nan")
+        return [codec.encode_pack_temperature(counter, readings_c=readings, ambient_c=ambient),
+                *cells, *codec.encode_thermal_truth(counter, pack.temperature_true_c[k])]
+
+
+OPEN_SENSOR_C = -40.0  # what an open (disconnected) NTC reads: the bus signal's minimum
+SENSOR_FAULTS = ("open", "stop")
+
+
+@dataclass(frozen=True)
+class SensorFault:
+    """One cell's temperature sensor broken from profile time ``from_s`` (s): ``open``
+    reads :data:`OPEN_SENSOR_C`, ``stop``: its PACK_CellTemperature frame (its group of
+    four cells) is no longer sent. ``cell`` 0-based."""
+
+    cell: int
+    kind: str
+    from_s: float
+
+
+def parse_sensor_fault(text: str, cells: int) -> SensorFault:
+    """``N:KIND:S`` (cell N from 1, KIND open or stop, from S seconds of profile time).
+
+    :raises ValueError: naming the part that is wrong."""
+    parts = text.split(":")
+    try:
+        if len(parts) != 3:
+            raise ValueError
+        cell, kind, from_s = int(parts[0]) - 1, parts[1], float(parts[2])
+    except ValueError:
+        raise ValueError(f"--sensor-fault {text!r}: expected N:KIND:S, e.g. 5:open:30") from None
+    if not 0 <= cell < cells:
+        raise ValueError(f"--sensor-fault {text!r}: cell must be in 1..{cells}")
+    if kind not in SENSOR_FAULTS:
+        raise ValueError(f"--sensor-fault {text!r}: KIND must be one of {', '.join(SENSOR_FAULTS)}")
+    if not (math.isfinite(from_s) and from_s >= 0):
+        raise ValueError(f"--sensor-fault {text!r}: S must be finite and >= 0")
+    return SensorFault(cell, kind, from_s)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -202,6 +267,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "resistance +-10 %%, start SOC +-3 points): cell voltage frames too")
     p.add_argument("--weak-cell", type=int, metavar="N",
                    help="with --cells: cell N (1-based) has 85 %% capacity, 130 %% resistance")
+    p.add_argument("--ambient-c", type=float, metavar="T",
+                   help="with --cells: ambient air temperature (degC, "
+                   f"{AMBIENT_RANGE_C[0]:g}..{AMBIENT_RANGE_C[1]:g}); the cells self-heat "
+                   "(sim.thermal: Arrhenius resistances, seeded +-2 K local air per cell) "
+                   "and temperature frames are sent (default: isothermal 25 degC, none sent)")
+    p.add_argument("--sensor-fault", metavar="N:KIND:S",
+                   help="with --ambient-c: from S s of profile time cell N's temperature "
+                   "sensor reads -40 degC (KIND open) or its PACK_CellTemperature frame stops "
+                   "(KIND stop)")
     p.add_argument("--key-file", type=Path,
                    help="send PACK_Measurement and PACK_CellVoltage SecOC-secured (CAN FD, "
                    "AES-CMAC with the file's first key; docs/guide/security.md)")
@@ -233,8 +307,12 @@ def load_pack(args: argparse.Namespace) -> tuple[PackRecording, np.ndarray]:
     samples = None if args.duration is None else max(1, round(args.duration / SAMPLE_PERIOD_S))
     profile = profiles.build(args.profile,
                              park_s=PARK_S if args.park_s is None else args.park_s)
+    ambient_c = args.ambient_c
+    if ambient_c is not None and not AMBIENT_RANGE_C[0] <= ambient_c <= AMBIENT_RANGE_C[1]:
+        raise ValueError(f"--ambient-c must be in {AMBIENT_RANGE_C[0]:g}.."
+                         f"{AMBIENT_RANGE_C[1]:g} degC, got {ambient_c}")
     pack = sim_pack.simulate_pack(profile, cells, args.seed, not args.no_noise,
-                                  samples=samples)
+                                  samples=samples, ambient_c=ambient_c)
     return pack, load_params().capacity_ah * cells.capacity_factor
 
 
@@ -248,16 +326,27 @@ def main(argv: list[str] | None = None) -> int:
     if args.weak_cell is not None and args.cells is None:
         log.error("--weak-cell needs --cells")
         return 2
+    if args.ambient_c is not None and args.cells is None:
+        log.error("--ambient-c needs --cells (a single cell: --cells 1)")
+        return 2
+    if args.sensor_fault is not None and args.ambient_c is None:
+        log.error("--sensor-fault needs --ambient-c")
+        return 2
     if args.park_s is not None and not (math.isfinite(args.park_s) and args.park_s >= 0):
         log.error("--park-s must be finite and >= 0, got %s", args.park_s)
         return 2
+    fault = None
     try:
+        if args.sensor_fault is not None:
+            fault = parse_sensor_fault(args.sensor_fault, args.cells)
         if args.cells is not None:
             pack, capacity_ah = load_pack(args)
         else:
             rec = load_samples(args.profile, args.soc0, args.seed, not args.no_noise,
                                args.park_s)
         codec = BmsCodec(args.dbc) if args.cells is None else PackCodec(args.cells, args.dbc)
+        temperature_codec = (TemperatureCodec(args.cells, args.dbc)
+                             if args.ambient_c is not None else None)
     except (RecordingError, ValueError) as exc:  # DbcError is a ValueError
         log.error("%s", exc)
         return 2
@@ -283,8 +372,10 @@ def main(argv: list[str] | None = None) -> int:
     collector = IdleCollector()
     if args.cells is not None:
         assert isinstance(codec, PackCodec)
-        node: PackNode = SeriesPackNode(bus, codec, pack, capacity_ah, args.time_scale,
-                                        on_idle=collector.collect)
+        series = SeriesPackNode(bus, codec, pack, capacity_ah, args.time_scale,
+                                on_idle=collector.collect)
+        series.temperature_codec, series.sensor_fault = temperature_codec, fault
+        node: PackNode = series
         rec = node.rec
     else:
         node = PackNode(bus, codec, rec, args.time_scale, on_idle=collector.collect)

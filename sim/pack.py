@@ -6,6 +6,10 @@ uniformly within ± the spread (:class:`PackSpread`: capacity ±3 %, resistance 
 start SOC ±3 points by default); a *weak* cell, if asked, has further × ``weak_capacity``
 and × ``weak_resistance``. The pack current is the profile's (series: every cell carries
 it); each cell voltage gets its own sensor noise, the current one sensor for all.
+Given an ambient temperature, every cell heats itself (:mod:`sim.thermal`) in its own local
+air: the ambient plus a seeded offset within ± ``PackSpread.ambient_k`` (a cell near the
+inlet is cooler), and each cell's temperature sensor has its own seeded offset. Without
+one the pack is isothermal at 25 °C (the cell file's resistances) and has no temperatures.
 Current positive = charge; SI units.
 """
 
@@ -22,6 +26,7 @@ from sim import profiles
 from sim.cell import SimCellParams, load_params, simulate
 from sim.profiles import Profile
 from sim.sensor import Sensor, SensorParams
+from sim.thermal import ThermalParams, measure_temperatures, simulate_thermal
 
 
 @dataclass(frozen=True)
@@ -35,6 +40,7 @@ class PackSpread:
     weak_cell: int | None = None
     weak_capacity: float = 0.85
     weak_resistance: float = 1.3
+    ambient_k: float = 2.0  # each cell's local air: the ambient ± this (K)
 
 
 @dataclass(frozen=True)
@@ -44,18 +50,24 @@ class PackCells:
     capacity_factor: np.ndarray
     resistance_factor: np.ndarray
     soc0: np.ndarray
+    ambient_offset_k: np.ndarray  # each cell's local air above the ambient (K)
 
 
 @dataclass(frozen=True)
 class PackRecording:
     """One run of a pack: ``time_s`` (T), pack ``current_a`` (T, measured), cell voltages
-    ``voltage_v`` (T, N, measured) and ``soc_true`` (T, N)."""
+    ``voltage_v`` (T, N, measured) and ``soc_true`` (T, N); with an ambient temperature
+    (°C) the cell temperatures (T, N, °C): ``temperature_c`` measured and
+    ``temperature_true_c``."""
 
     time_s: np.ndarray
     current_a: np.ndarray
     voltage_v: np.ndarray
     soc_true: np.ndarray
     cells: PackCells
+    ambient_c: float | None = None
+    temperature_c: np.ndarray | None = None
+    temperature_true_c: np.ndarray | None = None
 
     def cell(self, index: int) -> Recording:
         """Cell ``index`` as a single-cell recording (pack current, its own voltage)."""
@@ -77,7 +89,8 @@ def draw_cells(count: int, soc0: float, seed: int, spread: PackSpread = PackSpre
     if spread.weak_cell is not None:
         capacity[spread.weak_cell] *= spread.weak_capacity
         resistance[spread.weak_cell] *= spread.weak_resistance
-    return PackCells(capacity, resistance, start)
+    ambient = spread.ambient_k * rng.uniform(-1.0, 1.0, count)  # drawn last: the rest unchanged
+    return PackCells(capacity, resistance, start, ambient)
 
 
 def cell_params(base: SimCellParams, capacity_factor: float,
@@ -94,23 +107,36 @@ def cell_params(base: SimCellParams, capacity_factor: float,
 def simulate_pack(profile: str | Profile, cells: PackCells, seed: int = 0, noise: bool = True,
                   base: SimCellParams | None = None,
                   sensor_params: SensorParams | None = None,
-                  samples: int | None = None) -> PackRecording:
+                  samples: int | None = None, ambient_c: float | None = None,
+                  thermal: ThermalParams | None = None) -> PackRecording:
     """Run ``profile`` (a name for :func:`sim.profiles.build` or a :class:`Profile`; its
     first ``samples`` samples if given) through every cell of ``cells``; sensor seeds
-    ``seed`` (current, cell 0's voltage), seed + i."""
+    ``seed`` (current, cell 0's voltage), seed + i. With ``ambient_c`` (°C) each cell
+    self-heats (``thermal``, default :class:`ThermalParams`) from its local air, soaked."""
     if isinstance(profile, str):
         profile = profiles.build(profile)
     if samples is not None:
         profile = Profile(profile.time_s[:samples], profile.current_a[:samples],
                           profile.segment[:samples])
     base = base or load_params()
-    runs = []
+    runs, temperatures = [], []
     for i in range(len(cells.soc0)):
-        truth = simulate(profile, float(cells.soc0[i]),
-                         cell_params(base, float(cells.capacity_factor[i]),
-                                     float(cells.resistance_factor[i])))
+        params = cell_params(base, float(cells.capacity_factor[i]),
+                             float(cells.resistance_factor[i]))
+        if ambient_c is None:
+            truth = simulate(profile, float(cells.soc0[i]), params)
+        else:
+            truth, temperature = simulate_thermal(
+                profile, float(cells.soc0[i]), params,
+                ambient_c + float(cells.ambient_offset_k[i]), thermal or ThermalParams())
+            temperatures.append(temperature)
         runs.append(Sensor(sensor_params, seed + i).apply(truth) if noise else truth)
+    true_c = np.stack(temperatures, axis=1) if temperatures else None
     return PackRecording(runs[0].time_s, runs[0].current_a,
                          np.stack([r.voltage_v for r in runs], axis=1),
                          # simulate() sets soc_true, and the sensor keeps it
-                         np.stack([cast(np.ndarray, r.soc_true) for r in runs], axis=1), cells)
+                         np.stack([cast(np.ndarray, r.soc_true) for r in runs], axis=1), cells,
+                         ambient_c,
+                         None if true_c is None else (measure_temperatures(true_c, seed)
+                                                      if noise else true_c),
+                         true_c)

@@ -55,6 +55,7 @@ from bms_node.service.logs import RateLimitedLog
 from bms_node.service.rx import InputValidator, pack_limits
 from bms_node.service.samples import CellGroups, OneCell, Sample, cell_numbers
 from bms_node.service.status import StatusLogic
+from bms_node.service.temperatures import TemperatureInput
 from bms_node.service.watchdog import InputWatch
 
 log = logging.getLogger(__name__)
@@ -179,6 +180,10 @@ class Node:
         self._missing_since_s = np.full(c, math.inf)  # wall time each cell lost its voltage
         self._dead = np.zeros(c, dtype=bool)  # reported as dead
         self._log = RateLimitedLog(log)  # rejections, bus errors, model mismatch
+        axis = estimator.cell.temperature
+        #: temperature frames in, BMS_Temperature out (None: the DBC has none)
+        self.temperatures = TemperatureInput.for_node(
+            codec, c, None if axis is None else axis.reference_c)
 
     # --- events -----------------------------------------------------------------------
     def on_frame(self, frame: can.Message, now_s: float,
@@ -199,6 +204,8 @@ class Node:
                               now_s)
             return []
         try:
+            if self._temperature_frame(frame, now_s):
+                return []
             if frame.arbitration_id == self.samples.cell_frame_id:
                 done = self.samples.on_cells(frame)
             else:
@@ -400,7 +407,9 @@ class Node:
                     est.restore(self._fresh)
                 if not np.isnan(cells_v).any():  # else the configured start, for every cell
                     est.init_from_voltage(cells_v)
-            out = est.step(current_a, cells_v, dt_s)
+            temperatures_c = self._temperatures_c(now_s)
+            out = (est.step(current_a, cells_v, dt_s) if temperatures_c is None
+                   else est.step(current_a, cells_v, dt_s, temperatures_c=temperatures_c))
             if not _finite(out):
                 raise FloatingPointError(f"non-finite estimate {out}")
         except Exception as exc:  # the daemon must survive a failing step: FAULT, re-init
@@ -558,6 +567,33 @@ class Node:
             self._rest_check = None
 
     def _publish(self, now_s: float, stale: bool) -> list[can.Message]:
+        """This cycle's estimate frames, then BMS_Temperature (once temperatures are in
+        use: :attr:`TemperatureInput.in_use`)."""
+        frames = self._publish_estimate(now_s, stale)
+        t = self.temperatures
+        if t is not None and t.in_use:
+            t.choose(now_s)  # after a step: the same choice as it used
+            frames.append(t.encode())
+        return frames
+
+    # --- temperatures -----------------------------------------------------------------
+    def _temperature_frame(self, frame: can.Message, now_s: float) -> bool:
+        """Take ``frame`` if it is a temperature frame (:mod:`.temperatures`).
+
+        :raises FrameError: a temperature frame that does not decode."""
+        t = self.temperatures
+        if t is None or frame.arbitration_id not in t.frame_ids:
+            return False
+        t.on_frame(frame, now_s)
+        return True
+
+    def _temperatures_c(self, now_s: float) -> np.ndarray | None:
+        """Each cell's temperature for a step at ``now_s`` (°C; None: no temperature input,
+        or a cell file without a temperature axis, which the kernel would not use)."""
+        t = self.temperatures
+        return None if t is None or not t.has_axis else t.choose(now_s).temperature_c
+
+    def _publish_estimate(self, now_s: float, stale: bool) -> list[can.Message]:
         pack = self.last_pack
         soc_std = pack.soc_std if math.isfinite(pack.soc_std) else 1.0
         self.status = self.status_logic.update(

@@ -44,6 +44,7 @@ from bms_node.can.bus import open_bus, receive_nowait, send
 from bms_node.can.codec import BmsCodec, MeasurementDecoder
 from bms_node.can.pack_codec import CELL_VOLTAGE, PackCodec
 from bms_node.can.signal_map import MappedInput, SignalMapError, load_signal_map
+from bms_node.can.temperature import CELL_TEMPERATURE, PACK_TEMPERATURE
 from bms_node.estimation import noise
 from bms_node.estimation.kernel import PackEstimator
 from bms_node.service import auth
@@ -84,6 +85,16 @@ def input_decoder(cfg: NodeConfig, codec: BmsCodec) -> MeasurementDecoder:
                              f"timing.sample_period_s {cfg.timing.sample_period_s:g} s: make "
                              "them equal")
     return decoder
+
+
+def temperature_ids(codec: BmsCodec) -> list[int]:
+    """The temperature input frames of ``codec``'s DBC (PACK_Temperature,
+    PACK_CellTemperature; none if it has none): read besides the measurement."""
+    try:
+        return [codec.db.get_message_by_name(name).frame_id
+                for name in (PACK_TEMPERATURE, CELL_TEMPERATURE)]
+    except KeyError:
+        return []
 
 
 def resume_limits(cfg: NodeConfig, estimator: PackEstimator) -> persistence.ResumeLimits:
@@ -218,7 +229,7 @@ class Daemon:
     # --- start-up ---------------------------------------------------------------------
     def _open_bus(self) -> can.BusABC:
         bus_cfg = self.cfg.bus
-        inputs = [self.decoder.input_frame_id, *self._cell_ids]
+        inputs = [self.decoder.input_frame_id, *self._cell_ids, *temperature_ids(self.codec)]
         if self.auth is not None:  # secured frames are CAN FD
             bus = open_bus(bus_cfg.interface, bus_cfg.channel, self.auth.receive_ids, fd=True)
         else:

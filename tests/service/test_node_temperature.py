@@ -21,7 +21,13 @@ from bms_node.can.temperature import (
 )
 from bms_node.estimation import load_config as load_estimator
 from bms_node.estimation.kernel import PackEstimator
-from bms_node.estimation.temperature_input import MISSING, OK, RANGE, STALE
+from bms_node.estimation.temperature_input import (
+    MISSING,
+    OK,
+    RANGE,
+    STALE,
+    TemperatureRules,
+)
 from bms_node.model.cell import load_cell
 from bms_node.model.temperature import TemperatureAxis
 from bms_node.service.config import load_config
@@ -57,14 +63,19 @@ class NoBus:
         raise AssertionError("no bus here")
 
 
-def run(pack, cell=None, fault: str | None = None, temperatures: bool = True):
-    """Play the pack into a node; per sample: (time, cell SOCs, BMS_Temperature or None)."""
+def run(pack, cell=None, fault: str | None = None, temperatures: bool = True,
+        rules: TemperatureRules | None = None):
+    """Play the pack into a node (``rules``: other plausibility rules); per sample: (time,
+    cell SOCs in %, BMS_Temperature or None)."""
     cells, rec = pack
     cfg = dataclasses.replace(load_config(ROOT / "config" / "node.yaml"), pack=None,
                               initial_soc=0.6)
     codec, tcodec = PackCodec(CELLS), TemperatureCodec(CELLS)
     cell = cell or load_cell(cfg.cell)
     node = Node(PackEstimator(load_estimator("ekpf-dpr"), cell, CELLS, seed=1), codec, cfg, 0.0)
+    if rules is not None:
+        assert node.temperatures is not None
+        node.temperatures.rules = rules
     sender = sim_node.SeriesPackNode(NoBus(), codec, rec, 8.0 * cells.capacity_factor)
     sender.temperature_codec = tcodec if temperatures else None
     sender.sensor_fault = None if fault is None else sim_node.parse_sensor_fault(fault, CELLS)
@@ -131,6 +142,19 @@ def test_a_broken_sensor_gets_its_status_within_a_second_and_the_soc_does_not_ju
     steps = np.abs(np.diff(soc_broken, axis=0))
     assert np.max(steps[199:215]) <= np.max(steps[99:199])
     assert np.array_equal(soc_broken[:, :4], soc_ref[:, :4])  # cells with their sensor
+
+
+def test_without_the_range_check_the_minus_40_reading_would_jump_the_soc(cold_pack):
+    _, ref = run(cold_pack, axis_cell())
+    _, unchecked = run(cold_pack, axis_cell(), "5:open:20", rules=TemperatureRules(
+        min_c=-100.0, stale_s=0.5))
+    soc_ref = np.stack([s for _, s, _ in ref])
+    soc = np.stack([s for _, s, _ in unchecked])
+    steps = np.abs(np.diff(soc[:, 4]))
+    print(f"-40 degC used: cell 5 SOC step up to {np.max(steps[199:215]):.2f} % after, "
+          f"{np.max(steps[99:199]):.3f} % before; {soc[-1, 4] - soc_ref[-1, 4]:+.1f} points "
+          "off the unbroken run at the end")
+    assert np.max(steps[199:215]) > 2.0 * np.max(steps[99:199])
 
 
 def test_a_corrupt_temperature_frame_is_counted_and_dropped(cold_pack):

@@ -20,7 +20,7 @@ import cantools
 import numpy as np
 import pytest
 
-from bms_node.can.pack_codec import PACK_SOC
+from bms_node.can.pack_codec import CELL_SOC, PACK_SOC
 from bms_node.can.temperature import BMS_TEMPERATURE, THERMAL_TRUTH, TemperatureCodec
 from bms_node.estimation.temperature_input import OK, RANGE, STALE
 from bms_node.model import dump_cell
@@ -39,9 +39,9 @@ FAULT_S = 30.0  # profile time of the sensor fault
 DURATION_S = 45.0
 DB = cantools.database.load_file(str(ROOT / "dbc" / "bms.dbc"))
 IDS = {name: DB.get_message_by_name(name).frame_id
-       for name in (PACK_SOC, BMS_TEMPERATURE, THERMAL_TRUTH, "PACK_Measurement")}
+       for name in (PACK_SOC, CELL_SOC, BMS_TEMPERATURE, THERMAL_TRUTH, "PACK_Measurement")}
 TCODEC = TemperatureCodec(CELLS)
-SOC_LSB = 0.01  # PackSOC resolution (%)
+SOC_LSB = {"pack": 0.01, "cell 5": 0.025}  # PackSOC, CellN_SOC resolution (%)
 
 
 def axis_cell_file(tmp: Path) -> Path:
@@ -59,10 +59,11 @@ def axis_cell_file(tmp: Path) -> Path:
 
 @dataclass
 class Outputs(can.Listener):
-    """BMS_PackSOC (time, SOC %), BMS_Temperature (time, decoded), the sim's true cell
-    temperatures and its measurements' arrival times, as they arrive."""
+    """BMS_PackSOC and cell 5's BMS_CellSOC (time, SOC %), BMS_Temperature (time, decoded),
+    the sim's true cell temperatures and its measurements' arrival times, as they arrive."""
 
     pack: list[tuple[float, float]] = field(default_factory=list)
+    cell5: list[tuple[float, float]] = field(default_factory=list)
     used: list[tuple[float, object]] = field(default_factory=list)
     truth: dict[int, list[float]] = field(default_factory=dict)  # group -> latest values
     measurements: list[float] = field(default_factory=list)
@@ -75,6 +76,10 @@ class Outputs(can.Listener):
             elif msg.arbitration_id == IDS[PACK_SOC]:
                 s = DB.decode_message(msg.arbitration_id, msg.data, decode_choices=False)
                 self.pack.append((msg.timestamp, float(s["PackSOC"])))
+            elif msg.arbitration_id == IDS[CELL_SOC]:
+                s = DB.decode_message(msg.arbitration_id, msg.data, decode_choices=False)
+                if "Cell5_SOC" in s:
+                    self.cell5.append((msg.timestamp, float(s["Cell5_SOC"])))
             elif msg.arbitration_id == IDS[BMS_TEMPERATURE]:
                 self.used.append((msg.timestamp, TCODEC.decode_temperature_used(msg)))
             elif msg.arbitration_id == IDS[THERMAL_TRUTH]:
@@ -164,14 +169,17 @@ def test_a_broken_sensor_gets_its_status_within_a_second_and_the_soc_does_not_ju
     after = [u for t, u in r.outputs.used if t >= flagged[0]]
     assert all(u.status == status and u.substituted == substituted for u in after)
     assert all(u.min_c > -5.0 for u in after)  # −40 °C never used
-    soc = r.outputs.pack
-    steps_before = np.abs(np.diff([s for t, s in soc if t0 - 10.0 <= t < t0]))
-    steps_after = np.abs(np.diff([s for t, s in soc if t0 - 0.1 <= t < t0 + 5.0]))
-    print(f"{which}: status {status} {delay:.2f} s after the fault; pack SOC step at most "
-          f"{steps_before.max():.2f} % in the 10 s before, {steps_after.max():.2f} % in the "
-          "5 s after")
+    print(f"{which}: status {status} {delay:.2f} s after the fault")
     assert delay <= 1.0
-    assert steps_after.max() <= steps_before.max() + SOC_LSB
+    # no jump: no step in the 5 s after the fault more than twice the largest of the 10 s
+    # before (the −40 °C reading used instead jumps cell 5 by 1 % in one step, 58x its
+    # steps before: tests/service/test_node_temperature.py)
+    for name, soc in (("pack", r.outputs.pack), ("cell 5", r.outputs.cell5)):
+        before = np.abs(np.diff([s for t, s in soc if t0 - 10.0 <= t < t0]))
+        after = np.abs(np.diff([s for t, s in soc if t0 - 0.1 <= t < t0 + 5.0]))
+        print(f"  {name} SOC step at most {before.max():.3f} % in the 10 s before, "
+              f"{after.max():.3f} % in the 5 s after")
+        assert after.max() <= 2.0 * before.max() + SOC_LSB[name]
     cells = "5" if status == RANGE else "5, 6, 7, 8"
     line = f"temperature input: cells {cells} "
     assert line in r.stderr, r.stderr

@@ -22,7 +22,7 @@ import pytest
 
 from bms_node.can.pack_codec import CELL_SOC, PACK_SOC
 from bms_node.can.temperature import BMS_TEMPERATURE, THERMAL_TRUTH, TemperatureCodec
-from bms_node.estimation.temperature_input import OK, RANGE, STALE
+from bms_node.estimation.temperature_input import MISSING, OK, RANGE, STALE
 from bms_node.model import dump_cell
 from bms_node.model.cell import load_cell
 from bms_node.model.temperature import TemperatureAxis
@@ -65,7 +65,7 @@ class Outputs(can.Listener):
     pack: list[tuple[float, float]] = field(default_factory=list)
     cell5: list[tuple[float, float]] = field(default_factory=list)
     used: list[tuple[float, object]] = field(default_factory=list)
-    truth: dict[int, list[float]] = field(default_factory=dict)  # group -> latest values
+    truth: list[tuple[float, int, tuple[float, ...]]] = field(default_factory=list)
     measurements: list[float] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -84,7 +84,7 @@ class Outputs(can.Listener):
                 self.used.append((msg.timestamp, TCODEC.decode_temperature_used(msg)))
             elif msg.arbitration_id == IDS[THERMAL_TRUTH]:
                 g = TCODEC.decode_thermal_truth(msg)
-                self.truth[g.first // 4] = list(g.values)
+                self.truth.append((msg.timestamp, g.first // 4, g.values))
 
 
 @dataclass
@@ -144,17 +144,27 @@ def test_the_daemon_uses_the_pack_temperatures(stopped):
     assert "Traceback" not in r.stderr and "unexpected error" not in r.stderr, r.stderr
     assert "temperature input: first PACK_CellTemperature" in r.stderr, r.stderr
     t0 = fault_at(r)
-    before = [u for t, u in r.outputs.used if r.outputs.measurements[5] < t < t0]
-    assert len(before) > 0.9 * (FAULT_S / 0.1 - 5)  # every cycle
-    assert all(u.status == OK and u.substituted == 0 for u in before)
-    # the readings: the truth of cells 1-4 at the end (truth frames keep coming) within
-    # the sensor offset ±0.5 K; at 0 °C ambient ±2 K, warming
-    true = np.concatenate([r.outputs.truth[g] for g in range(CELLS // 4)])
-    last = before[-1]
+    # sample 0 steps on its cell voltages before its temperature frames come: missing until
+    # the first one, from then on every cycle ok until the fault
+    used = [(t, u) for t, u in r.outputs.used if r.outputs.measurements[0] <= t < t0]
+    first_ok = next(i for i, (_, u) in enumerate(used) if u.status == OK)
+    assert all(u.status == MISSING for _, u in used[:first_ok])
+    bad = [(round(t - t0, 2), u) for t, u in used[first_ok:]
+           if u.status != OK or u.substituted]
+    lines = [ln for ln in r.stderr.splitlines() if "temperature" in ln]
+    assert not bad, (bad[:5], lines)
+    before = used[first_ok:]
+    assert len(before) > 0.9 * (FAULT_S / 0.1 - first_ok)  # every cycle
+    # the range used is the readings': each within its sensor's ±0.5 K and the bus's 0.05 K
+    # of the cell's true temperature (SIM_ThermalTruth of the sample before)
+    t_last, last = before[-1]
+    latest = {g: values for t, g, values in r.outputs.truth if t < t_last}
+    true = np.concatenate([latest[g] for g in range(CELLS // 4)])
     print(f"BMS_Temperature before the fault: {last.min_c:.1f}..{last.max_c:.1f} degC used, "
-          f"true {true.min():.1f}..{true.max():.1f} degC at the end")
-    assert -3.0 < last.min_c < last.max_c < 6.0
-    assert last.max_c - last.min_c > 1.0
+          f"true {true.min():.2f}..{true.max():.2f} degC")
+    assert abs(last.min_c - true.min()) <= 0.55 + 0.05
+    assert abs(last.max_c - true.max()) <= 0.55 + 0.05
+    assert true.max() - true.min() > 1.0  # the pack's spread: the readings are per cell
 
 
 @pytest.mark.parametrize(("which", "status", "substituted"),

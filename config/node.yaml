@@ -22,6 +22,7 @@ timing:
   max_counter_jump: 3          # counter steps accepted as lost samples; more: rejected
   max_pace: 25                 # measurement time may run <= this x wall time (replays); 1.05 on a vehicle
   pace_burst_s: 1.0            # ... plus this much (s); samples beyond are dropped: input conflict
+  power_max_age_s: 2.0         # state-of-power limits older than this (s) are not sent
 input_limits:                  # a sample outside these is rejected ("range")
   current_min_a: -100.0
   current_max_a: 100.0

@@ -75,6 +75,10 @@ class TimingConfig:
     voltage is not used, but their time and charge are (a time update without a
     measurement, σ growing over it). 1.05 would suit a vehicle, where only real time is
     legitimate.
+
+    ``power_max_age_s``: the state-of-power limits (recomputed once a second of wall time,
+    :mod:`bms_node.service.sop`) are sent while they are at most this old (s since the
+    state they were computed from); older ones are not sent at all.
     """
 
     sample_period_s: float = 0.1
@@ -83,6 +87,7 @@ class TimingConfig:
     max_counter_jump: int = 3
     max_pace: float = 25.0
     pace_burst_s: float = 1.0
+    power_max_age_s: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -187,7 +192,9 @@ LOG_LEVELS = ("debug", "info", "warning", "error")
 #: Accepted ranges of the timing keys (s). Below 1 ms a period would busy the CPU (1e-9 s:
 #: 94 % CPU measured); above the upper bounds the daemon would never report stale input.
 TIMING_BOUNDS_S = {"sample_period_s": (0.001, 60.0), "stale_timeout_s": (0.002, 600.0),
-                   "watchdog_period_s": (0.01, 10.0)}
+                   "watchdog_period_s": (0.01, 10.0),
+                   # above the recomputation period (1 s) plus a computation and a sample
+                   "power_max_age_s": (1.5, 60.0)}
 MAX_RECEIVE_BUFFER_BYTES = 1 << 27  # 128 MiB; the kernel caps it at net.core.rmem_max
 #: Keys that may name a shipped file: the suffixes that make a value a path instead, the
 #: lookup by name, and the shipped names.

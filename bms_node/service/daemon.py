@@ -19,7 +19,8 @@ exit, stamped with the wall time of the last accepted sample (:meth:`Node.restor
 the SOC σ for the time since). One cell and a pack take the same path (a pack's state holds
 every cell). SIGINT/SIGTERM stop the loop. Given an :class:`IdleCollector`, the cyclic
 garbage collector runs only once the socket is drained after a sample (or once a second
-without samples), never while a frame waits.
+without samples), never while a frame waits; then the node may hand a snapshot of the
+kernel to the state of power's worker thread (:meth:`Node.on_idle`, :mod:`.sop`).
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ from bms_node.can.pack_codec import CELL_VOLTAGE, PackCodec
 from bms_node.can.signal_map import MappedInput, SignalMapError, load_signal_map
 from bms_node.estimation import noise
 from bms_node.estimation.kernel import PackEstimator
-from bms_node.service import auth
+from bms_node.service import auth, sop
 from bms_node.service.collector import IdleCollector
 from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog
@@ -192,6 +193,8 @@ class Daemon:
         try:
             asyncio.run(self._serve())
         finally:
+            if self.node is not None:
+                self.node.close()
             if self._collector is not None:
                 self._collector.close()
             if self.bus is not None:
@@ -265,7 +268,8 @@ class Daemon:
         if handle_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, self.stop)
-        self.node = Node(self.estimator, self.codec, self.cfg, time.monotonic(), self.decoder)
+        self.node = Node(self.estimator, self.codec, self.cfg, time.monotonic(), self.decoder,
+                         power_source=sop.kernel_snapshot(self.estimator))
         self._restore(self.node)
         if self.auth is not None:
             self.auth.bind(self.node.status_logic)
@@ -385,6 +389,8 @@ class Daemon:
             self._bus_failed(failure)
         elif drained:
             self._collect_if_idle(time.monotonic(), COLLECT_AFTER_SAMPLES_S)
+            if self.node is not None:
+                self.node.on_idle(time.monotonic())
 
     def _collect_if_idle(self, now_s: float, min_gap_s: float) -> None:
         """Run the idle collector if it has not run for ``min_gap_s`` (s)."""

@@ -5,7 +5,9 @@ One node for one cell and a pack of C cells (docs/guide/pack.md): the kernel
 (:mod:`.samples`). No bus and no clock of its own: :meth:`Node.on_frame` and
 :meth:`Node.on_tick` take the frame and the monotonic time and return the frames to send
 (one cell: BMS_SOC, BMS_Model; a pack: BMS_PackSOC, BMS_PackLimits, BMS_CellSOC; then
-BMS_Diag, BMS_DiagRx), for the daemon, ``bms-node evaluate --cells`` and tests alike.
+BMS_Diag, BMS_DiagRx; then, given a state-of-power source and where the output DBC has
+them, BMS_PowerLimits and BMS_PowerLimitsW per horizon), for the daemon,
+``bms-node evaluate --cells`` and tests alike.
 
 Timing (docs/guide/daemon.md): one step per accepted sample, Δt from the alive counter ×
 ``sample_period_s``. The wall clock drives the watchdog and a token bucket: at most
@@ -19,6 +21,12 @@ sender is reported each sample counts one period at real time at most (its shed 
 are dropped). Cells rejected by the assembler's checks set input invalid for
 ``CONFLICT_HOLD_S``; a sample left without voltages keeps its charge as a shed one; a cell
 without a frame for ``DEAD_CELL_S`` is reported by number (input invalid while it lasts).
+
+State of power (:mod:`.sop`): :meth:`Node.on_idle` (the daemon: its socket drained after
+a sample) hands a snapshot of the kernel to a worker thread at most once per
+``POWER_PERIOD_S``; every cycle sends the newest finished limits, none once they are older
+than ``timing.power_max_age_s`` (from their snapshot), before a first result, after a
+failed step or while it faults.
 
 Starts: a resumed state's SOC σ widens by what the cell file's largest current could have
 done in the time off (too old: not resumed). Rest checks are the kernel's; the node logs
@@ -40,6 +48,7 @@ from bms_node.can.bus import describe_error_frame
 from bms_node.can.codec import (
     REJECT_REASONS,
     BmsCodec,
+    DbcError,
     DiagnosticsOut,
     EstimateOut,
     FrameError,
@@ -47,6 +56,8 @@ from bms_node.can.codec import (
     Status,
 )
 from bms_node.can.pack_codec import PackCodec, PackOut
+from bms_node.can.power import MESSAGES as POWER_MESSAGES
+from bms_node.can.power import encode_power_limits
 from bms_node.estimation.kernel import PackEstimate, PackEstimator
 from bms_node.estimation.pack import PackSoc, pack_soc
 from bms_node.estimation.rest import AGREE, NARROW, RESTART, RestVerdicts
@@ -54,6 +65,7 @@ from bms_node.service.config import NodeConfig
 from bms_node.service.logs import RateLimitedLog
 from bms_node.service.rx import InputValidator, pack_limits
 from bms_node.service.samples import CellGroups, OneCell, Sample, cell_numbers
+from bms_node.service.sop import PowerFeed, Snapshot
 from bms_node.service.status import StatusLogic
 from bms_node.service.watchdog import InputWatch
 
@@ -124,10 +136,13 @@ class Node:
     :param start_s: monotonic time at start (the watchdog counts staleness from it).
     :param decoder: where measurements come from (default ``codec``: PACK_Measurement; a
         signal map's :class:`~bms_node.can.signal_map.MappedInput` for one cell).
+    :param power_source: snapshots of the state of power (:func:`.sop.kernel_snapshot` of
+        ``estimator``); None: no state-of-power frames. :meth:`close` stops its worker.
     """
 
     def __init__(self, estimator: PackEstimator, codec: BmsCodec, cfg: NodeConfig,
-                 start_s: float, decoder: MeasurementDecoder | None = None) -> None:
+                 start_s: float, decoder: MeasurementDecoder | None = None,
+                 power_source: Snapshot | None = None) -> None:
         self.estimator = estimator
         self.codec = codec
         self.cfg = cfg
@@ -146,6 +161,17 @@ class Node:
         self.validator = InputValidator(decoder or codec, limits, timing.max_counter_jump,
                                         timing.sample_period_s)
         self.diag = Diagnostics()
+        #: the state of power (None: not sent) and the codec of its frames
+        self.power: PowerFeed | None = None
+        self._power_codec: BmsCodec | None = None
+        self._power_sample = -1  # the sample index of the last snapshot
+        if power_source is not None:
+            try:  # the state-of-power frames, where the output DBC has them
+                self._power_codec = BmsCodec(codec.path, POWER_MESSAGES)
+            except DbcError as exc:
+                log.warning("no state of power on the bus: %s", exc)
+            else:
+                self.power = PowerFeed(power_source, timing.power_max_age_s)
         self.status_logic = StatusLogic(cfg.status.tracking_soc_std)
         self.status = Status.INITIALIZING
         self.initialized = False
@@ -236,6 +262,21 @@ class Node:
             return []
         self._watch.tick_publishing = True
         return self._publish(now_s, stale=stale)
+
+    def on_idle(self, now_s: float) -> None:
+        """Nothing waits and this cycle's frames are out: start the next state-of-power
+        computation if one is due (a sample stepped since the last, ``POWER_PERIOD_S``
+        passed, none under way)."""
+        if (self.power is None or not self.initialized or self.fault
+                or self._sample_index == self._power_sample):
+            return
+        if self.power.start(now_s):
+            self._power_sample = self._sample_index
+
+    def close(self) -> None:
+        """Stop the state of power's worker (if any)."""
+        if self.power is not None:
+            self.power.close()
 
     @property
     def sample_time_s(self) -> float:
@@ -405,9 +446,7 @@ class Node:
                 raise FloatingPointError(f"non-finite estimate {out}")
         except Exception as exc:  # the daemon must survive a failing step: FAULT, re-init
             log.error("estimator step failed on sample %s: %s", sample.measurement, exc)
-            self.fault = True
-            self.initialized = False
-            self._needs_voltage_init = True
+            self._faulted()
             return
         finally:
             self.diag.step_time_s = time.perf_counter() - start
@@ -431,6 +470,15 @@ class Node:
         self.initialized = True
         self.estimate = out
 
+    def _faulted(self) -> None:
+        """The kernel failed: FAULT until it is re-initialized from the voltages; the state
+        of power computed from its state is dropped."""
+        self.fault = True
+        self.initialized = False
+        self._needs_voltage_init = True
+        if self.power is not None:
+            self.power.drop()
+
     def _integrate_shed(self) -> None:
         """Advance the kernel over the samples not yet integrated: a time update without a
         measurement at their mean (calibrated) current over their span, so their charge
@@ -447,9 +495,7 @@ class Node:
         except Exception as exc:  # as for a failing step: FAULT, re-init from the voltage
             log.error("estimator time update over %.2f s without voltages failed: %s",
                       span_s, exc)
-            self.fault = True
-            self.initialized = False
-            self._needs_voltage_init = True
+            self._faulted()
             return
         self.estimate = out
 
@@ -569,11 +615,23 @@ class Node:
         self._watch.last_publish_s = now_s
         e = self.estimate
         if isinstance(self.codec, PackCodec):
-            return self.codec.encode_pack_outputs(
+            frames = self.codec.encode_pack_outputs(
                 PackOut(self.status, pack.soc, soc_std, pack.min_cell, pack.max_cell, e.soc,
                         e.soc_std), self.diag.snapshot())
-        innovation_v = float(np.nan_to_num(e.innovation_v[0]))  # none: 0
-        out = EstimateOut(self.status, float(e.soc[0]), float(e.soc_std[0]), e.wp,
-                          float(e.up_v[0]), float(e.rp_ohm[0]), innovation_v)
-        return self.codec.encode_outputs(out, self.diag.snapshot())
+        else:
+            innovation_v = float(np.nan_to_num(e.innovation_v[0]))  # none: 0
+            out = EstimateOut(self.status, float(e.soc[0]), float(e.soc_std[0]), e.wp,
+                              float(e.up_v[0]), float(e.rp_ohm[0]), innovation_v)
+            frames = self.codec.encode_outputs(out, self.diag.snapshot())
+        return frames + self._power_frames(now_s)
+
+    def _power_frames(self, now_s: float) -> list[can.Message]:
+        """This cycle's state-of-power frames: the newest limits not older than
+        ``timing.power_max_age_s`` (none before the first, while the filter faults)."""
+        if self.power is None or self._power_codec is None or self.fault:
+            return []
+        limits = self.power.current(now_s)
+        if limits is None:
+            return []
+        return encode_power_limits(self._power_codec, limits, now_s)
 

@@ -31,6 +31,7 @@ ROOT = Path(__file__).resolve().parents[2]
 NODE_YAML = ROOT / "config" / "node.yaml"
 LIMITS_ID, WATTS_ID = 0x32C, 0x32D
 WAIT_S = 30.0  # bound on waiting for one computation (about 10 ms here)
+POWER_CODEC = BmsCodec(messages=power_frames.MESSAGES)  # decodes the frames of any node
 
 
 def kernel(cells: int = 1) -> PackEstimator:
@@ -54,11 +55,10 @@ def meas(codec: BmsCodec, k: int):
 
 def power_of(frames) -> dict[float, dict[str, float]]:
     """The BMS_PowerLimits and BMS_PowerLimitsW signals of one cycle, by horizon."""
-    codec = BmsCodec(messages=power_frames.MESSAGES)
     out: dict[float, dict[str, float]] = {}
     for f in frames:
         if f.arbitration_id in (LIMITS_ID, WATTS_ID):
-            _, signals = codec.decode(f)
+            _, signals = POWER_CODEC.decode(f)
             horizon = signals.get("PowLim_Horizon", signals.get("PowLimW_Horizon"))
             out.setdefault(horizon, {}).update(signals)
     return out

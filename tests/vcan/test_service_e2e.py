@@ -23,8 +23,10 @@ import numpy as np
 import pytest
 
 from bms_node.can import e2e
-from bms_node.can.codec import DIAG, MEASUREMENT, OUTPUTS, BmsCodec, Status
+from bms_node.can import power as power_frames
+from bms_node.can.codec import DIAG, MEASUREMENT, OUTPUTS, BmsCodec, DbcError, Status
 from bms_node.can.cycles import Cycle, CycleAssembler
+from bms_node.model import load_cell
 
 from processes import ProcessGroup, wait_for
 
@@ -170,6 +172,16 @@ def udds_run(tmp_path_factory) -> Run:
     return Run(frames, cycles_of(frames), log, err, decoded)
 
 
+def published(dbc: Path | None = None) -> tuple[str, ...]:
+    """The messages the daemon sends on ``dbc`` (default: the shipped one, the daemon's
+    here): the estimate's, and the state of power's where the DBC has them."""
+    try:
+        BmsCodec(dbc, power_frames.MESSAGES)
+    except DbcError:
+        return OUTPUTS
+    return (*OUTPUTS, *power_frames.MESSAGES)
+
+
 def sample_cycles(cycles: list[Cycle]) -> list[Cycle]:
     """The first cycle published for each accepted sample (rx_accepted 1, 2, ...)."""
     seen: dict[int, Cycle] = {}
@@ -202,11 +214,12 @@ def test_soc_period_is_the_measurement_period_in_bus_time(udds_run):
 
 
 def test_every_frame_decodes_counters_step_and_crcs_check(udds_run):
-    codec = BmsCodec()
+    outputs = published()
+    codec = BmsCodec(messages=outputs[len(OUTPUTS):])
     by_id: dict[int, list[can.Message]] = {}
     for f in udds_run.frames:
         by_id.setdefault(f.arbitration_id, []).append(f)
-    names = {codec.frame_id(n): n for n in (*OUTPUTS, MEASUREMENT, "SIM_Truth")}
+    names = {codec.frame_id(n): n for n in (*outputs, MEASUREMENT, "SIM_Truth")}
     assert set(by_id) == set(names)
     for frame_id, frames in by_id.items():
         assert all(e2e.check(f.data, frame_id) for f in frames), names[frame_id]
@@ -218,6 +231,25 @@ def test_every_frame_decodes_counters_step_and_crcs_check(udds_run):
     for f in udds_run.frames:
         asm.add(f)
     assert asm.bad_frames == 0 and asm.broken_cycles == 0
+
+
+def test_the_state_of_power_goes_out_with_the_cycles_where_the_dbc_has_it(udds_run):
+    codec = BmsCodec(messages=published()[len(OUTPUTS):])
+    if power_frames.POWER_LIMITS not in published():
+        assert not [f for f in udds_run.frames if f.arbitration_id in (0x32C, 0x32D)]
+        return
+    limits_id = codec.frame_id(power_frames.POWER_LIMITS)
+    soc_id = codec.frame_id(OUTPUTS[0])
+    limits = [codec.decode(f)[1] for f in udds_run.frames if f.arbitration_id == limits_id]
+    cycles = sum(f.arbitration_id == soc_id for f in udds_run.frames)
+    horizons = {s["PowLim_Horizon"] for s in limits}
+    print(f"{len(limits)} BMS_PowerLimits frames for {cycles} cycles, horizons {horizons}")
+    # one per horizon with every cycle once the first computation is done (within a second
+    # of wall time: 100 samples at 10x), none before the first sample
+    assert SAMPLES - 100 <= len(limits) / len(horizons) <= cycles
+    cell = load_cell(ROOT / "config" / "cells" / "lfp-8ah.yaml")
+    assert all(0 < s["DischargeCurrentLimit"] <= -cell.limits.current_min_a
+               and 0 <= s["ChargeCurrentLimit"] <= cell.limits.current_max_a for s in limits)
 
 
 def test_every_sample_is_estimated_and_published(udds_run):
@@ -301,7 +333,6 @@ def test_bus_soc_matches_evaluate_at_every_cycle(udds_run, profile_evaluation):
     from bms_node.evaluation import metrics
     from bms_node.evaluation.evaluate import evaluate
     from bms_node.evaluation.inputs import PROFILE_PREFIX, load_recording
-    from bms_node.model import load_cell
 
     # the traces evaluate computes (the CLI prints only their summary) ...
     recording = load_recording(PROFILE_PREFIX + PROFILE, soc0_true=TRUE_SOC0, seed=SEED)

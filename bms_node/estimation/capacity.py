@@ -78,6 +78,11 @@ class CapacityLearner:
         self._var_per_s, self._var_per_as = soc_var_per_s, soc_var_per_as
         self.reset()
 
+    def fresh(self) -> CapacityLearner:
+        """A learner with these settings and priors that has learned nothing."""
+        return CapacityLearner(self.settings, self.prior_ah, self._efficiency,
+                               self._var_per_s, self._var_per_as)
+
     def reset(self) -> None:
         """Back to the prior: nothing learned."""
         c = self.cells

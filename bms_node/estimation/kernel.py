@@ -460,9 +460,7 @@ class PackEstimator:
                 raise bad(str(exc)) from None
         learner = self._learner
         if learner is not None:
-            learner = CapacityLearner(learner.settings, learner.prior_ah,
-                                      self.cell.coulombic_efficiency,
-                                      self.config.soc_var_per_s, self.config.soc_var_per_as)
+            learner = learner.fresh()
             if snapshot.get("capacity") is not None:  # absent in older state files
                 try:
                     learner.set_state(snapshot["capacity"])

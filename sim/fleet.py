@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import csv
 import gzip
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +28,7 @@ import cantools
 import numpy as np
 
 from bms_node.recording import Recording, write_csv
+from sim import profiles
 from sim.cell import load_params
 from sim.pack import cell_params
 from sim.scenario import make_recording
@@ -113,12 +115,17 @@ def draw(index: int, seed: int) -> Vehicle:
 
 
 def simulate(vehicle: Vehicle, samples: int) -> Recording:
-    """The vehicle's first ``samples`` samples (10 Hz) of its drive, with sensor noise."""
+    """The vehicle's first ``samples`` samples (10 Hz) of its drive, with sensor noise. A log
+    longer than one cycle repeats it, the vehicle's power scaled down by the repeats so the
+    whole log draws the charge one cycle draws (an hour of UDDS from 60 % stays above 20 %)."""
     params = cell_params(load_params(), vehicle.capacity_factor, vehicle.resistance_factor)
-    rec = make_recording(vehicle.drive, soc0=vehicle.soc0_true, seed=vehicle.noise_seed,
-                         cell_params=params, capacity_ah=params.capacity_ah)
+    options = {"soc0": vehicle.soc0_true, "seed": vehicle.noise_seed, "cell_params": params,
+               "capacity_ah": params.capacity_ah}
+    rec = make_recording(vehicle.drive, **options)
     if len(rec) < samples:
-        raise ValueError(f"{vehicle.drive} has {len(rec)} samples, fewer than {samples}")
+        repeat = math.ceil(samples / len(rec))
+        rec = make_recording(vehicle.drive, repeat=repeat,
+                             udds_soc_drop=profiles.UDDS_SOC_DROP / repeat, **options)
     return rec.slice(0, samples)
 
 

@@ -45,6 +45,8 @@ from sim import vehicle
 RATE_HZ = 10.0
 DT_S = 1.0 / RATE_HZ
 DEFAULT_CAPACITY_AH = 8.0
+#: share of capacity one UDDS draws; sets the vehicle's power scale for every drive cycle
+UDDS_SOC_DROP = 0.4
 
 
 @dataclass(frozen=True)
@@ -95,7 +97,7 @@ def _udds_watts_per_amp(capacity_ah: float, soc_drop: float) -> float:
 
 
 def drive_cycle(name: str, capacity_ah: float = DEFAULT_CAPACITY_AH,
-                udds_soc_drop: float = 0.4) -> Segment:
+                udds_soc_drop: float = UDDS_SOC_DROP) -> Segment:
     """Cell current of one drive cycle (see module docstring)."""
     scale = _udds_watts_per_amp(capacity_ah, udds_soc_drop)
     return Segment(vehicle.cell_current_a(vehicle.drive_cycle_power_w(name), scale), name)
@@ -118,7 +120,7 @@ def _dither(capacity_ah: float) -> list[Segment]:
     return [constant(amp if i % 2 else -amp, 2.5, "dither") for i in range(12)]
 
 
-def _validation(capacity_ah: float, cycles: int = 4, udds_soc_drop: float = 0.4
+def _validation(capacity_ah: float, cycles: int = 4, udds_soc_drop: float = UDDS_SOC_DROP
                 ) -> list[Segment]:
     udds = drive_cycle("udds", capacity_ah, udds_soc_drop)
     c = capacity_ah
@@ -182,7 +184,7 @@ def _single(kind: str) -> Callable[..., list[Segment]]:
 
 
 def _cycle(name: str) -> Callable[..., list[Segment]]:
-    def build_cycle(capacity_ah: float, repeat: int = 1, udds_soc_drop: float = 0.4
+    def build_cycle(capacity_ah: float, repeat: int = 1, udds_soc_drop: float = UDDS_SOC_DROP
                     ) -> list[Segment]:
         return [drive_cycle(name, capacity_ah, udds_soc_drop)] * int(repeat)
     return build_cycle
